@@ -66,8 +66,7 @@ def compute_response(
     with torch.inference_mode():
         for s in range(0, b, batch_size):
             t = torch.from_numpy(x[s : s + batch_size]).to(device)
-            r = model.response(t)  # (b, 8, H, W)
-            out[s : s + batch_size] = r.permute(0, 2, 3, 1).to("cpu").numpy()
+            out[s : s + batch_size] = model.response_channels_last(t).to("cpu").numpy()
     return out
 
 

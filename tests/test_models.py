@@ -169,6 +169,10 @@ def test_cae2d_matches_table1():
         torch.testing.assert_close(r, _functional(TABLE1[:2], _trace(model, xs)[:2], xs), rtol=0, atol=0)
         assert r.shape == (2, 8, 64, 128) and (r >= 0).all()
         torch.testing.assert_close(model.decode(r), model(xs), rtol=0, atol=0)
+        # the inference layout (channels-last conv, 1x1 conv as a matmul) gives the same values
+        torch.testing.assert_close(
+            model.response_channels_last(xs), r.permute(0, 2, 3, 1), rtol=1e-5, atol=1e-5
+        )
         assert (model(xs) < 0).any()  # linear output layer
 
 

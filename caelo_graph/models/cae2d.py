@@ -40,6 +40,19 @@ class CAE2D(nn.Module):
         """(B, 3, H, W) -> (B, 8, H, W): the response layer (layers 1-2)."""
         return torch.relu(self.conv2(torch.relu(self.conv1(x))))
 
+    def response_channels_last(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (B, H, W, 8): :meth:`response`, channels last, for inference.
+
+        Equal to ``response(x).permute(0, 2, 3, 1)`` within float tolerance, but runs conv 1 on a
+        channels-last input and the 1x1 conv 2 as one matrix product over the pixels, without
+        the NCHW layout changes (several times faster on the CPU).
+        """
+        h = torch.relu_(self.conv1(x.contiguous(memory_format=torch.channels_last)))
+        b, c, hh, ww = h.shape
+        rows = h.permute(0, 2, 3, 1).reshape(b * hh * ww, c)  # a view for channels-last h
+        out = torch.addmm(self.conv2.bias, rows, self.conv2.weight.reshape(-1, c).t())
+        return torch.relu_(out).view(b, hh, ww, -1)
+
     def decode(self, r: torch.Tensor) -> torch.Tensor:
         """(B, 8, H, W) response -> (B, 3, H, W) reconstruction (layers 3-10); H, W divisible by 4."""
         h = self.pool(r)
