@@ -24,6 +24,7 @@ only its pose and its edge.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable
@@ -73,6 +74,7 @@ class RunResult:
     interrupted: bool = False
     backend: str = "none"
     rejected_refinements: list[tuple[int, int]] = field(default_factory=list)
+    descriptor_dtype: str = "float32"  # what description.dtype ("auto") resolved to
 
     def f2f_stats(self) -> dict[str, Any]:
         ransac = [e for e in self.edges if e.kind == "ransac" and e.success]
@@ -92,6 +94,7 @@ class RunResult:
             "timings_ms_per_frame": self.timings_ms,
             "interrupted": self.interrupted,
             "backend": self.backend,
+            "descriptor_dtype": self.descriptor_dtype,
         }
 
 
@@ -109,6 +112,17 @@ def _load_malloc_trim():
 
 
 _MALLOC_TRIM = _load_malloc_trim()
+TRIM_GROWTH_BYTES = 256 * 2**20
+_PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+def _resident_bytes() -> int:
+    """The process's resident set now (Linux ``/proc/self/statm``; 0 where it cannot be read)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * _PAGE_BYTES
+    except (OSError, ValueError, IndexError):
+        return 0
 
 
 def scan_digest(points: np.ndarray) -> tuple[int, float]:
@@ -167,6 +181,7 @@ class Odometry:
         self.rejected: list[tuple[int, int]] = []
         self.last_motion = np.eye(4)
         self.t_start: float | None = None
+        self._rss_after_trim: int | None = None
 
     # -- per frame -------------------------------------------------------------------------------
     def register_frame(self, scan: Scan) -> np.ndarray:
@@ -216,14 +231,27 @@ class Odometry:
                 if k > self.keyframes[-1]:
                     self._close_keyframe(k)
         self.prev = state
-        if _MALLOC_TRIM is not None:
-            # Each frame frees ~100 MB of numpy/torch temporaries; glibc keeps such freed heap
-            # and the process grew by ~2.7 MB a frame (772 MB at 100 frames, 1.6 GB at 400).
-            # Handing it back each frame keeps the memory flat (measured: 473 MB from 15 to 75).
+        self._trim_heap()
+        return self.poses[-1]
+
+    def _trim_heap(self) -> None:
+        """Hand freed heap back to the OS once the resident set has grown by ``TRIM_GROWTH_BYTES``.
+
+        Each frame frees ~100 MB of numpy/torch temporaries; glibc keeps such freed heap and the
+        process grew by ~2.7 MB a frame (772 MB at 100 frames, 1.6 GB at 400). ``malloc_trim``
+        keeps it flat, but trimming every frame cost ~60 ms a frame: the next frame faults its
+        temporaries back in. So trim only past a growth threshold (every ~100 frames).
+        """
+        if _MALLOC_TRIM is None:
+            return
+        rss = _resident_bytes()
+        if self._rss_after_trim is None:
+            self._rss_after_trim = rss
+        elif rss > self._rss_after_trim + TRIM_GROWTH_BYTES:
             t = time.perf_counter()
             _MALLOC_TRIM(0)
+            self._rss_after_trim = _resident_bytes()
             self.timer.add("memory_trim", t)
-        return self.poses[-1]
 
     def _close_keyframe(self, k: int) -> None:
         """Keyframe k is decided: refine (k_prev, k) by EIP ICP (eq. 7) and drop older EIPs."""
@@ -281,6 +309,7 @@ class Odometry:
             interrupted=interrupted,
             backend=kind,
             rejected_refinements=list(self.rejected),
+            descriptor_dtype=str(getattr(self.describer, "dtype", self.cfg.description.dtype)),
         )
 
 
