@@ -65,7 +65,10 @@ class DescriptionConfig:
     voxel_sizes_m: tuple[float, float, float] = (0.02, 0.16, 0.64)
     patch_size: int = 16
     batch_size: int = 1024
-    dtype: Literal["float32", "bfloat16"] = "float32"
+    # "auto": bfloat16 for the encoder's dense layers where the hardware computes it natively
+    # (x86 AVX512-BF16 / AMX, or a CUDA GPU with bf16), else float32. Table 3 and ATE measured
+    # the same either way (README); "float32" gives the exact codes.
+    dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     patch_layout: Literal["centred", "wrapped"] = "centred"  # "wrapped": the authors' code layout
     max_voxels: int = 0  # 0: all occupied voxels; the authors kept the 496 nearest
 

@@ -18,11 +18,12 @@ tolerance, but
   :meth:`Encoder3D.tail`, which pools before each activation);
 - encodes every distinct occupancy pattern once (identical patches are common at 0.02 m and
   across scales);
-- runs in batches, optionally with bfloat16 autocast for the dense layers.
+- runs in batches, optionally with the dense layers in bfloat16 (``dtype``).
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 from collections.abc import Sequence
@@ -342,6 +343,27 @@ def _cached_tap_tables(conv: torch.nn.Conv3d, device: torch.device) -> torch.Ten
     return tables
 
 
+_BF16_CACHE: dict[tuple[int, tuple[int, ...]], tuple[Encoder3D, Encoder3D]] = {}
+
+
+def _cached_bf16(encoder: Encoder3D) -> Encoder3D:
+    """A bfloat16 copy of ``encoder`` (for :meth:`Encoder3D.tail`), rebuilt when the weights change.
+
+    Casting the weights once is about 2x faster than autocast, which casts them on every call
+    (measured: 21 against 47 ms for the tail of 2,345 patches on 2 cores with AMX). Keyed like
+    :func:`_cached_tap_tables`: module identity plus every parameter's version counter.
+    """
+    key = (id(encoder), tuple(p._version for p in encoder.parameters()))
+    hit = _BF16_CACHE.get(key)
+    if hit is not None and hit[0] is encoder:
+        return hit[1]
+    twin = copy.deepcopy(encoder).to(torch.bfloat16).eval()
+    if len(_BF16_CACHE) >= 4:
+        _BF16_CACHE.clear()
+    _BF16_CACHE[key] = (encoder, twin)
+    return twin
+
+
 def layer1_pooled(
     encoder: Encoder3D, patches: SparsePatches, device: str | torch.device = "cpu"
 ) -> torch.Tensor:
@@ -407,8 +429,36 @@ def _encoder_of(model: CAE3D | Encoder3D) -> Encoder3D:
 
 
 def _check_dtype(dtype: str) -> None:
-    if dtype not in ("float32", "bfloat16"):
-        raise ConfigError(f"dtype must be 'float32' or 'bfloat16', got {dtype!r}")
+    if dtype not in ("auto", "float32", "bfloat16"):
+        raise ConfigError(f"dtype must be 'auto', 'float32' or 'bfloat16', got {dtype!r}")
+
+
+@functools.lru_cache(maxsize=8)
+def native_bf16(device: str = "cpu") -> bool:
+    """Whether ``device`` computes bfloat16 matrix products natively (so that bf16 is faster).
+
+    CUDA: ``torch.cuda.is_bf16_supported()``. CPU: the x86 flags ``avx512_bf16`` or ``amx_bf16``
+    in ``/proc/cpuinfo`` (elsewhere False: oneDNN would emulate bf16, slower than float32).
+    """
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if dev.type != "cpu":
+        return False
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def resolve_dtype(dtype: str, device: str = "cpu") -> Literal["float32", "bfloat16"]:
+    """``"auto"`` -> ``"bfloat16"`` where :func:`native_bf16`, else ``"float32"``; others unchanged."""
+    _check_dtype(dtype)
+    if dtype == "auto":
+        return "bfloat16" if native_bf16(str(device)) else "float32"
+    return "bfloat16" if dtype == "bfloat16" else "float32"
 
 
 def encode_patches(
@@ -424,12 +474,13 @@ def encode_patches(
     Equals ``encoder(torch.from_numpy(patches.to_dense(np.float32))[:, None])`` within float
     tolerance (float32), but evaluates layers 1-2 sparsely (:func:`layer1_pooled`), encodes
     each distinct patch once (``deduplicate``) and runs :meth:`Encoder3D.tail` for the rest.
-    ``dtype="bfloat16"`` runs the dense layers under bf16
-    autocast (about 1e-2 abs difference). ``device``: where torch runs; the encoder's parameters
+    ``dtype="bfloat16"`` (or ``"auto"`` on bf16 hardware, :func:`resolve_dtype`) runs the dense layers (:meth:`Encoder3D.tail`) with bfloat16 weights and
+    activations and float32 accumulation (codes differ from float32 by about 1e-2 abs; layers 1-2
+    stay float32 and exact). ``device``: where torch runs; the encoder's parameters
     must already be there. Runs under ``torch.inference_mode()``.
     """
     encoder = _encoder_of(encoder)
-    _check_dtype(dtype)
+    dtype = resolve_dtype(dtype, device)
     if batch_size < 1:
         raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
     if patches.size != 16:
@@ -455,8 +506,7 @@ def encode_patches(
             part = SparsePatches(uniq.patch[lo:hi] - a, uniq.slot[lo:hi], e - a, uniq.size)
             p1 = layer1_pooled(encoder, part, dev)
             if dtype == "bfloat16":
-                with torch.autocast(dev.type, dtype=torch.bfloat16):
-                    z = encoder.tail(p1)
+                z = _cached_bf16(encoder).tail(p1.to(torch.bfloat16))
             else:
                 z = encoder.tail(p1)
             codes[a:e] = z.float().cpu().numpy()
@@ -493,7 +543,8 @@ class Describer:
 
     model: a :class:`CAE3D` or :class:`Encoder3D` (moved to ``device``), or ``None`` for the
         shipped weights (``models/weights/cae3d.pt``, cached per device).
-    cfg: voxel sizes (scale order of the descriptor), patch size, batch size, dtype.
+    cfg: voxel sizes (scale order of the descriptor), patch size, batch size, dtype (``self.dtype``
+        is what ``"auto"`` resolved to on ``device``).
     patch_layout, max_voxels: see :func:`voxel_patches` (not yet fields of DescriptionConfig).
     """
 
@@ -519,6 +570,7 @@ class Describer:
         )
         self.cfg = cfg
         self.device = str(device)
+        self.dtype = resolve_dtype(cfg.dtype, self.device)  # what "auto" chose here
         self.patch_layout: PatchLayout = patch_layout
         self.max_voxels = max_voxels
 
@@ -554,7 +606,7 @@ class Describer:
             self.encoder,
             SparsePatches.concatenate(parts),
             self.cfg.batch_size,
-            self.cfg.dtype,
+            self.dtype,
             self.device,
         )
         out: list[Descriptors] = []

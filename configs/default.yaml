@@ -25,7 +25,7 @@ description:
   - 0.64
   patch_size: 16
   batch_size: 1024
-  dtype: float32
+  dtype: auto
   patch_layout: centred
   max_voxels: 0
 matching:

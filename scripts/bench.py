@@ -96,7 +96,7 @@ def split_describe(seq: Any, describer: Any, keypoints: list[np.ndarray]) -> dic
         parts = describer.patches(pts, kp)
         t1 = time.perf_counter()
         encode_patches(describer.encoder, SparsePatches.concatenate(parts), describer.cfg.batch_size,
-                       describer.cfg.dtype, describer.device)
+                       describer.dtype, describer.device)
         t2 = time.perf_counter()
         t_p += t1 - t0
         t_e += t2 - t1

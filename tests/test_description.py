@@ -247,12 +247,13 @@ def test_describe_shapes_order_determinism(real_scan: Scan) -> None:
     model = CAE3D().eval()
     kp = _keypoints(_far_keypoints(real_scan, 96, seed=7))
     d1 = describe(real_scan, kp, model=model)
-    d2 = Describer(model).describe(real_scan, kp)
+    describer = Describer(model)
+    d2 = describer.describe(real_scan, kp)
     assert d1.values.shape == (96, 60) and d1.values.dtype == np.float32
     assert np.isfinite(d1.values).all()
     np.testing.assert_array_equal(d1.values, d2.values)
     for i, s in enumerate(DescriptionConfig().voxel_sizes_m):
-        codes = encode_patches(model.encoder, voxel_patches(real_scan.points, kp.xyz, s))
+        codes = encode_patches(model.encoder, voxel_patches(real_scan.points, kp.xyz, s), dtype=describer.dtype)
         np.testing.assert_array_equal(d1.values[:, 20 * i : 20 * (i + 1)], codes)
     empty = describe(real_scan, _keypoints(np.zeros((0, 3))), model=model)
     assert empty.values.shape == (0, 60) and empty.values.dtype == np.float32
@@ -268,7 +269,8 @@ def test_describe_batch_equals_single(real_scan: Scan) -> None:
         _keypoints(_far_keypoints(other, 30, seed=9)),
     ]
     scans = [real_scan, real_scan, other]
-    desc = Describer(enc, patch_layout="wrapped", max_voxels=496)
+    # float32: bf16 kernels may round differently with the batch's size and make-up
+    desc = Describer(enc, DescriptionConfig(dtype="float32"), patch_layout="wrapped", max_voxels=496)
     batch = desc.describe_batch(scans, kps)
     for scan, kp, got in zip(scans, kps, batch):
         np.testing.assert_allclose(got.values, desc.describe(scan, kp).values, atol=1e-6, rtol=0)
@@ -285,3 +287,49 @@ def test_sparse_patches_select_and_concatenate() -> None:
     both = SparsePatches.concatenate([a, b])
     np.testing.assert_array_equal(both.to_dense(), np.concatenate([a.to_dense(), b.to_dense()]))
     np.testing.assert_array_equal(both.select(np.array([5, 0])).to_dense(), both.to_dense()[[5, 0]])
+
+
+# ------------------------------------------------------------------------------------- precision
+def test_resolve_dtype() -> None:
+    from caelo_graph.description import native_bf16, resolve_dtype
+
+    assert resolve_dtype("float32") == "float32" and resolve_dtype("bfloat16") == "bfloat16"
+    assert resolve_dtype("auto") == ("bfloat16" if native_bf16("cpu") else "float32")
+    with pytest.raises(ConfigError, match="dtype"):
+        resolve_dtype("float16")
+    with pytest.raises(ConfigError, match="dtype"):
+        Describer(_encoder("relu"), DescriptionConfig(dtype="half"))  # type: ignore[arg-type]
+    assert Describer(_encoder("relu"), DescriptionConfig(dtype="auto")).dtype == resolve_dtype("auto")
+
+
+def test_bf16_copy_follows_weight_updates(real_scan: Scan) -> None:
+    """The cached bf16 twin of the encoder is rebuilt when the float32 weights change in place."""
+    enc = _encoder("relu", seed=8)
+    patches = voxel_patches(real_scan.points, _far_keypoints(real_scan, 32, seed=2), 0.16)
+    a = encode_patches(enc, patches, dtype="bfloat16")
+    with torch.no_grad():
+        enc.fc2.bias.add_(1.0)
+    b = encode_patches(enc, patches, dtype="bfloat16")
+    np.testing.assert_allclose(b - a, 1.0, atol=2e-2)
+
+
+def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
+    """Shipped weights, two consecutive real scans: bf16 codes stay close to float32 and pick the
+    same nearest-neighbour matches (what the odometry uses) for almost every keypoint."""
+    from caelo_graph.detection import Detector, default_model
+    from caelo_graph.io.kitti import KittiSequence
+
+    seq = KittiSequence(sample_root, "00")
+    det = Detector(default_model())
+    scans = [seq[0], seq[1]]
+    kps = [det.detect(s)[0] for s in scans]
+    d32 = [Describer(cfg=DescriptionConfig(dtype="float32")).describe(s, k).values for s, k in zip(scans, kps)]
+    d16 = [Describer(cfg=DescriptionConfig(dtype="bfloat16")).describe(s, k).values for s, k in zip(scans, kps)]
+    scale = np.abs(d32[0]).max()
+    np.testing.assert_allclose(d16[0], d32[0], atol=2e-2 * scale, rtol=0)
+
+    def nn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1).argmin(1)
+
+    agree = np.mean(nn(d16[1], d16[0]) == nn(d32[1], d32[0]))
+    assert agree >= 0.97, f"bf16 and float32 agree on {agree:.1%} of the nearest neighbours"
