@@ -81,13 +81,15 @@ class SparsePatches:
     def select(self, index: np.ndarray) -> SparsePatches:
         """The patches ``index`` (a (K',) int array, each patch at most once) as a new set, in that order."""
         index = np.asarray(index, dtype=np.int64)
-        new_id = np.full(self.count, -1, dtype=np.int64)
-        new_id[index] = np.arange(len(index), dtype=np.int64)
-        keep = new_id[self.patch] >= 0
-        patch = new_id[self.patch[keep]]
-        slot = self.slot[keep]
-        order = np.argsort(patch, kind="stable")  # keeps each patch's cell order
-        return SparsePatches(patch[order], slot[order], len(index), self.size)
+        # ``patch`` is ascending: patch k's cells are the run starts[k] .. starts[k + 1]; gather
+        # the runs in the new order (no sort).
+        starts = np.searchsorted(self.patch, np.arange(self.count + 1))
+        n = starts[index + 1] - starts[index]
+        total = int(n.sum())
+        run_start = np.cumsum(n) - n
+        cells = np.arange(total, dtype=np.int64) + np.repeat(starts[index] - run_start, n)
+        patch = np.repeat(np.arange(len(index), dtype=np.int64), n)
+        return SparsePatches(patch, self.slot[cells], len(index), self.size)
 
     @staticmethod
     def concatenate(parts: Sequence[SparsePatches]) -> SparsePatches:
@@ -365,11 +367,17 @@ def _cached_bf16(encoder: Encoder3D) -> Encoder3D:
 
 
 def layer1_pooled(
-    encoder: Encoder3D, patches: SparsePatches, device: str | torch.device = "cpu"
+    encoder: Encoder3D,
+    patches: SparsePatches,
+    device: str | torch.device = "cpu",
+    out_dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
     """Layers 1-2 of Table 2 (Conv3D 3x3x3 'same' + activation, MaxPool 2) on binary patches.
 
-    Returns (K, C1, 8, 8, 8) float32 on ``device`` (channels-last memory), equal within float
+    Computed in float32; ``out_dtype`` (float32 or bfloat16) is only the storage of the result,
+    rounded once at the end (as casting the float32 result would).
+
+    Returns (K, C1, 8, 8, 8) ``out_dtype`` on ``device`` (channels-last memory), equal within float
     tolerance to ``encoder.pool(encoder.act(encoder.conv1(dense)))``, without building the
     (K, C1, 16^3) layer-1 output:
 
@@ -388,7 +396,7 @@ def layer1_pooled(
         raise ConfigError(f"the Table 2 encoder takes 16^3 patches, got {S}^3")
     c1 = conv.out_channels
     bias = conv.bias.detach().to(device=device, dtype=torch.float32)
-    out = encoder.act(bias).repeat(K * 512, 1)  # (K*512, C1), channels last
+    out = encoder.act(bias).to(out_dtype).expand(K * 512, c1).contiguous()  # channels last
     if len(patches.patch):
         pt = torch.as_tensor(patches.patch, device=device)
         sl = torch.as_tensor(patches.slot, device=device) + 1  # padded cell
@@ -416,7 +424,7 @@ def layer1_pooled(
         for half in (4 * c1, 2 * c1, c1):
             v = y.view(-1, 2, half)
             y = torch.maximum(v[:, 0], v[:, 1])
-        out.index_copy_(0, cell, encoder.act(y + bias))
+        out.index_copy_(0, cell, encoder.act(y + bias).to(out_dtype))
     return out.view(K, 8, 8, 8, c1).permute(0, 4, 1, 2, 3)
 
 
@@ -504,10 +512,11 @@ def encode_patches(
             e = min(a + batch_size, U)
             lo, hi = starts[b], starts[b + 1]
             part = SparsePatches(uniq.patch[lo:hi] - a, uniq.slot[lo:hi], e - a, uniq.size)
-            p1 = layer1_pooled(encoder, part, dev)
             if dtype == "bfloat16":
-                z = _cached_bf16(encoder).tail(p1.to(torch.bfloat16))
+                p1 = layer1_pooled(encoder, part, dev, torch.bfloat16)
+                z = _cached_bf16(encoder).tail(p1)
             else:
+                p1 = layer1_pooled(encoder, part, dev)
                 z = encoder.tail(p1)
             codes[a:e] = z.float().cpu().numpy()
     logger.debug("encode_patches: %d patches, %d distinct", K, U)

@@ -180,7 +180,10 @@ def test_layer1_pooled_equals_dense(real_scan: Scan) -> None:
     with torch.inference_mode():
         ref = enc.pool(enc.act(enc.conv1(x)))
         fast = layer1_pooled(enc, patches)
+        half = layer1_pooled(enc, patches, out_dtype=torch.bfloat16)
     torch.testing.assert_close(fast, ref, atol=1e-5, rtol=0)
+    assert half.dtype == torch.bfloat16  # float32 arithmetic, one rounding at the end
+    torch.testing.assert_close(half, fast.to(torch.bfloat16), atol=0, rtol=0)
 
 
 @pytest.mark.parametrize("layout", ["centred", "wrapped"])
@@ -287,6 +290,14 @@ def test_sparse_patches_select_and_concatenate() -> None:
     both = SparsePatches.concatenate([a, b])
     np.testing.assert_array_equal(both.to_dense(), np.concatenate([a.to_dense(), b.to_dense()]))
     np.testing.assert_array_equal(both.select(np.array([5, 0])).to_dense(), both.to_dense()[[5, 0]])
+    far = voxel_patches(pts, np.array([[50.0, 0.0, 0.0]]), 0.16)  # an empty patch
+    assert far.count == 1 and len(far.patch) == 0
+    mixed = SparsePatches.concatenate([a, far, b])
+    pick = mixed.select(np.array([6, 4, 0, 2]))
+    np.testing.assert_array_equal(pick.to_dense(), mixed.to_dense()[[6, 4, 0, 2]])
+    assert np.all(np.diff(pick.patch) >= 0)  # ascending patches, each patch's cells in flat order
+    for k in range(pick.count):
+        assert np.all(np.diff(pick.flat[pick.patch == k]) > 0)
 
 
 # ------------------------------------------------------------------------------------- precision
