@@ -17,12 +17,13 @@ chain and the refined keyframe edges into the final trajectory:
 - ``backward``: the paper's backward pose update (eq. 9-14) over each keyframe segment;
 - ``graph``: a GTSAM factor graph over all frames (RANSAC + ICP between-factors), batch LM or iSAM2.
 
-Memory is bounded: only the frames since the last keyframe keep their EIPs; every frame keeps
-only its pose and its edge.
+Memory is bounded: only the frames since the last keyframe keep their EIPs and their edges'
+inlier pairs; every earlier frame keeps only its pose and its edge (transform, information).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -113,6 +114,7 @@ def _load_malloc_trim():
 
 _MALLOC_TRIM = _load_malloc_trim()
 TRIM_GROWTH_BYTES = 256 * 2**20
+_NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
 _PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 
@@ -182,6 +184,7 @@ class Odometry:
         self.last_motion = np.eye(4)
         self.t_start: float | None = None
         self._rss_after_trim: int | None = None
+        self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
 
     # -- per frame -------------------------------------------------------------------------------
     def register_frame(self, scan: Scan) -> np.ndarray:
@@ -277,6 +280,13 @@ class Odometry:
             self.timer.add("keyframe_icp", t)
         for f in [f for f in self.window if f < k]:
             del self.window[f]
+        # The selector has consumed the edges up to k: drop their inlier pairs (~10 KB a frame),
+        # so that memory grows only by the poses and the edges' transforms and information.
+        for m in range(self._edges_stripped, min(k, len(self.edges))):
+            e = self.edges[m]
+            if len(e.inlier_pairs):
+                self.edges[m] = dataclasses.replace(e, inlier_pairs=_NO_PAIRS)
+        self._edges_stripped = max(self._edges_stripped, min(k, len(self.edges)))
 
     # -- end of run ------------------------------------------------------------------------------
     def finish(self, backend: str | None = None, interrupted: bool = False) -> RunResult:

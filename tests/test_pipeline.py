@@ -144,3 +144,15 @@ def test_match_command_writes_table3_json(tmp_path: Path) -> None:
         assert key in d and key in d["per_gap"]["1"] and key in d["per_gap"]["2"]
     assert d["pairs"] == 5 and d["per_gap"]["1"]["pairs"] == 3 and d["success_pct"] == 100.0
     assert "gap" in res.stdout and "success%" in res.stdout
+
+
+def test_consumed_edges_drop_their_inlier_pairs() -> None:
+    """Memory stays flat: once a keyframe is decided, the edges before it keep no inlier pairs."""
+    cfg = load_config(None, ["keyframes.max_gap=3", "keyframes.min_gap=1"])
+    seq = KittiSequence(SAMPLE_ROOT, "00", frames=slice(0, 8))
+    res = run(seq, cfg)
+    last = res.keyframes[-2]  # finish() closes the final frame as a keyframe too
+    assert last >= 3
+    assert all(len(e.inlier_pairs) == 0 for e in res.edges[:last])
+    assert all(e.success and e.inlier_ratio > 0.2 for e in res.edges)  # the figures stay
+    assert res.f2f_stats()["inlier_ratio_pct"] > 20
