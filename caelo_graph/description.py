@@ -18,7 +18,9 @@ tolerance, but
   :meth:`Encoder3D.tail`, which pools before each activation);
 - encodes every distinct occupancy pattern once (identical patches are common at 0.02 m and
   across scales);
-- runs in batches, optionally with the dense layers in bfloat16 (``dtype``).
+- runs in batches padded to a few fixed sizes (so that oneDNN's per-shape kernel cache stays
+  small: with a new batch size each frame the process grew ~2 MB a frame and ran ~30 % slower),
+  optionally with the dense layers in bfloat16 (``dtype``).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ logger = logging.getLogger(__name__)
 
 PatchLayout = Literal["centred", "wrapped"]
 CODE_DIM = 20
+SHAPE_STEP = 128  # encoder batches are padded to a multiple of this many patches (see encode_patches)
 
 
 @dataclass(frozen=True)
@@ -511,14 +514,17 @@ def encode_patches(
         for b, a in enumerate(range(0, U, batch_size)):
             e = min(a + batch_size, U)
             lo, hi = starts[b], starts[b + 1]
-            part = SparsePatches(uniq.patch[lo:hi] - a, uniq.slot[lo:hi], e - a, uniq.size)
+            # Pad the batch with empty patches to a multiple of SHAPE_STEP: oneDNN compiles and
+            # caches a kernel per input shape, and ever-new shapes cost ~2 MB and ~30 % time each.
+            padded = min(-(-(e - a) // SHAPE_STEP) * SHAPE_STEP, max(batch_size, e - a))
+            part = SparsePatches(uniq.patch[lo:hi] - a, uniq.slot[lo:hi], padded, uniq.size)
             if dtype == "bfloat16":
                 p1 = layer1_pooled(encoder, part, dev, torch.bfloat16)
                 z = _cached_bf16(encoder).tail(p1)
             else:
                 p1 = layer1_pooled(encoder, part, dev)
                 z = encoder.tail(p1)
-            codes[a:e] = z.float().cpu().numpy()
+            codes[a:e] = z[: e - a].float().cpu().numpy()
     logger.debug("encode_patches: %d patches, %d distinct", K, U)
     return codes[inverse]
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable
@@ -99,32 +98,7 @@ class RunResult:
         }
 
 
-def _load_malloc_trim():
-    """glibc's ``malloc_trim`` (None elsewhere). See :meth:`Odometry.register_frame`."""
-    import ctypes
-    import sys
-
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        return ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):
-        return None
-
-
-_MALLOC_TRIM = _load_malloc_trim()
-TRIM_GROWTH_BYTES = 256 * 2**20
 _NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
-_PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
-
-
-def _resident_bytes() -> int:
-    """The process's resident set now (Linux ``/proc/self/statm``; 0 where it cannot be read)."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * _PAGE_BYTES
-    except (OSError, ValueError, IndexError):
-        return 0
 
 
 def scan_digest(points: np.ndarray) -> tuple[int, float]:
@@ -183,7 +157,6 @@ class Odometry:
         self.rejected: list[tuple[int, int]] = []
         self.last_motion = np.eye(4)
         self.t_start: float | None = None
-        self._rss_after_trim: int | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
 
     # -- per frame -------------------------------------------------------------------------------
@@ -234,27 +207,7 @@ class Odometry:
                 if k > self.keyframes[-1]:
                     self._close_keyframe(k)
         self.prev = state
-        self._trim_heap()
         return self.poses[-1]
-
-    def _trim_heap(self) -> None:
-        """Hand freed heap back to the OS once the resident set has grown by ``TRIM_GROWTH_BYTES``.
-
-        Each frame frees ~100 MB of numpy/torch temporaries; glibc keeps such freed heap and the
-        process grew by ~2.7 MB a frame (772 MB at 100 frames, 1.6 GB at 400). ``malloc_trim``
-        keeps it flat, but trimming every frame cost ~60 ms a frame: the next frame faults its
-        temporaries back in. So trim only past a growth threshold (every ~100 frames).
-        """
-        if _MALLOC_TRIM is None:
-            return
-        rss = _resident_bytes()
-        if self._rss_after_trim is None:
-            self._rss_after_trim = rss
-        elif rss > self._rss_after_trim + TRIM_GROWTH_BYTES:
-            t = time.perf_counter()
-            _MALLOC_TRIM(0)
-            self._rss_after_trim = _resident_bytes()
-            self.timer.add("memory_trim", t)
 
     def _close_keyframe(self, k: int) -> None:
         """Keyframe k is decided: refine (k_prev, k) by EIP ICP (eq. 7) and drop older EIPs."""

@@ -344,3 +344,25 @@ def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
 
     agree = np.mean(nn(d16[1], d16[0]) == nn(d32[1], d32[0]))
     assert agree >= 0.97, f"bf16 and float32 agree on {agree:.1%} of the nearest neighbours"
+
+
+def test_encoder_batches_take_few_shapes(real_scan: Scan) -> None:
+    """Batches are padded to multiples of SHAPE_STEP (oneDNN caches a kernel per shape: ever-new
+    shapes grew the process ~2 MB a frame); the padding does not change the codes."""
+    from caelo_graph.description import SHAPE_STEP
+
+    enc = _encoder("relu", seed=12)
+    seen: list[int] = []
+    tail = enc.tail
+    enc.tail = lambda p1: (seen.append(p1.shape[0]), tail(p1))[1]  # type: ignore[method-assign]
+    centers = _far_keypoints(real_scan, 300, seed=13)
+    want: list[int] = []
+    for k in (1, 37, 130, 300):
+        patches = voxel_patches(real_scan.points, centers[:k], 0.16)
+        u = _unique_patches(patches)[0].count
+        want += [256] * (u // 256) + ([-(-(u % 256) // SHAPE_STEP) * SHAPE_STEP] if u % 256 else [])
+        got = encode_patches(enc, patches, batch_size=256)
+        n = len(seen)
+        np.testing.assert_allclose(got, encode_dense(enc, patches), atol=1e-5, rtol=0)
+        del seen[n:]  # the dense reference's own batches
+    assert seen == want and set(seen) <= {SHAPE_STEP, 2 * SHAPE_STEP}
