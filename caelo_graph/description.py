@@ -603,6 +603,21 @@ class Describer:
             for s in self.cfg.voxel_sizes_m
         ]
 
+    def _distinct_centers(self, xyz: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints with distinct patches at voxel size ``size``: (centres (U, 3), (K,) inverse).
+
+        Without ``max_voxels`` a patch depends only on its keypoint's voxel ``floor(p / s)``
+        (:func:`voxel_patches`), so keypoints sharing a voxel share a patch: at 0.64 m about
+        half of them do. One keypoint per voxel is built; ``max_voxels`` ranks voxels by the
+        distance to the keypoint itself, so then every keypoint keeps its own patch.
+        """
+        xyz = _as_xyz(xyz, "keypoints")
+        if self.max_voxels is not None or len(xyz) == 0 or not np.isfinite(xyz).all():
+            return xyz, np.arange(len(xyz), dtype=np.int64)
+        vc = np.floor(xyz / size).astype(np.int64)
+        _, first, inverse = np.unique(vc, axis=0, return_index=True, return_inverse=True)
+        return xyz[first], inverse.ravel().astype(np.int64)
+
     def describe(self, scan: Scan, keypoints: Keypoints) -> Descriptors:
         """Descriptors of ``keypoints`` in ``scan``: values (K, 20 * n_scales) float32, finite."""
         return self.describe_batch([scan], [keypoints])[0]
@@ -615,8 +630,19 @@ class Describer:
             raise ConfigError(f"{len(scans)} scans but {len(keypoints_list)} keypoint sets")
         n_s = len(self.cfg.voxel_sizes_m)
         parts: list[SparsePatches] = []
+        rows: list[np.ndarray] = []  # per (scan, scale): each keypoint's row in the codes
+        pos = 0
         for scan, kp in zip(scans, keypoints_list):
-            parts.extend(self.patches(scan.points, kp.xyz))
+            for size in self.cfg.voxel_sizes_m:
+                centers, inverse = self._distinct_centers(kp.xyz, size)
+                parts.append(
+                    voxel_patches(
+                        scan.points, centers, size, self.cfg.patch_size, self.patch_layout,
+                        self.max_voxels,
+                    )
+                )
+                rows.append(pos + inverse)
+                pos += len(centers)
         codes = encode_patches(
             self.encoder,
             SparsePatches.concatenate(parts),
@@ -625,11 +651,9 @@ class Describer:
             self.device,
         )
         out: list[Descriptors] = []
-        pos = 0
-        for kp in keypoints_list:
+        for b, kp in enumerate(keypoints_list):
             K = len(kp.xyz)
-            blocks = [codes[pos + i * K : pos + (i + 1) * K] for i in range(n_s)]
-            pos += n_s * K
+            blocks = [codes[rows[b * n_s + i]] for i in range(n_s)]
             values = np.ascontiguousarray(np.concatenate(blocks, axis=1), dtype=np.float32)
             if not np.isfinite(values).all():
                 raise GeometryError("descriptor values are not finite (bad encoder weights?)")

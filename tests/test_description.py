@@ -366,3 +366,21 @@ def test_encoder_batches_take_few_shapes(real_scan: Scan) -> None:
         np.testing.assert_allclose(got, encode_dense(enc, patches), atol=1e-5, rtol=0)
         del seen[n:]  # the dense reference's own batches
     assert seen == want and set(seen) <= {SHAPE_STEP, 2 * SHAPE_STEP}
+
+
+def test_keypoints_sharing_a_voxel_share_a_patch(real_scan: Scan) -> None:
+    """describe() builds one patch per distinct keypoint voxel: the same descriptors as one patch
+    per keypoint (float32), also for keypoints that share a voxel at some scales only."""
+    enc = _encoder("relu", seed=14)
+    base = _far_keypoints(real_scan, 40, seed=15)
+    rng = np.random.default_rng(16)
+    near = base[:25] + rng.uniform(-0.03, 0.03, (25, 3))  # same 0.64 m voxel mostly, not 0.02 m
+    xyz = np.concatenate([base, near, base[:5]])
+    cfg = DescriptionConfig(dtype="float32")
+    got = Describer(enc, cfg).describe(real_scan, _keypoints(xyz)).values
+    want = np.concatenate(
+        [encode_patches(enc, voxel_patches(real_scan.points, xyz, s)) for s in cfg.voxel_sizes_m], axis=1
+    )
+    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+    v64 = np.floor(xyz / 0.64).astype(np.int64)
+    assert len(np.unique(v64, axis=0)) < len(xyz) - 10  # the case is exercised
