@@ -82,7 +82,7 @@ class SparsePatches:
         return out.reshape(self.count, s, s, s)
 
     def select(self, index: np.ndarray) -> SparsePatches:
-        """The patches ``index`` (a (K',) int array, each patch at most once) as a new set, in that order."""
+        """The patches ``index`` (a (K',) int array; repeats allowed) as a new set, in that order."""
         index = np.asarray(index, dtype=np.int64)
         # ``patch`` is ascending: patch k's cells are the run starts[k] .. starts[k + 1]; gather
         # the runs in the new order (no sort).
@@ -618,6 +618,22 @@ class Describer:
         _, first, inverse = np.unique(vc, axis=0, return_index=True, return_inverse=True)
         return xyz[first], inverse.ravel().astype(np.int64)
 
+    def distinct_patches(
+        self, points: np.ndarray, centers: np.ndarray
+    ) -> list[tuple[SparsePatches, np.ndarray]]:
+        """Per voxel size: (patches of the distinct keypoint voxels, (K,) inverse), so that
+        ``patches.select(inverse)`` equals :meth:`patches`; what :meth:`describe` encodes."""
+        out = []
+        for size in self.cfg.voxel_sizes_m:
+            uniq, inverse = self._distinct_centers(centers, size)
+            out.append((
+                voxel_patches(
+                    points, uniq, size, self.cfg.patch_size, self.patch_layout, self.max_voxels
+                ),
+                inverse,
+            ))
+        return out
+
     def describe(self, scan: Scan, keypoints: Keypoints) -> Descriptors:
         """Descriptors of ``keypoints`` in ``scan``: values (K, 20 * n_scales) float32, finite."""
         return self.describe_batch([scan], [keypoints])[0]
@@ -633,16 +649,10 @@ class Describer:
         rows: list[np.ndarray] = []  # per (scan, scale): each keypoint's row in the codes
         pos = 0
         for scan, kp in zip(scans, keypoints_list):
-            for size in self.cfg.voxel_sizes_m:
-                centers, inverse = self._distinct_centers(kp.xyz, size)
-                parts.append(
-                    voxel_patches(
-                        scan.points, centers, size, self.cfg.patch_size, self.patch_layout,
-                        self.max_voxels,
-                    )
-                )
+            for patches, inverse in self.distinct_patches(scan.points, kp.xyz):
+                parts.append(patches)
                 rows.append(pos + inverse)
-                pos += len(centers)
+                pos += patches.count
         codes = encode_patches(
             self.encoder,
             SparsePatches.concatenate(parts),

@@ -14,7 +14,7 @@ simulated drive unless 0) it reports:
   load (reading / ray casting the scan, timed apart), projection, 2D CAE, scoring, selection, EIPs,
   voxel patches, 3D CAE, ground extraction, matching + RANSAC, keyframe ICP, back end. The pipeline
   times detection and description as a whole; patches vs 3D CAE are split here by calling
-  ``Describer.patches`` and ``encode_patches`` again on the same scans and keypoints (the first
+  ``Describer.distinct_patches`` and ``encode_patches`` again on the same scans and keypoints (the first
   ``--split-frames`` frames, outside the timed run);
 - frames/s of the odometry end to end (register_frame + back end; scan loading excluded, and
   included in ``fps_with_load``), with the run's config (1024 keypoints and keyframe refinement on
@@ -86,14 +86,14 @@ class _RecordingDescriber:
 
 
 def split_describe(seq: Any, describer: Any, keypoints: list[np.ndarray]) -> dict[str, float]:
-    """ms per frame of ``Describer.patches`` and ``encode_patches`` on the recorded frames."""
+    """ms per frame of ``Describer.distinct_patches`` and ``encode_patches`` on the recorded frames."""
     from caelo_graph.description import SparsePatches, encode_patches
 
     t_p = t_e = 0.0
     for i, kp in enumerate(keypoints):
         pts = seq[i].points
         t0 = time.perf_counter()
-        parts = describer.patches(pts, kp)
+        parts = [p for p, _ in describer.distinct_patches(pts, kp)]  # as describe() builds them
         t1 = time.perf_counter()
         encode_patches(describer.encoder, SparsePatches.concatenate(parts), describer.cfg.batch_size,
                        describer.dtype, describer.device)

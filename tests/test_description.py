@@ -382,5 +382,8 @@ def test_keypoints_sharing_a_voxel_share_a_patch(real_scan: Scan) -> None:
         [encode_patches(enc, voxel_patches(real_scan.points, xyz, s)) for s in cfg.voxel_sizes_m], axis=1
     )
     np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+    per_keypoint = Describer(enc, cfg).patches(real_scan.points, xyz)
+    for (uniq, inverse), full in zip(Describer(enc, cfg).distinct_patches(real_scan.points, xyz), per_keypoint):
+        np.testing.assert_array_equal(uniq.select(inverse).to_dense(), full.to_dense())
     v64 = np.floor(xyz / 0.64).astype(np.int64)
     assert len(np.unique(v64, axis=0)) < len(xyz) - 10  # the case is exercised
