@@ -387,3 +387,31 @@ def test_keypoints_sharing_a_voxel_share_a_patch(real_scan: Scan) -> None:
         np.testing.assert_array_equal(uniq.select(inverse).to_dense(), full.to_dense())
     v64 = np.floor(xyz / 0.64).astype(np.int64)
     assert len(np.unique(v64, axis=0)) < len(xyz) - 10  # the case is exercised
+
+
+def test_points_beyond_the_int64_voxel_range_are_ignored(real_scan: Scan) -> None:
+    centers = _far_keypoints(real_scan, 16, seed=17)
+    far = np.array([[1e25, 0.0, 0.0], [-3e24, 2.0, 1.0], [0.0, 0.0, 9e23]])
+    for s in (0.02, 0.64):
+        a = voxel_patches(real_scan.points, centers, s)
+        b = voxel_patches(np.concatenate([real_scan.points, far]), centers, s)
+        np.testing.assert_array_equal(a.to_dense(), b.to_dense())
+
+
+def test_describe_works_in_a_forked_child(real_scan: Scan) -> None:
+    """The patch thread pool is rebuilt after fork (a child inherits no threads)."""
+    import multiprocessing as mp
+
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("no fork on this platform")
+    enc = _encoder("relu", seed=18)
+    kp = _keypoints(_far_keypoints(real_scan, 8, seed=19))
+    want = Describer(enc, DescriptionConfig(dtype="float32")).describe(real_scan, kp).values
+    with mp.get_context("fork").Pool(1) as pool:
+        got = pool.apply_async(_describe_in_child, (enc, real_scan, kp)).get(timeout=60)
+    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+
+
+def _describe_in_child(enc: Encoder3D, scan: Scan, kp: Keypoints) -> np.ndarray:
+    torch.set_num_threads(1)
+    return Describer(enc, DescriptionConfig(dtype="float32")).describe(scan, kp).values
