@@ -17,7 +17,8 @@ simulated drive unless 0) it reports:
   ``Describer.distinct_patches`` and ``encode_patches`` again on the same scans and keypoints (the first
   ``--split-frames`` frames, outside the timed run);
 - frames/s of the odometry end to end (register_frame + back end; scan loading excluded, and
-  included in ``fps_with_load``), with the run's config (1024 keypoints and keyframe refinement on
+  included in ``fps_with_load``; ``fps_after_first_frame`` leaves out the first frame, which
+  compiles the kernels), with the run's config (1024 keypoints and keyframe refinement on
   by default);
 - peak resident memory (``ru_maxrss``, the process's peak so far: after our run, and at the end);
   ``--tracemalloc`` adds the Python-heap peak of our run (slower);
@@ -118,6 +119,7 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
     if trace:
         tracemalloc.start()
     load = reg = 0.0
+    first: float | None = None
     it = iter(seq)
     t_wall = time.perf_counter()
     while True:
@@ -130,6 +132,8 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
         odo.register_frame(scan)
         load += t1 - t0
         reg += time.perf_counter() - t1
+        if first is None:
+            first = time.perf_counter() - t1  # includes one-off kernel compilation (oneDNN JIT)
     t0 = time.perf_counter()
     result = odo.finish()
     fin = time.perf_counter() - t0
@@ -147,6 +151,8 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
         "stages_ms_per_frame": stages,
         "frames_per_second": n / (reg + fin),
         "fps_with_load": n / wall,
+        "fps_after_first_frame": (n - 1) / (reg - first + fin) if first is not None and n > 1 else None,
+        "first_frame_ms": 1e3 * first if first is not None else None,
         "pipeline_frames_per_second": result.frames_per_second,
         "frontend_frames_per_second": 1e3 / sum(stages.get(k, 0.0) for k in ("detect", "describe", "match_ransac")),
         "peak_rss_mb_after_ours": rss_after,
@@ -222,6 +228,9 @@ def print_report(res: dict[str, Any]) -> None:
     print(f"ours: {o['frames_per_second']:.2f} frames/s end to end (load excluded; {o['fps_with_load']:.2f} with load), "
           f"front end {o['frontend_frames_per_second']:.2f} frames/s, back end {o['backend']}, "
           f"{o['keyframes']} keyframes, {o['failed_pairs']} failed pairs")
+    if o.get("fps_after_first_frame"):
+        print(f"      {o['fps_after_first_frame']:.2f} frames/s after the first frame "
+              f"(which took {o['first_frame_ms']:.0f} ms: one-off kernel compilation)")
     print(f"      ATE {_f(m.get('ate_m'), '.3f')} m, end-point drift {_f(m.get('endpoint_drift_pct'), '.2f')} %, "
           f"t_err {_f(m.get('t_err_pct'), '.2f')} %, peak RSS {o['peak_rss_mb_after_ours']:.0f} MB"
           + (f", Python heap peak {o['python_heap_peak_mb']:.0f} MB" if o["python_heap_peak_mb"] is not None else ""))
