@@ -131,7 +131,10 @@ class ModelConfig:
     cae2d: str = "cae2d.pt"
     cae3d: str = "cae3d.pt"
     device: str = "cpu"
-    threads: int = 0  # 0: torch's default
+    # Frames whose front end (detection + description) runs at once, each in its own thread
+    # (Odometry.register_frames); 0: 2 on a CPU with >= 2 cores, else 1.
+    frame_workers: int = 0
+    threads: int = 0  # torch threads during a run; 0: the CPU count / frame_workers
 
 
 @dataclass(frozen=True)

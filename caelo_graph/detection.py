@@ -299,6 +299,16 @@ class Detector:
         """One scan -> (keypoints, EIPs); see :func:`select_keypoints` and the EIP function."""
         return self.detect_batch([scan])[0]
 
+    def detect_timed(self, scan: Scan) -> tuple[Keypoints, ExtendedInterestPoints, StageTimes]:
+        """:meth:`detect` plus its stage times, without touching ``self.times`` (thread-safe:
+        several threads may call it on one detector)."""
+        times = StageTimes()
+        t0 = time.perf_counter()
+        ring = project_scan(scan.points, self.projection)
+        times.projection += (time.perf_counter() - t0) * 1e3
+        kps, eips = self._detect_chunk([ring], [scan.points], times)[0]
+        return kps, eips, times
+
     def detect_ring(
         self, ring: SphericalRing, points: np.ndarray | None = None
     ) -> tuple[Keypoints, ExtendedInterestPoints]:

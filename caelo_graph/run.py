@@ -120,8 +120,7 @@ def run_odometry_command(args: argparse.Namespace, bar_cls: Any) -> int:
     bar = bar_cls(len(seq), "odom", "frame", not args.no_progress)
     interrupted = False
     try:
-        for scan in seq:
-            odo.register_frame(scan)
+        for _ in odo.register_frames(seq):
             bar.update(1, kf=len(odo.keyframes), failed=len(odo.failed))
     except KeyboardInterrupt:
         interrupted = True

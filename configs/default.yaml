@@ -63,6 +63,7 @@ model:
   cae2d: cae2d.pt
   cae3d: cae3d.pt
   device: cpu
+  frame_workers: 0
   threads: 0
 synthetic:
   frames: 100

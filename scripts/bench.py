@@ -27,8 +27,11 @@ simulated drive unless 0) it reports:
   (``--max-gap``); our own ``match_pairs`` figures on the same pairs beside them; and the ratios
   ours / peer of frames/s (the machines are noisy: the ratio is the figure to compare).
 
-torch runs with ``--threads`` (default: the machine's cores). KITTI metrics are in the camera frame,
-as the devkit's. See ``scripts/peers.py`` for the peers' settings.
+The peers' torch runs with ``--threads`` (default: the machine's cores); ours with
+``model.frame_workers`` front ends at once x ``model.threads`` torch threads each (default on 2
+cores: 2 x 1; ``--set model.frame_workers=1`` gives the serial loop). The stage times of
+concurrent front ends overlap, so they sum to more than the wall time. KITTI metrics are in the
+camera frame, as the devkit's. See ``scripts/peers.py`` for the peers' settings.
 """
 
 from __future__ import annotations
@@ -71,28 +74,33 @@ def peak_rss_mb() -> float:
 
 
 class _RecordingDescriber:
-    """Pass-through to the odometry's Describer that keeps the first frames' keypoints (K, 3)."""
+    """Pass-through to the odometry's Describer that keeps the first frames' (points, keypoints)
+    (as pairs: concurrent front ends may finish out of order)."""
 
     def __init__(self, inner: Any, limit: int) -> None:
         self.inner, self.limit = inner, limit
-        self.keypoints: list[np.ndarray] = []
+        self.frames: list[tuple[np.ndarray, np.ndarray]] = []
 
     def describe(self, scan: Any, keypoints: Any) -> Any:
-        if len(self.keypoints) < self.limit:
-            self.keypoints.append(np.array(keypoints.xyz, copy=True))
+        if len(self.frames) < self.limit:
+            self.frames.append((scan.points, np.array(keypoints.xyz, copy=True)))
         return self.inner.describe(scan, keypoints)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
 
 
-def split_describe(seq: Any, describer: Any, keypoints: list[np.ndarray]) -> dict[str, float]:
+def split_describe(describer: Any, frames: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
     """ms per frame of ``Describer.distinct_patches`` and ``encode_patches`` on the recorded frames."""
     from caelo_graph.description import SparsePatches, encode_patches
 
     t_p = t_e = 0.0
-    for i, kp in enumerate(keypoints):
-        pts = seq[i].points
+    if frames:  # warm-up: compile the kernels for this thread count first
+        pts, kp = frames[0]
+        parts = [p for p, _ in describer.distinct_patches(pts, kp)]
+        encode_patches(describer.encoder, SparsePatches.concatenate(parts), describer.cfg.batch_size,
+                       describer.dtype, describer.device)
+    for pts, kp in frames:
         t0 = time.perf_counter()
         parts = [p for p, _ in describer.distinct_patches(pts, kp)]  # as describe() builds them
         t1 = time.perf_counter()
@@ -101,8 +109,8 @@ def split_describe(seq: Any, describer: Any, keypoints: list[np.ndarray]) -> dic
         t2 = time.perf_counter()
         t_p += t1 - t0
         t_e += t2 - t1
-    n = max(len(keypoints), 1)
-    return {"patches": 1e3 * t_p / n, "cae3d": 1e3 * t_e / n, "split_frames": len(keypoints)}
+    n = max(len(frames), 1)
+    return {"patches": 1e3 * t_p / n, "cae3d": 1e3 * t_e / n, "split_frames": len(frames)}
 
 
 def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, Any]:
@@ -111,29 +119,25 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
 
     from peers import trajectory_metrics
 
-    from caelo_graph.pipeline import Odometry
+    from caelo_graph.pipeline import Odometry, frame_workers, torch_threads
 
     odo = Odometry(cfg)
     rec = _RecordingDescriber(odo.describer, split_frames)
     odo.describer = rec
     if trace:
         tracemalloc.start()
-    load = reg = 0.0
     first: float | None = None
-    it = iter(seq)
     t_wall = time.perf_counter()
-    while True:
-        t0 = time.perf_counter()
-        try:
-            scan = next(it)
-        except StopIteration:
-            break
-        t1 = time.perf_counter()
-        odo.register_frame(scan)
-        load += t1 - t0
-        reg += time.perf_counter() - t1
+    # Scans are loaded first (timed apart), so that frames/s excludes loading as KISS-ICP's does;
+    # the peak RSS below includes them.
+    scans = list(seq)
+    load = time.perf_counter() - t_wall
+    t1 = time.perf_counter()
+    for _ in odo.register_frames(scans):
         if first is None:
             first = time.perf_counter() - t1  # includes one-off kernel compilation (oneDNN JIT)
+    reg = time.perf_counter() - t1
+    del scans
     t0 = time.perf_counter()
     result = odo.finish()
     fin = time.perf_counter() - t0
@@ -145,7 +149,7 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
     rss_after = peak_rss_mb()
     stages = dict(result.timings_ms)
     stages["load"] = 1e3 * load / n
-    stages.update(split_describe(seq, rec.inner, rec.keypoints))
+    stages.update(split_describe(rec.inner, rec.frames))
     out: dict[str, Any] = {
         "frames": n,
         "stages_ms_per_frame": stages,
@@ -154,7 +158,8 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
         "fps_after_first_frame": (n - 1) / (reg - first + fin) if first is not None and n > 1 else None,
         "first_frame_ms": 1e3 * first if first is not None else None,
         "pipeline_frames_per_second": result.frames_per_second,
-        "frontend_frames_per_second": 1e3 / sum(stages.get(k, 0.0) for k in ("detect", "describe", "match_ransac")),
+        "frame_workers": frame_workers(cfg),
+        "torch_threads_per_worker": torch_threads(cfg, frame_workers(cfg)),
         "peak_rss_mb_after_ours": rss_after,
         "python_heap_peak_mb": py_peak,
         "keyframes": len(result.keyframes),
@@ -201,7 +206,6 @@ def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any
         ratios = {"fps_ours_over_kiss": o["frames_per_second"] / res["kiss_icp"]["frames_per_second"]}
         if "fpfh_ransac" in res and res["fpfh_ransac"]["frames_per_second"]:
             ratios["fps_ours_over_fpfh"] = o["frames_per_second"] / res["fpfh_ransac"]["frames_per_second"]
-            ratios["frontend_fps_ours_over_fpfh"] = o["frontend_frames_per_second"] / res["fpfh_ransac"]["frames_per_second"]
         ko, kk = o["metrics"].get("ate_m"), res["kiss_icp"]["metrics"].get("ate_m")
         if ko is not None and kk:
             ratios["ate_ours_over_kiss"] = ko / kk
@@ -226,7 +230,7 @@ def print_report(res: dict[str, Any]) -> None:
     print(f"  (* measured apart on the first {st.get('split_frames', 0)} frames)")
     m = o["metrics"]
     print(f"ours: {o['frames_per_second']:.2f} frames/s end to end (load excluded; {o['fps_with_load']:.2f} with load), "
-          f"front end {o['frontend_frames_per_second']:.2f} frames/s, back end {o['backend']}, "
+          f"{o['frame_workers']} frame workers x {o['torch_threads_per_worker']} torch threads, back end {o['backend']}, "
           f"{o['keyframes']} keyframes, {o['failed_pairs']} failed pairs")
     if o.get("fps_after_first_frame"):
         print(f"      {o['fps_after_first_frame']:.2f} frames/s after the first frame "

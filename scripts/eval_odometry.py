@@ -58,8 +58,7 @@ def evaluate_sequence(
     gt, to_eval = _gt_and_frame(seq)
     odo = Odometry(cfg)
     t0 = time.perf_counter()
-    for i, scan in enumerate(seq):
-        odo.register_frame(scan)
+    for i, _ in enumerate(odo.register_frames(seq)):
         if (i + 1) % 50 == 0:
             print(f"  [{seq.name}] {i + 1}/{len(seq)} frames", file=sys.stderr, flush=True)
     result = odo.finish()

@@ -90,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     at_mark: dict[str, float] | None = None
     t0 = time.perf_counter()
     print(f"{'frame':>6} {'fps':>6} {'RSS MB':>8} {'peak MB':>8} {'window':>7} {'keyframes':>9}", flush=True)
-    for i, scan in enumerate(seq):
-        odo.register_frame(scan)
+    for i, _ in enumerate(odo.register_frames(seq)):
         k = i + 1
         if k == args.mark:
             at_mark = {"frames": k, "rss_mb": rss_mb(), "peak_rss_mb": peak_rss_mb()}

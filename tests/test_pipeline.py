@@ -4,6 +4,7 @@ eval agreeing with metrics.json, empty and duplicated scans, Ctrl-C, determinism
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from caelo_graph.config import load_config
+from caelo_graph.errors import ConfigError
 from caelo_graph.evaluation import evaluate_files
 from caelo_graph.io.datasets import open_sequence, parse_frames
 from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
@@ -156,3 +158,30 @@ def test_consumed_edges_drop_their_inlier_pairs() -> None:
     assert all(len(e.inlier_pairs) == 0 for e in res.edges[:last])
     assert all(e.success and e.inlier_ratio > 0.2 for e in res.edges)  # the figures stay
     assert res.f2f_stats()["inlier_ratio_pct"] > 20
+
+
+def test_frame_workers_give_the_serial_poses() -> None:
+    """Front ends of two frames at once (threads) register exactly what the serial loop does,
+    given the same torch thread count; the thread count is restored afterwards."""
+    import torch
+
+    from caelo_graph.pipeline import Odometry, frame_workers, torch_threads
+
+    cfg = load_config(None, ["model.threads=1", "keyframes.max_gap=3"])
+    seq = KittiSequence(SAMPLE_ROOT, "00", frames=slice(0, 6))
+    before = torch.get_num_threads()
+    runs = []
+    for workers in (1, 2):
+        odo = Odometry(cfg)
+        poses = list(odo.register_frames(seq, workers=workers))
+        assert torch.get_num_threads() == before
+        runs.append((np.stack(poses), odo.finish()))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1].poses, runs[1][1].poses)
+    assert runs[0][1].keyframes == runs[1][1].keyframes and len(runs[0][0]) == 6
+    auto = load_config(None, [])
+    assert frame_workers(auto) == (2 if (os.cpu_count() or 1) >= 2 else 1)
+    assert torch_threads(auto, 2) == max(1, (os.cpu_count() or 1) // 2)
+    assert frame_workers(load_config(None, ["model.device=cuda"])) == 1
+    with pytest.raises(ConfigError, match="frame workers"):
+        next(Odometry(cfg).register_frames(seq, workers=0))
