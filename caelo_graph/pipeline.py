@@ -168,6 +168,10 @@ class Odometry:
         from caelo_graph.detection import Detector, default_model
         from caelo_graph.keyframes import KeyframeSelector
 
+        # Imported here, not in the first frame: registration imports Open3D (~0.5 s).
+        import caelo_graph.matching  # noqa: F401
+        import caelo_graph.registration  # noqa: F401
+
         self.cfg = cfg
         dev = cfg.model.device
         if detector is None:
