@@ -29,10 +29,10 @@ import copy
 import functools
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -330,47 +330,39 @@ def _corner_offsets(device: torch.device) -> torch.Tensor:
     return 256 * torch.arange(8, dtype=torch.int32, device=device)
 
 
-_TABLE_CACHE: dict[tuple[int, int, str], tuple[torch.nn.Conv3d, torch.Tensor]] = {}
+_DERIVED: dict[tuple[int, str, tuple[int, ...]], tuple[torch.nn.Module, Any]] = {}
+
+
+def _derived(module: torch.nn.Module, tag: str, build: Callable[[], Any]) -> Any:
+    """``build()``, cached per (module, ``tag``) until the module's weights change.
+
+    Keyed by the module's identity and every parameter's version counter (bumped by in-place
+    updates such as an optimiser step or ``load_state_dict``), so inference reuses the result.
+    """
+    key = (id(module), tag, tuple(p._version for p in module.parameters()))
+    hit = _DERIVED.get(key)
+    if hit is not None and hit[0] is module:
+        return hit[1]
+    with torch.no_grad():
+        value = build()
+    if len(_DERIVED) >= 16:
+        _DERIVED.clear()
+    _DERIVED[key] = (module, value)
+    return value
 
 
 def _cached_tap_tables(conv: torch.nn.Conv3d, device: torch.device) -> torch.Tensor:
-    """:func:`_tap_tables` of ``conv`` on ``device``, rebuilt when the weights change.
-
-    Keyed by the module's identity and its weight's version counter (bumped by in-place updates
-    such as an optimiser step or ``load_state_dict``), so inference reuses the tables.
-    """
-    w = conv.weight
-    key = (id(conv), w._version, str(device))
-    hit = _TABLE_CACHE.get(key)
-    if hit is not None and hit[0] is conv:
-        return hit[1]
-    with torch.no_grad():
-        tables = _tap_tables(conv).to(device)
-    if len(_TABLE_CACHE) >= 8:
-        _TABLE_CACHE.clear()
-    _TABLE_CACHE[key] = (conv, tables)
-    return tables
-
-
-_BF16_CACHE: dict[tuple[int, tuple[int, ...]], tuple[Encoder3D, Encoder3D]] = {}
+    """:func:`_tap_tables` of ``conv`` on ``device`` (cached, see :func:`_derived`)."""
+    return _derived(conv, f"tap tables {device}", lambda: _tap_tables(conv).to(device))
 
 
 def _cached_bf16(encoder: Encoder3D) -> Encoder3D:
-    """A bfloat16 copy of ``encoder`` (for :meth:`Encoder3D.tail`), rebuilt when the weights change.
+    """A bfloat16 copy of ``encoder`` for :meth:`Encoder3D.tail` (cached, see :func:`_derived`).
 
     Casting the weights once is about 2x faster than autocast, which casts them on every call
-    (measured: 21 against 47 ms for the tail of 2,345 patches on 2 cores with AMX). Keyed like
-    :func:`_cached_tap_tables`: module identity plus every parameter's version counter.
+    (measured: 21 against 47 ms for the tail of 2,345 patches on 2 cores with AMX).
     """
-    key = (id(encoder), tuple(p._version for p in encoder.parameters()))
-    hit = _BF16_CACHE.get(key)
-    if hit is not None and hit[0] is encoder:
-        return hit[1]
-    twin = copy.deepcopy(encoder).to(torch.bfloat16).eval()
-    if len(_BF16_CACHE) >= 4:
-        _BF16_CACHE.clear()
-    _BF16_CACHE[key] = (encoder, twin)
-    return twin
+    return _derived(encoder, "bfloat16", lambda: copy.deepcopy(encoder).to(torch.bfloat16).eval())
 
 
 def layer1_pooled(
@@ -493,9 +485,9 @@ def encode_patches(
     Equals ``encoder(torch.from_numpy(patches.to_dense(np.float32))[:, None])`` within float
     tolerance (float32), but evaluates layers 1-2 sparsely (:func:`layer1_pooled`), encodes
     each distinct patch once (``deduplicate``) and runs :meth:`Encoder3D.tail` for the rest.
-    ``dtype="bfloat16"`` (or ``"auto"`` on bf16 hardware, :func:`resolve_dtype`) runs the dense layers (:meth:`Encoder3D.tail`) with bfloat16 weights and
-    activations and float32 accumulation (codes differ from float32 by about 1e-2 abs; layers 1-2
-    stay float32 and exact). ``device``: where torch runs; the encoder's parameters
+    ``dtype="bfloat16"`` (or ``"auto"`` on bf16 hardware, :func:`resolve_dtype`) runs the dense
+    layers (:meth:`Encoder3D.tail`) with bfloat16 weights and activations and float32
+    accumulation (codes differ from float32 by ~2e-2 abs; layers 1-2 stay float32 and exact). ``device``: where torch runs; the encoder's parameters
     must already be there. Runs under ``torch.inference_mode()``.
     """
     encoder = _encoder_of(encoder)

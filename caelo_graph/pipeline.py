@@ -33,7 +33,7 @@ import os
 import time
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -53,20 +53,9 @@ class Hooks(Protocol):
 
 
 @dataclass
-class FrameState:
-    """What the pipeline keeps of a frame between steps."""
-
-    index: int
-    keypoints: Keypoints
-    descriptors: Descriptors
-    eips: np.ndarray  # (M, 3) float64 LiDAR frame
-    ground: np.ndarray | None  # (G, 3) float64 LiDAR frame
-    points_digest: tuple[int, float]
-
-
-@dataclass
 class FrontEnd:
-    """What :meth:`Odometry.front_end` computes for a scan (independent of every other frame)."""
+    """What :meth:`Odometry.front_end` computes for a scan (independent of every other frame);
+    the odometry keeps it for the frames since the last keyframe."""
 
     keypoints: Keypoints
     descriptors: Descriptors
@@ -196,8 +185,8 @@ class Odometry:
         self.edges: list[Edge] = []
         self.failed: list[int] = []
         self.flags: dict[int, list[str]] = defaultdict(list)
-        self.window: dict[int, FrameState] = {}  # frames since the last keyframe
-        self.prev: FrameState | None = None
+        self.window: dict[int, FrontEnd] = {}  # frames since the last keyframe
+        self.prev: FrontEnd | None = None  # frame len(self.poses) - 1
         self.keyframes: list[int] = [0]
         self.keyframe_edges: dict[int, Edge] = {}  # keyed by the later keyframe
         self.rejected: list[tuple[int, int]] = []
@@ -256,8 +245,6 @@ class Odometry:
                 for scan in scans:
                     yield self.register_front_end(scan, self.front_end(scan))
                 return
-            from concurrent.futures import ThreadPoolExecutor
-
             pool = ThreadPoolExecutor(n_workers, thread_name_prefix="front-end")
             pending: deque[tuple[Scan, Future[FrontEnd]]] = deque()
             try:
@@ -295,23 +282,22 @@ class Odometry:
         for name, ms in fe.times.items():
             self.timer.total[name] += ms
         kps, desc = fe.keypoints, fe.descriptors
-        state = FrameState(j, kps, desc, fe.eips, fe.ground, fe.points_digest)
-        self.window[j] = state
+        self.window[j] = fe
         t = time.perf_counter()
 
         if self.prev is None:
             self.poses.append(np.eye(4))
         else:
-            if state.points_digest == self.prev.points_digest and len(scan.points):
+            if fe.points_digest == self.prev.points_digest and len(scan.points):
                 self.flags[j].append("duplicate")
             edge = match_frames(
-                self.prev.index, j, self.prev.keypoints, self.prev.descriptors, kps, desc, self.cfg.matching, self.rng
+                j - 1, j, self.prev.keypoints, self.prev.descriptors, kps, desc, self.cfg.matching, self.rng
             )
             t = self.timer.add("match_ransac", t)
             if not edge.success:
                 self.failed.append(j)
                 self.flags[j].append("ransac_failed")
-                edge = Edge(self.prev.index, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
+                edge = Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
                 log.warning("frame %d: RANSAC failed, constant-velocity prediction", j)
             else:
                 self.last_motion = edge.T_i_j
@@ -322,7 +308,7 @@ class Odometry:
             for k in self.selector.keyframes:
                 if k > self.keyframes[-1]:
                     self._close_keyframe(k)
-        self.prev = state
+        self.prev = fe
         return self.poses[-1]
 
     def _close_keyframe(self, k: int) -> None:
