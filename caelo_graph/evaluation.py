@@ -411,9 +411,15 @@ def evaluate_files(
 ) -> Metrics:
     """Read pose files (KITTI or TUM, detected) pairwise and :func:`evaluate` them, pooled.
 
+    The readers (:func:`caelo_graph.io.poses.read_poses`) refuse, naming file and line, any pose
+    whose rotation block is not a rotation (orthonormal, det +1, to ``se3.check_se3``'s tolerance),
+    so matrices such as ``diag(2, 2, 2)`` or all zeros cannot give a meaningless "ATE 0.000 m".
+    A leading UTF-8 byte-order mark is accepted.
+
     Raises:
-        PoseFileError: an unreadable/malformed file, different numbers of files, or a GT and an
-            estimate file of different lengths (both files and both lengths are named).
+        PoseFileError: an unreadable/malformed file (including a non-rotation or a file that is not
+            UTF-8), different numbers of files, or a GT and an estimate file of different lengths
+            (both files and both lengths are named).
     """
     gps = [gt_paths] if isinstance(gt_paths, str | os.PathLike) else list(gt_paths)
     eps = [est_paths] if isinstance(est_paths, str | os.PathLike) else list(est_paths)

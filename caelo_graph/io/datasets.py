@@ -8,7 +8,8 @@ from typing import Iterator, Protocol
 import numpy as np
 
 from caelo_graph.config import PipelineConfig
-from caelo_graph.io.kitti import SAMPLE_ROOT, SAMPLE_SEQUENCE, KittiSequence, resolve_root
+from caelo_graph.errors import ConfigError, DatasetError
+from caelo_graph.io.kitti import SAMPLE_ROOT, SAMPLE_SEQUENCE, KittiSequence, format_frames, resolve_root
 from caelo_graph.types import Scan
 
 SYNTHETIC = "synthetic"
@@ -29,11 +30,15 @@ class Sequence(Protocol):
 
 
 def parse_frames(text: str | None) -> slice | None:
-    """``"A:B"`` / ``"A:"`` / ``":B"`` / ``"A:B:S"`` -> slice, as Python slices scan positions."""
+    """``"A:B"`` / ``"A:"`` / ``":B"`` / ``"A:B:S"`` -> slice, as Python slices scan positions.
+
+    Negative values and steps work as in Python (``-5:`` the last five, ``::-1`` reversed); an
+    empty or missing ``text`` is None (all scans). Raises :class:`ConfigError` (one line) for
+    anything else, including a step of 0. A slice that selects no scans is refused when the
+    sequence is opened (:class:`DatasetError`), since that depends on its length.
+    """
     if not text:
         return None
-    from caelo_graph.errors import ConfigError
-
     parts = text.split(":")
     if len(parts) not in (2, 3):
         raise ConfigError(f"--frames expects A:B (a Python slice), got '{text}'")
@@ -41,6 +46,8 @@ def parse_frames(text: str | None) -> slice | None:
         vals = [int(p) if p.strip() else None for p in parts]
     except ValueError as err:
         raise ConfigError(f"--frames expects integers, got '{text}'") from err
+    if len(vals) == 3 and vals[2] == 0:
+        raise ConfigError("--frames: step must not be 0")
     return slice(*vals)
 
 
@@ -70,7 +77,11 @@ class _Sliced:
     def __init__(self, base: Sequence, frames: slice) -> None:
         self.base = base
         self.name = base.name
+        if frames.step == 0:
+            raise ConfigError("--frames: step must not be 0")
         self.positions = np.arange(len(base))[frames]
+        if len(self.positions) == 0:
+            raise DatasetError(f"{base.name}: --frames {format_frames(frames)} selects no scans of {len(base)}")
         gt = base.gt_poses
         self.gt_poses = None if gt is None else gt[self.positions]
 

@@ -7,8 +7,13 @@ Layout::
     <root>/sequences/SS/times.txt             optional, one stamp (s) per scan
     <root>/poses/SS.txt                       optional ground truth, camera-0 frame, 12 numbers a line
 
-Scans are taken in sorted file order; pose line i belongs to the i-th scan. A snippet may start at
-any frame, so its first pose need not be the identity. Scans load lazily, one at a time.
+Scans are taken in natural (numeric) file-name order (:func:`natural_key`: ``2.bin`` before
+``10.bin``), which for KITTI's zero-padded ``NNNNNN.bin`` names is the plain sorted order; names
+that are not zero-padded are logged once per sequence. Pose line i belongs to the i-th scan. A
+snippet may start at any frame, so its first pose need not be the identity. Scans load lazily, one
+at a time. A scan file that cannot be read (permissions, a size that is not a multiple of 16 bytes,
+a truncated ``.xz``) does not stop a run: ``seq[i]`` logs a warning and returns an empty scan
+flagged ``"unreadable"``; :func:`read_velodyne` itself raises :class:`DatasetError`.
 
 Ground truth is converted between the camera and the LiDAR frame here and only here
 (:func:`camera_to_lidar_poses` / :func:`lidar_to_camera_poses`): ``T_lidar = inv(Tr) @ P @ Tr``.
@@ -22,12 +27,13 @@ from __future__ import annotations
 import logging
 import lzma
 import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from caelo_graph.errors import DatasetError, PoseFileError
+from caelo_graph.errors import ConfigError, DatasetError, PoseFileError
 from caelo_graph.io.poses import read_kitti_poses
 from caelo_graph.se3 import inverse
 from caelo_graph.types import Scan
@@ -38,6 +44,26 @@ SAMPLE_ROOT = Path(__file__).resolve().parent.parent / "data" / "kitti_sample"
 SAMPLE_SEQUENCE = "00"
 ENV_ROOT = "CAELO_KITTI_ROOT"
 _PACK_MAGIC = b"CGS1"
+_DIGITS = re.compile(r"([0-9]+)")
+
+
+def natural_key(name: str | os.PathLike) -> tuple:
+    """Sort key for natural (numeric) order of names: ``scan_2`` before ``scan_10``, ``9.bin`` before ``10.bin``.
+
+    The name is split into runs of ASCII digits and of other characters; digit runs compare as
+    integers (ties, e.g. ``01`` and ``1``, by their text), the rest as text. For zero-padded names
+    (KITTI's ``NNNNNN.bin``, ``00``...``21``) natural order is the sorted order. The one natural
+    sort of the package: use it for every list of scans or sequences.
+    """
+    parts = _DIGITS.split(os.fspath(name))
+    # re.split with a group alternates text, digits, text, ...: even positions are text, odd digits.
+    return tuple((int(p), p) if k % 2 else p for k, p in enumerate(parts))
+
+
+def format_frames(frames: slice) -> str:
+    """``slice(2, 9, 3)`` -> ``"2:9:3"`` (as typed after ``--frames``; empty parts left out)."""
+    text = f"{'' if frames.start is None else frames.start}:{'' if frames.stop is None else frames.stop}"
+    return text if frames.step is None else f"{text}:{frames.step}"
 
 
 def resolve_root(cli_root: str | os.PathLike | None = None, config_root: str | None = None) -> Path:
@@ -49,10 +75,11 @@ def resolve_root(cli_root: str | os.PathLike | None = None, config_root: str | N
 
 
 def available_sequences(root: Path) -> list[str]:
+    """Names of the sequences under ``root/sequences`` that have a ``velodyne`` folder, in natural order."""
     seq_dir = Path(root) / "sequences"
     if not seq_dir.is_dir():
         return []
-    return sorted(p.name for p in seq_dir.iterdir() if (p / "velodyne").is_dir())
+    return sorted((p.name for p in seq_dir.iterdir() if (p / "velodyne").is_dir()), key=natural_key)
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
@@ -135,7 +162,7 @@ def read_velodyne(path: Path) -> np.ndarray:
     try:
         blob = path.read_bytes()
     except OSError as err:
-        raise DatasetError(f"{path}: cannot read scan ({err.strerror})") from err
+        raise DatasetError(f"{path}: cannot read scan ({err.strerror or err})") from err
     if path.suffix == ".xz":
         return unpack_scan(blob, path)
     if len(blob) % 16 != 0:
@@ -155,11 +182,23 @@ def read_times(path: Path, n: int) -> np.ndarray:
     return stamps[:n]
 
 
+def _is_sample_root(root: Path) -> bool:
+    try:
+        return Path(root).resolve() == SAMPLE_ROOT
+    except OSError:
+        return False
+
+
 class KittiSequence:
     """A KITTI odometry sequence read lazily: ``len(seq)``, ``seq[i] -> Scan``, ``iter(seq)``.
 
     root: KITTI root; seq: sequence name ("00"); frames: a Python slice over scan positions
     (``--frames A:B``); vertical_correction_deg: see :func:`correct_vertical_angle` (0 disables).
+
+    Scan files (``.bin`` or ``.xz``) are taken in :func:`natural_key` order of their names; a
+    warning is logged once when that differs from the plain text order (names not zero-padded).
+    ``seq[i]`` of a file that cannot be read logs a warning and returns an empty :class:`Scan`
+    (0 points) flagged ``("unreadable",)``, so one bad file does not end a run.
 
     ``gt_poses`` (N, 4, 4) float64 is the LiDAR pose T_w_lidar_i in the LiDAR frame of the
     world where the KITTI world is camera 0 of the sequence's first frame; ``gt_poses_camera``
@@ -181,15 +220,28 @@ class KittiSequence:
         seq_dir = self.root / "sequences" / self.name
         if not seq_dir.is_dir():
             have = available_sequences(self.root)
-            raise DatasetError(
-                f"{seq_dir}: sequence '{self.name}' not found (available: {', '.join(have) or 'none'})"
-            )
+            msg = f"{seq_dir}: sequence '{self.name}' not found (available: {', '.join(have) or 'none'})"
+            if _is_sample_root(self.root):
+                msg += (
+                    ": no KITTI root was given, so only the bundled sample was searched;"
+                    f" pass --kitti-root PATH or set {ENV_ROOT}"
+                )
+            raise DatasetError(msg)
         velo = seq_dir / "velodyne"
         if not velo.is_dir():
             raise DatasetError(f"{velo}: velodyne folder not found")
-        all_scans = sorted(p for p in velo.iterdir() if p.suffix in (".bin", ".xz"))
+        found = [p for p in velo.iterdir() if p.suffix in (".bin", ".xz")]
+        all_scans = sorted(found, key=lambda p: natural_key(p.name))
         if not all_scans:
             raise DatasetError(f"{velo}: no .bin scans")
+        if all_scans != sorted(found, key=lambda p: p.name):
+            shown = ", ".join(p.name for p in all_scans[:3])
+            log.warning(
+                "%s: scan file names are not zero-padded (text order differs from numeric order);"
+                " taking them in numeric order: %s, ...",
+                velo,
+                shown,
+            )
         self.Tr = read_calib_tr(seq_dir / "calib.txt")
         all_stamps = read_times(seq_dir / "times.txt", len(all_scans))
         pose_file = self.root / "poses" / f"{self.name}.txt"
@@ -201,9 +253,11 @@ class KittiSequence:
                     f"{pose_file}: {len(poses_cam)} poses for {len(all_scans)} scans in {velo}"
                 )
         sel = frames if frames is not None else slice(None)
+        if sel.step == 0:
+            raise ConfigError("--frames: step must not be 0")
         positions = np.arange(len(all_scans))[sel]
         if len(positions) == 0:
-            raise DatasetError(f"{velo}: frames {sel.start}:{sel.stop} select no scans of {len(all_scans)}")
+            raise DatasetError(f"{velo}: --frames {format_frames(sel)} selects no scans of {len(all_scans)}")
         self.positions = positions
         self._scans = [all_scans[k] for k in positions]
         self._stamps = all_stamps[positions]
@@ -226,9 +280,14 @@ class KittiSequence:
             raise IndexError(i)
         i = i % len(self)
         path = self._scans[i]
-        data = read_velodyne(path)
         flags: tuple[str, ...] = ()
-        if len(data) == 0:
+        try:
+            data = read_velodyne(path)
+        except DatasetError as err:
+            log.warning("%s; using an empty scan (flagged 'unreadable') in its place", err)
+            data = np.zeros((0, 4), dtype=np.float32)
+            flags = ("unreadable",)
+        if len(data) == 0 and not flags:
             log.warning("%s: empty scan (0 points)", path)
             flags = ("empty",)
         finite = np.all(np.isfinite(data), axis=1)

@@ -7,10 +7,13 @@ Formats
 - TUM: ``timestamp tx ty tz qx qy qz qw`` (seconds, metres, Hamilton unit quaternion, scalar last).
 
 Both readers skip blank lines and lines starting with ``#``, accept spaces, tabs or commas
-between numbers, and raise :class:`~caelo_graph.errors.PoseFileError` with a one-line message
-naming the file and the (1-based, physical) line number for: a wrong column count, a non-numeric
-value, NaN/inf, a zero (or unusable) quaternion, an empty file, a missing/unreadable file, or a file
-that is not text. The readers never raise anything else for any byte content.
+between numbers, accept (and drop) a leading UTF-8 byte-order mark, and raise
+:class:`~caelo_graph.errors.PoseFileError` with a one-line message naming the file and the
+(1-based, physical) line number for: a wrong column count, a non-numeric value, NaN/inf, a zero (or
+unusable) quaternion, a rotation block that is not a rotation (KITTI: ``R^T R != I`` or
+``det R != +1``, to the tolerance of :func:`caelo_graph.se3.check_se3`), an empty file, a
+missing/unreadable file, or a file that is not UTF-8 text. The readers never raise anything else
+for any byte content.
 
 Writers write the whole file to a temporary file in the same folder and ``os.replace`` it into
 place, so a failed write leaves nothing half-written. Numbers are written with Python's shortest
@@ -23,13 +26,14 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from caelo_graph.errors import GeometryError, PoseFileError
+from caelo_graph.io.files import write_text_atomic
+from caelo_graph.se3 import check_se3
 
 __all__ = [
     "PoseFormat",
@@ -115,8 +119,11 @@ def _read_text(path: Path) -> str:
         raise PoseFileError(f"{path}: is a directory, not a pose file") from None
     except OSError as err:
         raise PoseFileError(f"{path}: cannot read pose file ({err.strerror or err})") from None
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise PoseFileError(f"{path}, line 1: not a UTF-8 pose file (UTF-16 byte-order mark; save it as UTF-8)")
     try:
-        return data.decode("utf-8")
+        # "utf-8-sig" drops one leading UTF-8 byte-order mark (Windows editors write one).
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
         lineno = data.count(b"\n", 0, err.start) + 1
         msg = f"{path}, line {lineno}: not a text pose file (invalid UTF-8)"
@@ -162,6 +169,29 @@ def _parse(path: Path, fmt: str) -> tuple[np.ndarray, list[int]]:
     return out, [lineno for lineno, _ in rows]
 
 
+def _check_rotations(path: Path, poses: np.ndarray, lines: list[int]) -> None:
+    """Refuse the first pose whose rotation block fails :func:`caelo_graph.se3.check_se3`.
+
+    The test and its tolerance are ``check_se3``'s (the package's one SE(3) check); the message is
+    its reason, prefixed with the file and line, plus the size of the defect.
+    """
+    with np.errstate(all="ignore"):  # huge entries overflow R^T R to inf: "not orthonormal"
+        try:
+            check_se3(poses)
+            return
+        except GeometryError:
+            pass
+        for k, T in enumerate(poses):
+            try:
+                check_se3(T, name=f"{path}, line {lines[k]}")
+            except GeometryError as err:
+                R = T[:3, :3]
+                off = float(np.max(np.abs(R.T @ R - np.eye(3))))
+                det = float(np.linalg.det(R))
+                raise PoseFileError(f"{err} (max |R^T R - I| = {off:.3g}, det = {det:.6g})") from None
+    raise PoseFileError(f"{path}: rotation blocks are not rotations")  # pragma: no cover (per-pose check finds it)
+
+
 def _kitti_from_values(values: np.ndarray) -> np.ndarray:
     poses = np.zeros((values.shape[0], 4, 4))
     poses[:, :3, :] = values.reshape(-1, 3, 4)
@@ -182,6 +212,7 @@ def _tum_from_values(
     poses[:, :3, :3] = matrix_from_quaternion(q)
     poses[:, :3, 3] = values[:, 1:4]
     poses[:, 3, 3] = 1.0
+    _check_rotations(path, poses, lines)  # a normalised quaternion always passes; kept as a guard
     return values[:, 0].copy(), poses
 
 
@@ -189,18 +220,23 @@ def read_kitti_poses(path: _PathLike) -> np.ndarray:
     """Read a KITTI pose file -> (N, 4, 4) float64, pose i from line i (12 numbers, row-major 3x4).
 
     The frame is whatever the file holds (KITTI ground truth: camera 0 of frame i in camera 0 of
-    frame 0). The rotation blocks are returned as written (not re-orthonormalised).
+    frame 0). The rotation blocks are returned as written (not re-orthonormalised), but each must
+    be a rotation (orthonormal, det +1) to the tolerance of :func:`caelo_graph.se3.check_se3`
+    (1e-6; the KITTI ground truth, rounded to ~1e-7, passes).
     Raises :class:`PoseFileError` (file and line named) on any malformed content.
     """
     path = Path(path)
-    values, _ = _parse(path, "kitti")
-    return _kitti_from_values(values)
+    values, lines = _parse(path, "kitti")
+    poses = _kitti_from_values(values)
+    _check_rotations(path, poses, lines)
+    return poses
 
 
 def read_tum_poses(path: _PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM pose file -> (stamps (N,) float64 s, poses (N, 4, 4) float64).
 
-    Each line is ``t tx ty tz qx qy qz qw``; the quaternion is normalised (it must be non-zero).
+    Each line is ``t tx ty tz qx qy qz qw``; the quaternion is normalised (any non-zero finite
+    quaternion is accepted; a zero one is refused).
     Raises :class:`PoseFileError` (file and line named) on any malformed content.
     """
     path = Path(path)
@@ -250,26 +286,11 @@ def _check_stack(poses: np.ndarray) -> np.ndarray:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder + ``os.replace``."""
-    path = Path(path)
+    """Write ``text`` to ``path`` atomically with the user's umask (:func:`write_text_atomic`)."""
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        write_text_atomic(path, text)
     except OSError as err:
         raise PoseFileError(f"{path}: cannot write pose file ({err.strerror or err})") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as err:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(err, OSError):
-            raise PoseFileError(f"{path}: cannot write pose file ({err.strerror or err})") from None
-        raise
     log.debug("wrote %s", path)
 
 
@@ -290,8 +311,8 @@ def write_kitti_poses(path: _PathLike, poses: np.ndarray) -> None:
 def write_tum_poses(path: _PathLike, stamps: np.ndarray, poses: np.ndarray) -> None:
     """Write stamps (N,) s and (N, 4, 4) poses as TUM (``t tx ty tz qx qy qz qw``), atomically.
 
-    The rotation blocks must be rotations (orthonormal, det +1, to 1e-6): a quaternion cannot hold
-    anything else. Raises :class:`GeometryError` for bad input, :class:`PoseFileError` on I/O
+    The rotation blocks must be rotations (orthonormal, det +1, to :func:`caelo_graph.se3.check_se3`'s
+    tolerance, 1e-6): a quaternion cannot hold anything else. Raises :class:`GeometryError` for bad input, :class:`PoseFileError` on I/O
     failure.
     """
     P = _check_stack(poses)
@@ -301,9 +322,11 @@ def write_tum_poses(path: _PathLike, stamps: np.ndarray, poses: np.ndarray) -> N
     if not np.all(np.isfinite(t)):
         raise GeometryError("stamps: contain NaN or infinite values")
     R = P[:, :3, :3]
-    if not np.allclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=1e-6) or not np.allclose(
-        np.linalg.det(R), 1.0, atol=1e-6
-    ):
-        raise GeometryError("poses: rotation blocks are not rotations; TUM needs unit quaternions")
+    T = np.tile(np.eye(4), (R.shape[0], 1, 1))
+    T[:, :3, :3] = R
+    try:
+        check_se3(T)  # the same test and tolerance as the readers
+    except GeometryError:
+        raise GeometryError("poses: rotation blocks are not rotations; TUM needs unit quaternions") from None
     values = np.concatenate([t[:, None], P[:, :3, 3], quaternion_from_matrix(R)], axis=1)
     _atomic_write(Path(path), _fmt(values))
