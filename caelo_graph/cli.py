@@ -6,7 +6,6 @@ Heavy imports (torch, open3d, gtsam, matplotlib) happen inside the commands, so 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
@@ -46,6 +45,28 @@ def _add_data_args(p: argparse.ArgumentParser, seq_default: str | None = None) -
     )
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got '{text}'")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="caelo-graph",
@@ -66,7 +87,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_data_args(p)
     p.add_argument("--backend", choices=["backward", "graph", "none"], help="back end (default: config's backend.kind)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default results/<seq>_<timestamp>, with a 'latest' link)")
+    p.add_argument(
+        "--out", type=Path, metavar="DIR",
+        help="output folder: a new or empty one, or an earlier caelo-graph result with --overwrite; never "
+        "the data or a folder above it (default results/<seq>_<timestamp>, with a 'results/latest' link)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true",
+        help="replace the earlier caelo-graph result in --out (only the files that run wrote; others stay)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_odom)
 
@@ -88,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
         "RRE, success rate, inlier ratio and RANSAC iterations per gap and overall.",
     )
     _add_data_args(p)
-    p.add_argument("--max-gap", type=int, default=1, metavar="K", help="largest frame gap (default 1)")
+    p.add_argument("--max-gap", type=_positive_int, default=1, metavar="K", help="largest frame gap (default 1)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_match)
@@ -101,13 +130,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("net", choices=["cae2d", "cae3d"])
     p.add_argument("--kitti-root", metavar="PATH")
     p.add_argument("--seqs", nargs="+", metavar="SS", help="sequences (default: all under the root)")
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--config", metavar="FILE", help="YAML config (projection, detection, description sections)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
+    p.add_argument("--epochs", type=_positive_int, default=10)
+    p.add_argument("--batch-size", type=_positive_int, help="patches or crops per step (default: the net's)")
+    p.add_argument("--lr", type=_positive_float, default=1e-3, help="Adam learning rate (> 0, default 1e-3)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--cae2d", default="cae2d.pt", help="trained cae2d weights (for cae3d's interest points)")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default runs/<net>)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
+    p.add_argument("--cae2d", default="cae2d.pt",
+                   help="cae2d weights for cae3d's interest points: the shipped 'cae2d.pt' or a path")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="run folder (default runs/<net>); one holding a checkpoint needs --resume")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
@@ -132,51 +165,27 @@ class _Bar:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from caelo_graph.evaluation import evaluate_files
+    from caelo_graph.commands import evaluate
 
-    gts = [args.gt] + [p[0] for p in args.pair]
-    ests = [args.est] + [p[1] for p in args.pair]
-    metrics = evaluate_files(gts, ests)
-    d = metrics.to_dict()
-    if args.json:
-        print(json.dumps(d, indent=2))
-    else:
-        print(format_metrics(d))
-    return 0
-
-
-def format_metrics(d: dict) -> str:
-    def f(v: object, fmt: str) -> str:
-        return "n/a" if v is None else format(v, fmt)
-
-    lines = [
-        f"frames {d.get('frames')}, path {f(d.get('path_length_m'), '.1f')} m, devkit segments {d.get('segments')}",
-        f"  devkit drift     t_err {f(d.get('t_err_pct'), '.3f')} %   r_err {f(d.get('r_err_deg_per_100m'), '.4f')} deg/100 m",
-        f"  ATE (SE3-aligned) {f(d.get('ate_m'), '.3f')} m    end-point drift {f(d.get('endpoint_drift_pct'), '.3f')} %",
-        f"  consecutive pairs RTE {f(d.get('rte_mean_m'), '.3f')} m   RRE {f(d.get('rre_mean_deg'), '.3f')} deg "
-        f"(geodesic {f(d.get('rre_geodesic_mean_deg'), '.3f')})   success {f(d.get('success_pct'), '.1f')} %",
-    ]
-    if d.get("note"):
-        lines.append(f"  note: {d['note']}")
-    return "\n".join(lines)
+    return evaluate.run(args)
 
 
 def cmd_odom(args: argparse.Namespace) -> int:
-    from caelo_graph.run import run_odometry_command
+    from caelo_graph.commands import odom
 
-    return run_odometry_command(args, _Bar)
+    return odom.run(args, _Bar)
 
 
 def cmd_match(args: argparse.Namespace) -> int:
-    from caelo_graph.run import run_match_command
+    from caelo_graph.commands import match
 
-    return run_match_command(args, _Bar)
+    return match.run(args, _Bar)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from caelo_graph.run import run_train_command
+    from caelo_graph.commands import train
 
-    return run_train_command(args, _Bar)
+    return train.run(args, _Bar)
 
 
 def main(argv: list[str] | None = None) -> int:

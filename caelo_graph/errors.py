@@ -23,3 +23,7 @@ class WeightsError(CaeloError):
 
 class GeometryError(CaeloError, ValueError):
     """Invalid geometric input: non-SE(3) matrices, NaNs, too few poses, unknown graph keys."""
+
+
+class OutputError(CaeloError):
+    """An output place that cannot be written, or that holds what caelo-graph did not create."""

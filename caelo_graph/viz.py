@@ -47,14 +47,12 @@ def plot_trajectory(
     plt.close(fig)
 
 
-def save_figure(fig, path: str | Path) -> None:
-    """``fig.savefig`` to a temporary name, then rename, so no half-written PNG is left."""
-    import os
+def save_figure(fig, path: str | Path, dpi: float | str = 110) -> None:
+    """``fig.savefig`` through :func:`caelo_graph.io.files.atomic_path`: no half-written PNG is left."""
+    from caelo_graph.io.files import atomic_path
 
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=Path(path).suffix or ".png") as tmp:
+        fig.savefig(tmp, dpi=dpi)
 
 
 def backend_figures(runs: dict, gt: np.ndarray | None, keyframes: list[int], title: str = ""):

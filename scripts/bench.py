@@ -181,7 +181,7 @@ def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any
         trajectory_metrics,
     )
 
-    from caelo_graph.run import match_pairs
+    from caelo_graph.pairs import match_pairs
 
     t0 = time.perf_counter()
     res: dict[str, Any] = {"sequence": seq.name, "frames": len(seq)}

@@ -24,7 +24,7 @@ from caelo_graph import se3
 from caelo_graph.config import load_config
 from caelo_graph.io.datasets import open_sequence, parse_frames
 from caelo_graph.io.kitti import available_sequences, resolve_root
-from caelo_graph.run import match_pairs
+from caelo_graph.pairs import match_pairs
 
 ARTIFACT_SEQS = {"00", "08"}
 AUTHORS = [
@@ -37,11 +37,9 @@ AUTHORS = [
 
 def repeatability(seq, cfg, radius_m: float = 0.5) -> float:
     """Mean over consecutive pairs of the share of frame i's keypoints within radius of frame i+1's."""
-    from caelo_graph.detection import Detector, default_model
-    from caelo_graph.models.loading import load_cae2d
+    from caelo_graph.stages import build_detector
 
-    m = default_model() if cfg.model.cae2d == "cae2d.pt" else load_cae2d(cfg.model.cae2d)
-    det = Detector(m, cfg.detection, cfg.projection, batch_size=1)
+    det = build_detector(cfg)
     kps = [det.detect(seq[i])[0].xyz for i in range(len(seq))]
     shares = []
     for i in range(len(seq) - 1):

@@ -7,7 +7,6 @@ A weights file is a ``torch.save`` of ``{"arch": "cae2d" | "cae3d", "activation"
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -21,26 +20,46 @@ from caelo_graph.models.cae3d import CAE3D
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
+SHIPPED = ("cae2d.pt", "cae3d.pt")
+
+
 def resolve_weights(name_or_path: str | Path) -> Path:
-    """A bare file name is looked up in the shipped weights folder; anything else is a path."""
-    p = Path(name_or_path)
-    if not p.is_absolute() and p.parent == Path(".") and not p.exists():
-        p = WEIGHTS_DIR / p
-    return p
+    """Where the weights come from: a bare shipped name (``"cae2d.pt"``, ``"cae3d.pt"``) is the
+    shipped file; anything else is a path (``./cae2d.pt``, ``runs/cae2d/cae2d.pt``, ``~/w.pt``).
+
+    A file in the working directory is never picked up in place of the shipped weights: to use
+    one, name it as a path (``./cae2d.pt``). Returns an absolute path; raises
+    :class:`WeightsError` for a bare name that is not shipped.
+    """
+    text = str(name_or_path)
+    if isinstance(name_or_path, str) and os.sep not in text and not text.startswith("~"):
+        if text not in SHIPPED:
+            raise WeightsError(
+                f"{text}: not a shipped weights name ({', '.join(SHIPPED)}); "
+                f"give a path such as ./{text} for a file of your own"
+            )
+        return WEIGHTS_DIR / text
+    return Path(os.path.abspath(Path(text).expanduser()))
+
+
+def weights_record(path: str | Path) -> dict[str, Any]:
+    """Path, size and SHA-256 of a weights file, for a run's metrics.json."""
+    import hashlib
+
+    p = Path(path)
+    digest = hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+    return {"path": str(p), "bytes": p.stat().st_size if p.is_file() else None, "sha256": digest,
+            "shipped": p.parent == WEIGHTS_DIR}
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save`` to a temporary file in the same folder, then ``os.replace``: never half-written."""
+    """``torch.save`` through :func:`caelo_graph.io.files.atomic_path`: never half-written."""
+    from caelo_graph.io.files import atomic_path
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

@@ -1,0 +1,89 @@
+"""What the commands share: the config from the arguments, stop signals, the metrics table."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import signal
+import sys
+import threading
+from types import FrameType
+from typing import Any
+
+from caelo_graph.config import PipelineConfig, load_config
+
+
+def config_from_args(args: argparse.Namespace, extra: list[str] = ()) -> PipelineConfig:  # type: ignore[assignment]
+    """``--config`` then ``--set`` (then ``extra`` overrides): validated before anything runs."""
+    return load_config(getattr(args, "config", None), [*getattr(args, "set", []), *extra])
+
+
+def command_line() -> str:
+    """The command as typed, shell-quoted (for metrics.json and the weights' metadata)."""
+    return "caelo-graph " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+class StopSignals:
+    """SIGINT (Ctrl-C) and SIGTERM during a long run, handled so that finished work is kept.
+
+    The first signal only asks the run to stop: :attr:`requested` becomes true and the command
+    checks it between frames, then writes the frames done so far. Every later signal says that the
+    outputs are being written and is otherwise ignored, so a second Ctrl-C or a SIGTERM cannot cut
+    the writing short. Outside the main thread (where handlers cannot be installed) it does nothing.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.received is not None
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal number: 130 for SIGINT, 143 for SIGTERM."""
+        return 128 + int(self.received or signal.SIGINT)
+
+    def name(self) -> str:
+        return signal.Signals(self.received).name if self.received else ""
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.received is None:
+            self.received = signum
+            print(f"\ncaelo-graph: {signal.Signals(signum).name}: stopping after the frames in flight, "
+                  "then writing the frames done so far", file=sys.stderr)
+        else:
+            print(f"\ncaelo-graph: {signal.Signals(signum).name}: already stopping, writing the results",
+                  file=sys.stderr)
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+        self._previous.clear()
+
+
+def format_metrics(d: dict) -> str:
+    """The metrics of :func:`caelo_graph.evaluation.evaluate` as a short table."""
+
+    def f(v: object, fmt: str) -> str:
+        return "n/a" if v is None else format(v, fmt)
+
+    lines = [
+        f"frames {d.get('frames')}, path {f(d.get('path_length_m'), '.1f')} m, devkit segments {d.get('segments')}",
+        f"  devkit drift     t_err {f(d.get('t_err_pct'), '.3f')} %   r_err {f(d.get('r_err_deg_per_100m'), '.4f')} deg/100 m",
+        f"  ATE (SE3-aligned) {f(d.get('ate_m'), '.3f')} m    end-point drift {f(d.get('endpoint_drift_pct'), '.3f')} %",
+        f"  consecutive pairs RTE {f(d.get('rte_mean_m'), '.3f')} m   RRE {f(d.get('rre_mean_deg'), '.3f')} deg "
+        f"(geodesic {f(d.get('rre_geodesic_mean_deg'), '.3f')})   success {f(d.get('success_pct'), '.1f')} %",
+    ]
+    if d.get("note"):
+        lines.append(f"  note: {d['note']}")
+    return "\n".join(lines)
