@@ -2,15 +2,22 @@
 
 Defaults live here; ``configs/default.yaml`` mirrors them field for field. YAML files and
 ``--set section.key=value`` override them; an unknown key is a :class:`ConfigError`.
+:func:`load_config` also validates every value before it returns (:func:`validate_config`):
+``Literal`` options, integers, finite floats, the ranges of ``_RULES``, the orderings of
+``_ORDERED`` and ``model.device``, so that a bad value fails before any frame is processed.
 Each stage receives only its own section.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
+import numbers
+import re
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 import yaml
 
@@ -126,7 +133,14 @@ class BackendConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Which trained weights to use: names of files in ``caelo_graph/models/weights`` or paths."""
+    """Which trained weights to use (names of files in ``caelo_graph/models/weights`` or paths)
+    and where the networks run.
+
+    device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``. :func:`load_config` resolves
+        ``"auto"`` to ``"cuda"`` when ``torch.cuda.is_available()``, else ``"cpu"``, so the rest of
+        the code (and the dumped config) sees a concrete device; a CUDA device that torch cannot
+        see is a :class:`ConfigError` at load (see :func:`check_device`).
+    """
 
     cae2d: str = "cae2d.pt"
     cae3d: str = "cae3d.pt"
@@ -160,35 +174,291 @@ class PipelineConfig:
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
 
-def _coerce(value: Any, current: Any, where: str) -> Any:
-    """Convert a YAML / --set value to the type of the default it replaces."""
+# --- Validation: the few rules a value must meet (applied by load_config / validate_config) ---
+
+
+@dataclass(frozen=True)
+class _Range:
+    """Allowed numbers: ``lo`` up to ``hi`` (``None``: unbounded), each end open or closed."""
+
+    lo: float
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def __contains__(self, x: float) -> bool:
+        if x < self.lo or (self.lo_open and x == self.lo):
+            return False
+        return self.hi is None or x < self.hi or (not self.hi_open and x == self.hi)
+
+    def __str__(self) -> str:
+        if self.hi is None:
+            return f"{'>' if self.lo_open else '>='} {self.lo:g}"
+        left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
+        return f"in {left}{self.lo:g}, {self.hi:g}{right}"
+
+
+_POSITIVE = _Range(0, lo_open=True)
+_NON_NEGATIVE = _Range(0)
+_AT_LEAST_1 = _Range(1)
+
+#: Range of each numeric field where a value outside it is nonsense (for a tuple: of each item).
+#: Every float must also be finite. Fields not listed take any finite value of their type.
+_RULES: dict[str, _Range] = {
+    "projection.rows": _POSITIVE,
+    "projection.cols": _POSITIVE,
+    "projection.beams": _Range(2),  # the row height divides by beams - 1
+    "projection.crop_rows": _POSITIVE,
+    "projection.crop_cols": _POSITIVE,
+    "detection.window_half": _AT_LEAST_1,
+    "detection.border": _NON_NEGATIVE,
+    "detection.eip_half": _NON_NEGATIVE,
+    "detection.max_keypoints": _POSITIVE,
+    "detection.min_range_m": _NON_NEGATIVE,
+    "description.voxel_sizes_m": _POSITIVE,
+    "description.patch_size": _POSITIVE,
+    "description.batch_size": _POSITIVE,
+    "description.max_voxels": _NON_NEGATIVE,  # 0: all occupied voxels
+    "matching.inlier_threshold_m": _POSITIVE,
+    "matching.min_iterations": _AT_LEAST_1,
+    "matching.max_iterations": _AT_LEAST_1,
+    "matching.confidence": _Range(0, 1, lo_open=True, hi_open=True),
+    "matching.min_inliers": _Range(3),  # a rigid fit needs 3 pairs
+    "matching.refine_scale_m": _NON_NEGATIVE,  # 0: plain least squares
+    "matching.refine_iterations": _NON_NEGATIVE,
+    "matching.seed": _NON_NEGATIVE,  # np.random.default_rng refuses negative seeds
+    "keyframes.min_gap": _AT_LEAST_1,
+    "keyframes.max_gap": _AT_LEAST_1,
+    "registration.initial_threshold_m": _POSITIVE,
+    "registration.decay": _Range(0, 1, lo_open=True),
+    "registration.min_threshold_m": _NON_NEGATIVE,  # 0: eq. 7 without a floor
+    "registration.max_iterations": _AT_LEAST_1,
+    "registration.ground_voxel_m": _POSITIVE,
+    "registration.max_correction_deg": _POSITIVE,
+    "registration.max_correction_m": _POSITIVE,
+    "registration.min_correspondences": _AT_LEAST_1,
+    "backend.robust_k": _POSITIVE,
+    "model.frame_workers": _NON_NEGATIVE,  # 0: automatic
+    "model.threads": _NON_NEGATIVE,  # 0: automatic
+    "synthetic.frames": _AT_LEAST_1,
+    "synthetic.seed": _NON_NEGATIVE,
+    "synthetic.range_noise_m": _NON_NEGATIVE,
+}
+
+#: Pairs ``(a, op, b)`` that must hold as ``a op b``.
+_ORDERED: tuple[tuple[str, str, str], ...] = (
+    ("matching.min_iterations", "<=", "matching.max_iterations"),
+    ("keyframes.min_gap", "<=", "keyframes.max_gap"),
+    ("projection.beams", "<=", "projection.rows"),
+    ("projection.crop_rows", "<=", "projection.rows"),
+    ("projection.crop_cols", "<=", "projection.cols"),
+    ("projection.fov_down_deg", "<", "projection.fov_up_deg"),
+)
+
+_CUDA_DEVICE = re.compile(r"cuda(:[0-9]+)?")
+
+
+def check_device(device: str, where: str) -> str:
+    """Check a torch device name and resolve ``"auto"``; ``where`` (``--device``) prefixes errors.
+
+    Accepts ``"cpu"``, ``"cuda"``, ``"cuda:N"`` and ``"auto"`` (``"cuda"`` when
+    ``torch.cuda.is_available()``, else ``"cpu"``) and returns the concrete device. Anything
+    else, or a CUDA device that torch cannot see, is a :class:`ConfigError`. torch is imported
+    only for a device other than ``"cpu"``, so a CPU config stays light.
+    """
+    if device == "cpu":
+        return device
+    if not isinstance(device, str) or not (device == "auto" or _CUDA_DEVICE.fullmatch(device)):
+        raise ConfigError(f"{where}: {device!r} is not a device (use cpu, cuda, cuda:N or auto)")
+    import torch
+
+    if not torch.cuda.is_available():
+        if device == "auto":
+            return "cpu"
+        raise ConfigError(
+            f"{where}: {device!r} requested but torch {torch.__version__} has no CUDA device "
+            "(use cpu or auto)"
+        )
+    if device == "auto":
+        return "cuda"
+    index, count = int(device.partition(":")[2] or 0), torch.cuda.device_count()
+    if index >= count:
+        raise ConfigError(f"{where}: {device!r} requested but torch sees {count} CUDA device(s)")
+    return device
+
+
+def check_positive_int(value: Any, where: str) -> int:
+    """``value`` as an int > 0 (``3``, ``"3"`` and ``3.0`` are fine); else a :class:`ConfigError`.
+
+    For command-line sizes such as ``train --batch-size``; ``where`` names the option.
+    """
+    n = _to_int(value, where)
+    _check_number(n, _POSITIVE, where)
+    return n
+
+
+def check_positive_float(value: Any, where: str) -> float:
+    """``value`` as a finite float > 0; else a :class:`ConfigError`.
+
+    For command-line values such as ``train --lr``; ``where`` names the option.
+    """
+    x = _to_float(value, where)
+    _check_number(x, _POSITIVE, where)
+    return x
+
+
+def _to_bool(value: Any, where: str) -> bool:
+    """true/false, 1/0, yes/no, on/off for a string; Python truth for anything else."""
+    if isinstance(value, str):
+        low = value.strip().lower()
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"{where}: cannot read {value!r} as bool")
+    return bool(value)
+
+
+def _to_int(value: Any, where: str) -> int:
+    """An integral value as int (``3``, ``"3"``, ``3.0``, ``"1e3"``); refuses ``1.7``, ``True``."""
+    number = value
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            try:
+                number = float(value)
+            except ValueError:
+                raise ConfigError(f"{where}: cannot read {value!r} as int") from None
+    if isinstance(number, numbers.Integral) and not isinstance(number, bool):
+        return int(number)
+    if isinstance(number, float) and number.is_integer():
+        return int(number)
+    raise ConfigError(f"{where}: {value!r} is not an integer")
+
+
+def _to_float(value: Any, where: str) -> float:
+    """A number or numeric string as float (finiteness is checked by :func:`_check_number`)."""
+    if isinstance(value, bool) or not isinstance(value, (numbers.Real, str)):
+        raise ConfigError(f"{where}: {value!r} is not a number")
     try:
-        if isinstance(current, bool):
-            if isinstance(value, str):
-                low = value.strip().lower()
-                if low in ("true", "1", "yes", "on"):
-                    return True
-                if low in ("false", "0", "no", "off"):
-                    return False
-                raise ValueError(value)
-            return bool(value)
-        if isinstance(current, int):
-            return int(value)
-        if isinstance(current, float):
-            return float(value)
-        if isinstance(current, tuple):
-            if isinstance(value, str):
-                value = yaml.safe_load(value)
-            return tuple(type(current[0])(v) for v in value)
-        if isinstance(current, str):
-            return str(value)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"config {where}: cannot read {value!r} as {type(current).__name__}") from err
+        return float(value)
+    except ValueError:
+        raise ConfigError(f"{where}: cannot read {value!r} as float") from None
+
+
+def _item_hints(args: tuple[Any, ...], n: int) -> tuple[Any, ...]:
+    """Item types of ``tuple[X, ...]`` (n times X) or ``tuple[X, Y, Z]`` (as given)."""
+    return (args[0],) * n if args[1:] == (Ellipsis,) else args
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Convert a YAML / --set value to the field's annotated type ``hint``."""
+    if hint is bool:
+        return _to_bool(value, where)
+    if hint is int:
+        return _to_int(value, where)
+    if hint is float:
+        return _to_float(value, where)
+    if hint is str or get_origin(hint) is Literal:
+        if isinstance(value, (dict, list)):
+            raise ConfigError(f"{where}: {value!r} is not a string")
+        return str(value)
+    if get_origin(hint) is tuple:
+        if isinstance(value, str):
+            value = _yaml_value(value, where)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: {value!r} is not a list")
+        items = _item_hints(get_args(hint), len(value))
+        if len(items) != len(value):
+            raise ConfigError(f"{where}: {list(value)!r} must have {len(items)} values")
+        return tuple(_coerce(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, items)))
     return value
+
+
+def _check_number(value: Any, rule: _Range | None, where: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ConfigError(f"{where}: {value!r} is not a number")
+    if not math.isfinite(value):
+        raise ConfigError(f"{where}: {value!r} is not a finite number")
+    if rule is not None and value not in rule:
+        raise ConfigError(f"{where}: {value!r} must be {rule}")
+
+
+def _check_value(value: Any, hint: Any, rule: _Range | None, where: str) -> None:
+    """One field: a ``Literal`` option, an integer, a finite float, within ``rule`` if any."""
+    if get_origin(hint) is Literal:
+        allowed = get_args(hint)
+        if value not in allowed:
+            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, allowed))}")
+    elif get_origin(hint) is tuple:
+        for i, (v, t) in enumerate(zip(value, _item_hints(get_args(hint), len(value)))):
+            _check_value(v, t, rule, f"{where}[{i}]")
+    elif hint is int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise ConfigError(f"{where}: {value!r} is not an integer")
+        _check_number(value, rule, where)
+    elif hint is float:
+        _check_number(value, rule, where)
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """The resolved field annotations of a config dataclass (they are strings in the source)."""
+    return get_type_hints(cls, include_extras=True)
+
+
+def _leaves(obj: Any, prefix: str = "") -> dict[str, tuple[Any, Any]]:
+    """``{"section.key": (value, annotation)}`` for every non-dataclass field under ``obj``."""
+    out: dict[str, tuple[Any, Any]] = {}
+    hints = _hints(type(obj))
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if is_dataclass(value):
+            out.update(_leaves(value, f"{prefix}{f.name}."))
+        else:
+            out[f"{prefix}{f.name}"] = (value, hints[f.name])
+    return out
+
+
+def validate_config(cfg: PipelineConfig) -> PipelineConfig:
+    """Check every value of ``cfg``; return it with ``model.device`` resolved (see check_device).
+
+    ``Literal`` fields must hold one of their options, ints be ints, floats be finite, the fields
+    of ``_RULES`` lie in their range and the pairs of ``_ORDERED`` be ordered. The first broken
+    rule raises a one-line :class:`ConfigError` naming the key and the value.
+    """
+    leaves = _leaves(cfg)
+    for key, (value, hint) in leaves.items():
+        _check_value(value, hint, _RULES.get(key), f"config {key}")
+    for a, op, b in _ORDERED:
+        va, vb = leaves[a][0], leaves[b][0]
+        if not (va <= vb if op == "<=" else va < vb):
+            raise ConfigError(f"config {a}: {va!r} must be {op} {b} ({vb!r})")
+    device = check_device(cfg.model.device, "config model.device")
+    if device != cfg.model.device:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, device=device))
+    return cfg
+
+
+# --- Loading ----------------------------------------------------------------------------------
+
+
+def _first_line(err: Exception) -> str:
+    return (str(err).splitlines() or [type(err).__name__])[0]
+
+
+def _yaml_value(raw: str, where: str) -> Any:
+    """A ``--set`` value or a list written as a string, parsed as YAML."""
+    try:
+        return yaml.safe_load(raw)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{where}: {raw!r} is not a YAML value ({_first_line(err)})") from err
 
 
 def _apply(obj: Any, overrides: dict[str, Any], prefix: str = "") -> Any:
     known = {f.name: f for f in fields(obj)}
+    hints = _hints(type(obj))
     changes: dict[str, Any] = {}
     for key, value in overrides.items():
         where = f"{prefix}{key}"
@@ -200,7 +470,7 @@ def _apply(obj: Any, overrides: dict[str, Any], prefix: str = "") -> Any:
                 raise ConfigError(f"config section '{where}' must be a mapping")
             changes[key] = _apply(current, value, where + ".")
         else:
-            changes[key] = _coerce(value, current, where)
+            changes[key] = _coerce(value, hints[key], f"config {where}")
     return dataclasses.replace(obj, **changes)
 
 
@@ -214,26 +484,50 @@ def parse_set(items: list[str] | None) -> dict[str, Any]:
         node = out
         parts = key.strip().split(".")
         for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = yaml.safe_load(raw) if raw.strip() else ""
+            child = node.setdefault(p, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {item}: '{p}' was already given a value")
+            node = child
+        node[parts[-1]] = _yaml_value(raw, f"--set {key.strip()}") if raw.strip() else ""
     return out
 
 
+def _read_yaml(path: Path) -> dict[str, Any]:
+    """The mapping in a UTF-8 YAML file (a leading BOM is dropped)."""
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, not a config file")
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read ({err.strerror or err})") from err
+    try:
+        text = raw.decode("utf-8").removeprefix("\ufeff")
+    except UnicodeDecodeError as err:
+        at = err.start
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{raw[at]:02x} at offset {at})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML ({_first_line(err)})") from err
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    return data
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> PipelineConfig:
-    """Defaults, then the YAML file at ``path`` (if any), then ``--set`` overrides."""
+    """Defaults, then the YAML file at ``path`` (if any), then ``--set`` overrides, validated.
+
+    Every value is checked here (:func:`validate_config`), before any stage runs, and
+    ``model.device="auto"`` is resolved; a bad key, value or file is a :class:`ConfigError`.
+    """
     cfg = PipelineConfig()
     if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as err:
-            raise ConfigError(f"{p}: not valid YAML ({str(err).splitlines()[0]})") from err
-        if not isinstance(data, dict):
-            raise ConfigError(f"{p}: top level must be a mapping")
-        cfg = _apply(cfg, data)
-    return _apply(cfg, parse_set(overrides))
+        cfg = _apply(cfg, _read_yaml(Path(path)))
+    return validate_config(_apply(cfg, parse_set(overrides)))
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

@@ -1,13 +1,33 @@
-"""Config: defaults, YAML and --set overrides, unknown keys, the shipped default.yaml mirrors the code."""
+"""Config: defaults, YAML and --set overrides, unknown keys, the shipped default.yaml mirrors the
+code, and the checks load_config makes on every value (options, integers, finite floats, ranges,
+device, the file itself)."""
 
 from __future__ import annotations
 
+import dataclasses
+import re
+import subprocess
+import sys
+import typing
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
-from caelo_graph.config import PipelineConfig, config_to_dict, dump_config, load_config
+from caelo_graph.config import (
+    _ORDERED,
+    _RULES,
+    DescriptionConfig,
+    PipelineConfig,
+    check_device,
+    check_positive_float,
+    check_positive_int,
+    config_to_dict,
+    dump_config,
+    load_config,
+    validate_config,
+)
 from caelo_graph.errors import ConfigError
 
 DEFAULT_YAML = Path(__file__).resolve().parents[1] / "configs" / "default.yaml"
@@ -39,3 +59,473 @@ def test_missing_or_bad_file(tmp_path: Path) -> None:
     (tmp_path / "bad.yaml").write_text("a: [1,\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(tmp_path / "bad.yaml")
+
+
+# --- Validation at load: Literal options, integers, finite floats, ranges, device, files ---
+
+
+def _annotations() -> dict[str, typing.Any]:
+    """``{"section.key": annotation}`` of every field, read independently of config.py's walker."""
+    out: dict[str, typing.Any] = {}
+    for sec in dataclasses.fields(PipelineConfig):
+        hints = typing.get_type_hints(
+            type(getattr(PipelineConfig(), sec.name)), include_extras=True
+        )
+        out.update({f"{sec.name}.{name}": hint for name, hint in hints.items()})
+    return out
+
+
+_LEAVES = _annotations()
+LITERAL_KEYS = sorted(k for k, h in _LEAVES.items() if typing.get_origin(h) is typing.Literal)
+FLOAT_KEYS = sorted(k for k, h in _LEAVES.items() if h is float)
+INT_KEYS = sorted(k for k, h in _LEAVES.items() if h is int)
+
+
+def _value(cfg: PipelineConfig, key: str) -> object:
+    section, name = key.split(".")
+    return getattr(getattr(cfg, section), name)
+
+
+def test_default_config_passes_validation() -> None:
+    assert validate_config(PipelineConfig()) == PipelineConfig()
+    assert load_config() == PipelineConfig()
+    assert load_config(DEFAULT_YAML) == PipelineConfig()
+
+
+def test_every_rule_names_a_field() -> None:
+    """A misspelt key in the rule tables would silently check nothing."""
+    assert set(_RULES) <= set(_LEAVES)
+    assert {k for a, _, b in _ORDERED for k in (a, b)} <= set(_LEAVES)
+    assert LITERAL_KEYS and FLOAT_KEYS and INT_KEYS
+
+
+@pytest.mark.parametrize("key", LITERAL_KEYS)
+def test_literal_fields_accept_only_their_options(key: str) -> None:
+    options = typing.get_args(_LEAVES[key])
+    for option in options:
+        assert _value(load_config(None, [f"{key}={option}"]), key) == option
+    with pytest.raises(
+        ConfigError, match=f"config {key}: 'foo' is not one of {', '.join(options)}$"
+    ):
+        load_config(None, [f"{key}=foo"])
+
+
+def test_bad_literal_message_and_yaml_file(tmp_path: Path) -> None:
+    with pytest.raises(
+        ConfigError, match=r"^config backend\.kind: 'foo' is not one of backward, graph, none$"
+    ):
+        load_config(None, ["backend.kind=foo"])
+    f = tmp_path / "c.yaml"
+    f.write_text("registration:\n  metric: Plane\n")
+    with pytest.raises(
+        ConfigError, match=r"config registration\.metric: 'Plane' is not one of plane, point"
+    ):
+        load_config(f)
+    with pytest.raises(ConfigError, match="description.dtype: 'half'"):
+        bad = DescriptionConfig(dtype="half")  # type: ignore[arg-type]
+        validate_config(PipelineConfig(description=bad))
+
+
+def test_bad_literal_stops_the_command_before_it_runs(tmp_path: Path) -> None:
+    """`odom` on the bundled sample: a bad option is a one-line error and no run folder."""
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "caelo_graph.cli",
+            "odom",
+            "--set",
+            "registration.metric=foo",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "registration.metric: 'foo' is not one of plane, point" in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "raw, want", [("3", 3), ("3.0", 3), ("'3'", 3), ("' 3 '", 3), ("1e3", 1000), ("-0.0", 0)]
+)
+def test_integer_fields_accept_integral_values(raw: str, want: int) -> None:
+    cfg = load_config(None, [f"matching.seed={raw}"])
+    assert cfg.matching.seed == want and type(cfg.matching.seed) is int
+
+
+@pytest.mark.parametrize(
+    "raw, words",
+    [
+        ("1.7", "1.7 is not an integer"),
+        ("true", "True is not an integer"),
+        ("'1.5'", "'1.5' is not an integer"),
+        (".inf", "inf is not an integer"),
+        (".nan", "nan is not an integer"),
+        ("[1]", r"\[1\] is not an integer"),
+        ("abc", "cannot read 'abc' as int"),
+    ],
+)
+def test_integer_fields_refuse_other_values(raw: str, words: str) -> None:
+    with pytest.raises(ConfigError, match=f"^config matching.seed: {words}$"):
+        load_config(None, [f"matching.seed={raw}"])
+
+
+@pytest.mark.parametrize("key", INT_KEYS)
+def test_every_integer_field_refuses_a_fraction(key: str) -> None:
+    with pytest.raises(ConfigError, match=f"config {key}: 2.5 is not an integer"):
+        load_config(None, [f"{key}=2.5"])
+
+
+def test_integer_file_values(tmp_path: Path) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text("matching:\n  seed: '4'\n  max_iterations: 500.0\n")
+    cfg = load_config(f)
+    assert cfg.matching.seed == 4 and cfg.matching.max_iterations == 500
+    f.write_text("matching:\n  seed: 4.5\n")
+    with pytest.raises(ConfigError, match="matching.seed: 4.5 is not an integer"):
+        load_config(f)
+
+
+@pytest.mark.parametrize(
+    "raw, want", [("true", True), ("off", False), ("'yes'", True), ("0", False)]
+)
+def test_boolean_fields_as_before(raw: str, want: bool) -> None:
+    assert load_config(None, [f"matching.mutual={raw}"]).matching.mutual is want
+
+
+def test_boolean_field_refuses_a_word() -> None:
+    with pytest.raises(ConfigError, match="matching.mutual: cannot read 'maybe' as bool"):
+        load_config(None, ["matching.mutual=maybe"])
+
+
+@pytest.mark.parametrize("key", FLOAT_KEYS)
+@pytest.mark.parametrize("raw", [".nan", ".inf", "-.inf", "nan", "'inf'"])
+def test_every_float_field_refuses_nan_and_inf(key: str, raw: str) -> None:
+    with pytest.raises(ConfigError, match=f"^config {key}: -?(nan|inf) is not a finite number$"):
+        load_config(None, [f"{key}={raw}"])
+
+
+@pytest.mark.parametrize(
+    "raw, words",
+    [
+        ("[0.1, .nan, 0.4]", r"voxel_sizes_m\[1\]: nan is not a finite number"),
+        ("[0.1, 0, 0.4]", r"voxel_sizes_m\[1\]: 0.0 must be > 0"),
+        ("[0.1, 0.2]", r"voxel_sizes_m: \[0.1, 0.2\] must have 3 values"),
+        ("0.1", "voxel_sizes_m: 0.1 is not a list"),
+        ("[0.1, true, 0.4]", r"voxel_sizes_m\[1\]: True is not a number"),
+    ],
+)
+def test_voxel_sizes_are_three_positive_finite_floats(raw: str, words: str) -> None:
+    with pytest.raises(ConfigError, match=words):
+        load_config(None, [f"description.voxel_sizes_m={raw}"])
+
+
+def test_float_field_refuses_a_boolean() -> None:
+    with pytest.raises(ConfigError, match="matching.confidence: True is not a number"):
+        load_config(None, ["matching.confidence=true"])
+
+
+@pytest.mark.parametrize(
+    "item, words",
+    [
+        ("projection.rows=0", "projection.rows: 0 must be > 0"),
+        ("projection.cols=-1", "projection.cols: -1 must be > 0"),
+        ("projection.beams=1", "projection.beams: 1 must be >= 2"),
+        ("projection.crop_cols=0", "projection.crop_cols: 0 must be > 0"),
+        ("detection.window_half=0", "detection.window_half: 0 must be >= 1"),
+        ("detection.border=-1", "detection.border: -1 must be >= 0"),
+        ("detection.max_keypoints=0", "detection.max_keypoints: 0 must be > 0"),
+        ("detection.min_range_m=-1", r"detection.min_range_m: -1.0 must be >= 0"),
+        ("description.patch_size=0", "description.patch_size: 0 must be > 0"),
+        ("description.batch_size=0", "description.batch_size: 0 must be > 0"),
+        ("description.max_voxels=-1", "description.max_voxels: -1 must be >= 0"),
+        ("matching.inlier_threshold_m=0", r"matching.inlier_threshold_m: 0.0 must be > 0"),
+        ("matching.min_iterations=0", "matching.min_iterations: 0 must be >= 1"),
+        ("matching.confidence=0", r"matching.confidence: 0.0 must be in \(0, 1\)"),
+        ("matching.confidence=1", r"matching.confidence: 1.0 must be in \(0, 1\)"),
+        ("matching.min_inliers=2", "matching.min_inliers: 2 must be >= 3"),
+        ("matching.refine_scale_m=-0.1", "matching.refine_scale_m: -0.1 must be >= 0"),
+        ("matching.seed=-1", "matching.seed: -1 must be >= 0"),
+        ("keyframes.min_gap=0", "keyframes.min_gap: 0 must be >= 1"),
+        ("registration.initial_threshold_m=0", "registration.initial_threshold_m: 0.0 must be > 0"),
+        ("registration.decay=0", r"registration.decay: 0.0 must be in \(0, 1\]"),
+        ("registration.decay=1.01", r"registration.decay: 1.01 must be in \(0, 1\]"),
+        ("registration.min_threshold_m=-0.1", "registration.min_threshold_m: -0.1 must be >= 0"),
+        ("registration.max_iterations=0", "registration.max_iterations: 0 must be >= 1"),
+        ("registration.ground_voxel_m=0", "registration.ground_voxel_m: 0.0 must be > 0"),
+        ("registration.max_correction_m=0", "registration.max_correction_m: 0.0 must be > 0"),
+        ("backend.robust_k=0", "backend.robust_k: 0.0 must be > 0"),
+        ("model.frame_workers=-1", "model.frame_workers: -1 must be >= 0"),
+        ("model.threads=-2", "model.threads: -2 must be >= 0"),
+        ("synthetic.frames=0", "synthetic.frames: 0 must be >= 1"),
+        ("synthetic.range_noise_m=-0.01", "synthetic.range_noise_m: -0.01 must be >= 0"),
+    ],
+)
+def test_out_of_range_values_are_refused(item: str, words: str) -> None:
+    with pytest.raises(ConfigError, match=f"^config {words}$"):
+        load_config(None, [item])
+
+
+@pytest.mark.parametrize(
+    "items",
+    [
+        ["description.max_voxels=0", "matching.refine_scale_m=0", "registration.min_threshold_m=0"],
+        ["registration.decay=1", "matching.confidence=0.5", "matching.min_inliers=3"],
+        ["model.frame_workers=0", "model.threads=0", "synthetic.frames=1", "detection.border=0"],
+        [
+            "matching.min_iterations=7",
+            "matching.max_iterations=7",
+            "keyframes.min_gap=5",
+            "keyframes.max_gap=5",
+        ],
+        ["projection.rows=64", "projection.crop_rows=64", "projection.crop_cols=1800"],
+    ],
+)
+def test_edge_values_are_accepted(items: list[str]) -> None:
+    cfg = load_config(None, items)
+    for item in items:
+        key, raw = item.split("=")
+        assert _value(cfg, key) == yaml.safe_load(raw)
+
+
+@pytest.mark.parametrize(
+    "items, words",
+    [
+        (
+            ["matching.min_iterations=200", "matching.max_iterations=100"],
+            r"matching.min_iterations: 200 must be <= matching.max_iterations \(100\)",
+        ),
+        (
+            ["keyframes.min_gap=4", "keyframes.max_gap=3"],
+            r"keyframes.min_gap: 4 must be <= keyframes.max_gap \(3\)",
+        ),
+        (["projection.beams=70"], r"projection.beams: 70 must be <= projection.rows \(69\)"),
+        (
+            ["projection.crop_cols=1801"],
+            r"projection.crop_cols: 1801 must be <= projection.cols \(1800\)",
+        ),
+        (
+            ["projection.fov_up_deg=-24.8"],
+            r"projection.fov_down_deg: -24.8 must be < projection.fov_up_deg \(-24.8\)",
+        ),
+    ],
+)
+def test_ordered_pairs(items: list[str], words: str) -> None:
+    with pytest.raises(ConfigError, match=f"^config {words}$"):
+        load_config(None, items)
+
+
+def test_ordering_is_checked_on_the_final_values(tmp_path: Path) -> None:
+    """A file lowering max_iterations and --set lowering min_iterations: fine together."""
+    f = tmp_path / "c.yaml"
+    f.write_text("matching:\n  max_iterations: 50\n")
+    assert load_config(f, ["matching.min_iterations=10"]).matching.max_iterations == 50
+    with pytest.raises(ConfigError, match="min_iterations: 100 must be <="):
+        load_config(f)
+
+
+# --- model.device and the helpers the train command reuses ---
+
+
+def _fake_cuda(monkeypatch: pytest.MonkeyPatch, count: int) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: count > 0)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: count)
+
+
+@pytest.mark.parametrize(
+    "device", ["foo", "CUDA", "gpu", "cuda:", "cuda:x", "cuda0", " cpu", "", "mps"]
+)
+def test_bad_device_names(device: str) -> None:
+    with pytest.raises(ConfigError, match=r"is not a device \(use cpu, cuda, cuda:N or auto\)$"):
+        check_device(device, "--device")
+    with pytest.raises(ConfigError, match=f"^config model.device: '{device}' is not a device"):
+        load_config(None, [f"model.device='{device}'"])
+
+
+def test_cuda_without_cuda_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    _fake_cuda(monkeypatch, 0)
+    version = re.escape(torch.__version__)
+    for device in ("cuda", "cuda:0", "cuda:1"):
+        with pytest.raises(
+            ConfigError,
+            match=rf"^config model.device: '{device}' requested but torch {version} "
+            r"has no CUDA device \(use cpu or auto\)$",
+        ):
+            load_config(None, [f"model.device={device}"])
+    assert check_device("auto", "--device") == "cpu"
+    assert load_config(None, ["model.device=auto"]).model.device == "cpu"
+
+
+def test_cuda_devices_with_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
+    _fake_cuda(monkeypatch, 2)
+    assert load_config(None, ["model.device=auto"]).model.device == "cuda"
+    assert [check_device(d, "--device") for d in ("cuda", "cuda:0", "cuda:1", "cpu")] == [
+        "cuda",
+        "cuda:0",
+        "cuda:1",
+        "cpu",
+    ]
+    with pytest.raises(
+        ConfigError, match=r"--device: 'cuda:2' requested but torch sees 2 CUDA device\(s\)"
+    ):
+        check_device("cuda:2", "--device")
+
+
+def test_auto_is_resolved_in_the_dumped_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _fake_cuda(monkeypatch, 0)
+    dump_config(load_config(None, ["model.device=auto"]), tmp_path / "out.yaml")
+    assert yaml.safe_load((tmp_path / "out.yaml").read_text())["model"]["device"] == "cpu"
+
+
+def test_cpu_config_does_not_import_torch() -> None:
+    code = (
+        "import sys; from caelo_graph.config import load_config, check_device; "
+        "load_config(None, ['model.device=cpu']); check_device('cpu', 'x'); "
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize(
+    "value, want", [(3, 3), ("3", 3), (3.0, 3), (np.int64(5), 5), ("1e2", 100)]
+)
+def test_check_positive_int_accepts(value: object, want: int) -> None:
+    got = check_positive_int(value, "--batch-size")
+    assert got == want and type(got) is int
+
+
+@pytest.mark.parametrize(
+    "value, words",
+    [
+        (0, "0 must be > 0"),
+        (-4, "-4 must be > 0"),
+        (1.5, "1.5 is not an integer"),
+        (True, "True is not an integer"),
+        ("x", "cannot read 'x' as int"),
+        (None, "None is not an integer"),
+    ],
+)
+def test_check_positive_int_refuses(value: object, words: str) -> None:
+    with pytest.raises(ConfigError, match=f"^--batch-size: {words}$"):
+        check_positive_int(value, "--batch-size")
+
+
+@pytest.mark.parametrize(
+    "value, want", [(1e-3, 1e-3), ("0.01", 0.01), (2, 2.0), (np.float32(0.5), 0.5)]
+)
+def test_check_positive_float_accepts(value: object, want: float) -> None:
+    got = check_positive_float(value, "--lr")
+    assert got == want and type(got) is float
+
+
+@pytest.mark.parametrize(
+    "value, words",
+    [
+        (0.0, "0.0 must be > 0"),
+        (-1e-3, "-0.001 must be > 0"),
+        (float("nan"), "nan is not a finite number"),
+        (float("inf"), "inf is not a finite number"),
+        (True, "True is not a number"),
+        ("fast", "cannot read 'fast' as float"),
+    ],
+)
+def test_check_positive_float_refuses(value: object, words: str) -> None:
+    with pytest.raises(ConfigError, match=f"^--lr: {words}$"):
+        check_positive_float(value, "--lr")
+
+
+# --- the YAML file and --set syntax ---
+
+
+def test_utf8_file_with_bom(tmp_path: Path) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_bytes(b"\xef\xbb\xbfmatching:\n  seed: 7\ndata:\n  kitti_root: /d\xc3\xa9j\xc3\xa0\n")
+    cfg = load_config(f)
+    assert cfg.matching.seed == 7 and cfg.data.kitti_root == "/déjà"
+
+
+@pytest.mark.parametrize(
+    "raw, byte, offset",
+    [
+        (b"matching:\n  seed: \xff\n", 0xFF, 18),
+        (b"\xef\xbb\xbfdata:\n  kitti_root: /d\xe9j\xe0\n", 0xE9, 25),  # Latin-1 after a BOM
+        ("matching: {seed: 1}".encode("utf-16"), 0xFF, 0),
+    ],
+)
+def test_non_utf8_file_is_one_line_error(
+    tmp_path: Path, raw: bytes, byte: int, offset: int
+) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_bytes(raw)
+    assert raw[offset] == byte
+    with pytest.raises(
+        ConfigError,
+        match=rf"^{re.escape(str(f))}: not UTF-8 text \(byte 0x{byte:02x} at offset {offset}\)$",
+    ):
+        load_config(f)
+
+
+def test_directory_as_config_is_one_line_error(tmp_path: Path) -> None:
+    with pytest.raises(
+        ConfigError, match=rf"^{re.escape(str(tmp_path))}: is a directory, not a config file$"
+    ):
+        load_config(tmp_path)
+
+
+@pytest.mark.parametrize("text", ["", "# only a comment\n"])
+def test_empty_file_gives_the_defaults(tmp_path: Path, text: str) -> None:
+    (tmp_path / "c.yaml").write_text(text)
+    assert load_config(tmp_path / "c.yaml") == PipelineConfig()
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("- 1\n- 2\n", "top level must be a mapping"),
+        ("matching: 3\n", "config section 'matching' must be a mapping"),
+    ],
+)
+def test_file_shape_errors(tmp_path: Path, text: str, words: str) -> None:
+    (tmp_path / "c.yaml").write_text(text)
+    with pytest.raises(ConfigError, match=words):
+        load_config(tmp_path / "c.yaml")
+
+
+@pytest.mark.parametrize(
+    "items, words",
+    [
+        (["matching.seed=[1,"], r"--set matching.seed: '\[1,' is not a YAML value"),
+        (["matching=1", "matching.seed=2"], "'matching' was already given a value"),
+        (["model.cae2d=[a, b]"], r"model.cae2d: \['a', 'b'\] is not a string"),
+    ],
+)
+def test_bad_set_syntax(items: list[str], words: str) -> None:
+    with pytest.raises(ConfigError, match=words):
+        load_config(None, items)
+
+
+@pytest.mark.parametrize(
+    "items",
+    [
+        ["backend.kind=foo"],
+        ["matching.seed=1.7"],
+        ["matching.seed=[1,"],
+        ["matching.confidence=.nan"],
+        ["model.device=tpu"],
+        ["matching.min_inliers=1"],
+    ],
+)
+def test_messages_are_one_line(items: list[str]) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config(None, items)
+    assert "\n" not in str(err.value)
