@@ -120,11 +120,16 @@ def _as_xyz(a: np.ndarray, name: str) -> np.ndarray:
 def _voxel_keys(points: np.ndarray, voxel_size: float, lo: np.ndarray, span: np.ndarray) -> np.ndarray:
     """Sorted unique keys ``(qx * span_y + qy) * span_z + qz`` of the occupied voxels
     ``q = floor(p / s) - lo`` inside the box ``[0, span)`` (int64; one pass per axis, no (N, 3)
-    boolean temporaries; the scan order makes the sort nearly free)."""
-    vq = np.floor(points / voxel_size)
+    boolean temporaries; the scan order makes the sort nearly free).
+
+    Points outside the box are dropped, those whose voxel index does not fit in int64 included
+    (``|p / s| >= 2^62``, e.g. 1e17 m at 0.02 m, or ``p / s`` overflowing to inf): they are
+    clipped to just outside the box before the cast, so no index wraps around into it.
+    """
+    with np.errstate(over="ignore"):  # p / s of a point near float64's max is inf: clipped below
+        vq = np.floor(points / voxel_size)
     if len(vq) and max(-vq.min(), vq.max()) >= 2.0**62:
-        # Voxels beyond the int64 range cannot be inside the box: clip before the cast (slow with
-        # per-axis bounds, so only when needed).
+        # Clip before the cast (slow with per-axis bounds, so only when needed).
         np.clip(vq, lo - 1, lo + span, out=vq)
     q = vq.astype(np.int64)
     q -= lo
@@ -153,7 +158,8 @@ def voxel_patches(
 ) -> SparsePatches:
     """Binary occupancy voxel patches around ``centers`` (section 3.3).
 
-    points: (N, 3) float, metres, LiDAR frame (non-finite rows are dropped with a warning).
+    points: (N, 3) float, metres, LiDAR frame (non-finite rows are dropped with a warning; points
+        outside every patch, however far, are dropped: see :func:`_voxel_keys`).
     centers: (K, 3) float, keypoints, metres, same frame.
     voxel_size: s, metres. Voxel of a point ``p``: ``floor(p / s)`` per axis.
     patch_size: S_P; the patch of a centre in voxel ``c`` covers voxels ``c + o`` for offsets

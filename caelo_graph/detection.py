@@ -14,6 +14,11 @@ Stages, each a plain function:
 
 :class:`Detector` chains them (batched through the CNN); :func:`detect` / :func:`detect_batch`
 are the library entry points and load the shipped ``cae2d.pt`` weights when no model is given.
+
+Absurd points never reach these stages: :func:`~caelo_graph.projection.project_scan` drops the
+points that are not finite, at the origin or beyond
+:data:`~caelo_graph.projection.MAX_RANGE_M` (1 km), so every ring pixel, keypoint and EIP (taken
+from ring pixels, or the scan points those pixels index) is a point within range.
 """
 
 from __future__ import annotations

@@ -25,6 +25,7 @@ from caelo_graph import se3
 from caelo_graph.backend.noise import information_from_correspondences
 from caelo_graph.config import MatchingConfig
 from caelo_graph.errors import GeometryError
+from caelo_graph.projection import MAX_RANGE_M, in_range
 from caelo_graph.types import Descriptors, Edge, Keypoints
 
 log = logging.getLogger(__name__)
@@ -390,7 +391,8 @@ def match_frames(
     """Frame-to-frame edge by descriptor matching and RANSAC (CAE-LO sections 3.4, 4.2).
 
     Matches are nearest neighbours from frame i's descriptors to frame j's (one-way unless
-    ``cfg.mutual``); RANSAC (:func:`ransac_rigid` with ``cfg``'s threshold / iteration bounds /
+    ``cfg.mutual``), among the keypoints within :data:`~caelo_graph.projection.MAX_RANGE_M` of
+    their sensor (the others, absurd points, are dropped); RANSAC (:func:`ransac_rigid` with ``cfg``'s threshold / iteration bounds /
     confidence) fits ``T_i_j`` with src = keypoints of j, tgt = keypoints of i.
 
     Information: :func:`caelo_graph.backend.noise.information_from_correspondences` on the inlier
@@ -427,10 +429,21 @@ def match_frames(
                 f"{len(desc.values)} descriptors"
             )
     need = max(int(cfg.min_inliers), 3)
-    if len(kp_i) == 0 or len(kp_j) == 0:
-        log.warning("edge (%d, %d): no keypoints (%d, %d)", i, j, len(kp_i), len(kp_j))
+    # Keypoints beyond MAX_RANGE_M (or not finite) take no part: they are no LiDAR returns, and
+    # one far point would dominate every rigid fit it enters. Ring keypoints never are.
+    keep_i, keep_j = in_range(kp_i.xyz), in_range(kp_j.xyz)
+    n_i, n_j = int(keep_i.sum()), int(keep_j.sum())
+    if n_i == 0 or n_j == 0:
+        log.warning("edge (%d, %d): no keypoints (%d, %d)", i, j, n_i, n_j)
         return _failed_edge(i, j, 0.0, 0)
-    pairs = match_descriptors(desc_i.values, desc_j.values, mutual=cfg.mutual)
+    if n_i == len(kp_i) and n_j == len(kp_j):
+        pairs = match_descriptors(desc_i.values, desc_j.values, mutual=cfg.mutual)
+    else:
+        log.debug("edge (%d, %d): dropping %d + %d keypoints beyond %g m", i, j,
+                  len(kp_i) - n_i, len(kp_j) - n_j, MAX_RANGE_M)
+        idx_i, idx_j = np.flatnonzero(keep_i), np.flatnonzero(keep_j)
+        sub = match_descriptors(desc_i.values[idx_i], desc_j.values[idx_j], mutual=cfg.mutual)
+        pairs = np.stack([idx_i[sub[:, 0]], idx_j[sub[:, 1]]], axis=1).astype(np.int64)
     if len(pairs) < need:
         log.warning("edge (%d, %d): %d matches < %d", i, j, len(pairs), need)
         return _failed_edge(i, j, 0.0, 0)

@@ -63,6 +63,7 @@ class FrontEnd:
     ground: np.ndarray | None  # (G, 3) float64 LiDAR frame
     points_digest: tuple[int, float]
     times: dict[str, float]  # ms per stage
+    flags: tuple[str, ...] = ()  # what the front end noticed about the scan (see front_end)
 
 
 def frame_workers(cfg: PipelineConfig) -> int:
@@ -198,10 +199,27 @@ class Odometry:
     def front_end(self, scan: Scan) -> FrontEnd:
         """Steps 1-2 (and the ground points for ICP) of one scan; depends on nothing but the scan.
 
+        Every stage drops the points that are not finite or lie beyond
+        :data:`~caelo_graph.projection.MAX_RANGE_M` (1 km). The front end flags a scan with points
+        beyond that range (inf included) ``"out_of_range"``, and a scan with points but none
+        usable (all far, NaN or at the origin) ``"empty"``: it yields what an empty scan does
+        (no keypoints, no EIPs, no ground).
+
         Thread-safe: :meth:`register_frames` runs it for several frames at once.
         """
+        from caelo_graph.projection import in_range
         from caelo_graph.registration import extract_ground
 
+        flags: list[str] = []
+        if len(scan.points):
+            sane = in_range(scan.points)
+            if not sane.all():
+                far = int(np.count_nonzero(~sane & ~np.isnan(scan.points).any(axis=1)))
+                if far:
+                    flags.append("out_of_range")
+                    log.warning("scan %d: %d points beyond the LiDAR range dropped", scan.index, far)
+            if not np.any(sane & scan.points.any(axis=1)):  # only far, NaN and origin points
+                flags.append("empty")
         times: dict[str, float] = {}
         t0 = time.perf_counter()
         kps, eips, stage = self.detector.detect_timed(scan)
@@ -213,7 +231,9 @@ class Odometry:
         t3 = time.perf_counter()
         times.update(vars(stage))
         times.update(detect=(t1 - t0) * 1e3, describe=(t2 - t1) * 1e3, ground=(t3 - t2) * 1e3)
-        return FrontEnd(kps, desc, eips.xyz, ground, scan_digest(scan.points), times)
+        with np.errstate(over="ignore", invalid="ignore"):  # absurd points: an inf or NaN digest
+            digest = scan_digest(scan.points)
+        return FrontEnd(kps, desc, eips.xyz, ground, digest, times, tuple(flags))
 
     def register_frame(self, scan: Scan) -> np.ndarray:
         """Process the next scan; returns its frame-to-frame pose ``T_w_j`` (4, 4)."""
@@ -277,8 +297,10 @@ class Odometry:
         if self.t_start is None:
             self.t_start = time.perf_counter()
         j = len(self.poses)
-        if scan.is_empty or "empty" in scan.flags:
-            self.flags[j].append("empty")
+        # The reader's flags (e.g. "unreadable"), "empty" for a scan without points, the front end's.
+        for flag in (*scan.flags, *(("empty",) if scan.is_empty else ()), *fe.flags):
+            if flag not in self.flags[j]:
+                self.flags[j].append(flag)
         for name, ms in fe.times.items():
             self.timer.total[name] += ms
         kps, desc = fe.keypoints, fe.descriptors

@@ -22,7 +22,10 @@ Conventions (all angles in the LiDAR frame: x forward, y left, z up):
   (theta = +pi) and the columns run clockwise seen from above: left (+y) is column 450, forward
   (+x) is column 900 (mid image), right (-y) is column 1350. The 8 columns the crop discards
   (1792..1799) lie just left of straight behind.
-* Points at the origin (range 0) and non-finite points are dropped.
+* Points at the origin (range 0), non-finite points and points farther than
+  :data:`MAX_RANGE_M` (1 km) from the sensor are dropped (:func:`in_range`): no LiDAR
+  returns from there, and one such point in the ring would dominate the 2D CAE's input and
+  the scores around it (eq. 3-4). Every later stage sees only the ring's points.
 * Several points in one pixel: the **last** one (highest index in ``Scan.points``) wins
   (section 4.1.1), done with ``np.maximum.at`` on the point indices, which is order-independent
   and so guaranteed (fancy assignment with repeated indices is not).
@@ -43,6 +46,26 @@ from caelo_graph.types import SphericalRing
 logger = logging.getLogger(__name__)
 
 AboveFov = Literal["drop", "clamp"]
+
+
+#: Sanity range (metres) of a LiDAR-frame point: farther points are measurement garbage (a driver's
+#: sentinel, a corrupt file), not returns; no automotive LiDAR reaches 1 km (the HDL-64E: 120 m).
+#: The projection drops them, and the stages that take LiDAR-frame clouds directly (ground
+#: extraction, EIP ICP, frame matching) drop them too, so an absurd point never reaches a voxel grid,
+#: a k-d tree or a least-squares fit.
+MAX_RANGE_M = 1000.0
+
+
+def in_range(points: np.ndarray, max_range_m: float = MAX_RANGE_M) -> np.ndarray:
+    """(N,) bool: the points of (N, 3) ``points`` (LiDAR frame, metres) that are finite and at most
+    ``max_range_m`` from the sensor (origin included). Never overflows: ``|p|^2`` of a point beyond
+    ~1e154 m is inf, hence out of range, and NaN compares False."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise GeometryError(f"in_range: points must have shape (N, 3), got {p.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        r2 = np.einsum("ij,ij->i", p, p)
+        return r2 <= float(max_range_m) ** 2
 
 
 def _check_config(cfg: ProjectionConfig) -> None:
@@ -74,11 +97,15 @@ def horizontal_step_deg(cfg: ProjectionConfig = ProjectionConfig()) -> float:
 
 
 def pixel_of(
-    points: np.ndarray, cfg: ProjectionConfig = ProjectionConfig(), above_fov: AboveFov = "drop"
+    points: np.ndarray,
+    cfg: ProjectionConfig = ProjectionConfig(),
+    above_fov: AboveFov = "drop",
+    max_range_m: float = MAX_RANGE_M,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ring pixel of every point (eq. 1-2).
 
     points: (N, 3) float, LiDAR frame, metres.
+    max_range_m: points farther from the sensor are dropped (default :data:`MAX_RANGE_M`).
     Returns ``(row, col, keep)``: (N,) int64 row and column (meaningful where ``keep``), and
     (N,) bool ``keep``, False for points the ring has no pixel for (see the module docstring).
     """
@@ -87,16 +114,17 @@ def pixel_of(
     if p.ndim != 2 or p.shape[1] != 3:
         raise GeometryError(f"project_scan: points must have shape (N, 3), got {p.shape}")
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    rho = np.hypot(x, y)
     dv = np.deg2rad(vertical_step_deg(cfg))
     dh = np.deg2rad(horizontal_step_deg(cfg))
     up = np.deg2rad(cfg.fov_up_deg)
-    # eq. 1: rows centred on the beam elevations; floor(t + 0.5) == round half up.
-    row = np.floor((up - np.arctan2(z, rho)) / dv + 0.5)
-    # eq. 2: column 0 at theta = +pi, clockwise.
-    col = np.floor((np.pi - np.arctan2(y, x)) / dh)
-    with np.errstate(invalid="ignore"):
-        keep = np.isfinite(x + y + z) & ((rho > 0) | (z != 0))
+    # Points beyond ~1e154 m overflow hypot (and NaN rows are invalid): both are dropped below.
+    with np.errstate(over="ignore", invalid="ignore"):
+        rho = np.hypot(x, y)
+        # eq. 1: rows centred on the beam elevations; floor(t + 0.5) == round half up.
+        row = np.floor((up - np.arctan2(z, rho)) / dv + 0.5)
+        # eq. 2: column 0 at theta = +pi, clockwise.
+        col = np.floor((np.pi - np.arctan2(y, x)) / dh)
+        keep = in_range(p, max_range_m) & ((rho > 0) | (z != 0))
         keep &= row < cfg.rows
         if above_fov == "clamp":
             row = np.maximum(row, 0.0)
@@ -110,17 +138,22 @@ def pixel_of(
 
 
 def project_scan(
-    points: np.ndarray, cfg: ProjectionConfig = ProjectionConfig(), above_fov: AboveFov = "drop"
+    points: np.ndarray,
+    cfg: ProjectionConfig = ProjectionConfig(),
+    above_fov: AboveFov = "drop",
+    max_range_m: float = MAX_RANGE_M,
 ) -> SphericalRing:
     """Project a scan onto the spherical ring (eq. 1-2); a pixel's last point wins (sec. 4.1.1).
 
     points: (N, 3) float64, LiDAR frame, metres (``Scan.points``); N may be 0.
     above_fov: points above the top row are dropped (``"drop"``, default) or put in row 0
         (``"clamp"``).
+    max_range_m: points farther from the sensor are dropped (default :data:`MAX_RANGE_M`), as are
+        points at the origin and non-finite ones; a scan of only such points gives an empty ring.
     Returns a :class:`SphericalRing` with xyz (rows, cols, 3) float32 (zero where empty), mask
     (rows, cols) bool and point_index (rows, cols) int64 (-1 where empty), (69, 1800) by default.
     """
-    row, col, keep = pixel_of(points, cfg, above_fov)
+    row, col, keep = pixel_of(points, cfg, above_fov, max_range_m)
     n_pix = cfg.rows * cfg.cols
     index = np.full(n_pix, -1, dtype=np.int64)
     kept = np.flatnonzero(keep)
@@ -131,8 +164,9 @@ def project_scan(
         logger.debug("project_scan: %d of %d points outside the ring", dropped, len(row))
     mask = index >= 0
     # A zero row appended at the end: index -1 (empty pixel) gathers it.
+    # Only kept points are cast to float32 (a dropped one may not fit; its row is never gathered).
     table = np.zeros((len(row) + 1, 3), dtype=np.float32)
-    table[:-1] = points
+    table[kept] = np.asarray(points, dtype=np.float64)[kept]
     xyz = table[index]
     return SphericalRing(
         xyz=xyz.reshape(cfg.rows, cfg.cols, 3),

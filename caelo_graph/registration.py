@@ -27,6 +27,13 @@ built once), then the update:
   (otherwise thousands of ground terms, with slightly tilted normals, drag the weakly observed
   forward direction: 29 cm on the synthetic test scene).
 
+Absurd points: the clouds are LiDAR-frame clouds, so points farther than
+:data:`caelo_graph.projection.MAX_RANGE_M` (1 km) from their sensor are dropped on entry
+(:func:`extract_ground`, :func:`icp_decaying`, :func:`refine_keyframe_edge`); the front end's EIPs,
+taken from the spherical ring, never contain any, so this changes nothing on real scans but keeps
+one garbage point out of Open3D's voxel grid (whose index overflows beyond ~1e9 voxels), the k-d
+trees and the Gauss-Newton normal equations.
+
 Iteration stops at ``max_iterations``, when the update falls below 1e-6 rad and 1e-5 m, or when
 fewer than ``min_correspondences`` EIP pairs survive the threshold (then the last pose is kept).
 
@@ -47,6 +54,7 @@ from caelo_graph.backend.noise import information_from_correspondences
 from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
 from caelo_graph.matching import estimate_rigid
+from caelo_graph.projection import MAX_RANGE_M, in_range
 from caelo_graph.types import Edge
 
 log = logging.getLogger(__name__)
@@ -91,17 +99,41 @@ def _check_cloud(a: np.ndarray | None, name: str) -> np.ndarray:
     return a
 
 
+def _drop_far(a: np.ndarray, name: str) -> np.ndarray:
+    """``a`` (M, 3) without its points beyond :data:`MAX_RANGE_M` (logged); ``a`` itself if none."""
+    ok = in_range(a)
+    if ok.all():
+        return a
+    log.debug("%s: dropping %d points beyond %g m", name, int((~ok).sum()), MAX_RANGE_M)
+    return a[ok]
+
+
 def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
 
 
+#: Open3D's voxel grid indexes voxels with int32 per axis (it refuses a wider extent).
+_O3D_MAX_VOXELS = 2**31 - 1
+
+
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """(N, 3) float64 -> (M, 3) float64 voxel-grid centroids (Open3D), metres, same frame."""
+    """(N, 3) float64 -> (M, 3) float64 voxel-grid centroids (Open3D), metres, same frame.
+
+    Raises GeometryError (instead of Open3D's RuntimeError) when the cloud spans more than
+    2^31 - 1 voxels along an axis; :func:`extract_ground` never passes such a cloud.
+    """
     pts = _check_cloud(points, "voxel_downsample: points")
     if len(pts) == 0:
         return pts.reshape(0, 3)
     if not voxel_m > 0:
         raise GeometryError(f"voxel_downsample: voxel_m must be > 0, got {voxel_m}")
+    with np.errstate(over="ignore"):
+        extent = float(np.max(pts.max(axis=0) - pts.min(axis=0))) / float(voxel_m)
+    if not extent + 2.0 < _O3D_MAX_VOXELS:  # Open3D pads the grid by half a voxel each side
+        raise GeometryError(
+            f"voxel_downsample: the cloud spans {extent:.3g} voxels of {voxel_m} m along an axis, "
+            f"more than Open3D's voxel grid can index ({_O3D_MAX_VOXELS})"
+        )
     return np.asarray(_pcd(pts).voxel_down_sample(float(voxel_m)).points, dtype=np.float64)
 
 
@@ -110,11 +142,19 @@ def extract_ground(
 ) -> np.ndarray:
     """Ground points for the point-to-plane terms (section 4.3): (G, 3) float64, LiDAR frame.
 
-    The points with ``z < z_max_m`` (default -1.2 m; the KITTI sensor is 1.73 m high), voxel-grid
-    downsampled at ``voxel_m`` (``RegistrationConfig.ground_voxel_m``).
+    The points with ``z < z_max_m`` (default -1.2 m; the KITTI sensor is 1.73 m high) within
+    :data:`~caelo_graph.projection.MAX_RANGE_M` (1 km) of the sensor, voxel-grid downsampled at
+    ``voxel_m`` (``RegistrationConfig.ground_voxel_m``). Points that are not finite or lie beyond
+    that range are dropped (a corrupt scan may hold them): they are no ground, and one of them
+    would stretch the voxel grid past what Open3D can index. A scan with no such point gives (0, 3).
     """
-    pts = _check_cloud(points, "extract_ground: points")
-    return voxel_downsample(pts[pts[:, 2] < z_max_m], voxel_m)
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise GeometryError(f"extract_ground: points: expected shape (M, 3), got {pts.shape}")
+    ok = in_range(pts)
+    with np.errstate(invalid="ignore"):
+        ok &= pts[:, 2] < z_max_m
+    return voxel_downsample(pts[ok], voxel_m)
 
 
 def _normals(points: np.ndarray, radius_m: float) -> np.ndarray:
@@ -216,7 +256,8 @@ def icp_decaying(
 
     Args:
         src: (M, 3) float64 source points (e.g. EIPs of keyframe j), metres, source frame.
-        tgt: (M', 3) float64 target points (EIPs of keyframe i), target frame.
+        tgt: (M', 3) float64 target points (EIPs of keyframe i), target frame. Points of src, tgt
+            and the ground clouds beyond ``MAX_RANGE_M`` of their sensor are dropped.
         T_init: (4, 4) initial ``T_tgt_src``.
         cfg: thresholds, decay, iteration cap; ``use_ground_planes`` / ``ground_voxel_m``.
         src_ground, tgt_ground: optional (G, 3) ground points (see :func:`extract_ground`), used
@@ -230,8 +271,8 @@ def icp_decaying(
     Raises:
         GeometryError: bad shapes, NaNs, a non-SE(3) ``T_init``, an empty target.
     """
-    src = _check_cloud(src, "icp: src")
-    tgt = _check_cloud(tgt, "icp: tgt")
+    src = _drop_far(_check_cloud(src, "icp: src"), "icp: src")
+    tgt = _drop_far(_check_cloud(tgt, "icp: tgt"), "icp: tgt")
     if len(tgt) == 0:
         raise GeometryError("icp: the target cloud is empty")
     T = se3.check_se3(np.array(T_init, dtype=np.float64), "icp: T_init").copy()
@@ -243,8 +284,8 @@ def icp_decaying(
 
     use_ground = cfg.use_ground_planes and src_ground is not None and tgt_ground is not None
     if use_ground:
-        gs = _check_cloud(src_ground, "icp: src_ground")
-        gt = _check_cloud(tgt_ground, "icp: tgt_ground")
+        gs = _drop_far(_check_cloud(src_ground, "icp: src_ground"), "icp: src_ground")
+        gt = _drop_far(_check_cloud(tgt_ground, "icp: tgt_ground"), "icp: tgt_ground")
         use_ground = len(gs) >= 3 and len(gt) >= 3
     if use_ground:
         g_normals = _normals(gt, 3.0 * cfg.ground_voxel_m)
@@ -328,7 +369,8 @@ def refine_keyframe_edge(
 
     Args:
         src_eips: (M, 3) float64 EIPs of keyframe j, metres, keyframe j's LiDAR frame.
-        tgt_eips: (M', 3) float64 EIPs of keyframe i, keyframe i's LiDAR frame.
+        tgt_eips: (M', 3) float64 EIPs of keyframe i, keyframe i's LiDAR frame. EIPs beyond
+            ``MAX_RANGE_M`` (1 km) are dropped first (M counts the rest).
         T_i_j_init: (4, 4) composed frame-to-frame estimate of keyframe j in keyframe i.
         cfg: the registration section.
         src_ground, tgt_ground: optional (G, 3) ground points of j and i (:func:`extract_ground`)
@@ -355,8 +397,8 @@ def refine_keyframe_edge(
     Raises:
         GeometryError: bad shapes, NaNs, a non-SE(3) init.
     """
-    src = _check_cloud(src_eips, "refine_keyframe_edge: src_eips")
-    tgt = _check_cloud(tgt_eips, "refine_keyframe_edge: tgt_eips")
+    src = _drop_far(_check_cloud(src_eips, "refine_keyframe_edge: src_eips"), "src_eips")
+    tgt = _drop_far(_check_cloud(tgt_eips, "refine_keyframe_edge: tgt_eips"), "tgt_eips")
     T0 = se3.check_se3(np.array(T_i_j_init, dtype=np.float64), "refine_keyframe_edge: T_i_j_init")
     if len(src) < min_correspondences or len(tgt) < min_correspondences:
         log.warning(

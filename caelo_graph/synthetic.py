@@ -33,6 +33,7 @@ of casting per 128k-ray frame on one core.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -113,11 +114,18 @@ class Path2D:
     yaw: np.ndarray
     curvature: np.ndarray
 
+    @functools.cached_property
+    def _columns(self) -> tuple[np.ndarray, np.ndarray]:
+        """Contiguous copies of ``xy[:, 0]`` and ``xy[:, 1]``: ``np.interp`` would copy the strided
+        columns on every call, O(M) per query (quadratic over a scene's objects)."""
+        return np.ascontiguousarray(self.xy[:, 0]), np.ascontiguousarray(self.xy[:, 1])
+
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (K, 2) and headings (K,) at arc lengths ``s`` (K,), linearly interpolated."""
         s = np.asarray(s, dtype=np.float64)
-        x = np.interp(s, self.s, self.xy[:, 0])
-        y = np.interp(s, self.s, self.xy[:, 1])
+        xs, ys = self._columns
+        x = np.interp(s, self.s, xs)
+        y = np.interp(s, self.s, ys)
         return np.stack([x, y], axis=-1), np.interp(s, self.s, self.yaw)
 
 
@@ -189,16 +197,90 @@ def _trace(x: float, y: float, yaw: float, segs: list[tuple[float, float]], ds: 
     return np.concatenate(pts), x, y, yaw
 
 
+#: A candidate road piece should keep this far (metres) from the road already laid.
+_KEEP_AWAY_M = 30.0
+#: The newest coarse samples of the laid road that a candidate may come near (it starts there).
+_RECENT_SAMPLES = 40
+
+
+class _LaidRoad:
+    """The coarse samples of the road laid so far, for :func:`build_path`'s keep-away score.
+
+    Of the samples ``laid[k]`` (1 m apart, in laying order) only the even-indexed ones older than
+    the newest :data:`_RECENT_SAMPLES` count. They are binned in a grid of square cells a bit
+    wider than :data:`_KEEP_AWAY_M`, so a query looks at its own and the 8 neighbouring cells only:
+    laying a road of length L costs O(L), not O(L^2) as a scan of every laid sample per
+    candidate did (that scan is kept as the test oracle in ``tests/test_synthetic.py``). The
+    score is the same to the bit: the same squared distances are compared with the same bound.
+    """
+
+    CELL_M = 32.0  # > _KEEP_AWAY_M, with margin for rounding in floor(xy / cell)
+
+    def __init__(self) -> None:
+        self._pending: list[np.ndarray] = []  # laid samples from index _binned on, (K_i, 2) each
+        self._n = 0  # samples laid
+        self._binned = 0  # samples [0, _binned) are dealt with (the even ones are in the grid)
+        self._cells: dict[tuple[int, int], list[np.ndarray]] = {}  # binned samples per cell
+
+    def extend(self, pts: np.ndarray) -> None:
+        """Append the (K, 2) coarse samples of the piece just laid (map frame, metres)."""
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        self._pending.append(pts)
+        self._n += len(pts)
+
+    def _sync(self) -> None:
+        """Bin the even-indexed samples that have become older than the newest _RECENT_SAMPLES."""
+        stop = max(self._n - _RECENT_SAMPLES, 0)
+        if stop <= self._binned:
+            return
+        tail = np.concatenate(self._pending)  # samples _binned .. _n - 1
+        first_even = self._binned % 2  # offset in ``tail`` of the first even global index
+        new = tail[first_even : stop - self._binned : 2]
+        self._pending = [tail[stop - self._binned :]]
+        self._binned = stop
+        keys = np.floor(new / self.CELL_M).astype(np.int64)
+        order = np.lexsort((keys[:, 1], keys[:, 0]))
+        uniq, first, count = np.unique(keys[order], axis=0, return_index=True, return_counts=True)
+        for k, a, c in zip(uniq, first, count):
+            self._cells.setdefault((int(k[0]), int(k[1])), []).append(new[order[a : a + c]])
+
+    def near_fraction(self, pts: np.ndarray) -> float:
+        """Fraction of ``pts[::2]`` ((K, 2) metres) nearer than _KEEP_AWAY_M to an old sample."""
+        self._sync()
+        if not self._cells:
+            return 0.0
+        q = pts[::2]
+        near = np.zeros(len(q), dtype=bool)
+        keys = np.floor(q / self.CELL_M).astype(np.int64)
+        for i, j in {(int(a), int(b)) for a, b in keys}:
+            cand = [
+                part
+                for di in (-1, 0, 1)
+                for dj in (-1, 0, 1)
+                for part in self._cells.get((i + di, j + dj), ())
+            ]
+            if not cand:
+                continue
+            rows = np.flatnonzero((keys[:, 0] == i) & (keys[:, 1] == j))
+            old = np.concatenate(cand)
+            d2 = np.min(np.sum((q[rows, None, :] - old[None, :, :]) ** 2, -1), axis=1)
+            near[rows] = d2 < _KEEP_AWAY_M**2
+        return float(np.mean(near))
+
+
 def build_path(rng: np.random.Generator, length_m: float) -> Path2D:
     """Straights and curves (radius 15-40 m) with smoothed curvature (clothoid-like transitions).
 
     The first curve turns by more than 95 degrees: a drive past it changes heading by > 90 degrees.
     Each next curve + straight is the best of a few random candidates (both turn directions) at
-    keeping 30 m away from the road already laid, so the drive does not run alongside itself.
+    keeping 30 m away from the road already laid (:class:`_LaidRoad`), so the drive does not run
+    alongside itself. Cost: linear in ``length_m``.
     """
     # (length m, curvature 1/m); the lead-in is straight.
     segs: list[tuple[float, float]] = [(_LEAD_IN_M + rng.uniform(20.0, 50.0), 0.0)]
-    laid, x, y, yaw = _trace(0.0, 0.0, 0.0, segs)
+    pts0, x, y, yaw = _trace(0.0, 0.0, 0.0, segs)
+    laid = _LaidRoad()
+    laid.extend(pts0)
     total = segs[0][0]
     first = True
     sign = float(rng.choice([-1.0, 1.0]))
@@ -212,19 +294,14 @@ def build_path(rng: np.random.Generator, length_m: float) -> Path2D:
             for sgn in ((-sign, sign) if rng.random() < 0.7 else (sign, -sign)):
                 cand = [(radius * angle, sgn / radius), (straight, 0.0)]
                 pts, *end = _trace(x, y, yaw, cand)
-                old = laid[: max(len(laid) - 40, 0)]
-                if len(old):
-                    d2 = np.min(np.sum((pts[::2, None, :] - old[None, ::2, :]) ** 2, -1), axis=1)
-                    score = float(np.mean(d2 < 30.0**2))
-                else:
-                    score = 0.0
+                score = laid.near_fraction(pts)
                 if best is None or score < best[0]:
                     best = (score, cand, pts, end)
         _, cand, pts, (x, y, yaw) = best
         sign = float(np.sign(cand[0][1]))
         first = False
         segs.extend(cand)
-        laid = np.concatenate([laid, pts])
+        laid.extend(pts)
         total += cand[0][0] + cand[1][0]
     n = int(np.ceil(total / _PATH_DS_M)) + 1
     s = np.arange(n) * _PATH_DS_M
@@ -680,7 +757,8 @@ class SyntheticSequence:
     tilt_deg: amplitude of the smooth pitch and roll (degrees; both are 0 at frame 0).
     reflectance_noise: standard deviation of the per-point reflectance noise.
 
-    The trajectory and scene are built at construction (tens of ms); scans are ray cast on access,
+    The trajectory and scene are built at construction, in time linear in ``frames`` (measured
+    0.1 s for 1,000 frames, 1.3 s for 16,000, 8 s for 100,000); scans are ray cast on access,
     frame ``i`` with noise from ``np.random.default_rng([seed, i])``, so ``seq[i]`` does not depend
     on which frames were generated before.
     """

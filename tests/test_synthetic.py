@@ -306,3 +306,68 @@ def test_index_out_of_range() -> None:
     with pytest.raises(TypeError):
         s[1.0]  # type: ignore[index]
     assert s.name == "synthetic"
+
+
+# ------------------------------------------------------------------ construction cost
+
+
+class _BruteLaidRoad:
+    """Test oracle: the keep-away score as build_path computed it before the grid (O(L) a query)."""
+
+    def __init__(self) -> None:
+        self.laid = np.zeros((0, 2))
+
+    def extend(self, pts: np.ndarray) -> None:
+        self.laid = np.concatenate([self.laid, pts])
+
+    def near_fraction(self, pts: np.ndarray) -> float:
+        old = self.laid[: max(len(self.laid) - 40, 0)]
+        if not len(old):
+            return 0.0
+        d2 = np.min(np.sum((pts[::2, None, :] - old[None, ::2, :]) ** 2, -1), axis=1)
+        return float(np.mean(d2 < 30.0**2))
+
+
+def test_laid_road_grid_matches_brute_force() -> None:
+    from caelo_graph.synthetic import _LaidRoad
+
+    rng = np.random.default_rng(5)
+    fast, slow = _LaidRoad(), _BruteLaidRoad()
+    assert fast.near_fraction(rng.uniform(0, 10, (9, 2))) == 0.0
+    for _ in range(60):
+        # Random walks that keep crossing each other, some pieces with an odd sample count.
+        piece = np.cumsum(rng.normal(0.0, 1.0, (int(rng.integers(1, 90)), 2)), axis=0)
+        piece += rng.uniform(-150.0, 150.0, 2)
+        query = piece + rng.normal(0.0, 20.0, 2)
+        assert fast.near_fraction(query) == slow.near_fraction(query)
+        fast.extend(piece)
+        slow.extend(piece)
+
+
+def test_build_path_and_sequence_unchanged_by_the_grid(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The grid gives the same drive as the old quadratic scan, to the bit (frames=100, seed=0)."""
+    import caelo_graph.synthetic as synthetic
+
+    fast = SyntheticSequence(frames=100, seed=0)
+    long_fast = synthetic.build_path(np.random.default_rng(2), 4000.0)
+    monkeypatch.setattr(synthetic, "_LaidRoad", _BruteLaidRoad)
+    slow = SyntheticSequence(frames=100, seed=0)
+    long_slow = synthetic.build_path(np.random.default_rng(2), 4000.0)
+    np.testing.assert_array_equal(long_fast.xy, long_slow.xy)
+    np.testing.assert_array_equal(fast.gt_poses, slow.gt_poses)
+    for name in Scene.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(fast.scene, name), getattr(slow.scene, name))
+    for i in (0, 37, 99):
+        a, b = fast[i], slow[i]
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.intensity, b.intensity)
+    # Figures of the implementation before the grid (frames=100, seed=0).
+    np.testing.assert_allclose(fast.gt_poses[99, :3, 3], [57.36812791804364, -25.599999309629418, 0.0],
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.gt_poses[37, :3, 3], [35.0291551603248, -0.5225640673746733, 0.0],
+                               rtol=0, atol=1e-9)
+    assert fast.scene.box_center.shape == (111, 3) and fast.scene.cyl_xy.shape == (79, 2)
+    scan = fast[37]
+    assert scan.points.shape == (125052, 3)
+    np.testing.assert_allclose(scan.points.sum(axis=0),
+                               [-11671.43586662768, 29665.20816142394, -168083.80095638635], rtol=1e-12)
