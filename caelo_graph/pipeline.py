@@ -35,7 +35,7 @@ from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -44,12 +44,6 @@ from caelo_graph.config import PipelineConfig
 from caelo_graph.types import Descriptors, Edge, Keypoints, Scan
 
 log = logging.getLogger(__name__)
-
-
-class Hooks(Protocol):
-    """Progress callbacks; the CLI wires them to a progress bar."""
-
-    def on_frame(self, index: int, info: dict[str, Any]) -> None: ...
 
 
 @dataclass
@@ -88,6 +82,50 @@ def _set_torch_threads(n: int) -> int:
     if n != before:
         torch.set_num_threads(n)
     return before
+
+
+def parallel_front_ends(
+    front_end: Callable[[Scan], FrontEnd], scans: Iterable[Scan], workers: int, threads: int
+) -> Iterator[tuple[Scan, FrontEnd]]:
+    """``(scan, front_end(scan))`` in scan order, computing up to ``workers`` front ends at once in
+    threads, each torch op on ``threads`` threads (restored afterwards).
+
+    On Ctrl-C (KeyboardInterrupt in the consuming thread) the front ends already running finish,
+    those done are still yielded in order, then the interrupt is raised again.
+    """
+    if workers < 1:
+        from caelo_graph.errors import ConfigError
+
+        raise ConfigError(f"frame workers must be >= 1, got {workers}")
+    before = _set_torch_threads(threads)
+    try:
+        if workers == 1:
+            for scan in scans:
+                yield scan, front_end(scan)
+            return
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="front-end")
+        pending: deque[tuple[Scan, Future[FrontEnd]]] = deque()
+        try:
+            for scan in scans:
+                pending.append((scan, pool.submit(front_end, scan)))
+                if len(pending) >= workers:
+                    done, fut = pending.popleft()
+                    yield done, fut.result()
+            while pending:
+                done, fut = pending.popleft()
+                yield done, fut.result()
+        except KeyboardInterrupt:
+            pool.shutdown(wait=True, cancel_futures=True)
+            while pending and pending[0][1].done() and not pending[0][1].cancelled():
+                done, fut = pending.popleft()
+                if fut.exception() is not None:
+                    break
+                yield done, fut.result()
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+    finally:
+        _set_torch_threads(before)
 
 
 @dataclass
@@ -150,50 +188,72 @@ class _Timer:
         return t1
 
 
+class FrameMarks:
+    """Per-frame bookkeeping of a run: flags (reader's, "empty", the front end's, "duplicate",
+    "ransac_failed"), the frames whose RANSAC failed, and time per stage (ms, summed)."""
+
+    def __init__(self) -> None:
+        self.flags: dict[int, list[str]] = defaultdict(list)
+        self.failed: list[int] = []
+        self.timer = _Timer()
+
+    def mark(self, j: int, *flags: str) -> None:
+        for flag in flags:
+            if flag not in self.flags[j]:
+                self.flags[j].append(flag)
+
+    def front_end(self, j: int, scan: Scan, fe: FrontEnd) -> None:
+        """The reader's flags (e.g. "unreadable"), "empty" for a scan without points, the front end's."""
+        self.mark(j, *scan.flags, *(("empty",) if scan.is_empty else ()), *fe.flags)
+        for name, ms in fe.times.items():
+            self.timer.total[name] += ms
+
+
 class Odometry:
-    """CAE-LO odometry with a selectable back end; feed scans in order with :meth:`register_frame`."""
+    """CAE-LO odometry with a selectable back end; feed scans in order with :meth:`register_frame`
+    (or :meth:`register_frames`, which computes the next front ends in parallel), then :meth:`finish`.
+
+    Only the frames since the last keyframe keep their :class:`FrontEnd` (:attr:`window`); every
+    earlier frame keeps its pose and its edge, whose inlier pairs are dropped once the keyframe
+    selector has used them.
+    """
 
     def __init__(self, cfg: PipelineConfig, detector: Any = None, describer: Any = None) -> None:
-        from caelo_graph.description import Describer
-        from caelo_graph.detection import Detector, default_model
         from caelo_graph.keyframes import KeyframeSelector
+        from caelo_graph.stages import build_describer, build_detector
 
         # Imported here, not in the first frame: registration imports Open3D (~0.5 s).
         import caelo_graph.matching  # noqa: F401
         import caelo_graph.registration  # noqa: F401
 
         self.cfg = cfg
-        dev = cfg.model.device
-        if detector is None:
-            from caelo_graph.models.loading import load_cae2d
-
-            model = default_model(dev) if cfg.model.cae2d == "cae2d.pt" else load_cae2d(cfg.model.cae2d, dev)
-            detector = Detector(model, cfg.detection, cfg.projection, device=dev, batch_size=1)
-        if describer is None:
-            from caelo_graph.models.loading import load_cae3d
-
-            model3 = None if cfg.model.cae3d == "cae3d.pt" else load_cae3d(cfg.model.cae3d, dev)
-            describer = Describer(
-                model3, cfg.description, dev, cfg.description.patch_layout,
-                cfg.description.max_voxels or None,
-            )
-        self.detector = detector
-        self.describer = describer
+        self.detector = detector if detector is not None else build_detector(cfg)
+        self.describer = describer if describer is not None else build_describer(cfg)
         self.rng = np.random.default_rng(cfg.matching.seed)
         self.selector = KeyframeSelector(cfg.keyframes)
-        self.timer = _Timer()
-        self.poses: list[np.ndarray] = []
-        self.edges: list[Edge] = []
-        self.failed: list[int] = []
-        self.flags: dict[int, list[str]] = defaultdict(list)
+        self.marks = FrameMarks()
+        self.poses: list[np.ndarray] = []  # T_w_j, frame to frame
+        self.edges: list[Edge] = []  # edges[j - 1] = (j - 1, j)
         self.window: dict[int, FrontEnd] = {}  # frames since the last keyframe
         self.prev: FrontEnd | None = None  # frame len(self.poses) - 1
         self.keyframes: list[int] = [0]
-        self.keyframe_edges: dict[int, Edge] = {}  # keyed by the later keyframe
+        self.keyframe_edges: dict[int, Edge] = {}  # refined (k_prev, k), keyed by k
         self.rejected: list[tuple[int, int]] = []
         self.last_motion = np.eye(4)
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
+
+    @property
+    def flags(self) -> dict[int, list[str]]:
+        return self.marks.flags
+
+    @property
+    def failed(self) -> list[int]:
+        return self.marks.failed
+
+    @property
+    def timer(self) -> _Timer:
+        return self.marks.timer
 
     # -- per frame -------------------------------------------------------------------------------
     def front_end(self, scan: Scan) -> FrontEnd:
@@ -220,109 +280,56 @@ class Odometry:
                     log.warning("scan %d: %d points beyond the LiDAR range dropped", scan.index, far)
             if not np.any(sane & scan.points.any(axis=1)):  # only far, NaN and origin points
                 flags.append("empty")
-        times: dict[str, float] = {}
         t0 = time.perf_counter()
-        kps, eips, stage = self.detector.detect_timed(scan)
+        kps, eips, stage = self.detector.detect_timed(scan)  # eq. 1-5, section 4.3
         t1 = time.perf_counter()
-        desc = self.describer.describe(scan, kps)
+        desc = self.describer.describe(scan, kps)  # section 3.3
         t2 = time.perf_counter()
         rc = self.cfg.registration
         ground = extract_ground(scan.points, rc.ground_voxel_m) if rc.use_ground_planes and len(scan.points) else None
         t3 = time.perf_counter()
-        times.update(vars(stage))
-        times.update(detect=(t1 - t0) * 1e3, describe=(t2 - t1) * 1e3, ground=(t3 - t2) * 1e3)
+        times = {**vars(stage), "detect": (t1 - t0) * 1e3, "describe": (t2 - t1) * 1e3, "ground": (t3 - t2) * 1e3}
         with np.errstate(over="ignore", invalid="ignore"):  # absurd points: an inf or NaN digest
             digest = scan_digest(scan.points)
         return FrontEnd(kps, desc, eips.xyz, ground, digest, times, tuple(flags))
 
     def register_frame(self, scan: Scan) -> np.ndarray:
         """Process the next scan; returns its frame-to-frame pose ``T_w_j`` (4, 4)."""
-        if self.t_start is None:
-            self.t_start = time.perf_counter()
         return self.register_front_end(scan, self.front_end(scan))
 
     def register_frames(self, scans: Iterable[Scan], workers: int | None = None) -> Iterator[np.ndarray]:
         """:meth:`register_frame` over ``scans`` in order, yielding each frame's pose.
 
         With ``workers`` > 1 (default ``cfg.model.frame_workers``, 0: :func:`frame_workers`), the
-        front ends of the next ``workers`` scans run at once in threads, each torch op on
-        ``cfg.model.threads`` threads (0: CPU count / workers), while this thread loads scans and
-        does the sequential part (matching, keyframes, ICP). The poses are those of the serial
-        loop run with the same torch thread count. Measured on 2 cores: 139 -> 110 ms per
-        front end. Stage times then overlap: their sum exceeds the wall time.
+        front ends of the next ``workers`` scans run at once (:func:`parallel_front_ends`), each
+        torch op on ``cfg.model.threads`` threads (0: CPU count / workers), while this thread loads
+        scans and does the sequential part (matching, keyframes, ICP). The poses are those of the
+        serial loop run with the same torch thread count. Stage times then overlap: their sum
+        exceeds the wall time.
         """
         n_workers = frame_workers(self.cfg) if workers is None else int(workers)
-        if n_workers < 1:
-            from caelo_graph.errors import ConfigError
-
-            raise ConfigError(f"frame workers must be >= 1, got {n_workers}")
-        threads = torch_threads(self.cfg, n_workers)
-        before = _set_torch_threads(threads)
-        try:
-            if self.t_start is None:
-                self.t_start = time.perf_counter()
-            if n_workers == 1:
-                for scan in scans:
-                    yield self.register_front_end(scan, self.front_end(scan))
-                return
-            pool = ThreadPoolExecutor(n_workers, thread_name_prefix="front-end")
-            pending: deque[tuple[Scan, Future[FrontEnd]]] = deque()
-            try:
-                for scan in scans:
-                    pending.append((scan, pool.submit(self.front_end, scan)))
-                    if len(pending) >= n_workers:
-                        done, fut = pending.popleft()
-                        yield self.register_front_end(done, fut.result())
-                while pending:
-                    done, fut = pending.popleft()
-                    yield self.register_front_end(done, fut.result())
-            except KeyboardInterrupt:
-                # Ctrl-C: let the running front ends finish, register those in order, stop.
-                pool.shutdown(wait=True, cancel_futures=True)
-                while pending and pending[0][1].done() and not pending[0][1].cancelled():
-                    done, fut = pending.popleft()
-                    if fut.exception() is not None:
-                        break
-                    self.register_front_end(done, fut.result())
-                raise
-            finally:
-                pool.shutdown(wait=True, cancel_futures=True)
-        finally:
-            _set_torch_threads(before)
+        if self.t_start is None:
+            self.t_start = time.perf_counter()
+        for scan, fe in parallel_front_ends(self.front_end, scans, n_workers, torch_threads(self.cfg, n_workers)):
+            yield self.register_front_end(scan, fe)
 
     def register_front_end(self, scan: Scan, fe: FrontEnd) -> np.ndarray:
-        """Steps 3-4 for the next frame, given its :meth:`front_end`; returns ``T_w_j`` (4, 4)."""
-        from caelo_graph.matching import match_frames
+        """Steps 3-4 for the next frame j, given its :meth:`front_end`; returns ``T_w_j`` (4, 4).
 
+        3. match to frame j-1 and fit ``T_{j-1,j}`` by RANSAC (section 4.2), a constant-velocity
+           prediction where it fails;
+        4. push the edge into the keyframe selector (eq. 6) and refine every keyframe it decides
+           (EIP ICP, eq. 7).
+        """
         if self.t_start is None:
             self.t_start = time.perf_counter()
         j = len(self.poses)
-        # The reader's flags (e.g. "unreadable"), "empty" for a scan without points, the front end's.
-        for flag in (*scan.flags, *(("empty",) if scan.is_empty else ()), *fe.flags):
-            if flag not in self.flags[j]:
-                self.flags[j].append(flag)
-        for name, ms in fe.times.items():
-            self.timer.total[name] += ms
-        kps, desc = fe.keypoints, fe.descriptors
+        self.marks.front_end(j, scan, fe)
         self.window[j] = fe
-        t = time.perf_counter()
-
         if self.prev is None:
             self.poses.append(np.eye(4))
         else:
-            if fe.points_digest == self.prev.points_digest and len(scan.points):
-                self.flags[j].append("duplicate")
-            edge = match_frames(
-                j - 1, j, self.prev.keypoints, self.prev.descriptors, kps, desc, self.cfg.matching, self.rng
-            )
-            t = self.timer.add("match_ransac", t)
-            if not edge.success:
-                self.failed.append(j)
-                self.flags[j].append("ransac_failed")
-                edge = Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
-                log.warning("frame %d: RANSAC failed, constant-velocity prediction", j)
-            else:
-                self.last_motion = edge.T_i_j
+            edge = self._match_previous(j, scan, fe)
             self.edges.append(edge)
             self.poses.append(self.poses[-1] @ edge.T_i_j)
             self.selector.push(edge)
@@ -333,32 +340,59 @@ class Odometry:
         self.prev = fe
         return self.poses[-1]
 
-    def _close_keyframe(self, k: int) -> None:
-        """Keyframe k is decided: refine (k_prev, k) by EIP ICP (eq. 7) and drop older EIPs."""
-        from caelo_graph.registration import refine_keyframe_edge
+    def _match_previous(self, j: int, scan: Scan, fe: FrontEnd) -> Edge:
+        """Step 3: the edge (j-1, j) by descriptor matching + RANSAC, or a marked prediction."""
+        from caelo_graph.matching import match_frames
 
+        assert self.prev is not None
+        if fe.points_digest == self.prev.points_digest and len(scan.points):
+            self.marks.mark(j, "duplicate")
+        t = time.perf_counter()
+        edge = match_frames(
+            j - 1, j, self.prev.keypoints, self.prev.descriptors, fe.keypoints, fe.descriptors,
+            self.cfg.matching, self.rng,
+        )
+        self.timer.add("match_ransac", t)
+        if edge.success:
+            self.last_motion = edge.T_i_j
+            return edge
+        self.marks.failed.append(j)
+        self.marks.mark(j, "ransac_failed")
+        log.warning("frame %d: RANSAC failed, constant-velocity prediction", j)
+        return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
+
+    def _close_keyframe(self, k: int) -> None:
+        """Keyframe k is decided: refine (k_prev, k) by EIP ICP (eq. 7), then forget what k ends."""
         k0 = self.keyframes[-1]
         if k <= k0:
             return
         self.keyframes.append(k)
         if self.cfg.registration.enabled and k0 in self.window and k in self.window:
-            t = time.perf_counter()
-            a, b = self.window[k0], self.window[k]
-            init = se3.relative(self.poses[k0], self.poses[k])
-            rc = self.cfg.registration
-            edge = refine_keyframe_edge(
-                b.eips, a.eips, init, rc, b.ground, a.ground, i=k0, j=k,
-                min_correspondences=rc.min_correspondences, metric=rc.metric,
-            )
-            if edge is None:
-                self.rejected.append((k0, k))
-            else:
-                self.keyframe_edges[k] = edge
-            self.timer.add("keyframe_icp", t)
+            self._refine_keyframe_edge(k0, k)
+        self._forget_before(k)
+
+    def _refine_keyframe_edge(self, k0: int, k: int) -> None:
+        """EIP ICP with the decaying threshold of eq. 7 from the frame-to-frame estimate."""
+        from caelo_graph.registration import refine_keyframe_edge
+
+        t = time.perf_counter()
+        a, b = self.window[k0], self.window[k]
+        rc = self.cfg.registration
+        edge = refine_keyframe_edge(
+            b.eips, a.eips, se3.relative(self.poses[k0], self.poses[k]), rc, b.ground, a.ground,
+            i=k0, j=k, min_correspondences=rc.min_correspondences, metric=rc.metric,
+        )
+        if edge is None:
+            self.rejected.append((k0, k))
+        else:
+            self.keyframe_edges[k] = edge
+        self.timer.add("keyframe_icp", t)
+
+    def _forget_before(self, k: int) -> None:
+        """Drop the front ends before keyframe k and the inlier pairs (~10 KB a frame) of the edges
+        the selector has consumed: memory then grows only by poses and edge transforms."""
         for f in [f for f in self.window if f < k]:
             del self.window[f]
-        # The selector has consumed the edges up to k: drop their inlier pairs (~10 KB a frame),
-        # so that memory grows only by the poses and the edges' transforms and information.
         for m in range(self._edges_stripped, min(k, len(self.edges))):
             e = self.edges[m]
             if len(e.inlier_pairs):
@@ -371,8 +405,7 @@ class Odometry:
         n = len(self.poses)
         if n == 0:
             raise ValueError("no frames were registered")
-        kfs = self.selector.finish(n)
-        for k in kfs:
+        for k in self.selector.finish(n):
             if k > self.keyframes[-1]:
                 self._close_keyframe(k)
         if self.keyframes[-1] != n - 1 and n > 1:
