@@ -1,8 +1,9 @@
-"""Voxel patches (section 3.3) and the fast 3D CAE encoder path against the dense reference."""
+"""Voxel patches (section 3.3) and the fast 3D CAE encoder path against the dense reference.
+
+Real scans come from the bundled KITTI sample (``sample_scan``: sequence 00 frame 16, see conftest)."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +21,9 @@ from caelo_graph.description import (
     layer1_pooled,
     voxel_patches,
 )
-from caelo_graph.errors import CaeloError, ConfigError, GeometryError
+from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
 from caelo_graph.types import Keypoints, Scan
-
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 
 
 def _keypoints(xyz: np.ndarray) -> Keypoints:
@@ -35,22 +34,6 @@ def _keypoints(xyz: np.ndarray) -> Keypoints:
 def _encoder(activation: str, seed: int = 0) -> Encoder3D:
     torch.manual_seed(seed)
     return Encoder3D(activation).eval()  # type: ignore[arg-type]
-
-
-@pytest.fixture(scope="module")
-def real_scan(tmp_path_factory: pytest.TempPathFactory) -> Scan:
-    """Sequence 00 frame 0, unpacked here from the shared packed KITTI snippets."""
-    script = SHARED / "data" / "unpack_kitti.py"
-    packed = SHARED / "data" / "kitti_packed" / "sequences" / "00" / "velodyne" / "000000.xz"
-    if not script.is_file() or not packed.is_file():
-        pytest.skip(f"shared KITTI data not found under {SHARED}")
-    spec = importlib.util.spec_from_file_location("unpack_kitti", script)
-    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    out = tmp_path_factory.mktemp("kitti") / "000000.bin"
-    mod.unpack_scan(packed.read_bytes()).tofile(out)
-    raw = np.fromfile(out, dtype=np.float32).reshape(-1, 4)
-    return Scan(0, 0.0, raw[:, :3].astype(np.float64), raw[:, 3].copy())
 
 
 def _far_keypoints(scan: Scan, k: int, seed: int = 0) -> np.ndarray:
@@ -160,12 +143,12 @@ def test_bad_input_errors() -> None:
 # ----------------------------------------------------------------------------------------- encoder
 @pytest.mark.parametrize("activation", ["relu", "tanh"])
 @pytest.mark.parametrize("layout", ["centred", "wrapped"])
-def test_fast_encoder_equals_dense_reference(real_scan: Scan, activation: str, layout: str) -> None:
+def test_fast_encoder_equals_dense_reference(sample_scan: Scan, activation: str, layout: str) -> None:
     torch.set_num_threads(1)
     enc = _encoder(activation, seed=1)
-    centers = _far_keypoints(real_scan, 192)
+    centers = _far_keypoints(sample_scan, 192)
     for s in (0.02, 0.16, 0.64):
-        patches = voxel_patches(real_scan.points, centers, s, layout=layout)
+        patches = voxel_patches(sample_scan.points, centers, s, layout=layout)
         ref = encode_dense(enc, patches)
         fast = encode_patches(enc, patches, batch_size=100)
         assert fast.dtype == np.float32 and fast.shape == (192, 20)
@@ -173,9 +156,9 @@ def test_fast_encoder_equals_dense_reference(real_scan: Scan, activation: str, l
         assert np.abs(ref).max() > 1e-3  # not a trivial comparison
 
 
-def test_layer1_pooled_equals_dense(real_scan: Scan) -> None:
+def test_layer1_pooled_equals_dense(sample_scan: Scan) -> None:
     enc = _encoder("relu", seed=2)
-    patches = voxel_patches(real_scan.points, _far_keypoints(real_scan, 64, seed=5), 0.64)
+    patches = voxel_patches(sample_scan.points, _far_keypoints(sample_scan, 64, seed=5), 0.64)
     x = torch.from_numpy(patches.to_dense(np.float32))[:, None]
     with torch.inference_mode():
         ref = enc.pool(enc.act(enc.conv1(x)))
@@ -187,18 +170,15 @@ def test_layer1_pooled_equals_dense(real_scan: Scan) -> None:
 
 
 @pytest.mark.parametrize("layout", ["centred", "wrapped"])
-def test_fast_encoder_trained_weights(real_scan: Scan, layout: str) -> None:
+def test_fast_encoder_trained_weights(sample_scan: Scan, layout: str) -> None:
     """The shipped weights (ReLU, linear code) on all three scales at once, as describe() runs."""
     from caelo_graph.models.loading import load_cae3d
 
-    try:
-        enc = load_cae3d().encoder.eval()
-    except CaeloError as e:
-        pytest.skip(f"shipped cae3d weights not loadable: {e}")
+    enc = load_cae3d().encoder.eval()  # the shipped weights must load: a failure is a failure
     torch.set_num_threads(1)
-    centers = _far_keypoints(real_scan, 128, seed=11)
+    centers = _far_keypoints(sample_scan, 128, seed=11)
     patches = SparsePatches.concatenate(
-        [voxel_patches(real_scan.points, centers, s, layout=layout) for s in (0.02, 0.16, 0.64)]
+        [voxel_patches(sample_scan.points, centers, s, layout=layout) for s in (0.02, 0.16, 0.64)]
     )
     ref = encode_dense(enc, patches)
     fast = encode_patches(enc, patches, batch_size=160)
@@ -206,12 +186,10 @@ def test_fast_encoder_trained_weights(real_scan: Scan, layout: str) -> None:
     assert np.abs(ref).max() > 1e-2
 
 
-
-
-def test_tap_table_cache_follows_weights(real_scan: Scan) -> None:
+def test_tap_table_cache_follows_weights(sample_scan: Scan) -> None:
     """Cached layer-1 tables are rebuilt after an in-place weight update (training, loading)."""
     enc = _encoder("relu", seed=13)
-    patches = voxel_patches(real_scan.points, _far_keypoints(real_scan, 16, seed=14), 0.16)
+    patches = voxel_patches(sample_scan.points, _far_keypoints(sample_scan, 16, seed=14), 0.16)
     encode_patches(enc, patches)
     with torch.no_grad():
         enc.conv1.weight.mul_(-0.5)
@@ -220,9 +198,9 @@ def test_tap_table_cache_follows_weights(real_scan: Scan) -> None:
     )
 
 
-def test_unique_patches_inverse(real_scan: Scan) -> None:
-    centers = _far_keypoints(real_scan, 64, seed=15)
-    patches = voxel_patches(real_scan.points, np.concatenate([centers, centers[::3]]), 0.02)
+def test_unique_patches_inverse(sample_scan: Scan) -> None:
+    centers = _far_keypoints(sample_scan, 64, seed=15)
+    patches = voxel_patches(sample_scan.points, np.concatenate([centers, centers[::3]]), 0.02)
     uniq, inverse = _unique_patches(patches)
     np.testing.assert_array_equal(uniq.to_dense()[inverse], patches.to_dense())
     dense = patches.to_dense().reshape(patches.count, -1)
@@ -230,11 +208,11 @@ def test_unique_patches_inverse(real_scan: Scan) -> None:
     assert inverse[0] == 0 and np.all(np.diff(np.maximum.accumulate(inverse)) <= 1)
 
 
-def test_dedup_and_bf16(real_scan: Scan) -> None:
+def test_dedup_and_bf16(sample_scan: Scan) -> None:
     enc = _encoder("relu", seed=3)
-    centers = _far_keypoints(real_scan, 128, seed=6)
+    centers = _far_keypoints(sample_scan, 128, seed=6)
     centers = np.concatenate([centers, centers[:32]])  # exact duplicates
-    patches = voxel_patches(real_scan.points, centers, 0.02)
+    patches = voxel_patches(sample_scan.points, centers, 0.02)
     a = encode_patches(enc, patches)
     b = encode_patches(enc, patches, deduplicate=False)
     np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
@@ -245,33 +223,33 @@ def test_dedup_and_bf16(real_scan: Scan) -> None:
 
 
 # ---------------------------------------------------------------------------------------- describe
-def test_describe_shapes_order_determinism(real_scan: Scan) -> None:
+def test_describe_shapes_order_determinism(sample_scan: Scan) -> None:
     torch.manual_seed(4)
     model = CAE3D().eval()
-    kp = _keypoints(_far_keypoints(real_scan, 96, seed=7))
-    d1 = describe(real_scan, kp, model=model)
+    kp = _keypoints(_far_keypoints(sample_scan, 96, seed=7))
+    d1 = describe(sample_scan, kp, model=model)
     describer = Describer(model)
-    d2 = describer.describe(real_scan, kp)
+    d2 = describer.describe(sample_scan, kp)
     assert d1.values.shape == (96, 60) and d1.values.dtype == np.float32
     assert np.isfinite(d1.values).all()
     np.testing.assert_array_equal(d1.values, d2.values)
     for i, s in enumerate(DescriptionConfig().voxel_sizes_m):
-        codes = encode_patches(model.encoder, voxel_patches(real_scan.points, kp.xyz, s), dtype=describer.dtype)
+        codes = encode_patches(model.encoder, voxel_patches(sample_scan.points, kp.xyz, s), dtype=describer.dtype)
         np.testing.assert_array_equal(d1.values[:, 20 * i : 20 * (i + 1)], codes)
-    empty = describe(real_scan, _keypoints(np.zeros((0, 3))), model=model)
+    empty = describe(sample_scan, _keypoints(np.zeros((0, 3))), model=model)
     assert empty.values.shape == (0, 60) and empty.values.dtype == np.float32
 
 
-def test_describe_batch_equals_single(real_scan: Scan) -> None:
+def test_describe_batch_equals_single(sample_scan: Scan) -> None:
     torch.manual_seed(5)
     enc = Encoder3D("tanh").eval()
-    other = Scan(1, 0.1, real_scan.points[::2] + 0.05, real_scan.intensity[::2])
+    other = Scan(1, 0.1, sample_scan.points[::2] + 0.05, sample_scan.intensity[::2])
     kps = [
-        _keypoints(_far_keypoints(real_scan, 40, seed=8)),
+        _keypoints(_far_keypoints(sample_scan, 40, seed=8)),
         _keypoints(np.zeros((0, 3))),
         _keypoints(_far_keypoints(other, 30, seed=9)),
     ]
-    scans = [real_scan, real_scan, other]
+    scans = [sample_scan, sample_scan, other]
     # float32: bf16 kernels may round differently with the batch's size and make-up
     desc = Describer(enc, DescriptionConfig(dtype="float32"), patch_layout="wrapped", max_voxels=496)
     batch = desc.describe_batch(scans, kps)
@@ -313,10 +291,10 @@ def test_resolve_dtype() -> None:
     assert Describer(_encoder("relu"), DescriptionConfig(dtype="auto")).dtype == resolve_dtype("auto")
 
 
-def test_bf16_copy_follows_weight_updates(real_scan: Scan) -> None:
+def test_bf16_copy_follows_weight_updates(sample_scan: Scan) -> None:
     """The cached bf16 twin of the encoder is rebuilt when the float32 weights change in place."""
     enc = _encoder("relu", seed=8)
-    patches = voxel_patches(real_scan.points, _far_keypoints(real_scan, 32, seed=2), 0.16)
+    patches = voxel_patches(sample_scan.points, _far_keypoints(sample_scan, 32, seed=2), 0.16)
     a = encode_patches(enc, patches, dtype="bfloat16")
     with torch.no_grad():
         enc.fc2.bias.add_(1.0)
@@ -346,7 +324,7 @@ def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
     assert agree >= 0.97, f"bf16 and float32 agree on {agree:.1%} of the nearest neighbours"
 
 
-def test_encoder_batches_take_few_shapes(real_scan: Scan) -> None:
+def test_encoder_batches_take_few_shapes(sample_scan: Scan) -> None:
     """Batches are padded to multiples of SHAPE_STEP (oneDNN caches a kernel per shape: ever-new
     shapes grew the process ~2 MB a frame); the padding does not change the codes."""
     from caelo_graph.description import SHAPE_STEP
@@ -355,10 +333,10 @@ def test_encoder_batches_take_few_shapes(real_scan: Scan) -> None:
     seen: list[int] = []
     tail = enc.tail
     enc.tail = lambda p1: (seen.append(p1.shape[0]), tail(p1))[1]  # type: ignore[method-assign]
-    centers = _far_keypoints(real_scan, 300, seed=13)
+    centers = _far_keypoints(sample_scan, 300, seed=13)
     want: list[int] = []
     for k in (1, 37, 130, 300):
-        patches = voxel_patches(real_scan.points, centers[:k], 0.16)
+        patches = voxel_patches(sample_scan.points, centers[:k], 0.16)
         u = _unique_patches(patches)[0].count
         want += [256] * (u // 256) + ([-(-(u % 256) // SHAPE_STEP) * SHAPE_STEP] if u % 256 else [])
         got = encode_patches(enc, patches, batch_size=256)
@@ -368,47 +346,47 @@ def test_encoder_batches_take_few_shapes(real_scan: Scan) -> None:
     assert seen == want and set(seen) <= {SHAPE_STEP, 2 * SHAPE_STEP}
 
 
-def test_keypoints_sharing_a_voxel_share_a_patch(real_scan: Scan) -> None:
+def test_keypoints_sharing_a_voxel_share_a_patch(sample_scan: Scan) -> None:
     """describe() builds one patch per distinct keypoint voxel: the same descriptors as one patch
     per keypoint (float32), also for keypoints that share a voxel at some scales only."""
     enc = _encoder("relu", seed=14)
-    base = _far_keypoints(real_scan, 40, seed=15)
+    base = _far_keypoints(sample_scan, 40, seed=15)
     rng = np.random.default_rng(16)
     near = base[:25] + rng.uniform(-0.03, 0.03, (25, 3))  # same 0.64 m voxel mostly, not 0.02 m
     xyz = np.concatenate([base, near, base[:5]])
     cfg = DescriptionConfig(dtype="float32")
-    got = Describer(enc, cfg).describe(real_scan, _keypoints(xyz)).values
+    got = Describer(enc, cfg).describe(sample_scan, _keypoints(xyz)).values
     want = np.concatenate(
-        [encode_patches(enc, voxel_patches(real_scan.points, xyz, s)) for s in cfg.voxel_sizes_m], axis=1
+        [encode_patches(enc, voxel_patches(sample_scan.points, xyz, s)) for s in cfg.voxel_sizes_m], axis=1
     )
     np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
-    per_keypoint = Describer(enc, cfg).patches(real_scan.points, xyz)
-    for (uniq, inverse), full in zip(Describer(enc, cfg).distinct_patches(real_scan.points, xyz), per_keypoint):
+    per_keypoint = Describer(enc, cfg).patches(sample_scan.points, xyz)
+    for (uniq, inverse), full in zip(Describer(enc, cfg).distinct_patches(sample_scan.points, xyz), per_keypoint):
         np.testing.assert_array_equal(uniq.select(inverse).to_dense(), full.to_dense())
     v64 = np.floor(xyz / 0.64).astype(np.int64)
     assert len(np.unique(v64, axis=0)) < len(xyz) - 10  # the case is exercised
 
 
-def test_points_beyond_the_int64_voxel_range_are_ignored(real_scan: Scan) -> None:
-    centers = _far_keypoints(real_scan, 16, seed=17)
+def test_points_beyond_the_int64_voxel_range_are_ignored(sample_scan: Scan) -> None:
+    centers = _far_keypoints(sample_scan, 16, seed=17)
     far = np.array([[1e25, 0.0, 0.0], [-3e24, 2.0, 1.0], [0.0, 0.0, 9e23]])
     for s in (0.02, 0.64):
-        a = voxel_patches(real_scan.points, centers, s)
-        b = voxel_patches(np.concatenate([real_scan.points, far]), centers, s)
+        a = voxel_patches(sample_scan.points, centers, s)
+        b = voxel_patches(np.concatenate([sample_scan.points, far]), centers, s)
         np.testing.assert_array_equal(a.to_dense(), b.to_dense())
 
 
-def test_describe_works_in_a_forked_child(real_scan: Scan) -> None:
+def test_describe_works_in_a_forked_child(sample_scan: Scan) -> None:
     """The patch thread pool is rebuilt after fork (a child inherits no threads)."""
     import multiprocessing as mp
 
     if "fork" not in mp.get_all_start_methods():
         pytest.skip("no fork on this platform")
     enc = _encoder("relu", seed=18)
-    kp = _keypoints(_far_keypoints(real_scan, 8, seed=19))
-    want = Describer(enc, DescriptionConfig(dtype="float32")).describe(real_scan, kp).values
+    kp = _keypoints(_far_keypoints(sample_scan, 8, seed=19))
+    want = Describer(enc, DescriptionConfig(dtype="float32")).describe(sample_scan, kp).values
     with mp.get_context("fork").Pool(1) as pool:
-        got = pool.apply_async(_describe_in_child, (enc, real_scan, kp)).get(timeout=60)
+        got = pool.apply_async(_describe_in_child, (enc, sample_scan, kp)).get(timeout=60)
     np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
 
 

@@ -1,12 +1,10 @@
 """Detection (eq. 3-5) and EIPs (section 4.3): known answers on hand-built maps, and real KITTI
-scans through a CAE2D with seeded random weights."""
+scans (the bundled sample) through a CAE2D with seeded random weights."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -28,7 +26,6 @@ from caelo_graph.models.loading import load_cae2d, save_weights
 from caelo_graph.projection import cae_inputs, pixel_of, project_scan
 from caelo_graph.types import Keypoints, Scan, SphericalRing
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 CFG = DetectionConfig()
 PCFG = ProjectionConfig()
 
@@ -36,23 +33,10 @@ PCFG = ProjectionConfig()
 # --------------------------------------------------------------------------------------------------
 # fixtures
 # --------------------------------------------------------------------------------------------------
-@pytest.fixture(scope="session")
-def kitti_root(shared_kitti_root: Path) -> Path:
-    """The developer set, unpacked once per session by ``conftest.shared_kitti_root``."""
-    return shared_kitti_root
-
-
 @pytest.fixture(scope="module")
-def dev_scans(kitti_root: Path) -> list[Scan]:
-    """Every scan of the developer set, read as KITTI ships them (float32 x, y, z, reflectance)."""
-    scans = []
-    for f in sorted((kitti_root / "sequences").glob("*/velodyne/*.bin")):
-        raw = np.fromfile(f, dtype=np.float32).reshape(-1, 4)
-        scans.append(
-            Scan(int(f.stem), int(f.stem) / 10, raw[:, :3].astype(np.float64), raw[:, 3].copy())
-        )
-    assert len(scans) == 100
-    return scans
+def dev_scans(sample_scans: list[Scan]) -> list[Scan]:
+    """The bundled sample's 20 real scans (KITTI 00 frames 16-35, as KITTI ships them; conftest)."""
+    return sample_scans
 
 
 def seeded_model(seed: int = 0) -> CAE2D:
@@ -269,22 +253,21 @@ def check_detection(scan: Scan, kps: Keypoints, eips, model: CAE2D) -> None:
     assert all(int(a) * 1800 + int(b) in eip_flat for a, b in kps.pixel)
 
 
-def test_every_developer_scan_meets_the_acceptance_checks(model, dev_scans):
+def test_every_sample_scan_meets_the_acceptance_checks(model, dev_scans):
     det = Detector(model, batch_size=4)
     results = det.detect_batch(dev_scans)
     assert len(results) == len(dev_scans)
     for i, (scan, (kps, eips)) in enumerate(zip(dev_scans, results)):
-        # Cheap checks on every scan; the full ones (a second CNN pass) on every 8th scan and
-        # on each sequence's first frame.
+        # Cheap checks on every scan; the full ones (a second CNN pass) on every 4th scan.
         assert len(kps) <= 1024 and len(np.unique(kps.pixel[:, 0] * 1792 + kps.pixel[:, 1])) == len(
             kps
         )
         assert (np.linalg.norm(kps.xyz, axis=1) >= 10.0).all()
         assert (kps.score >= 0.2).all() and (np.diff(kps.score) <= 0).all()
         assert len(eips.xyz) >= len(kps) and (np.diff(eips.keypoint) >= 0).all()
-        if i % 8 == 0 or scan.index == 0:
+        if i % 4 == 0:
             check_detection(scan, kps, eips, model)
-    assert sum(len(k) == 1024 for k, _ in results) > 50
+    assert sum(len(k) == 1024 for k, _ in results) > len(results) // 2
 
 
 def test_same_scan_gives_identical_outputs(dev_scans):
@@ -336,7 +319,7 @@ def test_empty_scan_gives_no_keypoints(model):
 def test_module_detect_with_a_saved_weights_file(model, dev_scans, tmp_path, monkeypatch):
     path = save_weights(model, tmp_path / "cae2d.pt", "cae2d")
     loaded = load_cae2d(path)
-    scan = dev_scans[20]
+    scan = dev_scans[19]
     a, _ = detect(scan, model=loaded)
     b, _ = Detector(model).detect(scan)
     np.testing.assert_array_equal(a.pixel, b.pixel)

@@ -137,6 +137,11 @@ def test_reader_tolerance_is_check_se3s(tmp_path: Path) -> None:
     assert any(results) and not all(results)
 
 
+def test_the_samples_ground_truth_loads() -> None:
+    assert read_kitti_poses(SAMPLE_GT).shape == (20, 4, 4)
+
+
+@pytest.mark.shared
 def test_real_kitti_ground_truth_still_loads() -> None:
     files = sorted(GT_DIR.glob("*.txt"))
     if not files:
@@ -146,8 +151,6 @@ def test_real_kitti_ground_truth_still_loads() -> None:
     for f in files:
         P = read_kitti_poses(f)
         assert P.shape[0] > 200 and P.dtype == np.float64
-    # The bundled sample's GT and its KittiSequence load too.
-    assert read_kitti_poses(SAMPLE_GT).shape == (20, 4, 4)
     assert KittiSequence(SAMPLE_ROOT, "00").gt_poses.shape == (20, 4, 4)
 
 

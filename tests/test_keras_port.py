@@ -103,20 +103,10 @@ def _scan_points() -> np.ndarray:
 
 
 def _ring_crop(points: np.ndarray) -> np.ndarray:
-    """(64, 1792, 3) float32 xyz crop of the spherical ring (eq. 1-2), via the library when present."""
-    try:
-        from caelo_graph.config import ProjectionConfig
-        from caelo_graph.projection import cae_input, project_scan
-    except ImportError:  # a minimal eq. 1-2 projection
-        r = np.linalg.norm(points, axis=1)
-        pitch = np.degrees(np.arcsin(points[:, 2] / np.maximum(r, 1e-9)))
-        yaw = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
-        row = np.floor((2.0 - pitch) / ((2.0 + 24.8) / 63.0)).astype(int) + 2
-        col = np.floor((180.0 - yaw) / 0.2).astype(int) % 1800
-        ring = np.zeros((69, 1800, 3), np.float32)
-        ok = (row >= 0) & (row < 69)
-        ring[row[ok], col[ok]] = points[ok]
-        return ring[:64, :1792]
+    """(64, 1792, 3) float32 xyz crop of the spherical ring (eq. 1-2), as the pipeline feeds the CAE."""
+    from caelo_graph.config import ProjectionConfig
+    from caelo_graph.projection import cae_input, project_scan
+
     cfg = ProjectionConfig()
     chw = cae_input(project_scan(points, cfg), cfg)
     return np.transpose(np.asarray(chw), (1, 2, 0)).astype(np.float32)

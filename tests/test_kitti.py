@@ -65,6 +65,7 @@ def test_bundled_sample_reads_lazily_with_gt(sample_root: Path) -> None:
     assert len(list(seq.files)) == 20
 
 
+@pytest.mark.shared
 def test_raw_files_read_exactly() -> None:
     if not RAW.is_dir():
         pytest.skip("../shared/data/kitti_raw_sample is not here")
@@ -74,6 +75,7 @@ def test_raw_files_read_exactly() -> None:
     np.testing.assert_array_equal(seq[0].intensity, raw[:, 3])
 
 
+@pytest.mark.shared
 def test_sample_matches_developer_set(shared_kitti_root: Path, sample_root: Path) -> None:
     sample = KittiSequence(sample_root, "00", vertical_correction_deg=0.0)
     full = KittiSequence(shared_kitti_root, "00", frames=slice(16, 36), vertical_correction_deg=0.0)
@@ -162,13 +164,20 @@ def test_missing_velodyne_folder(tmp_path: Path) -> None:
         KittiSequence(root, "04")
 
 
-def test_bin_size_not_multiple_of_16(tmp_path: Path) -> None:
+def test_bin_size_not_multiple_of_16(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The reader refuses the file; the sequence logs why and hands out an empty scan flagged
+    'unreadable' in its place, so one bad file does not end a run."""
     root = make_tree(tmp_path)
     bad = root / "sequences" / "04" / "velodyne" / "000001.bin"
     bad.write_bytes(bad.read_bytes()[:-4])
-    seq = KittiSequence(root, "04")
     with pytest.raises(DatasetError, match=r"000001\.bin: size \d+ bytes is not a multiple of 16"):
-        seq[1]
+        read_velodyne(bad)
+    seq = KittiSequence(root, "04")
+    with caplog.at_level(logging.WARNING):
+        scan = seq[1]
+    assert scan.points.shape == (0, 3) and scan.flags == ("unreadable",)
+    assert "000001.bin: size 1596 bytes is not a multiple of 16" in caplog.text
+    assert len(seq[0].points) == len(seq[2].points) == 100  # the neighbours read as before
 
 
 def test_empty_scan_reads_empty_with_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -13,9 +12,11 @@ NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "backward_vs_smoo
 
 
 def test_notebook_executes_without_error(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    pytest.importorskip("ipykernel")
+    # the dev extra (pyproject) installs these with pytest: missing is a failure, not a skip
+    import ipykernel  # noqa: F401
+    import nbclient
+    import nbformat
+
     # A kernel spec for this very interpreter, so the notebook sees the same environment.
     spec = tmp_path / "kernels" / "caelo-test"
     spec.mkdir(parents=True)
@@ -39,4 +40,5 @@ def test_notebook_executes_without_error(monkeypatch: pytest.MonkeyPatch, tmp_pa
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
     assert len(images) >= 2  # the sample's and the synthetic drive's figures
     assert "Error" not in "".join(o.get("ename", "") for c in nb.cells for o in c.get("outputs", []))
-    assert os.environ.get("CAELO_NB_FAST") == "1"
+    # The notebook took the short drive it was asked for, and the bundled sample
+    assert "synthetic drive: 30 frames" in text and "KITTI sample 00[16:36]: 20 frames" in text

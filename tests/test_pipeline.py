@@ -3,6 +3,7 @@ eval agreeing with metrics.json, empty and duplicated scans, Ctrl-C, determinism
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -15,11 +16,11 @@ import pytest
 
 from caelo_graph.config import load_config
 from caelo_graph.errors import ConfigError
-from caelo_graph.evaluation import evaluate_files
+from caelo_graph.evaluation import evaluate, evaluate_files
 from caelo_graph.io.datasets import open_sequence, parse_frames
 from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
 from caelo_graph.io.poses import read_kitti_poses
-from caelo_graph.pipeline import Odometry, run
+from caelo_graph.pipeline import Odometry, apply_backend, run
 
 OUTPUTS = ("poses.txt", "poses_f2f.txt", "keyframes.txt", "config.yaml", "metrics.json", "trajectory.png")
 
@@ -40,7 +41,7 @@ def sample_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_odom_on_bundled_sample_writes_everything(sample_run: Path) -> None:
     for name in OUTPUTS:
         assert (sample_run / name).is_file(), name
-    assert (sample_run.parent / "latest").resolve() == sample_run.resolve()
+    assert not (sample_run.parent / "latest").exists()  # only default results/ folders get the link
     assert "kind: backward" in (sample_run / "config.yaml").read_text()
     poses = read_kitti_poses(sample_run / "poses.txt")
     assert len(poses) == 20 == len(read_kitti_poses(sample_run / "poses_f2f.txt"))
@@ -57,6 +58,17 @@ def test_eval_agrees_with_metrics_json(sample_run: Path) -> None:
     e = evaluate_files([SAMPLE_ROOT / "poses" / "00.txt"], [sample_run / "poses.txt"]).to_dict()
     for key in ("ate_m", "rte_mean_m", "rre_mean_deg", "success_pct", "endpoint_drift_pct", "segments"):
         assert e[key] == pytest.approx(m[key], rel=1e-9, abs=1e-12), key
+
+
+def test_default_backend_refines_the_sample(sample_run: Path) -> None:
+    """The headline claim on real scans: the default back end (the backward update) at least
+    halves the ATE of the frame-to-frame chain it refines (0.017 m against 0.108 m when written).
+    A back end that silently handed the chain back would leave the two equal."""
+    gt = SAMPLE_ROOT / "poses" / "00.txt"
+    refined = evaluate_files([gt], [sample_run / "poses.txt"]).ate_m
+    chain = evaluate_files([gt], [sample_run / "poses_f2f.txt"]).ate_m
+    assert refined <= 0.5 * chain, (refined, chain)
+    assert not np.allclose(read_kitti_poses(sample_run / "poses.txt"), read_kitti_poses(sample_run / "poses_f2f.txt"))
 
 
 def test_graph_backend_and_frames_slice(tmp_path: Path) -> None:
@@ -124,16 +136,37 @@ def test_same_input_and_seed_give_the_same_poses() -> None:
     assert [e.inlier_pairs.tolist() for e in a.edges] == [e.inlier_pairs.tolist() for e in b.edges]
 
 
-def test_synthetic_drive_known_answer() -> None:
-    """On the simulated HDL-64E the ground truth is exact: the chain must follow it."""
-    cfg = load_config(None, ["synthetic.frames=12"])
+@pytest.fixture(scope="module")
+def synthetic_drive():
+    """A 30-frame simulated HDL-64E drive (``--seq synthetic``, exact ground truth): the front end
+    once, the default back end (backward) through ``run``, the factor graph on the same edges."""
+    cfg = load_config(None, ["synthetic.frames=30"])
+    assert cfg.backend.kind == "backward"
     seq = open_sequence("synthetic", cfg)
-    odo = Odometry(cfg)
-    res = run(seq, cfg, backend="graph", odometry=odo)
-    from caelo_graph.evaluation import evaluate
+    res = run(seq, cfg, odometry=Odometry(cfg))
+    graph = apply_backend("graph", res.poses_f2f, res.keyframes, res.edges,
+                          {e.j: e for e in res.keyframe_edges}, cfg)
+    return seq, res, graph
 
-    m = evaluate(seq.gt_poses, res.poses)
-    assert m.success_pct == 100.0 and m.ate_m < 0.3, m
+
+def test_synthetic_drive_known_answer(synthetic_drive) -> None:
+    """On the simulated HDL-64E the ground truth is exact: the chain must follow it."""
+    seq, res, graph = synthetic_drive
+    assert res.backend == "backward" and len(res.poses) == 30 and len(res.keyframes) >= 3
+    assert evaluate(seq.gt_poses, res.poses_f2f).success_pct == 100.0
+    for poses in (res.poses, graph):
+        m = evaluate(seq.gt_poses, poses)
+        assert m.success_pct == 100.0 and m.ate_m < 0.3, m
+
+
+def test_synthetic_drive_backends_beat_the_chain(synthetic_drive) -> None:
+    """The headline claim on a known answer: both refining back ends end clearly below the ATE of
+    the frame-to-frame chain (about 0.6 of it at 30 frames, over drive and RANSAC seeds 0-3)."""
+    seq, res, graph = synthetic_drive
+    chain = evaluate(seq.gt_poses, res.poses_f2f).ate_m
+    backward = evaluate(seq.gt_poses, res.poses).ate_m
+    smoothed = evaluate(seq.gt_poses, graph).ate_m
+    assert backward < 0.8 * chain and smoothed < 0.8 * chain, (backward, smoothed, chain)
 
 
 def test_match_command_writes_table3_json(tmp_path: Path) -> None:
@@ -182,6 +215,6 @@ def test_frame_workers_give_the_serial_poses() -> None:
     auto = load_config(None, [])
     assert frame_workers(auto) == (2 if (os.cpu_count() or 1) >= 2 else 1)
     assert torch_threads(auto, 2) == max(1, (os.cpu_count() or 1) // 2)
-    assert frame_workers(load_config(None, ["model.device=cuda"])) == 1
+    assert frame_workers(dataclasses.replace(auto, model=dataclasses.replace(auto.model, device="cuda"))) == 1
     with pytest.raises(ConfigError, match="frame workers"):
         next(Odometry(cfg).register_frames(seq, workers=0))

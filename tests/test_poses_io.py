@@ -87,6 +87,7 @@ def test_tum_reader_known_quaternion(tmp_path: Path) -> None:
     np.testing.assert_allclose(P[0, :3, 3], [1, 2, 3])
 
 
+@pytest.mark.shared
 def test_real_kitti_ground_truth(tmp_path: Path) -> None:
     f = GT_DIR / "00.txt"
     if not f.exists():

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -20,7 +17,6 @@ from caelo_graph.projection import (
 )
 
 CFG = ProjectionConfig()
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 
 
 def point_at(
@@ -150,21 +146,9 @@ def test_cae_input_is_the_channels_first_crop():
     assert cae_inputs([]).shape == (0, 3, 64, 1792)
 
 
-def _one_real_scan() -> np.ndarray:
-    """Frame 0 of sequence 00 from the packed developer set, via the unpack script's own decoder."""
-    script = SHARED / "data" / "unpack_kitti.py"
-    packed = SHARED / "data" / "kitti_packed" / "sequences" / "00" / "velodyne" / "000000.xz"
-    if not script.is_file() or not packed.is_file():
-        pytest.skip(f"developer set not found under {SHARED / 'data'}")
-    spec = importlib.util.spec_from_file_location("unpack_kitti", script)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.unpack_scan(packed.read_bytes())[:, :3].astype(np.float64)
-
-
-def test_real_scan_is_self_consistent():
-    pts = _one_real_scan()
+def test_real_scan_is_self_consistent(sample_scan):
+    """A real KITTI scan (the bundled sample's first, KITTI 00 frame 16, as KITTI ships it)."""
+    pts = np.asarray(sample_scan.points)
     ring = project_scan(pts)
     row, col, keep = pixel_of(pts)
     flat = row[keep] * 1800 + col[keep]

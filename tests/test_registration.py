@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import logging
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,8 +17,6 @@ from caelo_graph.registration import (
     threshold_schedule,
     voxel_downsample,
 )
-
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 
 
 def _pose_error(A, B):
@@ -137,38 +133,14 @@ def test_too_few_points_and_bad_input():
 
 
 # ------------------------------------------------------------------------------------------
-# real KITTI: sequence 00, frames 20 -> 21 (clean ground truth from frame 16 on)
+# real KITTI: sequence 00, frames 20 -> 21 of the bundled sample (clean ground truth from frame 16 on)
 # ------------------------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
-def kitti_pair(tmp_path_factory):
-    packed = SHARED / "data" / "kitti_packed" / "sequences" / "00"
-    script = SHARED / "data" / "unpack_kitti.py"
-    if not (packed.is_dir() and script.is_file()):
-        pytest.skip(f"shared KITTI snippets not found under {SHARED / 'data'}")
-    spec = importlib.util.spec_from_file_location("unpack_kitti", script)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    out = tmp_path_factory.mktemp("kitti00")
-    scans = {}
-    for k in (20, 21):
-        xyzr = mod.unpack_scan((packed / "velodyne" / f"{k:06d}.xz").read_bytes())
-        path = out / f"{k:06d}.bin"
-        xyzr.tofile(path)
-        scans[k] = np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
-    tr = next(
-        line.split()[1:]
-        for line in (packed / "calib.txt").read_text().splitlines()
-        if line.startswith("Tr:")
-    )
-    Tr = np.eye(4)
-    Tr[:3] = np.array(tr, dtype=np.float64).reshape(3, 4)
-    poses = np.loadtxt(SHARED / "data" / "kitti_packed" / "poses" / "00.txt").reshape(-1, 3, 4)
-    P = np.tile(np.eye(4), (len(poses), 1, 1))
-    P[:, :3] = poses
-    gt = se3.inverse(Tr) @ se3.inverse(P[20]) @ P[21] @ Tr  # T_20_21, LiDAR frame
-    return scans[20], scans[21], gt
+def kitti_pair(sample_pair):
+    """Frames 20 and 21 from the bundled sample, and the ground truth T_20_21 (conftest)."""
+    return sample_pair
 
 
 def test_icp_converges_on_real_kitti_pair(kitti_pair):

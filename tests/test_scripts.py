@@ -81,11 +81,14 @@ def test_fpfh_ransac_on_three_frames(peers, sample3) -> None:
     pairs = peers.consecutive_pairs(len(sample3), 1)
     res = peers.run_fpfh_ransac(sample3, pairs)
     assert res["pairs"] == 2 and res["per_gap"]["1"]["pairs"] == 2
-    assert 0.0 <= res["success_pct"] <= 100.0
     assert 0.0 < res["inlier_ratio_pct"] <= 100.0
     assert res["matches_mean"] > 100
     assert res["frames_per_second"] > 0 and res["pairs_per_second"] > 0
-    n_failed = len(res["failed_pairs"])
+    # success: RTE < 0.5 m and RRE < 1 deg; each failed pair's own figures say it failed
+    failed = res["failed_pairs"]
+    assert all(f["rte_m"] >= 0.5 or f["rre_deg"] >= 1.0 for f in failed), failed
+    assert {(f["i"], f["j"]) for f in failed} <= set(pairs)
+    n_failed = len(failed)
     assert res["success_pct"] == pytest.approx(100.0 * (2 - n_failed) / 2)
     # A consecutive KITTI pair at 0.5 m voxels is easy for FPFH: at least one succeeds.
     assert n_failed < 2

@@ -36,7 +36,8 @@ def test_exp_log_round_trip() -> None:
 
 
 def test_exp_matches_gtsam_tangent_order() -> None:
-    gtsam = pytest.importorskip("gtsam")
+    import gtsam  # a hard dependency (pyproject): missing is a failure, not a skip
+
     for _ in range(10):
         xi = RNG.normal(size=6)
         np.testing.assert_allclose(se3.exp(xi), gtsam.Pose3.Expmap(xi).matrix(), atol=1e-10)

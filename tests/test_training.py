@@ -1,9 +1,9 @@
 """Unsupervised CAE training: loss goes down, resume continues exactly, runs are deterministic,
-an empty training set is a one-line error. Real KITTI scans where ../shared is present."""
+an empty training set is a one-line error. Real KITTI scans from the bundled sample (conftest)."""
 
 from __future__ import annotations
 
-from pathlib import Path
+import math
 
 import numpy as np
 import pytest
@@ -14,12 +14,6 @@ from caelo_graph.errors import DatasetError
 from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.models.loading import load_cae2d, load_cae3d, weights_meta
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-RAW = SHARED / "data" / "kitti_raw_sample"
-needs_shared = pytest.mark.skipif(not (RAW / "sequences" / "00").is_dir(),
-                                  reason="needs ../shared/data/kitti_raw_sample")
-
-
 @pytest.fixture(scope="module", autouse=True)
 def one_thread():
     prev = torch.get_num_threads()
@@ -29,13 +23,9 @@ def one_thread():
 
 
 @pytest.fixture(scope="module")
-def scans():
-    from caelo_graph.io.kitti import KittiSequence
-
-    if not (RAW / "sequences" / "00").is_dir():
-        pytest.skip("needs ../shared/data/kitti_raw_sample")
-    seq = KittiSequence(RAW, "00", frames=slice(0, 3))
-    return [seq[i] for i in range(len(seq))]
+def scans(sample_scans):
+    """Three real scans: the bundled sample's first frames (KITTI 00 frames 16-18)."""
+    return sample_scans[:3]
 
 
 @pytest.fixture(scope="module")
@@ -73,12 +63,12 @@ def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
 def test_train_cae2d_on_real_scans_writes_everything(scans, tmp_path):
     hooks = Recorder()
     res = T.train_cae2d(scans[:2], tmp_path, epochs=1, batch_size=2, max_steps=1, hooks=hooks,
-                        data="kitti 00 frames 0-1", command="caelo-graph train cae2d")
+                        data="kitti 00 frames 16-17", command="caelo-graph train cae2d")
     assert res.steps == 1 and res.samples == 2 and hooks.steps[0][:2] == (1, 1)
     assert res.weights.is_file() and res.checkpoint.is_file() and res.curve and res.curve.is_file()
     assert res.curve.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     meta = weights_meta(res.weights)
-    assert meta["data"] == "kitti 00 frames 0-1" and meta["command"] == "caelo-graph train cae2d"
+    assert meta["data"] == "kitti 00 frames 16-17" and meta["command"] == "caelo-graph train cae2d"
     assert meta["final_loss"] == pytest.approx(res.step_losses[0]) and "epochs" in meta
     assert np.isfinite(res.final_loss) and res.seconds_per_step > 0
     load_cae2d(res.weights)  # loads as the Table 1 network
@@ -187,4 +177,19 @@ def test_train_cae3d_end_to_end_and_loss_goes_down(scans, patch_set, tmp_path):
     fit = T.fit_cae3d(patch_set, tmp_path / "fit", epochs=3, batch_size=32, max_steps=20)
     first, last = np.mean(fit.step_losses[:2]), np.mean(fit.step_losses[-4:])
     assert last < 0.8 * first
-    assert fit.meta["pos_weight"] == pytest.approx(T.auto_pos_weight(patch_set))
+    # "auto" is sqrt(empty / occupied) over the training cells, counted here on the dense patches
+    dense = patch_set.dense(np.arange(len(patch_set)))
+    assert fit.meta["pos_weight"] == pytest.approx(math.sqrt((dense == 0).sum() / (dense == 1).sum()), rel=1e-12)
+
+
+def test_auto_pos_weight_known_answer(tmp_path):
+    """Two patches with 4 and 12 occupied cells: 16 occupied of 2 * 16^3, so sqrt(8176 / 16)."""
+    flat = np.concatenate([[0, 1, 2, 4095], np.arange(100, 112)]).astype(np.int64)
+    ps = T.PatchSet(flat, np.array([0, 4, 16], np.int64), np.array([0, 1], np.int64))
+    assert ps.dense(np.arange(2)).sum() == 16
+    want = math.sqrt((2 * 4096 - 16) / 16)
+    assert T.auto_pos_weight(ps) == pytest.approx(want, rel=1e-12)
+    fit = T.fit_cae3d(ps, tmp_path / "auto", epochs=1, batch_size=2, max_steps=1)
+    assert fit.meta["pos_weight"] == pytest.approx(want, rel=1e-12)
+    fixed = T.fit_cae3d(ps, tmp_path / "fixed", epochs=1, batch_size=2, max_steps=1, pos_weight=2.0)
+    assert fixed.meta["pos_weight"] == 2.0
