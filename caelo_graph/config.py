@@ -41,7 +41,11 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class ProjectionConfig:
-    """Spherical ring of the HDL-64E (eq. 1-2): 64 beams + 5 safety rows, 0.2 deg azimuth."""
+    """Spherical ring of the HDL-64E (eq. 1-2): 64 beams + 5 safety rows, 0.2 deg azimuth.
+
+    max_range_m: points farther than this from the sensor (metres) are no LiDAR returns and are
+        dropped by every stage (``projection.in_range``); 1 km is far beyond any spinning LiDAR.
+    """
 
     rows: int = 69
     cols: int = 1800
@@ -50,6 +54,7 @@ class ProjectionConfig:
     beams: int = 64
     crop_rows: int = 64
     crop_cols: int = 1792
+    max_range_m: float = 1000.0
 
 
 @dataclass(frozen=True)
@@ -82,7 +87,12 @@ class DescriptionConfig:
 
 @dataclass(frozen=True)
 class MatchingConfig:
-    """Descriptor matching and RANSAC (section 4.2)."""
+    """Descriptor matching and RANSAC (section 4.2).
+
+    point_sigma_floor_m: floor (metres) of the per-coordinate point sigma behind a RANSAC edge's
+        information (the RMS of its inlier residuals): a handful of lucky inliers never claims
+        centimetre accuracy (the HDL-64E's range noise is ~2 cm; see matching.match_frames).
+    """
 
     mutual: bool = False
     inlier_threshold_m: float = 1.0
@@ -93,6 +103,7 @@ class MatchingConfig:
     refine_scale_m: float = 0.15  # Cauchy IRLS refit on the inliers; 0: plain least squares
     refine_iterations: int = 10
     seed: int = 0
+    point_sigma_floor_m: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -105,7 +116,14 @@ class KeyframeConfig:
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    """EIP ICP between keyframes (section 3.4, eq. 7)."""
+    """EIP ICP between keyframes (section 3.4, eq. 7).
+
+    ground_z_max_m: ground points for the section 4.3 plane terms are those with z below this in
+        the LiDAR frame (metres). -1.2 fits KITTI's HDL-64E, mounted 1.73 m above the road; set it
+        about 0.5 m above the road for another mounting height.
+    point_sigma_floor_m: floor (metres) of the per-coordinate point sigma behind a refined edge's
+        information (the RMS of its final EIP residuals; the HDL-64E's range noise is ~2 cm).
+    """
 
     enabled: bool = True
     initial_threshold_m: float = 1.0
@@ -118,17 +136,31 @@ class RegistrationConfig:
     max_correction_m: float = 5.0
     metric: Literal["plane", "point"] = "plane"  # the paper: point-to-point; plane measured ~4x better
     min_correspondences: int = 30
+    ground_z_max_m: float = -1.2
+    point_sigma_floor_m: float = 0.02
 
 
 @dataclass(frozen=True)
 class BackendConfig:
-    """Back end: the paper's backward update, a GTSAM factor graph, or none."""
+    """Back end: the paper's backward update, a GTSAM factor graph, or none.
+
+    relinearize_threshold: iSAM2 (``graph_solver="isam2"``) relinearises a variable when its
+        tangent update exceeds this (rad / m); iSAM2 and batch then agree to about its square
+        times the problem's scale (see backend.graph.PoseGraph).
+    prediction_sigma_rot_rad, prediction_sigma_trans_m: standard deviations (rad for each of
+        rx, ry, rz; metres for each of tx, ty, tz) of the weak factor the graph keeps for a frame
+        pair whose RANSAC failed and which carries a constant-velocity prediction instead
+        (backend.noise.prediction_information).
+    """
 
     kind: Literal["backward", "graph", "none"] = "backward"  # measured best: see README
     backward_form: Literal["paper", "code"] = "paper"
     graph_solver: Literal["batch", "isam2"] = "batch"
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"  # see README: Huber/Cauchy measured worse
     robust_k: float = 1.345
+    relinearize_threshold: float = 0.01
+    prediction_sigma_rot_rad: float = 0.05
+    prediction_sigma_trans_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -210,6 +242,7 @@ _RULES: dict[str, _Range] = {
     "projection.beams": _Range(2),  # the row height divides by beams - 1
     "projection.crop_rows": _POSITIVE,
     "projection.crop_cols": _POSITIVE,
+    "projection.max_range_m": _POSITIVE,
     "detection.window_half": _AT_LEAST_1,
     "detection.border": _NON_NEGATIVE,
     "detection.eip_half": _NON_NEGATIVE,
@@ -227,6 +260,7 @@ _RULES: dict[str, _Range] = {
     "matching.refine_scale_m": _NON_NEGATIVE,  # 0: plain least squares
     "matching.refine_iterations": _NON_NEGATIVE,
     "matching.seed": _NON_NEGATIVE,  # np.random.default_rng refuses negative seeds
+    "matching.point_sigma_floor_m": _POSITIVE,  # a zero sigma is an infinite information
     "keyframes.min_gap": _AT_LEAST_1,
     "keyframes.max_gap": _AT_LEAST_1,
     "registration.initial_threshold_m": _POSITIVE,
@@ -237,7 +271,11 @@ _RULES: dict[str, _Range] = {
     "registration.max_correction_deg": _POSITIVE,
     "registration.max_correction_m": _POSITIVE,
     "registration.min_correspondences": _AT_LEAST_1,
+    "registration.point_sigma_floor_m": _POSITIVE,
     "backend.robust_k": _POSITIVE,
+    "backend.relinearize_threshold": _NON_NEGATIVE,  # 0: relinearise on every update
+    "backend.prediction_sigma_rot_rad": _POSITIVE,
+    "backend.prediction_sigma_trans_m": _POSITIVE,
     "model.frame_workers": _NON_NEGATIVE,  # 0: automatic
     "model.threads": _NON_NEGATIVE,  # 0: automatic
     "synthetic.frames": _AT_LEAST_1,

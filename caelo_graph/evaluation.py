@@ -14,7 +14,9 @@ KITTI devkit (``evaluate_odometry.cpp``, ``calcSequenceErrors``), reproduced exa
   a (first, L) pair without such a frame is skipped;
 - ``pose_error = inv(inv(P_first) P_last) @ (inv(G_first) G_last)`` (P estimate, G ground truth,
   general 4x4 inverses as the devkit's ``Matrix::inv``);
-- ``r_err = acos(clip(0.5 (E00 + E11 + E22 - 1), -1, 1)) / L`` (rad/m), ``t_err = |t_E| / L``;
+- ``r_err = acos(clip(0.5 (E00 + E11 + E22 - 1), -1, 1)) / L`` (rad/m), ``t_err = |t_E| / L``
+  (the devkit's acos form, kept here for parity; elsewhere the angle is the accurate
+  :func:`caelo_graph.se3.rotation_angle`);
 - the result is the plain mean over all segments, pooled over all sequences given, reported as
   ``t_err_pct`` (%) and ``r_err_deg_per_100m`` (deg / 100 m).
 
@@ -27,13 +29,14 @@ Frame-pair metrics (CAE-LO section 4.2, the 3DFeat-Net/USIP protocol), for conse
 ``(i, i+1)``: with ``E = inv(T_gt) @ T_est`` of the relative poses,
 ``RTE = |t_est - t_gt| = |t_E|`` (m), ``RRE = sum |XYZ-Euler(R_gt^T R_est)|`` (degrees, the paper's
 definition, :func:`caelo_graph.se3.euler_xyz_from_matrix`), and beside it the geodesic angle of
-``R_E`` (degrees). A pair succeeds when ``RTE < 0.5 m`` and ``RRE < 1 deg``. As in the paper's
-Table 3 (and 3DFeat-Net/USIP), ``rte_mean_m``/``rre_mean_deg``/``rre_geodesic_mean_deg`` are
-averaged over the **successful** pairs; the ``*_all`` keys average over all pairs.
+``R_E`` (degrees, :func:`caelo_graph.se3.rotation_angle`). A pair succeeds when ``RTE < 0.5 m``
+and ``RRE < 1 deg``. As in the paper's Table 3 (and 3DFeat-Net/USIP),
+``rte_mean_m``/``rre_mean_deg``/``rre_geodesic_mean_deg`` are averaged over the **successful**
+pairs; the ``*_all`` keys average over all pairs.
 
 ATE: per sequence, the estimated positions are aligned to the ground-truth positions by a
-least-squares rigid SE(3) transform (Umeyama, no scale); the RMSE of the position residuals is taken
-over all frames of all sequences pooled.
+least-squares rigid SE(3) transform (Umeyama without scale, :func:`caelo_graph.se3.kabsch`); the
+RMSE of the position residuals is taken over all frames of all sequences pooled.
 
 End-point drift: per sequence ``|t(relative(est[0], est[-1])) - t(relative(gt[0], gt[-1]))|``
 (first poses aligned); pooled as the sum of the end-point errors over the sum of the ground-truth
@@ -251,27 +254,14 @@ def pair_errors(
     rte = np.linalg.norm(E[:, :3, 3] - G[:, :3, 3], axis=1)
     R_err = np.swapaxes(G[:, :3, :3], 1, 2) @ E[:, :3, :3]
     rre_paper = np.degrees(np.sum(np.abs(se3.euler_xyz_from_matrix(R_err)), axis=1))
-    rre_geo = np.degrees(_geodesic_angle(R_err))
+    rre_geo = np.degrees(se3.rotation_angle(R_err))
     return rte, rre_paper, rre_geo
-
-
-def _geodesic_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angle (rad) of (..., 3, 3) via ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)``.
-
-    Unlike ``acos((tr R - 1) / 2)`` this stays accurate near 0: KITTI GT rotations are orthonormal
-    only to ~2e-7, which the acos form turns into a spurious ~0.02 deg per frame pair.
-    """
-    v = np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
-        axis=-1,
-    )
-    s = 0.5 * np.linalg.norm(v, axis=-1)
-    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    return np.arctan2(s, c)
 
 
 def align_umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Least-squares rigid transform (Umeyama 1991, no scale) with ``dst ~ R @ src + t``.
+
+    :func:`caelo_graph.se3.kabsch` with equal weights, after checking the shapes.
 
     Args:
         src: (N, 3) points (e.g. estimated positions), dst: (N, 3) points (e.g. GT positions).
@@ -286,12 +276,7 @@ def align_umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         raise GeometryError(
             f"align_umeyama: expected two (N, 3) arrays, got {A.shape} and {B.shape}"
         )
-    mu_a, mu_b = A.mean(axis=0), B.mean(axis=0)
-    cov = (B - mu_b).T @ (A - mu_a) / A.shape[0]
-    U, _, Vt = np.linalg.svd(cov)
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U) * np.linalg.det(Vt)) or 1.0])
-    R = U @ S @ Vt
-    return se3.make_pose(R, mu_b - R @ mu_a)
+    return se3.kabsch(A, B)
 
 
 def _ate_sq(G: np.ndarray, P: np.ndarray) -> np.ndarray:

@@ -7,10 +7,11 @@ Pipeline of one frame-to-frame edge (:func:`match_frames`):
 2. RANSAC on 3-point minimal samples with the paper's parameters: inlier threshold 1.0 m, at least
    100 and at most 10,000 hypotheses, early stop on the standard confidence criterion;
 3. a least-squares (Kabsch) refit on the inliers, re-scored and refitted once more;
-4. an information matrix from the inlier pairs (Gauss-Newton, :mod:`caelo_graph.backend.noise`).
+4. an information matrix from the inlier pairs (Gauss-Newton, :mod:`caelo_graph.information`).
 
 Frames: ``T_i_j`` maps points of frame j into frame i (``p_i = T_i_j p_j``); in the rigid fits the
-*source* cloud is frame j and the *target* cloud is frame i, so ``T_tgt_src = T_i_j``.
+*source* cloud is frame j and the *target* cloud is frame i, so ``T_tgt_src = T_i_j``. Every rigid
+fit is :func:`caelo_graph.se3.kabsch`.
 """
 
 from __future__ import annotations
@@ -22,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from caelo_graph import se3
-from caelo_graph.backend.noise import information_from_correspondences
 from caelo_graph.config import MatchingConfig
 from caelo_graph.errors import GeometryError
+from caelo_graph.information import information_from_correspondences
 from caelo_graph.projection import MAX_RANGE_M, in_range
 from caelo_graph.types import Descriptors, Edge, Keypoints
 
@@ -32,8 +33,6 @@ log = logging.getLogger(__name__)
 
 #: Hypotheses evaluated per vectorised batch in :func:`ransac_rigid`.
 RANSAC_BATCH = 100
-#: Floor (metres) of the per-coordinate point sigma behind an edge's information matrix.
-POINT_SIGMA_FLOOR_M = 0.05
 _CHUNK = 2048
 
 
@@ -109,31 +108,10 @@ def match_descriptors(
 # ---------------------------------------------------------------------------------------------
 
 
-def _kabsch_batch(src: np.ndarray, tgt: np.ndarray) -> np.ndarray:
-    """Batched unweighted Kabsch: (B, n, 3) src, (B, n, 3) tgt -> (B, 4, 4) T_tgt_src."""
-    cs = src.mean(axis=1, keepdims=True)
-    ct = tgt.mean(axis=1, keepdims=True)
-    H = np.einsum("bni,bnj->bij", src - cs, tgt - ct)  # sum (s - cs)(t - ct)^T
-    U, _, Vt = np.linalg.svd(H)
-    V = np.swapaxes(Vt, -1, -2)
-    d = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))
-    d[d == 0] = 1.0
-    D = np.zeros((len(src), 3, 3))
-    D[:, 0, 0] = 1.0
-    D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    R = V @ D @ np.swapaxes(U, -1, -2)
-    T = np.zeros((len(src), 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = ct[:, 0] - np.einsum("bij,bj->bi", R, cs[:, 0])
-    T[:, 3, 3] = 1.0
-    return T
-
-
 def estimate_rigid(
     src: np.ndarray, tgt: np.ndarray, weights: np.ndarray | None = None
 ) -> np.ndarray:
-    """Least-squares rigid transform (Kabsch / Umeyama without scale).
+    """Least-squares rigid transform, :func:`caelo_graph.se3.kabsch` after checking its input.
 
     Minimises ``sum_k w_k |R src_k + t - tgt_k|^2`` over rotations R (det +1) and translations t.
 
@@ -162,14 +140,7 @@ def estimate_rigid(
         raise GeometryError(
             f"estimate_rigid: need at least 3 weighted pairs, got {np.count_nonzero(w)}"
         )
-    w = w / w.sum()
-    cs = w @ src
-    ct = w @ tgt
-    H = (src - cs).T @ ((tgt - ct) * w[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    d = 1.0 if np.linalg.det(Vt.T @ U.T) >= 0 else -1.0
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    return se3.make_pose(R, ct - R @ cs)
+    return se3.kabsch(src, tgt, w)
 
 
 @dataclass(frozen=True)
@@ -301,7 +272,7 @@ def ransac_rigid(
         counts = np.zeros(B, dtype=np.int64)
         Ts = np.zeros((B, 4, 4))
         if np.any(valid):
-            Tv = _kabsch_batch(s3[valid], t3[valid])
+            Tv = se3.kabsch(s3[valid], t3[valid])
             # (b, 3, P) residuals R_b src^T + t_b - tgt^T, by batched matmul.
             r = Tv[:, :3, :3] @ srcT + (Tv[:, :3, 3:] - tgtT)
             d2 = np.einsum("bkp,bkp->bp", r, r)
@@ -395,9 +366,9 @@ def match_frames(
     their sensor (the others, absurd points, are dropped); RANSAC (:func:`ransac_rigid` with ``cfg``'s threshold / iteration bounds /
     confidence) fits ``T_i_j`` with src = keypoints of j, tgt = keypoints of i.
 
-    Information: :func:`caelo_graph.backend.noise.information_from_correspondences` on the inlier
+    Information: :func:`caelo_graph.information.information_from_correspondences` on the inlier
     pairs at the refit ``T_i_j``, with a per-coordinate point sigma equal to the RMS of the inlier
-    residual coordinates, floored at :data:`POINT_SIGMA_FLOOR_M` (5 cm). The RMS measures what
+    residual coordinates, floored at ``cfg.point_sigma_floor_m`` (5 cm). The RMS measures what
     actually limits a keypoint match - the two frames sample a surface at different points, so
     matched keypoints are typically 0.1-0.5 m apart - and the floor keeps a handful of lucky
     inliers from claiming centimetre accuracy (the HDL-64E's range noise is ~2 cm). Pairs are
@@ -466,7 +437,9 @@ def match_frames(
         log.warning("edge (%d, %d): %d inliers < %d of %d matches", i, j, n_in, need, len(pairs))
         return _failed_edge(i, j, ratio, res.iterations)
     m = res.inlier_mask
-    info = information_from_correspondences(src[m], tgt[m], res.T, POINT_SIGMA_FLOOR_M, f"edge ({i}, {j})")
+    info = information_from_correspondences(
+        src[m], tgt[m], res.T, cfg.point_sigma_floor_m, f"edge ({i}, {j})"
+    )
     return Edge(
         i=i,
         j=j,

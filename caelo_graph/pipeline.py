@@ -272,7 +272,7 @@ class Odometry:
 
         flags: list[str] = []
         if len(scan.points):
-            sane = in_range(scan.points)
+            sane = in_range(scan.points, self.cfg.projection.max_range_m)
             if not sane.all():
                 far = int(np.count_nonzero(~sane & ~np.isnan(scan.points).any(axis=1)))
                 if far:
@@ -286,7 +286,7 @@ class Odometry:
         desc = self.describer.describe(scan, kps)  # section 3.3
         t2 = time.perf_counter()
         rc = self.cfg.registration
-        ground = extract_ground(scan.points, rc.ground_voxel_m) if rc.use_ground_planes and len(scan.points) else None
+        ground = extract_ground(scan.points, rc.ground_voxel_m, rc.ground_z_max_m) if rc.use_ground_planes and len(scan.points) else None
         t3 = time.perf_counter()
         times = {**vars(stage), "detect": (t1 - t0) * 1e3, "describe": (t2 - t1) * 1e3, "ground": (t3 - t2) * 1e3}
         with np.errstate(over="ignore", invalid="ignore"):  # absurd points: an inf or NaN digest
@@ -473,18 +473,18 @@ def apply_backend(
         return apply_backward_updates(poses_f2f, keyframes, refined, cfg.backend.backward_form)
     if kind == "graph":
         from caelo_graph.backend.graph import smooth_trajectory
+        from caelo_graph.backend.noise import prediction_information
 
         usable = [e for e in edges if e.success and np.any(e.information)]
         usable += [keyframe_edges[k] for k in sorted(keyframe_edges)]
         # Frames whose only link is a prediction (RANSAC failed) keep a weak prediction factor.
-        from caelo_graph.backend.noise import information_from_sigmas
-
-        weak = information_from_sigmas(np.full(3, 0.05), np.full(3, 1.0))
+        weak = prediction_information(cfg.backend)
         usable += [
             Edge(e.i, e.j, e.T_i_j, weak, kind="prediction", success=False) for e in edges if not e.success
         ]
         return smooth_trajectory(
-            poses_f2f, usable, cfg.backend.graph_solver, cfg.backend.robust_kernel, cfg.backend.robust_k
+            poses_f2f, usable, cfg.backend.graph_solver, cfg.backend.robust_kernel, cfg.backend.robust_k,
+            relinearize_threshold=cfg.backend.relinearize_threshold,
         )
     from caelo_graph.errors import ConfigError
 

@@ -18,7 +18,8 @@ built once), then the update:
   point-to-point, whose forward error comes from the two scans sampling surfaces at different
   points;
 - ``metric="point"`` (the paper's point-to-point ICP): the closed-form least-squares rigid fit
-  (Kabsch) of the kept pairs, or a Gauss-Newton step when ground terms are added;
+  (:func:`caelo_graph.se3.kabsch`) of the kept pairs, or a Gauss-Newton step when ground terms
+  are added;
 - with ground planes (``use_ground_planes`` and ground clouds given), point-to-plane ground
   residuals join the same Gauss-Newton step (section 4.3). Ground correspondences are gated at
   ``max(d_k, ground_voxel_m)``, since voxel-grid ground points are ~one voxel apart; target ground
@@ -50,20 +51,14 @@ import numpy as np
 import open3d as o3d
 
 from caelo_graph import se3
-from caelo_graph.backend.noise import information_from_correspondences
 from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.matching import estimate_rigid
+from caelo_graph.information import information_from_correspondences
 from caelo_graph.projection import MAX_RANGE_M, in_range
 from caelo_graph.types import Edge
 
 log = logging.getLogger(__name__)
 
-#: Floor (metres) of the per-coordinate point sigma of a refined edge's information (the
-#: HDL-64E's range noise is about 2 cm).
-ICP_SIGMA_FLOOR_M = 0.02
-#: Ground points: z below this in the LiDAR frame (the KITTI sensor is 1.73 m above the road).
-GROUND_Z_MAX_M = -1.2
 #: Ground points whose normal is tilted more than ~15 deg from vertical are dropped (curbs, walls).
 GROUND_MIN_NORMAL_Z = float(np.cos(np.radians(15.0)))
 #: Neighbourhood of the target normals: radius (m) and neighbour cap.
@@ -109,7 +104,9 @@ def _drop_far(a: np.ndarray, name: str) -> np.ndarray:
 
 
 def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
+    """(N, 3) -> Open3D cloud. Open3D refuses read-only arrays (memory maps, frozen fixtures):
+    those are copied, writable float64 C arrays are passed as they are."""
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.require(points, np.float64, ["C", "W"])))
 
 
 #: Open3D's voxel grid indexes voxels with int32 per axis (it refuses a wider extent).
@@ -138,11 +135,14 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
 
 
 def extract_ground(
-    points: np.ndarray, voxel_m: float = 0.5, z_max_m: float = GROUND_Z_MAX_M
+    points: np.ndarray,
+    voxel_m: float = RegistrationConfig.ground_voxel_m,
+    z_max_m: float = RegistrationConfig.ground_z_max_m,
 ) -> np.ndarray:
     """Ground points for the point-to-plane terms (section 4.3): (G, 3) float64, LiDAR frame.
 
-    The points with ``z < z_max_m`` (default -1.2 m; the KITTI sensor is 1.73 m high) within
+    The points with ``z < z_max_m`` (``RegistrationConfig.ground_z_max_m``, default -1.2 m: the
+    KITTI sensor is 1.73 m high) within
     :data:`~caelo_graph.projection.MAX_RANGE_M` (1 km) of the sensor, voxel-grid downsampled at
     ``voxel_m`` (``RegistrationConfig.ground_voxel_m``). Points that are not finite or lie beyond
     that range are dropped (a corrupt scan may hold them): they are no ground, and one of them
@@ -222,12 +222,7 @@ def _gn_step(
     g = np.zeros(6)
     if len(moved):
         r = moved - q
-        J = np.zeros((len(moved), 3, 6))
-        x, y, z = moved[:, 0], moved[:, 1], moved[:, 2]
-        J[:, 0, 1], J[:, 0, 2] = z, -y
-        J[:, 1, 0], J[:, 1, 2] = -z, x
-        J[:, 2, 0], J[:, 2, 1] = y, -x
-        J[:, :, 3:] = np.eye(3)
+        J = se3.point_jacobians(moved)
         H += np.einsum("pki,pkj->ij", J, J)
         g += np.einsum("pki,pk->i", J, r)
     if len(g_moved):
@@ -307,7 +302,7 @@ def icp_decaying(
         if np.count_nonzero(keep) < min_correspondences:
             break
         if metric == "point" and not use_ground:
-            T_new = estimate_rigid(src[keep], tgt[idx[keep]])
+            T_new = se3.kabsch(src[keep], tgt[idx[keep]])
         else:
             empty = np.zeros((0, 3))
             moved = se3.transform_points(T, src[keep])
@@ -383,8 +378,8 @@ def refine_keyframe_edge(
     Returns:
         An :class:`Edge` of kind "icp" with the refined ``T_i_j`` and an information matrix from
         the final EIP correspondences
-        (:func:`~caelo_graph.backend.noise.information_from_correspondences`, point sigma = their
-        RMS residual per coordinate floored at :data:`ICP_SIGMA_FLOOR_M`; ground terms are not
+        (:func:`~caelo_graph.information.information_from_correspondences`, point sigma = their
+        RMS residual per coordinate floored at ``cfg.point_sigma_floor_m``; ground terms are not
         counted, so the information is, if anything, conservative in z, roll and pitch; pairs are
         taken as independent, so it is optimistic in absolute scale), ``inlier_ratio`` = final
         correspondences / source EIPs and ``iterations`` = ICP updates.
@@ -425,7 +420,7 @@ def refine_keyframe_edge(
         )
         return None
     info = information_from_correspondences(
-        res.src_corr, res.tgt_corr, res.T, ICP_SIGMA_FLOOR_M, f"keyframe edge ({i}, {j})"
+        res.src_corr, res.tgt_corr, res.T, cfg.point_sigma_floor_m, f"keyframe edge ({i}, {j})"
     )
     return Edge(
         i=i,

@@ -8,6 +8,8 @@ Conventions
 - The tangent vector is GTSAM's order, rotation first: ``xi = [rx, ry, rz, tx, ty, tz]``.
   ``exp`` is the full SE(3) exponential (rotation and the left Jacobian on translation), which is
   GTSAM's ``Pose3.Expmap`` for the same vector.
+- Rigid fits (:func:`kabsch`) return ``T_tgt_src``: the pose that maps the source points onto the
+  target points, ``tgt ~ T_tgt_src @ src``.
 - The paper's "XYZ" Euler convention (CAE-LO eq. 13): ``R = Rz(c) @ Ry(b) @ Rx(a)`` with
   ``a = atan2(R21, R22)``, ``b = atan2(-R20, sqrt(R21^2 + R22^2))``, ``c = atan2(R10, R00)``.
 """
@@ -17,8 +19,6 @@ from __future__ import annotations
 import numpy as np
 
 from caelo_graph.errors import GeometryError
-
-_EPS = 1e-10
 
 
 def make_pose(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -124,10 +124,84 @@ def log(T: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Geodesic angle (radians) of a rotation or a stack (..., 3, 3), as the KITTI devkit computes it."""
+    """Geodesic angle (radians, in [0, pi]) of a rotation or a stack (..., 3, 3).
+
+    ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)``: unlike ``acos((tr R - 1) / 2)`` this stays
+    accurate near 0 (acos has a resolution of ~1.5e-8 rad there), and on rotations orthonormal
+    only to ~2e-7, as KITTI's ground truth is, where the acos form reads a spurious ~0.02 deg.
+    The KITTI devkit's own acos form is in :func:`caelo_graph.evaluation.devkit_errors`.
+    """
     R = np.asarray(R, dtype=np.float64)
-    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    return np.arccos(np.clip(cos, -1.0, 1.0))
+    v = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+        axis=-1,
+    )
+    s = 0.5 * np.linalg.norm(v, axis=-1)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(s, c)
+
+
+def point_jacobians(points: np.ndarray) -> np.ndarray:
+    """(P, 3, 6) Jacobians ``[-[p]x, I]`` of ``exp(xi) p`` at ``xi = 0``, ``xi = [w, v]``.
+
+    ``exp(xi) p = p + w x p + v = p - [p]x w + v`` to first order. A right perturbation of a pose,
+    ``T exp(xi) p``, has the Jacobian ``R`` times this at the untransformed point ``p``; a left one,
+    ``exp(xi) T p``, has this at the transformed point ``T p``.
+
+    points: (P, 3) float64, metres.
+    """
+    P = len(points)
+    J = np.zeros((P, 3, 6))
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    # -[p]x = [[0, z, -y], [-z, 0, x], [y, -x, 0]]
+    J[:, 0, 1], J[:, 0, 2] = z, -y
+    J[:, 1, 0], J[:, 1, 2] = -z, x
+    J[:, 2, 0], J[:, 2, 1] = y, -x
+    J[:, :, 3:] = np.eye(3)
+    return J
+
+
+def kabsch(src: np.ndarray, tgt: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares rigid fit (Kabsch / Umeyama without scale) -> ``T_tgt_src`` (4, 4) float64.
+
+    Minimises ``sum_k w_k |R src_k + t - tgt_k|^2`` over rotations R (det +1) and translations t,
+    so ``T_tgt_src`` maps src points onto tgt. With ``w`` normalised to sum 1:
+    ``c_s = sum w_k src_k``, ``c_t = sum w_k tgt_k``, ``H = sum w_k (src_k - c_s)(tgt_k - c_t)^T
+    = U S V^T``, ``R = V diag(1, 1, d) U^T`` with ``d = sign(det(V U^T))`` (+1 when 0), and
+    ``t = c_t - R c_s``.
+
+    Args:
+        src: (n, 3) float64 source points, or a stack (B, n, 3) of independent fits.
+        tgt: the corresponding target points, same shape.
+        weights: optional (n,) (or (B, n)) non-negative weights, not all zero; default equal.
+
+    Returns:
+        (4, 4) ``T_tgt_src``, or (B, 4, 4) for stacks. No input checks: degenerate input (fewer
+        than 3 non-collinear weighted pairs) gives an arbitrary rotation about the unobserved
+        axes (e.g. the identity for one pair); callers that need more check first
+        (:func:`caelo_graph.matching.estimate_rigid`).
+    """
+    src = np.asarray(src, dtype=np.float64)
+    tgt = np.asarray(tgt, dtype=np.float64)
+    w = np.ones(src.shape[:-1]) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum(axis=-1, keepdims=True)
+    # Every product below is a matmul on the last two axes (a 1-D operand promoted to 2-D), so
+    # a stack gives each fit the very numbers the fit alone gives.
+    cs = (w[..., None, :] @ src)[..., 0, :]
+    ct = (w[..., None, :] @ tgt)[..., 0, :]
+    H = np.swapaxes(src - cs[..., None, :], -1, -2) @ ((tgt - ct[..., None, :]) * w[..., :, None])
+    U, _, Vt = np.linalg.svd(H)
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    D = np.zeros(H.shape)
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = np.where(np.linalg.det(V @ Ut) >= 0, 1.0, -1.0)
+    R = V @ D @ Ut
+    T = np.zeros(src.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = ct - (R @ cs[..., :, None])[..., 0]
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def euler_xyz_from_matrix(R: np.ndarray) -> np.ndarray:

@@ -105,14 +105,3 @@ class Edge:
     iterations: int = 0
     kind: EdgeKind = "ransac"
     success: bool = True
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """poses: (N, 4, 4) float64, ``T_w_i`` of every frame; ``frame`` names the frame ("lidar" or "camera")."""
-
-    poses: np.ndarray
-    frame: Literal["lidar", "camera"] = "lidar"
-
-    def __len__(self) -> int:
-        return len(self.poses)

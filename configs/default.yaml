@@ -10,6 +10,7 @@ projection:
   beams: 64
   crop_rows: 64
   crop_cols: 1792
+  max_range_m: 1000.0
 detection:
   window_half: 1
   min_valid_neighbours: 5
@@ -38,6 +39,7 @@ matching:
   refine_scale_m: 0.15
   refine_iterations: 10
   seed: 0
+  point_sigma_floor_m: 0.05
 keyframes:
   max_gap: 20
   min_gap: 1
@@ -53,12 +55,17 @@ registration:
   max_correction_m: 5.0
   metric: plane
   min_correspondences: 30
+  ground_z_max_m: -1.2
+  point_sigma_floor_m: 0.02
 backend:
   kind: backward
   backward_form: paper
   graph_solver: batch
   robust_kernel: none
   robust_k: 1.345
+  relinearize_threshold: 0.01
+  prediction_sigma_rot_rad: 0.05
+  prediction_sigma_trans_m: 1.0
 model:
   cae2d: cae2d.pt
   cae3d: cae3d.pt

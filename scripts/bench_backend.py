@@ -5,13 +5,15 @@ A synthetic drive of ``--frames`` poses (4,541 = sequence 00) gets noisy frame-t
 edges (kind "ransac", robust kernel) and accurate keyframe edges every ``--keyframe-every`` frames
 (kind "icp", no kernel). It times
 
-- iSAM2 fed frame by frame: add the pose and the edges ending at it, one iSAM2 update, read the
-  newest estimate (``PoseGraph.push`` + ``PoseGraph.estimate``); mean / median / max per frame;
+- iSAM2 fed frame by frame (``backend.graph.feed_isam2``: add the pose and the edges ending at
+  it, one iSAM2 update), then read the newest estimate (``PoseGraph.estimate``); mean / median /
+  max per frame;
 - batch Levenberg-Marquardt over the whole graph (build + solve);
 - the backward update (the paper's, eq. 9-14) over the same keyframes, for scale;
 
 and prints a table (and writes JSON with ``--json FILE``). The ATE against the synthetic truth is
-reported as a sanity check, not as a result.
+reported as a sanity check, not as a result. The kernel and the relinearisation threshold default
+to the pipeline's (``BackendConfig``).
 
     python scripts/bench_backend.py --json bench_backend.json
 """
@@ -28,8 +30,9 @@ import numpy as np
 
 from caelo_graph import se3
 from caelo_graph.backend.backward import apply_backward_updates
-from caelo_graph.backend.graph import ROBUST_EDGE_KINDS, PoseGraph
-from caelo_graph.backend.noise import information_from_sigmas
+from caelo_graph.backend.graph import PoseGraph, feed_isam2
+from caelo_graph.config import BackendConfig
+from caelo_graph.information import information_from_sigmas
 from caelo_graph.types import Edge
 
 
@@ -82,23 +85,14 @@ def odometry(edges: list[Edge], n: int) -> np.ndarray:
 
 
 def bench_isam2(odom, edges, kernel, k, thr):
-    by_last: dict[int, list[Edge]] = {}
-    for e in edges:
-        by_last.setdefault(max(e.i, e.j), []).append(e)
     g = PoseGraph(robust_kernel=kernel, robust_k=k, solver="isam2", relinearize_threshold=thr)
+    frames = feed_isam2(g, odom, edges)
     times = np.empty(len(odom))
     cpu = np.empty(len(odom))
     for f in range(len(odom)):
         t0 = time.perf_counter()
         c0 = time.process_time()
-        if f == 0:
-            g.add_pose(0, odom[0])
-            g.add_prior(0, odom[0])
-        else:
-            g.add_pose(f, g.estimate(f - 1) @ se3.relative(odom[f - 1], odom[f]))
-        for e in by_last.get(f, []):
-            g.add_edge(e.i, e.j, e.T_i_j, e.information, robust=e.kind in ROBUST_EDGE_KINDS)
-        g.push()
+        next(frames)  # frame f: its pose, the edges ending at it, one iSAM2 update
         g.estimate(f)
         times[f] = time.perf_counter() - t0
         cpu[f] = time.process_time() - c0
@@ -131,9 +125,15 @@ def main() -> None:
         "--frames", type=int, default=4541, help="chain length (default: KITTI 00's 4541)"
     )
     ap.add_argument("--keyframe-every", type=int, default=8, help="keyframe edge spacing (frames)")
-    ap.add_argument("--kernel", choices=["none", "huber", "cauchy"], default="huber")
-    ap.add_argument("--robust-k", type=float, default=1.345)
-    ap.add_argument("--relinearize-threshold", type=float, default=0.01)
+    defaults = BackendConfig()
+    ap.add_argument(
+        "--kernel",
+        choices=["none", "huber", "cauchy"],
+        default=defaults.robust_kernel,
+        help="robust kernel on the odometry edges (default: the pipeline's, %(default)s)",
+    )
+    ap.add_argument("--robust-k", type=float, default=defaults.robust_k)
+    ap.add_argument("--relinearize-threshold", type=float, default=defaults.relinearize_threshold)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     args = ap.parse_args()

@@ -281,3 +281,13 @@ def test_scan_flags_copied_once(odometry: Odometry, cfg: PipelineConfig) -> None
     assert odo.flags[0] == ["unreadable", "empty", "custom"]
     assert odo.flags[1] == ["unreadable", "empty", "custom", "ransac_failed"]
     assert odo.finish().flags[1] == odo.flags[1]
+
+
+def test_registration_takes_read_only_points(sample_scan) -> None:
+    """Open3D's Vector3dVector refuses read-only arrays: memory-mapped or frozen scans must work."""
+    from caelo_graph.registration import voxel_downsample
+
+    pts = np.array(sample_scan.points[:5000], dtype=np.float64)
+    frozen = pts.copy()
+    frozen.setflags(write=False)
+    np.testing.assert_array_equal(voxel_downsample(frozen, 0.5), voxel_downsample(pts, 0.5))

@@ -1,4 +1,4 @@
-"""The GTSAM factor graph (backend/graph.py) and the noise models it consumes (backend/noise.py)."""
+"""The GTSAM factor graph (backend/graph.py) and the noise models it consumes (information.py)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,8 @@ import pytest
 from caelo_graph import se3
 from caelo_graph.backend import graph as graph_module
 from caelo_graph.backend.graph import PoseGraph, check_information, smooth_trajectory
-from caelo_graph.backend.noise import (
-    information_from_point_pairs,
-    information_from_sigmas,
-    point_pair_jacobians,
-)
 from caelo_graph.errors import GeometryError
+from caelo_graph.information import information_from_point_pairs, information_from_sigmas
 from caelo_graph.types import Edge
 
 
@@ -236,7 +232,7 @@ def test_point_pair_jacobian_matches_finite_differences():
     rng = np.random.default_rng(5)
     src = rng.normal(scale=10.0, size=(7, 3))
     T = se3.random_pose(rng)
-    J = T[:3, :3] @ point_pair_jacobians(src)  # (P, 3, 6): d r / d xi
+    J = T[:3, :3] @ se3.point_jacobians(src)  # (P, 3, 6): d r / d xi
     h = 1e-6
     for a in range(6):
         e = np.zeros(6)
@@ -244,15 +240,6 @@ def test_point_pair_jacobian_matches_finite_differences():
         plus = se3.transform_points(T @ se3.exp(e), src)
         minus = se3.transform_points(T @ se3.exp(-e), src)
         np.testing.assert_allclose((plus - minus) / (2 * h), J[:, :, a], atol=1e-6)
-
-
-def _kabsch(src, tgt):
-    cs, ct = src.mean(0), tgt.mean(0)
-    H = (src - cs).T @ (tgt - ct)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return se3.make_pose(R, ct - R @ cs)
 
 
 def test_point_pair_information_predicts_fit_covariance():
@@ -265,7 +252,7 @@ def test_point_pair_information_predicts_fit_covariance():
     clean = se3.transform_points(T, src)
     xis = []
     for _ in range(400):
-        T_est = _kabsch(src, clean + rng.normal(scale=sigma, size=clean.shape))
+        T_est = se3.kabsch(src, clean + rng.normal(scale=sigma, size=clean.shape))
         xis.append(se3.log(se3.inverse(T) @ T_est))
     emp = np.cov(np.array(xis).T)
     pred = np.linalg.inv(information_from_point_pairs(src, clean, T, sigma))

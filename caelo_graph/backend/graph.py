@@ -10,11 +10,16 @@ Model
   is ``noiseModel.Gaussian.Information(Lambda)`` with the edge's (6, 6) information ``Lambda`` in
   GTSAM tangent order ``[rx, ry, rz, tx, ty, tz]``, perturbation on the right (frame j's
   coordinates). Frame-to-frame RANSAC edges carry the Gauss-Newton information of their inlier
-  pairs (:func:`caelo_graph.backend.noise.information_from_point_pairs`: ``sum J^T J / sigma^2`` of
+  pairs (:func:`caelo_graph.information.information_from_point_pairs`: ``sum J^T J / sigma^2`` of
   the point-to-point residuals); keyframe ICP edges carry ICP's information, which is built the same
   way from many more correspondences and is therefore much stronger.
 - Optionally a robust kernel (Huber or Cauchy, threshold ``robust_k`` on the whitened error) wraps
   the noise model of the edges flagged robust (``noiseModel.Robust``).
+- iSAM2 is fed frame by frame as the frames arrive (:func:`feed_isam2`): frame k with the
+  odometry's step from the current estimate of frame k-1 as its initial guess, every edge ending at
+  k, one update.
+
+Defaults (kernel, relinearisation threshold) are :class:`caelo_graph.config.BackendConfig`'s.
 
 GTSAM 4.3 accepts invalid rotations silently and can crash on bad input, so every pose and
 information matrix is validated here before it reaches gtsam.
@@ -23,15 +28,16 @@ information matrix is validated here before it reaches gtsam.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Literal
 
 import gtsam
 import numpy as np
 
 from caelo_graph import se3
-from caelo_graph.backend.noise import information_from_sigmas
+from caelo_graph.config import BackendConfig
 from caelo_graph.errors import GeometryError
+from caelo_graph.information import information_from_sigmas
 from caelo_graph.types import Edge
 
 logger = logging.getLogger(__name__)
@@ -119,7 +125,7 @@ class PoseGraph:
     >>> import numpy as np
     >>> from caelo_graph import se3
     >>> from caelo_graph.backend.graph import PoseGraph
-    >>> from caelo_graph.backend.noise import information_from_sigmas
+    >>> from caelo_graph.information import information_from_sigmas
     >>> info = information_from_sigmas(0.01, 0.1)   # rad, m; rotation first
     >>> step = se3.make_pose(np.eye(3), [1.0, 0.0, 0.0])
     >>> graph = PoseGraph(robust_kernel="huber")
@@ -145,10 +151,10 @@ class PoseGraph:
 
     def __init__(
         self,
-        robust_kernel: RobustKernel = "none",
-        robust_k: float = 1.345,
-        solver: Solver = "batch",
-        relinearize_threshold: float = 0.01,
+        robust_kernel: RobustKernel = BackendConfig.robust_kernel,
+        robust_k: float = BackendConfig.robust_k,
+        solver: Solver = BackendConfig.graph_solver,
+        relinearize_threshold: float = BackendConfig.relinearize_threshold,
     ) -> None:
         if robust_kernel not in ("none", "huber", "cauchy"):
             raise GeometryError(
@@ -410,11 +416,11 @@ class PoseGraph:
 def smooth_trajectory(
     initial_poses: np.ndarray,
     edges: Sequence[Edge],
-    solver: Solver = "batch",
-    robust_kernel: RobustKernel = "huber",
-    robust_k: float = 1.345,
+    solver: Solver = BackendConfig.graph_solver,
+    robust_kernel: RobustKernel = BackendConfig.robust_kernel,
+    robust_k: float = BackendConfig.robust_k,
     prior_information: np.ndarray | None = None,
-    relinearize_threshold: float = 0.01,
+    relinearize_threshold: float = BackendConfig.relinearize_threshold,
 ) -> np.ndarray:
     """Smooth a whole trajectory with the factor graph (issue 5, deliverable 2).
 
@@ -425,8 +431,8 @@ def smooth_trajectory(
             (robust kernel applied), keyframe ICP edges (``kind="icp"``, no kernel) and any other
             kind (robust). Each edge's ``information`` is used as is.
         solver: ``"batch"`` (Levenberg-Marquardt over everything) or ``"isam2"`` (frames fed one by
-            one as they arrive: frame k and every edge ending at k, then an iSAM2 update).
-        robust_kernel, robust_k: see :class:`PoseGraph`.
+            one as they arrive, :func:`feed_isam2`, then iSAM2 updates until it settles).
+        robust_kernel, robust_k: see :class:`PoseGraph` (default: the pipeline's, no kernel).
         prior_information: (6, 6) information of the prior on frame 0; default very strong.
         relinearize_threshold: iSAM2's, see :class:`PoseGraph`.
 
@@ -457,18 +463,43 @@ def smooth_trajectory(
             graph.add_edge_obj(e)
         return graph.optimize()
 
+    for _ in feed_isam2(graph, T, edges, prior_information):
+        pass
+    return graph.optimize()
+
+
+def feed_isam2(
+    graph: PoseGraph,
+    initial_poses: np.ndarray,
+    edges: Sequence[Edge],
+    prior_information: np.ndarray | None = None,
+) -> Iterator[int]:
+    """Feed an empty graph frame by frame, as an online odometry would; yields each frame index.
+
+    Frame 0 gets its initial pose and a prior there (``prior_information``, default strong);
+    frame k > 0 gets ``estimate(k - 1) @ relative(initial_poses[k - 1], initial_poses[k])`` (the
+    odometry's step from the current estimate) as its initial guess. Then every edge whose later
+    frame is k joins (:meth:`PoseGraph.add_edge_obj`: robust by kind) and one iSAM2 update runs
+    (:meth:`PoseGraph.push`); the generator yields k after that update, so the caller can read
+    :meth:`PoseGraph.estimate` or time the frame. Nothing more is solved after the last frame.
+
+    Args:
+        graph: a :class:`PoseGraph` without poses.
+        initial_poses: (N, 4, 4) float64 odometry ``T_w_k``.
+        edges: measurements between frames in [0, N).
+        prior_information: (6, 6) information of the prior on frame 0.
+    """
+    T = np.asarray(initial_poses, dtype=np.float64)
     by_last: dict[int, list[Edge]] = {}
     for e in edges:
         by_last.setdefault(max(int(e.i), int(e.j)), []).append(e)
-    graph.add_pose(0, T[0])
-    graph.add_prior(0, T[0], prior_information)
-    for e in by_last.get(0, []):
-        graph.add_edge_obj(e)
-    graph.push()
-    for k in range(1, N):
-        # Initial guess: the previous frame's current estimate times the odometry step.
-        graph.add_pose(k, graph.estimate(k - 1) @ se3.relative(T[k - 1], T[k]))
+    for k in range(len(T)):
+        if k == 0:
+            graph.add_pose(0, T[0])
+            graph.add_prior(0, T[0], prior_information)
+        else:
+            graph.add_pose(k, graph.estimate(k - 1) @ se3.relative(T[k - 1], T[k]))
         for e in by_last.get(k, []):
             graph.add_edge_obj(e)
         graph.push()
-    return graph.optimize()
+        yield k
