@@ -138,19 +138,8 @@ def test_reader_tolerance_is_check_se3s(tmp_path: Path) -> None:
 
 
 def test_the_samples_ground_truth_loads() -> None:
+    """(All 11 real KITTI GT files pass the rotation check too: tests/test_poses_io.py, shared.)"""
     assert read_kitti_poses(SAMPLE_GT).shape == (20, 4, 4)
-
-
-@pytest.mark.shared
-def test_real_kitti_ground_truth_still_loads() -> None:
-    files = sorted(GT_DIR.glob("*.txt"))
-    if not files:
-        pytest.skip(f"the KITTI GT files are not at {GT_DIR}")
-    # 00 and 08 include the GT artifacts of the README: they are still rotations (rounded ~1e-7).
-    assert {f.stem for f in files} >= {"00", "08"}
-    for f in files:
-        P = read_kitti_poses(f)
-        assert P.shape[0] > 200 and P.dtype == np.float64
     assert KittiSequence(SAMPLE_ROOT, "00").gt_poses.shape == (20, 4, 4)
 
 

@@ -102,6 +102,11 @@ def test_real_kitti_ground_truth(tmp_path: Path) -> None:
     out = tmp_path / "00.txt"
     write_kitti_poses(out, P)
     np.testing.assert_array_equal(read_poses(out), P)
+    # Every GT file of 00-10 passes the readers' rotation check, 00 and 08 (GT artifacts) too.
+    files = sorted(GT_DIR.glob("*.txt"))
+    assert {f.stem for f in files} >= {f"{k:02d}" for k in range(11)}
+    for g in files:
+        assert read_kitti_poses(g).shape[0] > 200
 
 
 # ---------------------------------------------------------------------------------- bad inputs
