@@ -20,8 +20,13 @@ EXAMPLES = """\
 examples:
   caelo-graph odom                                  # the bundled KITTI sample (00, frames 16-35)
   caelo-graph odom --kitti-root ~/kitti --seq 07    # a full KITTI sequence
+  caelo-graph odom drive.bag --sensor VLP-16        # a ROS 1 bag (ROS 2: the bag folder, .db3, .mcap)
+  caelo-graph odom ~/scans/ --map-voxel 0.1         # a folder of .bin/.pcd/.ply/.npy scans
+  caelo-graph dump-config --set matching.seed=3     # the resolved config as YAML
   caelo-graph odom --seq synthetic --set synthetic.frames=500 --backend backward
   caelo-graph match --kitti-root ~/kitti --seq 00 --max-gap 9 --json match.json
+  caelo-graph match --kitti-root ~/kitti --seqs 01 02 03 --weights authors
+  caelo-graph compare --kitti-root ~/kitti --seqs 01 02 03 --json compare.json
   caelo-graph eval poses/00.txt results/latest/poses.txt --json
   caelo-graph train cae2d --kitti-root ~/kitti --epochs 10 --out runs/cae2d
 
@@ -30,19 +35,63 @@ config; with none of them the bundled sample is used.
 """
 
 
-def _add_data_args(p: argparse.ArgumentParser, seq_default: str | None = None) -> None:
+def add_data_args(
+    p: argparse.ArgumentParser, seq_default: str | None = None, seq: bool = True, seqs: str = "",
+    many: bool = False,
+) -> None:
+    """The data options: ``--kitti-root``, ``--seq`` (unless ``seq`` is false), ``--seqs`` (when
+    ``seqs`` is given: the end of its help text), ``--frames``, ``--config``, ``--set``. ``--seq``
+    and ``--seqs`` exclude each other; ``many``: ``--seq`` takes one or more sequences. The scripts
+    in ``scripts/`` take the same options."""
     g = p.add_argument_group("data")
     g.add_argument("--kitti-root", metavar="PATH", help="KITTI odometry root (sequences/, poses/)")
-    g.add_argument(
-        "--seq", default=seq_default, metavar="SS",
-        help="sequence: 00-21, or 'synthetic' for the simulated HDL-64E drive (default: the bundled sample)",
-    )
-    g.add_argument("--frames", metavar="A:B", help="scans by position, as a Python slice (e.g. 0:100)")
+    which = g.add_mutually_exclusive_group() if seq and seqs else g
+    if seq:
+        which.add_argument(
+            "--seq", default=seq_default, metavar="SS", nargs="+" if many else None,
+            help="sequence: 00-21, or 'synthetic' for the simulated HDL-64E drive (default: the bundled sample)"
+            + ("; several: one results folder each under --out, and --out/summary.json" if many else ""),
+        )
+    if seqs:
+        which.add_argument(
+            "--seqs", nargs="+", metavar="SS",
+            help=f"several sequences (00-21, 'synthetic'; 'all': every one under the root){seqs}",
+        )
+    g.add_argument("--frames", metavar="A:B", help="scans by position, as a Python slice (e.g. 0:100); every sequence")
     g.add_argument("--config", metavar="FILE", help="YAML config overriding configs/default.yaml's values")
     g.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="override one config value, e.g. --set matching.seed=3 (repeatable)",
     )
+
+
+def _add_input_args(p: argparse.ArgumentParser) -> None:
+    """odom's PATH and the options of the non-KITTI inputs and outputs."""
+    p.add_argument(
+        "path", nargs="?", metavar="PATH",
+        help="the data: a KITTI root or sequence folder, a ROS 1 .bag, a ROS 2 bag folder (metadata.yaml) "
+        "or .db3/.mcap file, or a folder of .bin/.pcd/.ply/.npy scans (default: --kitti-root/--seq)",
+    )
+    g = p.add_argument_group("input and output")
+    g.add_argument("--dataloader", choices=["kitti", "folder", "rosbag"], help="how to read PATH (default: guessed)")
+    g.add_argument("--topic", metavar="TOPIC",
+                   help="the bag's sensor_msgs/PointCloud2 topic (default: the only one)")
+    g.add_argument("--sensor", metavar="NAME",
+                   help="ring preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128; --set projection.* overrides it")
+    g.add_argument("--map-voxel", type=_non_negative_float, default=0.2, metavar="M",
+                   help="map.ply voxel edge in metres (default 0.2; 0: no map)")
+
+
+def _non_negative_float(text: str) -> float:
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got '{text}'")
+    return v
 
 
 def _positive_int(text: str) -> int:
@@ -81,11 +130,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "odom", help="run the odometry on a sequence and write poses, metrics and plots",
         description="Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair "
-        "transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI, camera frame), "
-        "poses_f2f.txt, keyframes.txt, config.yaml, metrics.json and trajectory.png into --out.",
+        "transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI format; camera frame "
+        "when a KITTI calibration is known, else the sensor's), poses_f2f.txt, poses_tum.txt (TUM, the "
+        "scans' stamps), map.ply (voxel map), keyframes.txt, config.yaml, metrics.json and trajectory.png "
+        "into --out.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    _add_data_args(p)
+    add_data_args(p, many=True)
+    _add_input_args(p)
+    g = p.add_argument_group("several sequences")
+    g.add_argument(
+        "--ray", nargs="?", const="local", metavar="ADDRESS",
+        help="run the sequences as Ray tasks: a local Ray sized to the machine, or join the cluster at "
+        "ADDRESS ('auto', 'ray://host:10001'); needs pip install 'caelo-graph[ray]'",
+    )
+    g.add_argument("--resume", action="store_true",
+                   help="skip the sequences whose results under --out are complete; run the rest again")
     p.add_argument("--backend", choices=["backward", "graph", "none"], help="back end (default: config's backend.kind)")
     p.add_argument(
         "--out", type=Path, metavar="DIR",
@@ -100,6 +160,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_odom)
 
     p = sub.add_parser(
+        "dump-config", help="print the resolved config (defaults, --config, --sensor, --set) as YAML",
+        description="Print the config a run would use, validated: the defaults, then --config, then the "
+        "--sensor preset, then each --set.",
+    )
+    p.add_argument("--config", metavar="FILE", help="YAML config overriding configs/default.yaml's values")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
+    p.add_argument("--sensor", metavar="NAME", help="ring preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128")
+    p.set_defaults(func=cmd_dump_config)
+
+    p = sub.add_parser(
         "eval", help="KITTI devkit drift, ATE, RTE/RRE of estimated poses against ground truth",
         description="Evaluate estimated poses against ground truth. GT and EST may be repeated in pairs "
         "(--pair GT EST) to pool the devkit metric over several sequences. Files are KITTI (12 numbers "
@@ -112,15 +182,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
-        "match", help="the paper's Table 3 protocol: frame pairs (i, i+k), k = 1..K",
-        description="Match frame pairs (i, i+k) for k = 1..K with descriptors + RANSAC and report RTE, "
-        "RRE, success rate, inlier ratio and RANSAC iterations per gap and overall.",
+        "match", help="the paper's Table 3 protocol: frame pairs (i, i+k), k = 1..K, one or several sequences",
+        description="Match frame pairs (i, i+k) for k = 1..K with descriptors + RANSAC and report RTE,\n"
+        "RRE, success rate, inlier ratio and RANSAC iterations per gap and overall. With --seqs: per\n"
+        "sequence and pooled (RTE/RRE: means over the successful pairs of all the sequences), the clean\n"
+        "sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames 0-9).",
+        epilog="examples:\n"
+        "  caelo-graph match --kitti-root ~/kitti --seq 00 --max-gap 9 --json match.json\n"
+        "  caelo-graph match --kitti-root ~/kitti --seqs 00 01 02 03 05 08 09 --max-gap 9 --repeatability\n"
+        "  caelo-graph match --kitti-root ~/kitti --seqs all --weights authors   # from the repository root",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    _add_data_args(p)
+    add_data_args(p, seqs=", each and pooled")
     p.add_argument("--max-gap", type=_positive_int, default=1, metavar="K", help="largest frame gap (default 1)")
+    p.add_argument(
+        "--weights", metavar="ours|authors|PATH2D,PATH3D",
+        help="the CAE weights: ours (shipped), authors (the ported Keras weights in ./anchors_ported, "
+        "from scripts/import_keras_weights.py, with their patch layout) or two files (default: the config's)",
+    )
+    p.add_argument("--repeatability", action="store_true",
+                   help="also the keypoint repeatability (share of frame i's keypoints within 0.5 m of frame i+1's)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_match)
+
+    p = sub.add_parser(
+        "compare", help="every back end and KISS-ICP on the same scans: ATE and drift, per sequence and pooled",
+        description="For each sequence: the front end once, every back end on its output (f2f: the\n"
+        "frame-to-frame chain; none: refined keyframes; backward: eq. 9-14; graph_batch, graph_isam2:\n"
+        "the factor graph), and KISS-ICP (default config; pip install caelo-graph[peers]) on the same\n"
+        "scans. Prints ATE, end-point drift and KITTI devkit drift per sequence and pooled: the clean\n"
+        "KITTI sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames\n"
+        "0-9). KITTI figures are in the camera frame, as the devkit's.",
+        epilog="examples:\n"
+        "  caelo-graph compare                                       # the bundled sample\n"
+        "  caelo-graph compare --kitti-root ~/kitti --seqs 01 02 --json compare.json\n"
+        "  caelo-graph compare --seqs synthetic --set synthetic.frames=500   # the long drive",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_data_args(p, seq=False, seqs="; default: all (the bundled sample without a root)")
+    p.add_argument("--no-kiss", action="store_true", help="without KISS-ICP")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser(
         "train", help="train the 2D or 3D CAE without labels",
@@ -170,6 +274,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return evaluate.run(args)
 
 
+def cmd_dump_config(args: argparse.Namespace) -> int:
+    from caelo_graph.commands import dump_config
+
+    return dump_config.run(args)
+
+
 def cmd_odom(args: argparse.Namespace) -> int:
     from caelo_graph.commands import odom
 
@@ -180,6 +290,12 @@ def cmd_match(args: argparse.Namespace) -> int:
     from caelo_graph.commands import match
 
     return match.run(args, _Bar)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from caelo_graph.commands import compare
+
+    return compare.run(args, _Bar)
 
 
 def cmd_train(args: argparse.Namespace) -> int:

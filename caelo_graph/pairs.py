@@ -74,3 +74,68 @@ def summarize_pairs(rows: list[dict[str, Any]], name: str, max_gap: int) -> dict
     ]
     out["note"] = "RTE/RRE are means over successful pairs (RTE < 0.5 m, RRE < 1 deg), as in the paper's Table 3"
     return out
+
+
+MEANS_OVER_SUCCESSES = ("rte_mean_m", "rre_mean_deg", "rre_geodesic_mean_deg")
+MEANS_OVER_PAIRS = ("inlier_ratio_pct", "iterations_mean", "ransac_ms_mean")
+
+
+def keypoint_repeatability(seq: Sequence, cfg: PipelineConfig, radius_m: float = 0.5) -> float | None:
+    """Mean over consecutive pairs of the share of frame i's keypoints that land, moved by the
+    ground-truth relative pose, within ``radius_m`` of one of frame i+1's keypoints (0 for a pair
+    with no keypoints on either side). None for fewer than two frames or no ground truth."""
+    from scipy.spatial import cKDTree
+
+    from caelo_graph import se3
+    from caelo_graph.stages import build_detector
+
+    if seq.gt_poses is None or len(seq) < 2:
+        return None
+    det = build_detector(cfg)
+    kps = [det.detect(seq[i])[0].xyz for i in range(len(seq))]
+    shares = []
+    for i in range(len(seq) - 1):
+        a, b = kps[i], kps[i + 1]
+        if len(a) == 0 or len(b) == 0:
+            shares.append(0.0)
+            continue
+        T_b_a = se3.relative(seq.gt_poses[i + 1], seq.gt_poses[i])
+        d, _ = cKDTree(b).query(se3.transform_points(T_b_a, a))
+        shares.append(float(np.mean(d < radius_m)))
+    return float(np.mean(shares))
+
+
+def pool_summaries(results: list[dict[str, Any]], max_gap: int) -> dict[str, Any]:
+    """:func:`caelo_graph.pairs.match_pairs` summaries of several sequences pooled as one set of pairs.
+
+    Success % over all pairs; RTE/RRE means over the successful pairs of all sequences (each
+    sequence's mean weighted by its number of successes); inlier ratio, iterations and RANSAC ms
+    over all pairs (weighted by pairs). Overall and per gap 1..``max_gap``.
+    """
+
+    def pool(sel: list[dict[str, Any]]) -> dict[str, Any]:
+        n = sum(s["pairs"] for s in sel)
+        ok = [round(s["success_pct"] * s["pairs"] / 100.0) if s["pairs"] else 0 for s in sel]
+        n_ok = sum(ok)
+
+        def weighted(key: str, weights: list[int]) -> float | None:
+            parts = [(s.get(key), w) for s, w in zip(sel, weights) if w]
+            if not parts or any(v is None for v, _ in parts):
+                return None
+            return sum(v * w for v, w in parts) / sum(w for _, w in parts)
+
+        pairs = [s["pairs"] for s in sel]
+        return {
+            "pairs": n,
+            "successes": n_ok,
+            "success_pct": 100.0 * n_ok / n if n else None,
+            **{key: weighted(key, ok) for key in MEANS_OVER_SUCCESSES},
+            **{key: weighted(key, pairs) for key in MEANS_OVER_PAIRS},
+        }
+
+    out = {"sequences": [r["sequence"] for r in results], **pool(results)}
+    out["per_gap"] = {str(k): pool([r["per_gap"][str(k)] for r in results if str(k) in r["per_gap"]])
+                      for k in range(1, max_gap + 1)}
+    out["note"] = ("RTE/RRE: means over the successful pairs of all sequences; inlier ratio, iterations: "
+                   "over all pairs")
+    return out

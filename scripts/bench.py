@@ -31,7 +31,7 @@ The peers' torch runs with ``--threads`` (default: the machine's cores); ours wi
 ``model.frame_workers`` front ends at once x ``model.threads`` torch threads each (default on 2
 cores: 2 x 1; ``--set model.frame_workers=1`` gives the serial loop). The stage times of
 concurrent front ends overlap, so they sum to more than the wall time. KITTI metrics are in the
-camera frame, as the devkit's. See ``scripts/peers.py`` for the peers' settings.
+camera frame, as the devkit's. See ``caelo_graph/baselines.py`` for the peers' settings.
 """
 
 from __future__ import annotations
@@ -48,8 +48,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 STAGES: list[tuple[str, str]] = [
     ("load", "load (read / ray cast)"),
@@ -117,7 +115,7 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
     """Our odometry on ``seq``, streamed: stage ms/frame, frames/s, peak memory, metrics."""
     import tracemalloc
 
-    from peers import trajectory_metrics
+    from caelo_graph.baselines import trajectory_metrics
 
     from caelo_graph.pipeline import Odometry, frame_workers, torch_threads
 
@@ -173,7 +171,7 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
 
 
 def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any]:
-    from peers import (
+    from caelo_graph.baselines import (
         FpfhParams,
         consecutive_pairs,
         kiss_icp_odometry,
@@ -258,7 +256,7 @@ def print_report(res: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from peers import add_common_args
+    from caelo_graph.cli import add_data_args as add_common_args
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

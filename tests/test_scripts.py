@@ -1,94 +1,99 @@
-"""Smoke tests of the benchmark scripts (``scripts/``): they start, and the peers' functions run.
+"""Smoke tests of the scripts that stay in ``scripts/`` (benchmarks and one-off tools): each starts,
+and each runs to the end on 2-3 frames (or a tiny chain) and writes what it says it writes.
 
-Light on purpose (a few frames of the bundled sample); the figures themselves are benchmark output.
+Light on purpose; the figures themselves are benchmark output. The peers moved into the package
+(``caelo_graph.baselines``, tested in ``test_baselines.py``); ``import_keras_weights.py`` is run by
+``test_keras_port.py``.
 """
 
 from __future__ import annotations
 
-import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from caelo_graph import se3
-from caelo_graph.config import load_config
-from caelo_graph.io.datasets import open_sequence
-
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+STAYING = ["bench", "bench_backend", "bench_description", "import_keras_weights", "make_sample", "memory_scale"]
 
 
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"_script_{name}", SCRIPTS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up here
-    sys.path.insert(0, str(SCRIPTS))
-    try:
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(str(SCRIPTS))
-    return mod
+def run_script(name: str, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    res = subprocess.run([sys.executable, str(SCRIPTS / f"{name}.py"), *args], check=False,
+                         capture_output=True, text=True, timeout=600, cwd=cwd)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "Traceback" not in res.stderr
+    return res
 
 
-@pytest.fixture(scope="module")
-def peers():
-    return _load("peers")
+def test_scripts_folder_holds_only_the_tested_scripts() -> None:
+    assert sorted(p.stem for p in SCRIPTS.glob("*.py")) == sorted(STAYING)
 
 
-@pytest.fixture(scope="module")
-def sample3():
-    return open_sequence(None, load_config(), None, slice(0, 3))
+def test_no_script_edits_sys_path() -> None:
+    for p in SCRIPTS.glob("*.py"):
+        assert "sys.path" not in p.read_text(), p.name
 
 
-@pytest.mark.parametrize("script", ["bench", "peers", "eval_odometry", "memory_scale"])
+@pytest.mark.parametrize("script", STAYING)
 def test_help(script: str) -> None:
-    out = subprocess.run([sys.executable, str(SCRIPTS / f"{script}.py"), "--help"], check=False,
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
+    out = run_script(script, "--help")
+    assert out.stdout.startswith("usage:")
+
+
+@pytest.mark.parametrize("script", ["bench", "memory_scale"])
+def test_help_shares_the_data_options(script: str) -> None:
+    out = run_script(script, "--help")
     assert "--set" in out.stdout and "--frames" in out.stdout and "--seq" in out.stdout
 
 
-def test_consecutive_pairs_follow_match_protocol(peers) -> None:
-    pairs = peers.consecutive_pairs(5, 2)
-    assert pairs == [(0, 1), (1, 2), (2, 3), (3, 4), (0, 2), (1, 3), (2, 4)]
-    with pytest.raises(ValueError):
-        peers.consecutive_pairs(5, 0)
+def test_bench_on_three_frames(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    res = run_script("bench", "--frames", "0:3", "--synthetic-frames", "0", "--max-gap", "1",
+                     "--split-frames", "1", "--threads", "1", "--json", str(out))
+    d = json.loads(out.read_text())
+    (name, ds), = d["datasets"].items()
+    assert name == "00" and ds["frames"] == 3
+    assert ds["ours"]["frames_per_second"] > 0 and ds["ours"]["metrics"]["frames"] == 3
+    assert ds["kiss_icp"]["frames_per_second"] > 0 and ds["kiss_icp"]["metrics"]["frames"] == 3
+    assert ds["ours_match"]["pairs"] == 2 and ds["fpfh_ransac"]["pairs"] == 2
+    assert "fps_ours_over_kiss" in ds["ratios"]
+    assert "KISS-ICP" in res.stdout and "FPFH+RANSAC" in res.stdout
 
 
-def test_feature_matches_mutual(peers) -> None:
-    src = np.array([[0.0], [1.0], [5.0]])
-    tgt = np.array([[0.1], [4.0]])
-    one_way = peers._feature_matches(src, tgt, mutual=False)
-    np.testing.assert_array_equal(one_way, [[0, 0], [1, 0], [2, 1]])
-    mutual = peers._feature_matches(src, tgt, mutual=True)
-    np.testing.assert_array_equal(mutual, [[0, 0], [2, 1]])
+def test_memory_scale_on_three_frames(tmp_path: Path) -> None:
+    out = tmp_path / "mem.json"
+    res = run_script("memory_scale", "--frames", "3", "--every", "1", "--mark", "2", "--json", str(out))
+    d = json.loads(out.read_text())
+    assert d["sequence"] == "synthetic" and d["frames"] == 3 and len(d["progress"]) == 3
+    assert d["at_mark"]["frames"] == 2 and d["after_backend"]["peak_rss_mb"] > 0
+    assert "after 3 frames" in res.stdout
 
 
-def test_kiss_icp_follows_ground_truth(peers, sample3) -> None:
-    poses, fps = peers.run_kiss_icp(sample3)
-    assert poses.shape == (3, 4, 4) and fps > 0
-    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)
-    gt = sample3.gt_poses
-    est_rel = se3.relative(poses[0], poses[-1])
-    gt_rel = se3.relative(gt[0], gt[-1])
-    assert np.linalg.norm(gt_rel[:3, 3]) > 1.0  # the car moves
-    assert np.linalg.norm(est_rel[:3, 3] - gt_rel[:3, 3]) < 0.3
+def test_bench_backend_on_a_short_chain(tmp_path: Path) -> None:
+    out = tmp_path / "backend.json"
+    run_script("bench_backend", "--frames", "30", "--keyframe-every", "8", "--json", str(out))
+    d = json.loads(out.read_text())
+    assert d["frames"] == 30 and d["keyframe_edges"] > 0
+    # iSAM2 fed frame by frame ends where the batch solve does (a sanity check, not a figure)
+    assert d["isam2_vs_batch_max_m"] < 0.05
 
 
-def test_fpfh_ransac_on_three_frames(peers, sample3) -> None:
-    pairs = peers.consecutive_pairs(len(sample3), 1)
-    res = peers.run_fpfh_ransac(sample3, pairs)
-    assert res["pairs"] == 2 and res["per_gap"]["1"]["pairs"] == 2
-    assert 0.0 < res["inlier_ratio_pct"] <= 100.0
-    assert res["matches_mean"] > 100
-    assert res["frames_per_second"] > 0 and res["pairs_per_second"] > 0
-    # success: RTE < 0.5 m and RRE < 1 deg; each failed pair's own figures say it failed
-    failed = res["failed_pairs"]
-    assert all(f["rte_m"] >= 0.5 or f["rre_deg"] >= 1.0 for f in failed), failed
-    assert {(f["i"], f["j"]) for f in failed} <= set(pairs)
-    n_failed = len(failed)
-    assert res["success_pct"] == pytest.approx(100.0 * (2 - n_failed) / 2)
-    # A consecutive KITTI pair at 0.5 m voxels is easy for FPFH: at least one succeeds.
-    assert n_failed < 2
+@pytest.mark.shared
+def test_bench_description_on_one_scan(shared_kitti_root: Path) -> None:
+    res = run_script("bench_description", "--kitti-root", str(shared_kitti_root), "--seq", "01",
+                     "--frame", "0", "--keypoints", "64", "--threads", "1", "--repeats", "1", "--skip-dense")
+    assert "64 keypoints" in res.stdout and "patches" in res.stdout
+
+
+@pytest.mark.shared
+def test_make_sample_on_three_frames(shared_kitti_root: Path, tmp_path: Path) -> None:
+    from caelo_graph.io.kitti import KittiSequence
+
+    out = tmp_path / "sample"
+    run_script("make_sample", "--kitti-root", str(shared_kitti_root), "--seq", "01", "--frames", "0:3",
+               "--out", str(out))
+    seq = KittiSequence(out, "01", vertical_correction_deg=0.0)
+    assert len(seq) == 3 and seq.gt_poses.shape == (3, 4, 4)
+    assert len(seq[2].points) > 1000

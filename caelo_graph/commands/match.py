@@ -1,4 +1,5 @@
-"""``caelo-graph match``: the paper's Table 3 protocol on a sequence, printed and optionally as JSON."""
+"""``caelo-graph match``: the paper's Table 3 protocol on one sequence (``--seq``) or several
+(``--seqs``, pooled per gap), printed and optionally as JSON."""
 
 from __future__ import annotations
 
@@ -8,11 +9,19 @@ import os
 from pathlib import Path
 from typing import Any
 
-from caelo_graph.commands.common import config_from_args
-from caelo_graph.errors import OutputError
-from caelo_graph.io.datasets import open_sequence, parse_frames
-from caelo_graph.io.files import write_text_atomic
+import numpy as np
 
+from caelo_graph.commands.common import command_line
+from caelo_graph.config import PipelineConfig, load_config
+from caelo_graph.errors import ConfigError, OutputError, WeightsError
+from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
+from caelo_graph.io.kitti import has_gt_artifacts
+from caelo_graph.pairs import keypoint_repeatability, pool_summaries
+
+# ``--weights authors``: the authors' Keras weights as scripts/import_keras_weights.py ports them
+# (into anchors_ported/ of the working folder), with the patch layout their 3D CAE was trained on.
+AUTHORS_DIR = Path("anchors_ported")
+AUTHORS_SETTINGS = ("description.patch_layout=wrapped", "description.max_voxels=496")
 
 def check_output_file(path: Path, option: str) -> Path:
     """A file the command will write: not a folder, in a folder that exists and is writable."""
@@ -27,26 +36,153 @@ def check_output_file(path: Path, option: str) -> Path:
     return path
 
 
-def run(args: argparse.Namespace, bar_cls: Any) -> int:
+def weights_overrides(spec: str | None) -> list[str]:
+    """``--weights``: ``ours`` (the shipped), ``authors`` (the ported Keras weights and their patch
+    layout) or ``PATH2D,PATH3D``, as config overrides (``--set`` given after them still wins)."""
+    if spec is None:
+        return []
+    if spec == "ours":
+        return ["model.cae2d=cae2d.pt", "model.cae3d=cae3d.pt"]
+    if spec == "authors":
+        return [f"model.cae2d={AUTHORS_DIR / 'cae2d_authors.pt'}",
+                f"model.cae3d={AUTHORS_DIR / 'cae3d_authors.pt'}", *AUTHORS_SETTINGS]
+    parts = [p.strip() for p in spec.split(",")]
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"--weights: expected ours, authors or PATH2D,PATH3D, got '{spec}'")
+    return [f"model.cae2d={parts[0]}", f"model.cae3d={parts[1]}"]
+
+
+def checked_weights(cfg: PipelineConfig, spec: str | None) -> dict[str, Any]:
+    """The weights files the run loads (path, size, SHA-256), each checked to exist before any scan."""
+    from caelo_graph.outputs import resolved_weights
+
+    resolved, record = resolved_weights(cfg)
+    for net in ("cae2d", "cae3d"):
+        path = Path(getattr(resolved.model, net))
+        if not path.is_file():
+            hint = ("; port them first: python scripts/import_keras_weights.py (writes anchors_ported/ "
+                    "at the repository root; run match from there)") if spec == "authors" else ""
+            raise WeightsError(f"{net} weights {path}: file not found{hint}")
+    return {"spec": spec or "config", **record}
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def gap_table(res: dict[str, Any]) -> str:
+    """Per gap and overall: pairs, success %, RTE, RRE (geodesic), inlier %, iterations."""
+    rows = [f"{'gap':>5} {'pairs':>6} {'success%':>9} {'RTE m':>8} {'RRE deg':>8} {'geo deg':>8} "
+            f"{'inlier%':>8} {'iters':>7}"]
+    for k, s in [*res["per_gap"].items(), ("all", res)]:
+        rows.append(
+            f"{k:>5} {s['pairs']:>6} {_fmt(s['success_pct'], '.1f'):>9} {_fmt(s['rte_mean_m'], '.3f'):>8} "
+            f"{_fmt(s['rre_mean_deg'], '.3f'):>8} {_fmt(s['rre_geodesic_mean_deg'], '.3f'):>8} "
+            f"{_fmt(s['inlier_ratio_pct'], '.1f'):>8} {_fmt(s['iterations_mean'], '.1f'):>7}"
+        )
+    return "\n".join(rows)
+
+
+def _sequence_names(args: argparse.Namespace, cfg: PipelineConfig) -> list[str]:
+    """``--seqs``: the names given, ``all`` expanded to every sequence under the KITTI root."""
+    from caelo_graph.io.kitti import available_sequences, resolve_root
+
+    names: list[str] = []
+    for name in args.seqs:
+        if name == "all":
+            names += available_sequences(resolve_root(args.kitti_root, cfg.data.kitti_root))
+        else:
+            names.append(name)
+    if not names:
+        raise ConfigError("--seqs all: no sequences under the KITTI root")
+    return list(dict.fromkeys(names))
+
+
+def _match_one(seq: Sequence, cfg: PipelineConfig, max_gap: int, bar_cls: Any, progress: bool) -> dict[str, Any]:
     from caelo_graph.pairs import match_pairs
 
-    cfg = config_from_args(args)
-    json_path = check_output_file(args.json, "--json") if args.json else None
-    seq = open_sequence(args.seq, cfg, args.kitti_root, parse_frames(args.frames))
-    bar = bar_cls(len(seq), "features", "frame", not args.no_progress)
+    bar = bar_cls(len(seq), f"{seq.name} features", "frame", progress)
     try:
-        res = match_pairs(seq, cfg, args.max_gap, on_frame=lambda i: bar.update(1))
+        return match_pairs(seq, cfg, max_gap, on_frame=lambda i: bar.update(1))
     finally:
         bar.close()
-    fmt = lambda v, f: "n/a" if v is None else format(v, f)  # noqa: E731
+
+
+def run(args: argparse.Namespace, bar_cls: Any) -> int:
+    from caelo_graph.io.files import write_text_atomic
+
+    spec = getattr(args, "weights", None)
+    cfg = load_config(getattr(args, "config", None), [*weights_overrides(spec), *getattr(args, "set", [])])
+    json_path = check_output_file(args.json, "--json") if args.json else None
+    weights = checked_weights(cfg, spec)
+    frames = parse_frames(args.frames)
+    if getattr(args, "seqs", None):
+        return _run_many(args, cfg, frames, weights, json_path, bar_cls)
+    seq = open_sequence(args.seq, cfg, args.kitti_root, frames)
+    res = _match_one(seq, cfg, args.max_gap, bar_cls, not args.no_progress)
+    if getattr(args, "repeatability", False):
+        res["repeatability_pct"] = _pct(keypoint_repeatability(seq, cfg))
+    res["weights"] = weights
     print(f"sequence {seq.name}: {res['pairs']} pairs, gaps 1..{args.max_gap}")
-    print(f"{'gap':>5} {'pairs':>6} {'success%':>9} {'RTE m':>8} {'RRE deg':>8} {'inlier%':>8} {'iters':>7}")
-    for k, s in [*res["per_gap"].items(), ("all", res)]:
-        print(f"{k:>5} {s['pairs']:>6} {fmt(s['success_pct'], '.1f'):>9} {fmt(s['rte_mean_m'], '.3f'):>8} "
-              f"{fmt(s['rre_mean_deg'], '.3f'):>8} {fmt(s['inlier_ratio_pct'], '.1f'):>8} {fmt(s['iterations_mean'], '.1f'):>7}")
+    print(gap_table(res))
     if res["failed_pairs"]:
         print("failed pairs: " + ", ".join(f"({p['i']},{p['j']})" for p in res["failed_pairs"]))
+    if "repeatability_pct" in res:
+        print(f"keypoint repeatability {_fmt(res['repeatability_pct'], '.1f')} %")
     if json_path is not None:
         write_text_atomic(json_path, json.dumps(res, indent=2) + "\n")
+        print(f"wrote {json_path}")
+    return 0
+
+
+def _pct(share: float | None) -> float | None:
+    return None if share is None else 100.0 * share
+
+
+def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | None,
+              weights: dict[str, Any], json_path: Path | None, bar_cls: Any) -> int:
+    from caelo_graph.io.files import write_text_atomic
+
+    # Every sequence is opened (and so checked) before the first one is matched.
+    seqs = [open_sequence(name, cfg, args.kitti_root, frames) for name in _sequence_names(args, cfg)]
+    per_seq: dict[str, dict[str, Any]] = {}
+    for seq in seqs:
+        res = _match_one(seq, cfg, args.max_gap, bar_cls, not args.no_progress)
+        if args.repeatability:
+            res["repeatability_pct"] = _pct(keypoint_repeatability(seq, cfg))
+        per_seq[seq.name] = res
+        g1 = res["per_gap"]["1"]
+        rep = (f", repeatability {_fmt(res['repeatability_pct'], '.1f')} %"
+               if "repeatability_pct" in res else "")
+        print(f"sequence {seq.name}: {res['pairs']} pairs, success {_fmt(res['success_pct'], '.1f')} %, "
+              f"RTE {_fmt(res['rte_mean_m'], '.3f')} m, RRE {_fmt(res['rre_mean_deg'], '.3f')} deg, "
+              f"inliers {_fmt(res['inlier_ratio_pct'], '.1f')} %, iterations {_fmt(res['iterations_mean'], '.1f')}, "
+              f"gap-1 success {_fmt(g1['success_pct'], '.1f')} %{rep}", flush=True)
+    out: dict[str, Any] = {"command": command_line(), "weights": weights, "max_gap": args.max_gap,
+                           "sequences": per_seq, "pooled": {}}
+    artifact = {seq.name: has_gt_artifacts(seq) for seq in seqs}
+    for name, res in per_seq.items():
+        res["gt_artifact"] = artifact[name]
+    groups = {
+        "clean": [r for n, r in per_seq.items() if not artifact[n]],
+        "gt_artifact": [r for n, r in per_seq.items() if artifact[n]],
+    }
+    labels = {"clean": "clean sequences", "gt_artifact": "sequences with ground-truth artifacts"}
+    for group, results in groups.items():
+        if not results:
+            continue
+        pooled = pool_summaries(results, args.max_gap)
+        out["pooled"][group] = pooled
+        print(f"\npooled, {labels[group]} ({' '.join(pooled['sequences'])}): {pooled['note']}")
+        print(gap_table(pooled))
+    if args.repeatability:
+        reps = [r["repeatability_pct"] for r in per_seq.values() if r.get("repeatability_pct") is not None]
+        out["repeatability_mean_pct"] = float(np.mean(reps)) if reps else None
+        print(f"\nkeypoint repeatability, mean over the {len(reps)} sequences: "
+              f"{_fmt(out['repeatability_mean_pct'], '.1f')} %")
+    print("paper (Table 3, CAE+CAE, KITTI 00-10, gap 1): success 99.80 %, RTE 0.054 m, RRE 0.178 deg, "
+          "inliers 65.7 %, 100.8 iterations")
+    if json_path is not None:
+        write_text_atomic(json_path, json.dumps(out, indent=2) + "\n")
         print(f"wrote {json_path}")
     return 0

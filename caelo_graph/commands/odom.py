@@ -1,136 +1,110 @@
-"""``caelo-graph odom``: open the data, check the output folder, run the odometry, write the results."""
+"""``caelo-graph odom``: open the data, then :func:`caelo_graph.outputs.run_to_folder` (one
+sequence) or :mod:`caelo_graph.batch` (several); report.
+
+The data is a KITTI sequence (``--kitti-root``/``--seq``), the synthetic drive, or a PATH (a KITTI
+tree, a ROS 1/2 bag, a folder of scans) whose dataloader :func:`caelo_graph.io.datasets.guess_dataloader`
+picks. Outputs: ``poses.txt``/``poses_f2f.txt`` (KITTI format) and ``poses_tum.txt`` (TUM, with the
+scans' stamps) in the camera frame when a KITTI calibration is known, else the sensor's frame
+(``metrics.json`` -> ``pose_frame``); ``map.ply`` (the scans fused with the final poses in a streamed
+voxel map, :mod:`caelo_graph.io.maps`); ``keyframes.txt``, ``config.yaml``, ``metrics.json``,
+``trajectory.png``.
+"""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
+import logging
 import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from caelo_graph.commands.common import StopSignals, command_line, format_metrics
+from caelo_graph.config import PipelineConfig, load_config
+from caelo_graph.io.datasets import open_sequence, parse_frames
 
-from caelo_graph import se3
-from caelo_graph.commands.common import StopSignals, command_line, config_from_args, format_metrics
-from caelo_graph.config import PipelineConfig, dump_config
-from caelo_graph.errors import CaeloError
-from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
-from caelo_graph.io.files import write_text_atomic
-from caelo_graph.io.results import ResultsFolder
+log = logging.getLogger(__name__)
+
+VC_KEY = "data.vertical_correction_deg"
 
 
-def to_output_frame(seq: Sequence, poses_lidar: np.ndarray) -> np.ndarray:
-    """KITTI sequences are written in the camera frame (the benchmark's); synthetic in its LiDAR frame."""
-    to_camera = getattr(seq, "to_camera", None)
-    return to_camera(poses_lidar) if to_camera is not None else poses_lidar
+def odom_config(args: argparse.Namespace, extra: list[str] = ()) -> PipelineConfig:  # type: ignore[assignment]
+    """``--config``, then the ``--sensor`` preset, then ``--set``, then ``extra``, validated."""
+    preset: list[str] = []
+    if getattr(args, "sensor", None):
+        from caelo_graph.sensors import projection_overrides
+
+        preset = projection_overrides(args.sensor)
+    return load_config(getattr(args, "config", None), [*preset, *getattr(args, "set", []), *extra])
 
 
-def gt_output_frame(seq: Sequence) -> np.ndarray | None:
-    cam = getattr(seq, "gt_poses_camera", None)
-    return cam if cam is not None else seq.gt_poses
+def explicit_vertical_correction(args: argparse.Namespace, cfg: PipelineConfig) -> float | None:
+    """``data.vertical_correction_deg`` when the user set it, else None (KITTI's default then
+    applies to KITTI trees only). Set means: named by ``--set`` (any value, 0.22 too), or given by
+    the ``--config`` file with a value other than the default (a copy of configs/default.yaml,
+    which names every key, does not turn KITTI's fix on for a bag)."""
+    from caelo_graph.config import DataConfig
 
-
-def sequence_inputs(seq: Sequence) -> list[Path]:
-    """The files and folders a sequence reads (``--out`` may not be one of them or above one)."""
-    root = getattr(seq, "root", None)
-    if root is None:
-        return []
-    root = Path(root)
-    return [root / "sequences" / seq.name, root / "poses" / f"{seq.name}.txt"]
-
-
-def resolved_weights(cfg: PipelineConfig) -> tuple[PipelineConfig, dict[str, Any]]:
-    """The config with ``model.cae2d/cae3d`` as the absolute paths that are loaded, and a record
-    of them (path, size, SHA-256) for metrics.json."""
-    from caelo_graph.models.loading import resolve_weights, weights_record
-
-    p2, p3 = resolve_weights(cfg.model.cae2d), resolve_weights(cfg.model.cae3d)
-    model = dataclasses.replace(cfg.model, cae2d=str(p2), cae3d=str(p3))
-    return dataclasses.replace(cfg, model=model), {"cae2d": weights_record(p2), "cae3d": weights_record(p3)}
-
-
-def write_run_outputs(
-    folder: Path, seq: Sequence, cfg: PipelineConfig, result: Any, command: str = "",
-    weights: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Write poses.txt, poses_f2f.txt, keyframes.txt, config.yaml, metrics.json, trajectory.png
-    into ``folder`` (a results folder's staging folder). Returns the metrics."""
-    from caelo_graph.evaluation import evaluate
-    from caelo_graph.io.poses import write_kitti_poses
-    from caelo_graph.viz import plot_trajectory
-
-    est = to_output_frame(seq, result.poses)
-    est_f2f = to_output_frame(seq, result.poses_f2f)
-    write_kitti_poses(folder / "poses.txt", est)
-    write_kitti_poses(folder / "poses_f2f.txt", est_f2f)
-    write_text_atomic(folder / "keyframes.txt", "\n".join(str(k) for k in result.keyframes) + "\n")
-    dump_config(cfg, folder / "config.yaml")
-    metrics: dict[str, Any] = {"sequence": seq.name, "frames": len(result.poses), "command": command}
-    if weights:
-        metrics["weights"] = weights
-    gt = gt_output_frame(seq)
-    if gt is not None:
-        gt = gt[: len(est)]
-        metrics.update(evaluate(gt, est).to_dict())
-        metrics["f2f_trajectory"] = evaluate(gt, est_f2f).to_dict()
-    else:
-        metrics["note"] = "no ground truth for this sequence"
-    metrics["frame_to_frame"] = result.f2f_stats()
-    write_text_atomic(folder / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    # poses.txt starts at the identity (pure odometry); the plot starts it at the GT's first pose.
-    anchor = gt[0] @ se3.inverse(est[0]) if gt is not None else np.eye(4)
-    plot_trajectory(
-        folder / "trajectory.png", anchor @ est, gt, result.keyframes,
-        title=f"seq {seq.name}: {result.backend} back end, {len(est)} frames",
-        extra={"frame-to-frame": anchor @ est_f2f},
-    )
-    return metrics
+    if any(item.split("=", 1)[0].strip() == VC_KEY for item in getattr(args, "set", []) or []):
+        return cfg.data.vertical_correction_deg
+    if getattr(args, "config", None) and cfg.data.vertical_correction_deg != DataConfig().vertical_correction_deg:
+        return cfg.data.vertical_correction_deg
+    return None
 
 
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
-    from caelo_graph.pipeline import Odometry
-    from caelo_graph.pipeline import run as run_odometry
+    from caelo_graph.outputs import run_to_folder
+    from caelo_graph.sensors import ring_warning
 
-    cfg = config_from_args(args, [f"backend.kind={args.backend}"] if args.backend else [])
-    seq = open_sequence(args.seq, cfg, args.kitti_root, parse_frames(args.frames))
-    out_cfg, weights = resolved_weights(cfg)
-    inputs = sequence_inputs(seq) + [Path(out_cfg.model.cae2d), Path(out_cfg.model.cae3d)]
-    if getattr(args, "config", None):
-        inputs.append(Path(args.config))
-    folder = ResultsFolder.open(args.out, seq.name, inputs, overwrite=args.overwrite)
-    try:
-        with StopSignals() as stop:
-            odo = Odometry(cfg)
-            print(f"caelo-graph odom: sequence {seq.name}, {len(seq)} scans, back end {cfg.backend.kind} "
-                  f"-> {folder.path}", file=sys.stderr)
-            if stop.requested:
-                raise CaeloError(f"{stop.name()} before the first frame: nothing written")
-            bar = bar_cls(len(seq), "odom", "frame", not args.no_progress)
+    seqs = args.seq if isinstance(args.seq, list) else ([args.seq] if args.seq else [])
+    if len(seqs) > 1 or getattr(args, "ray", None) or getattr(args, "resume", False):
+        return run_batch_command(args, bar_cls, seqs)
+    cfg = odom_config(args, [f"backend.kind={args.backend}"] if args.backend else [])
+    path = getattr(args, "path", None)
+    seq = open_sequence(
+        seqs[0] if seqs else None, cfg, args.kitti_root, parse_frames(args.frames), path=path,
+        dataloader=getattr(args, "dataloader", None), topic=getattr(args, "topic", None),
+        vertical_correction_deg=explicit_vertical_correction(args, cfg),
+    )
+    warning = ring_warning(cfg.projection)
+    if warning:
+        log.warning("%s", warning)
+    rings = getattr(seq, "ring_count", None)
+    if rings and rings != cfg.projection.beams:
+        log.warning("%s: the data's ring field has %d rings, the projection %d beams; pass --sensor "
+                    "(e.g. VLP-16, HDL-32E, OS1-128) or --set projection.beams=...", seq.name, rings,
+                    cfg.projection.beams)
+    info: dict[str, Any] = {"vertical_correction_deg": getattr(seq, "vertical_correction_deg", None)}
+    if path is not None:
+        info["input"] = str(Path(path).expanduser().resolve())
+    if getattr(seq, "topic", None):
+        info["topic"] = seq.topic
+    if getattr(args, "sensor", None):
+        info["sensor"] = args.sensor
+    bar: Any = None
 
-            def on_frame(index: int, info: dict[str, Any]) -> None:
-                bar.update(1, kf=info["keyframes"], failed=info["failed"])
-                if stop.requested:
-                    raise KeyboardInterrupt  # pipeline.run stops and finishes with the frames so far
+    def on_start(folder: Path) -> None:
+        nonlocal bar
+        print(f"caelo-graph odom: sequence {seq.name}, {len(seq)} scans, back end {cfg.backend.kind} "
+              f"-> {folder}", file=sys.stderr)
+        bar = bar_cls(len(seq), "odom", "frame", not args.no_progress)
 
-            try:
-                result = run_odometry(seq, cfg, on_frame=on_frame, odometry=odo)
-            finally:
+    def on_frame(index: int, state: dict[str, Any]) -> None:
+        bar.update(1, kf=state["keyframes"], failed=state["failed"])
+
+    with StopSignals() as stop:
+        try:
+            run = run_to_folder(
+                seq, cfg, args.out, overwrite=args.overwrite, config_file=getattr(args, "config", None),
+                map_voxel=getattr(args, "map_voxel", 0.2), info=info, command=command_line(),
+                on_start=on_start, on_frame=on_frame, should_stop=lambda: stop.requested,
+            )
+        finally:
+            if bar is not None:
                 bar.close()
-            # From here on a signal is only noted: the outputs are written whatever happens.
-            interrupted = result.interrupted or stop.requested
-            if interrupted and not result.interrupted:
-                result = dataclasses.replace(result, interrupted=True)
-            stage = folder.staging()
-            metrics = write_run_outputs(stage, seq, out_cfg, result, command_line(), weights)
-            folder.commit("interrupted" if interrupted else "complete",
-                          {"sequence": seq.name, "frames": len(result.poses), "command": command_line()})
-    except BaseException:
-        folder.abandon()
-        raise
-    if interrupted:
+    result, metrics = run.result, run.metrics
+    if run.interrupted:
         why = stop.name() or "interrupted"
-        print(f"{why}: wrote the {len(result.poses)} frames done so far to {folder.path}", file=sys.stderr)
+        print(f"{why}: wrote the {len(result.poses)} frames done so far to {run.folder}", file=sys.stderr)
     stats = metrics["frame_to_frame"]
     print(f"sequence {seq.name}: {len(result.poses)} frames, {len(result.keyframes)} keyframes, "
           f"{len(result.failed_frames)} failed pairs, {result.frames_per_second:.2f} frames/s")
@@ -138,5 +112,80 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         print(format_metrics(metrics))
     if stats["flags"]:
         print(f"  marked frames: {stats['flags']}")
-    print(f"outputs: {folder.path}")
-    return stop.exit_code if interrupted else 0
+    print(f"outputs: {run.folder}")
+    return stop.exit_code if run.interrupted else 0
+
+
+def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -> int:
+    """Several sequences: one results folder each under ``--out``, then ``--out/summary.json``.
+    Exit code 1 when any sequence failed (each failure is in the summary with its error)."""
+    from caelo_graph import batch
+    from caelo_graph.errors import ConfigError
+    from caelo_graph.io.results import ResultsFolder
+
+    if getattr(args, "path", None):
+        raise ConfigError("several sequences come from --kitti-root/--seq, not PATH")
+    if not seqs:
+        raise ConfigError("--ray / --resume need the sequences: --seq 00 01 ...")
+    if len(set(seqs)) != len(seqs):
+        raise ConfigError(f"--seq names a sequence twice: {' '.join(seqs)}")
+    sets = [*(args.set or []), *([f"backend.kind={args.backend}"] if args.backend else [])]
+    load_config(getattr(args, "config", None), sets)  # every value checked before anything runs
+    root = ResultsFolder.open(args.out, "batch", overwrite=args.overwrite or args.resume)
+    tasks, skipped = [], []
+    for s in seqs:
+        out = root.path / s
+        if args.resume and batch.is_complete(out):
+            skipped.append(s)
+            continue
+        tasks.append(batch.SequenceTask(s, str(out), args.kitti_root, args.frames, getattr(args, "config", None),
+                                        tuple(sets), overwrite=True))
+    if skipped:
+        print(f"caelo-graph odom: --resume: skipped {len(skipped)} complete sequence(s): {' '.join(skipped)}",
+              file=sys.stderr)
+    mode = f"Ray ({args.ray})" if args.ray else "one after another"
+    print(f"caelo-graph odom: {len(tasks)} sequence(s), {mode} -> {root.path}", file=sys.stderr)
+    bar = bar_cls(len(tasks), "sequences", "seq", not args.no_progress)
+    frames_bar = bar_cls(None, "frames", "frame", not args.no_progress and not args.ray)
+
+    def on_done(r: batch.TaskResult) -> None:
+        bar.update(1, last=f"{r.seq} {'ok' if r.ok else 'failed'}")
+        if not r.ok:
+            print(f"caelo-graph odom: sequence {r.seq} failed: {r.error}", file=sys.stderr)
+
+    try:
+        with StopSignals() as stop:
+            results = batch.run_batch(tasks, args.ray, on_frame=lambda s, i, st: frames_bar.update(1, seq=s),
+                                      on_done=on_done, should_stop=lambda: stop.requested)
+    except BaseException:
+        root.abandon()
+        raise
+    finally:
+        bar.close()
+        frames_bar.close()
+    done = [batch.TaskResult(s, True, str(root.path / s), _read_metrics(root.path / s)) for s in skipped]
+    everything = sorted(done + results, key=lambda r: seqs.index(r.seq))
+    all_tasks = {t.seq: t for t in tasks}
+    for s in skipped:
+        all_tasks[s] = batch.SequenceTask(s, str(root.path / s), args.kitti_root, args.frames,
+                                          getattr(args, "config", None), tuple(sets))
+    ordered_tasks = [all_tasks[r.seq] for r in everything]
+    summary = batch.pooled_summary(everything, batch.written_trajectories(ordered_tasks, everything))
+    batch.write_summary(root.staging(), summary)
+    root.commit("complete", {"sequences": seqs, "command": command_line()})
+    pooled = summary["pooled"]
+    print(f"{len(summary['sequences'])} sequence(s) done, {len(summary['failed'])} failed")
+    if pooled.get("segments"):
+        print(f"  pooled devkit drift t_err {pooled['t_err_pct']:.3f} %   r_err {pooled['r_err_deg_per_100m']:.4f} deg/100 m")
+    if pooled.get("ate_mean_m") is not None:
+        print(f"  ATE mean over sequences {pooled['ate_mean_m']:.3f} m")
+    print(f"outputs: {root.path} (summary.json)")
+    if stop.requested:
+        return stop.exit_code
+    return 1 if summary["failed"] else 0
+
+
+def _read_metrics(folder: Path) -> dict[str, Any]:
+    import json
+
+    return json.loads((folder / "metrics.json").read_text())

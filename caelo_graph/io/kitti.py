@@ -28,7 +28,7 @@ import logging
 import lzma
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -189,6 +189,46 @@ def _is_sample_root(root: Path) -> bool:
         return False
 
 
+def select_positions(n: int, frames: slice | None, where: os.PathLike | str) -> np.ndarray:
+    """Scan positions ``frames`` selects of ``n`` (``--frames``, a Python slice); one-line errors
+    for a step of 0 or an empty selection."""
+    sel = frames if frames is not None else slice(None)
+    if sel.step == 0:
+        raise ConfigError("--frames: step must not be 0")
+    positions = np.arange(n)[sel]
+    if len(positions) == 0:
+        raise DatasetError(f"{where}: --frames {format_frames(sel)} selects no scans of {n}")
+    return positions
+
+
+def scan_from_file(
+    path: Path, read: Callable[[Path], np.ndarray], index: int, stamp: float, vertical_correction_deg: float
+) -> Scan:
+    """One scan file as a :class:`Scan`: ``read`` gives (N, 4) float32 x, y, z, reflectance.
+
+    A file that cannot be read becomes an empty scan flagged ``"unreadable"`` (with a warning), an
+    empty one is flagged ``"empty"``; points with a non-finite coordinate are dropped (counted in a
+    warning), a non-finite reflectance reads 0; the vertical correction is applied
+    (:func:`correct_vertical_angle`).
+    """
+    flags: tuple[str, ...] = ()
+    try:
+        data = read(path)
+    except DatasetError as err:
+        log.warning("%s; using an empty scan (flagged 'unreadable') in its place", err)
+        data, flags = np.zeros((0, 4), dtype=np.float32), ("unreadable",)
+    if len(data) == 0 and not flags:
+        log.warning("%s: empty scan (0 points)", path)
+        flags = ("empty",)
+    finite = np.all(np.isfinite(data[:, :3]), axis=1)
+    if not finite.all():
+        log.warning("%s: dropped %d NaN or infinite points", path, int((~finite).sum()))
+        data = data[finite]
+    points = correct_vertical_angle(data[:, :3].astype(np.float64), vertical_correction_deg)
+    intensity = np.nan_to_num(data[:, 3], nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+    return Scan(index=index, stamp=stamp, points=points, intensity=intensity, flags=flags)
+
+
 class KittiSequence:
     """A KITTI odometry sequence read lazily: ``len(seq)``, ``seq[i] -> Scan``, ``iter(seq)``.
 
@@ -252,12 +292,7 @@ class KittiSequence:
                 raise PoseFileError(
                     f"{pose_file}: {len(poses_cam)} poses for {len(all_scans)} scans in {velo}"
                 )
-        sel = frames if frames is not None else slice(None)
-        if sel.step == 0:
-            raise ConfigError("--frames: step must not be 0")
-        positions = np.arange(len(all_scans))[sel]
-        if len(positions) == 0:
-            raise DatasetError(f"{velo}: --frames {format_frames(sel)} selects no scans of {len(all_scans)}")
+        positions = select_positions(len(all_scans), frames, velo)
         self.positions = positions
         self._scans = [all_scans[k] for k in positions]
         self._stamps = all_stamps[positions]
@@ -279,24 +314,28 @@ class KittiSequence:
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         i = i % len(self)
-        path = self._scans[i]
-        flags: tuple[str, ...] = ()
-        try:
-            data = read_velodyne(path)
-        except DatasetError as err:
-            log.warning("%s; using an empty scan (flagged 'unreadable') in its place", err)
-            data = np.zeros((0, 4), dtype=np.float32)
-            flags = ("unreadable",)
-        if len(data) == 0 and not flags:
-            log.warning("%s: empty scan (0 points)", path)
-            flags = ("empty",)
-        finite = np.all(np.isfinite(data), axis=1)
-        if not finite.all():
-            log.warning("%s: dropped %d NaN or infinite points", path, int((~finite).sum()))
-            data = data[finite]
-        points = correct_vertical_angle(data[:, :3].astype(np.float64), self.vertical_correction_deg)
-        return Scan(index=i, stamp=float(self._stamps[i]), points=points, intensity=data[:, 3].copy(), flags=flags)
+        return scan_from_file(self._scans[i], read_velodyne, i, float(self._stamps[i]), self.vertical_correction_deg)
 
     def to_camera(self, poses_lidar: np.ndarray) -> np.ndarray:
         """Estimated LiDAR poses -> KITTI camera-frame poses for writing ``poses.txt``."""
         return lidar_to_camera_poses(poses_lidar, self.Tr)
+
+
+# Original KITTI frame numbers whose ground truth has known artifacts (GPS/IMU; the developer set's
+# README, ../shared/data/README.md): 00 frames 0-15, 08 frames 0-9. A run that covers any of them is
+# pooled apart from the clean ones (the bundled sample, 00 frames 16-35, is clean).
+GT_ARTIFACT_FRAMES = {"00": range(0, 16), "08": range(0, 10)}
+
+
+def has_gt_artifacts(seq: object) -> bool:
+    """Whether ``seq`` covers a frame of :data:`GT_ARTIFACT_FRAMES` (frame numbers from the scan
+    file names; a sequence whose files are not numbered counts as covering them)."""
+    known = GT_ARTIFACT_FRAMES.get(seq.name)
+    files = getattr(seq, "files", None)
+    if known is None or files is None:
+        return False
+    try:
+        numbers = {int(Path(f).stem) for f in files}
+    except ValueError:
+        return True
+    return any(n in known for n in numbers)

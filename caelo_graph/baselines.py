@@ -1,11 +1,8 @@
-#!/usr/bin/env python
 """The peers on the same scans: KISS-ICP odometry and Open3D FPFH + RANSAC global registration.
 
-Importable (``scripts/bench.py`` and ``scripts/eval_odometry.py`` use it) and runnable::
-
-    python scripts/peers.py                                   # bundled sample, both peers
-    python scripts/peers.py --kitti-root /tmp/kitti --seq 01 --max-gap 3 --json peers.json
-    python scripts/peers.py --seq synthetic --set synthetic.frames=20 --only kiss
+``caelo-graph compare`` runs KISS-ICP beside our back ends; ``scripts/bench.py`` times both peers
+against ours. KISS-ICP comes with the ``peers`` extra (``pip install caelo-graph[peers]``) and is
+imported inside the functions that use it; Open3D is a dependency of the package.
 
 KISS-ICP (PyPI ``kiss-icp``, default config)
     ``kiss_icp.config.load_config(None)``: max_range 100 m, min_range 0, voxel 1.0 m (max_range/100),
@@ -29,29 +26,39 @@ Open3D FPFH + RANSAC (the Open3D "Global registration" tutorial, scaled to LiDAR
     ``ransac_n = 3``, the edge-length (0.9) and distance checkers, and
     ``RANSACConvergenceCriteria(100000, 0.999)``. Features are computed once per frame (cached, as
     ``caelo-graph match`` does) and every pair (i, i+k), k = 1..K is registered with source = frame
-    i+k and target = frame i, so the result is ``T_i_j``. Success, RTE and RRE follow
-    ``caelo_graph.evaluation.pair_errors`` (RTE < 0.5 m and RRE < 1 deg, paper definition).
-    Inlier ratio = inliers / matches: matches are the mutual nearest neighbours in FPFH space (the set
+    i+k and target = frame i, so the result is ``T_i_j``. The figures are those of
+    :func:`caelo_graph.pairs.summarize_pairs` (the paper's Table 3: success = RANSAC found a model and
+    RTE < 0.5 m and RRE < 1 deg; RTE/RRE means over successes; inlier ratio over all pairs). Inlier
+    ratio = inliers / matches: matches are the mutual nearest neighbours in FPFH space (the set
     Open3D's mutual filter forms), inliers those whose points lie within the correspondence distance
     after the estimated transform. Open3D's own ``fitness`` (inlier points / source points) is
-    reported beside it.
+    reported beside it; Open3D does not report its RANSAC iterations (``iterations_mean`` is None).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Iterator, Literal
 
 import numpy as np
 
 from caelo_graph import se3
-from caelo_graph.evaluation import RRE_SUCCESS_DEG, RTE_SUCCESS_M, pair_errors
+from caelo_graph.errors import CaeloError, ConfigError, DatasetError
 from caelo_graph.io.datasets import Sequence
+
+KISS_MISSING = "KISS-ICP is not installed: pip install caelo-graph[peers] (or pip install kiss-icp)"
+
+
+def require_kiss_icp() -> tuple[Any, Any]:
+    """(``kiss_icp.config.load_config``, ``kiss_icp.kiss_icp.KissICP``), or a one-line CaeloError."""
+    try:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+    except ImportError:
+        raise CaeloError(KISS_MISSING) from None
+    return load_config, KissICP
+
 
 # --------------------------------------------------------------------------------------------------
 # KISS-ICP
@@ -78,14 +85,12 @@ class PeerOdometry:
         return len(self.poses) / self.register_s if self.register_s > 0 else float("nan")
 
 
-def _kiss_scans(seq: Sequence, correction: KissCorrection):
+def _kiss_scans(seq: Sequence, correction: KissCorrection) -> Iterator[np.ndarray]:
     """Yield (N, 3) float64 points of every scan of ``seq``, with the chosen vertical correction."""
     if correction == "ours":
         for scan in seq:
             yield scan.points
         return
-    from kiss_icp.pybind import kiss_icp_pybind
-
     from caelo_graph.io.kitti import KittiSequence
 
     if not isinstance(seq, KittiSequence):
@@ -93,6 +98,8 @@ def _kiss_scans(seq: Sequence, correction: KissCorrection):
         for scan in seq:
             yield scan.points
         return
+    from kiss_icp.pybind import kiss_icp_pybind
+
     raw = KittiSequence(seq.root, seq.name, vertical_correction_deg=0.0)
     for pos in seq.positions:
         pts = raw[int(pos)].points
@@ -101,17 +108,15 @@ def _kiss_scans(seq: Sequence, correction: KissCorrection):
 
 def kiss_icp_odometry(seq: Sequence, correction: KissCorrection = "ours") -> PeerOdometry:
     """KISS-ICP with its default config on ``seq``'s scans, in order (see the module docstring)."""
-    from kiss_icp.config import load_config as kiss_load_config
-    from kiss_icp.kiss_icp import KissICP
-
     if correction not in ("ours", "kiss"):
-        raise ValueError(f"correction must be 'ours' or 'kiss', got {correction!r}")
+        raise ConfigError(f"KISS-ICP correction must be 'ours' or 'kiss', got {correction!r}")
+    kiss_load_config, KissICP = require_kiss_icp()
     kcfg = kiss_load_config(None)
     odo = KissICP(kcfg)
     poses: list[np.ndarray] = []
     reg = load = 0.0
     no_stamps = np.array([], dtype=np.float64)
-    it = iter(_kiss_scans(seq, correction))
+    it = _kiss_scans(seq, correction)
     while True:
         t0 = time.perf_counter()
         try:
@@ -124,15 +129,11 @@ def kiss_icp_odometry(seq: Sequence, correction: KissCorrection = "ours") -> Pee
         poses.append(np.array(odo.last_pose, dtype=np.float64))
         load += t1 - t0
         reg += t2 - t1
+    if not poses:
+        raise DatasetError(f"sequence {seq.name} has no scans")
     info = kcfg.model_dump()
     info["vertical_correction"] = correction
     return PeerOdometry("kiss-icp", np.stack(poses), reg, load, info)
-
-
-def run_kiss_icp(seq: Sequence, correction: KissCorrection = "ours") -> tuple[np.ndarray, float]:
-    """KISS-ICP on ``seq``: ((N, 4, 4) float64 LiDAR-frame poses, frames per second of register_frame)."""
-    r = kiss_icp_odometry(seq, correction)
-    return r.poses, r.frames_per_second
 
 
 # --------------------------------------------------------------------------------------------------
@@ -172,7 +173,12 @@ def fpfh_features(points: np.ndarray, p: FpfhParams) -> tuple[Any, Any]:
 
 
 def _feature_matches(src_f: np.ndarray, tgt_f: np.ndarray, mutual: bool) -> np.ndarray:
-    """(P, 2) int64 (src, tgt) nearest neighbours in FPFH space ((M, 33) float64 rows)."""
+    """(P, 2) int64 (src, tgt) nearest neighbours in FPFH space ((M, 33) float64 rows each).
+
+    Exact distances through a k-d tree, as Open3D's mutual filter finds them (not
+    :func:`caelo_graph.matching.match_descriptors`, whose expanded ``|q|^2 - 2 q.d + |d|^2`` breaks
+    near-ties differently on FPFH's many near-equal histograms).
+    """
     from scipy.spatial import cKDTree
 
     if len(src_f) == 0 or len(tgt_f) == 0:
@@ -185,9 +191,7 @@ def _feature_matches(src_f: np.ndarray, tgt_f: np.ndarray, mutual: bool) -> np.n
     return pairs.astype(np.int64)
 
 
-def register_fpfh(
-    src: tuple[Any, Any], tgt: tuple[Any, Any], p: FpfhParams
-) -> dict[str, Any]:
+def register_fpfh(src: tuple[Any, Any], tgt: tuple[Any, Any], p: FpfhParams) -> dict[str, Any]:
     """FPFH + RANSAC of frame j (``src``) onto frame i (``tgt``): T_i_j (4, 4), inlier ratio, fitness."""
     import open3d as o3d
 
@@ -223,25 +227,24 @@ def register_fpfh(
 def consecutive_pairs(n: int, max_gap: int = 1) -> list[tuple[int, int]]:
     """The pairs of ``caelo-graph match``: (i, i+k) for k = 1..max_gap, i = 0..n-1-k, gap-major."""
     if max_gap < 1:
-        raise ValueError(f"max_gap must be >= 1, got {max_gap}")
+        raise ConfigError(f"max_gap must be >= 1, got {max_gap}")
     return [(i, i + k) for k in range(1, max_gap + 1) for i in range(n - k)]
 
 
-def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    ok = [r for r in rows if r["success"]]
-    mean = lambda key, s: float(np.mean([r[key] for r in s])) if s else None
-    secs = float(np.sum([r["seconds"] for r in rows]))
-    return {
-        "pairs": len(rows),
-        "success_pct": 100.0 * len(ok) / len(rows) if rows else None,
-        "rte_mean_m": mean("rte", ok),
-        "rre_mean_deg": mean("rre", ok),
-        "rre_geodesic_mean_deg": mean("geo", ok),
-        "inlier_ratio_pct": 100.0 * mean("inlier_ratio", rows) if rows else None,
-        "fitness_pct": 100.0 * mean("fitness", rows) if rows else None,
-        "matches_mean": mean("matches", rows),
-        "ransac_ms_mean": 1e3 * secs / len(rows) if rows else None,
-    }
+def _fpfh_summary(rows: list[dict[str, Any]], name: str) -> dict[str, Any]:
+    """:func:`caelo_graph.pairs.summarize_pairs` of the FPFH rows, with Open3D's fitness and the
+    number of feature matches beside it; Open3D reports no RANSAC iterations (None)."""
+    from caelo_graph.pairs import summarize_pairs
+
+    max_gap = max((r["gap"] for r in rows), default=1)
+    out = summarize_pairs(rows, name, max_gap)
+    parts = [(out, rows), *((out["per_gap"][str(k)], [r for r in rows if r["gap"] == k])
+                            for k in range(1, max_gap + 1))]
+    for s, sel in parts:
+        s["iterations_mean"] = None
+        s["fitness_pct"] = 100.0 * float(np.mean([r["fitness"] for r in sel])) if sel else None
+        s["matches_mean"] = float(np.mean([r["matches"] for r in sel])) if sel else None
+    return out
 
 
 def run_fpfh_ransac(
@@ -249,16 +252,20 @@ def run_fpfh_ransac(
 ) -> dict[str, Any]:
     """Open3D FPFH + RANSAC on ``pairs`` of ``seq`` (needs ground truth), the paper's Table 3 figures.
 
-    Returns a JSON-ready dict: overall and ``per_gap`` success %, inlier ratio %, RTE/RRE means over
-    successes, RANSAC ms per pair; ``feature_ms_per_frame`` (load excluded), ``load_ms_per_frame``,
-    ``pairs_per_second`` (features + RANSAC of all pairs), ``frames_per_second`` (an odometry's rate:
-    one feature computation and one consecutive-pair RANSAC per frame), ``failed_pairs``.
+    Returns a JSON-ready dict: the keys of :func:`caelo_graph.pairs.summarize_pairs` (overall and
+    ``per_gap`` success %, inlier ratio %, RTE/RRE means over successes, RANSAC ms per pair,
+    ``failed_pairs``) plus ``fitness_pct``, ``matches_mean``; ``feature_ms_per_frame`` (load
+    excluded), ``load_ms_per_frame``, ``pairs_per_second`` (features + RANSAC of all pairs),
+    ``frames_per_second`` (an odometry's rate: one feature computation and one consecutive-pair
+    RANSAC per frame).
     """
     import open3d as o3d
 
+    from caelo_graph.evaluation import pair_errors
+
     p = params or FpfhParams()
     if seq.gt_poses is None:
-        raise ValueError(f"sequence {seq.name} has no ground truth: FPFH + RANSAC figures need it")
+        raise DatasetError(f"sequence {seq.name} has no ground truth: FPFH + RANSAC figures need it")
     o3d.utility.random.seed(p.seed)
     needed = sorted({f for pr in pairs for f in pr})
     feats: dict[int, tuple[Any, Any]] = {}
@@ -277,92 +284,33 @@ def run_fpfh_ransac(
         rte, rre, geo = pair_errors(se3.relative(gt[i], gt[j])[None], r["T_i_j"][None])
         rows.append(dict(
             i=i, j=j, gap=j - i, rte=float(rte[0]), rre=float(rre[0]), geo=float(geo[0]),
-            success=bool(rte[0] < RTE_SUCCESS_M and rre[0] < RRE_SUCCESS_DEG),
+            ransac_ok=r["o3d_correspondences"] > 0, ms=1e3 * r["seconds"],
+            iterations=0,  # not reported by Open3D: iterations_mean is set to None in the summary
             **{k: v for k, v in r.items() if k != "T_i_j"},
         ))
-    gaps = sorted({r["gap"] for r in rows})
-    out: dict[str, Any] = {"method": "open3d fpfh+ransac", "sequence": seq.name, **_summary(rows)}
-    out["per_gap"] = {str(k): _summary([r for r in rows if r["gap"] == k]) for k in gaps}
+    out: dict[str, Any] = {"method": "open3d fpfh+ransac", **_fpfh_summary(rows, seq.name)}
     n_f = max(len(needed), 1)
     out["feature_ms_per_frame"] = 1e3 * feat_s / n_f
     out["load_ms_per_frame"] = 1e3 * load_s / n_f
     ransac_s = float(np.sum([r["seconds"] for r in rows]))
     out["pairs_per_second"] = len(rows) / (feat_s + ransac_s) if rows and feat_s + ransac_s > 0 else None
     g1 = out["per_gap"].get("1")
-    per_frame_ms = out["feature_ms_per_frame"] + (g1["ransac_ms_mean"] if g1 else 0.0)
+    g1_ms = g1["ransac_ms_mean"] if g1 and g1["ransac_ms_mean"] is not None else 0.0
+    per_frame_ms = out["feature_ms_per_frame"] + g1_ms
     out["frames_per_second"] = 1e3 / per_frame_ms if per_frame_ms > 0 else None
-    out["failed_pairs"] = [
-        {"i": r["i"], "j": r["j"], "rte_m": r["rte"], "rre_deg": r["rre"]} for r in rows if not r["success"]
-    ]
     out["params"] = {k: getattr(p, k) for k in p.__dataclass_fields__}
-    out["note"] = ("success: RTE < 0.5 m and RRE < 1 deg; RTE/RRE means over successes; inlier ratio = "
-                   "inliers / mutual FPFH matches")
+    out["note"] += "; inlier ratio = inliers / mutual FPFH matches"
     return out
 
 
 # --------------------------------------------------------------------------------------------------
-# CLI
+# Metrics of a peer's trajectory
 # --------------------------------------------------------------------------------------------------
-def add_common_args(ap: argparse.ArgumentParser) -> None:
-    """The options every script shares with ``caelo-graph odom``."""
-    ap.add_argument("--kitti-root", default=None, help="KITTI odometry root (default: the bundled sample)")
-    ap.add_argument("--seq", default=None, help="sequence id ('00') or 'synthetic' (default: the sample's)")
-    ap.add_argument("--frames", default=None, metavar="A:B", help="scan positions, as a Python slice")
-    ap.add_argument("--config", default=None, help="YAML config file")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override, repeatable (e.g. model.cae2d=/tmp/r2.pt)")
-
-
 def trajectory_metrics(seq: Sequence, poses: np.ndarray) -> dict[str, Any]:
-    """``evaluate`` of (N, 4, 4) LiDAR-frame poses: in the camera frame for KITTI (GT ``gt_poses_camera``,
-    estimate ``seq.to_camera(poses)``, as the devkit does), else in the LiDAR frame; {} without GT."""
+    """``evaluate`` of (N, 4, 4) LiDAR-frame poses in the frame the results are written in (KITTI:
+    the camera frame, as the devkit does; else the LiDAR frame); {} without ground truth."""
     from caelo_graph.evaluation import evaluate
+    from caelo_graph.outputs import gt_output_frame, to_output_frame
 
-    gt_cam = getattr(seq, "gt_poses_camera", None)
-    if gt_cam is not None and hasattr(seq, "to_camera"):
-        return evaluate(gt_cam, seq.to_camera(poses)).to_dict()
-    if seq.gt_poses is None:
-        return {}
-    return evaluate(seq.gt_poses, poses).to_dict()
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_args(ap)
-    ap.add_argument("--max-gap", type=int, default=1, help="FPFH pairs (i, i+k), k = 1..K")
-    ap.add_argument("--voxel", type=float, default=0.5, help="FPFH voxel size, m")
-    ap.add_argument("--only", choices=["kiss", "fpfh"], default=None)
-    ap.add_argument("--kiss-correction", choices=["ours", "kiss"], default="ours")
-    ap.add_argument("--json", default=None, help="write the figures here")
-    args = ap.parse_args(argv)
-
-    from caelo_graph.config import load_config
-    from caelo_graph.io.datasets import open_sequence, parse_frames
-
-    cfg = load_config(args.config, args.set)
-    seq = open_sequence(args.seq, cfg, args.kitti_root, parse_frames(args.frames))
-    out: dict[str, Any] = {"sequence": seq.name, "frames": len(seq)}
-    if args.only in (None, "kiss"):
-        r = kiss_icp_odometry(seq, args.kiss_correction)
-        m = trajectory_metrics(seq, r.poses)
-        out["kiss_icp"] = {"frames_per_second": r.frames_per_second,
-                           "load_ms_per_frame": 1e3 * r.load_s / len(r.poses), **m, "config": r.config}
-        print(f"KISS-ICP  seq {seq.name}: {len(r.poses)} frames, {r.frames_per_second:.1f} frames/s, "
-              f"ATE {m.get('ate_m', float('nan')):.3f} m, end-point drift {m.get('endpoint_drift_pct') or float('nan'):.2f} %")
-    if args.only in (None, "fpfh"):
-        f = run_fpfh_ransac(seq, consecutive_pairs(len(seq), args.max_gap), FpfhParams(voxel_m=args.voxel))
-        out["fpfh_ransac"] = f
-        fmt = lambda v, s: "n/a" if v is None else format(v, s)
-        print(f"FPFH+RANSAC seq {seq.name}: {f['pairs']} pairs, success {fmt(f['success_pct'], '.1f')} %, "
-              f"inliers {fmt(f['inlier_ratio_pct'], '.1f')} %, RTE {fmt(f['rte_mean_m'], '.3f')} m, "
-              f"RRE {fmt(f['rre_mean_deg'], '.3f')} deg, {fmt(f['frames_per_second'], '.2f')} frames/s, "
-              f"{fmt(f['pairs_per_second'], '.2f')} pairs/s")
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2, default=float) + "\n")
-        print(f"wrote {args.json}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    gt = gt_output_frame(seq)
+    return {} if gt is None else evaluate(gt, to_output_frame(seq, poses)).to_dict()

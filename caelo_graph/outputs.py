@@ -1,0 +1,242 @@
+"""A run's results folder from a sequence: run the odometry, write every output, mark the folder.
+
+:func:`run_to_folder` is what ``caelo-graph odom`` does for one sequence, and what
+:mod:`caelo_graph.batch` does for each of several. Outputs: ``poses.txt``/``poses_f2f.txt`` (KITTI
+format) and ``poses_tum.txt`` (TUM, with the scans' stamps) in the camera frame when a KITTI
+calibration is known, else the sensor's frame (``metrics.json`` -> ``pose_frame``); ``map.ply``
+(the scans fused with the final poses in a streamed voxel map, :mod:`caelo_graph.io.maps`);
+``keyframes.txt``, ``config.yaml``, ``metrics.json``, ``trajectory.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from caelo_graph import se3
+from caelo_graph.config import PipelineConfig, dump_config
+from caelo_graph.errors import CaeloError
+from caelo_graph.io.datasets import Sequence, dataloader_name, pose_frame, stamp_source
+from caelo_graph.io.files import write_text_atomic
+from caelo_graph.io.results import ResultsFolder
+from caelo_graph.types import Scan
+
+log = logging.getLogger(__name__)
+
+STAMP_NOTES = {
+    "times.txt": "stamps from the sequence's times.txt",
+    "header": "stamps from the PointCloud2 message headers",
+    "synthetic": "stamps of the simulated 10 Hz drive",
+    "index": "no stamps in the data: frame index / 10 Hz",
+}
+
+
+def to_output_frame(seq: Sequence, poses_lidar: np.ndarray) -> np.ndarray:
+    """KITTI sequences are written in the camera frame (the benchmark's); synthetic in its LiDAR frame."""
+    to_camera = getattr(seq, "to_camera", None)
+    return to_camera(poses_lidar) if to_camera is not None else poses_lidar
+
+
+def gt_output_frame(seq: Sequence) -> np.ndarray | None:
+    cam = getattr(seq, "gt_poses_camera", None)
+    return cam if cam is not None else seq.gt_poses
+
+
+def sequence_inputs(seq: Sequence) -> list[Path]:
+    """The files and folders a sequence reads (``--out`` may not be one of them or above one)."""
+    declared = getattr(seq, "inputs", None)
+    if declared is not None:
+        return [Path(p) for p in declared]
+    root = getattr(seq, "root", None)
+    if root is None:
+        return []
+    root = Path(root)
+    return [root / "sequences" / seq.name, root / "poses" / f"{seq.name}.txt"]
+
+
+class StampRecorder:
+    """Iterates a sequence and keeps each scan's stamp (bags know theirs only once read)."""
+
+    def __init__(self, seq: Sequence) -> None:
+        self.seq, self.stamps = seq, []  # type: ignore[var-annotated]
+
+    def __iter__(self) -> Iterator[Scan]:
+        for scan in self.seq:
+            self.stamps.append(scan.stamp)
+            yield scan
+
+
+def build_map(
+    seq: Sequence, poses_lidar: np.ndarray, voxel_m: float, max_range_m: float,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> Any:
+    """Fuse the first ``len(poses_lidar)`` scans with their poses (T_w_lidar, world = the first
+    scan's LiDAR frame) into a :class:`caelo_graph.io.maps.VoxelMap`; reads the scans again, one
+    at a time. Returns None when ``should_stop()`` turns true on the way."""
+    from caelo_graph.io.maps import VoxelMap
+    from caelo_graph.projection import in_range
+
+    vmap = VoxelMap(voxel_m)
+    for k, scan in enumerate(seq):
+        if k >= len(poses_lidar):
+            break
+        if should_stop():
+            return None
+        pts = scan.points
+        keep = in_range(pts, max_range_m) if len(pts) else np.zeros(0, bool)
+        T = poses_lidar[k]
+        vmap.add(pts[keep] @ T[:3, :3].T + T[:3, 3], scan.intensity[keep])
+    return vmap
+
+
+def resolved_weights(cfg: PipelineConfig) -> tuple[PipelineConfig, dict[str, Any]]:
+    """The config with ``model.cae2d/cae3d`` as the absolute paths that are loaded, and a record
+    of them (path, size, SHA-256) for metrics.json."""
+    from caelo_graph.models.loading import resolve_weights, weights_record
+
+    p2, p3 = resolve_weights(cfg.model.cae2d), resolve_weights(cfg.model.cae3d)
+    model = dataclasses.replace(cfg.model, cae2d=str(p2), cae3d=str(p3))
+    return dataclasses.replace(cfg, model=model), {"cae2d": weights_record(p2), "cae3d": weights_record(p3)}
+
+
+def write_run_outputs(
+    folder: Path, seq: Sequence, cfg: PipelineConfig, result: Any, command: str = "",
+    weights: dict[str, Any] | None = None, stamps: np.ndarray | None = None, vmap: Any = None,
+    info: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write poses.txt, poses_f2f.txt, poses_tum.txt, keyframes.txt, config.yaml, metrics.json,
+    trajectory.png and (with ``vmap``) map.ply into ``folder`` (a results folder's staging
+    folder). ``stamps``: (N,) s of the scans run (None: ``seq[i].stamp``). Returns the metrics."""
+    from caelo_graph.evaluation import evaluate
+    from caelo_graph.io.poses import write_kitti_poses, write_tum_poses
+    from caelo_graph.viz import plot_trajectory
+
+    est = to_output_frame(seq, result.poses)
+    est_f2f = to_output_frame(seq, result.poses_f2f)
+    write_kitti_poses(folder / "poses.txt", est)
+    write_kitti_poses(folder / "poses_f2f.txt", est_f2f)
+    if stamps is None:
+        stamps = np.array([seq[i].stamp for i in range(len(est))])
+    stamps = np.asarray(stamps, dtype=np.float64)[: len(est)]
+    write_tum_poses(folder / "poses_tum.txt", stamps, est)
+    write_text_atomic(folder / "keyframes.txt", "\n".join(str(k) for k in result.keyframes) + "\n")
+    dump_config(cfg, folder / "config.yaml")
+    source = stamp_source(seq)
+    metrics: dict[str, Any] = {
+        "sequence": seq.name, "frames": len(result.poses), "command": command,
+        "dataloader": dataloader_name(seq),
+        "pose_frame": pose_frame(seq),
+        "pose_frame_note": "poses.txt, poses_f2f.txt and poses_tum.txt: "
+        + ("KITTI camera-0 frame (the calibration's Tr)" if pose_frame(seq) == "camera" else "the sensor (LiDAR) frame"),
+        "stamps": {"source": source, "note": STAMP_NOTES[source]},
+    }
+    metrics.update(info or {})
+    if vmap is not None:
+        points = vmap.write_ply(folder / "map.ply")
+        metrics["map"] = {
+            "file": "map.ply", "voxel_m": vmap.voxel_m, "points": points, "scans": vmap.scans_added,
+            "points_fused": vmap.points_added, "bytes": vmap.nbytes,
+            "frame": "LiDAR frame of the first scan (the world of the LiDAR poses)",
+        }
+    if weights:
+        metrics["weights"] = weights
+    gt = gt_output_frame(seq)
+    if gt is not None:
+        gt = gt[: len(est)]
+        metrics.update(evaluate(gt, est).to_dict())
+        metrics["f2f_trajectory"] = evaluate(gt, est_f2f).to_dict()
+    else:
+        metrics["note"] = "no ground truth for this sequence"
+    metrics["frame_to_frame"] = result.f2f_stats()
+    write_text_atomic(folder / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    # poses.txt starts at the identity (pure odometry); the plot starts it at the GT's first pose.
+    anchor = gt[0] @ se3.inverse(est[0]) if gt is not None else np.eye(4)
+    plot_trajectory(
+        folder / "trajectory.png", anchor @ est, gt, result.keyframes,
+        title=f"seq {seq.name}: {result.backend} back end, {len(est)} frames",
+        extra={"frame-to-frame": anchor @ est_f2f},
+    )
+    return metrics
+
+
+@dataclass
+class FolderRun:
+    """What :func:`run_to_folder` produced."""
+
+    folder: Path
+    metrics: dict[str, Any]
+    result: Any  # pipeline.RunResult
+    interrupted: bool
+
+
+def run_to_folder(
+    seq: Sequence,
+    cfg: PipelineConfig,
+    out: Path | None,
+    overwrite: bool = False,
+    config_file: str | None = None,
+    map_voxel: float = 0.2,
+    info: dict[str, Any] | None = None,
+    command: str = "",
+    on_start: Callable[[Path], None] | None = None,
+    on_frame: Callable[[int, dict[str, Any]], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> FolderRun:
+    """Check and reserve the results folder (before the first frame), run the odometry over
+    ``seq``, write every output into the folder and mark it complete (or interrupted).
+
+    out: the folder, or None for ``results/<seq>_<timestamp>``. ``should_stop()`` is asked after
+    every frame: when true the run stops and the frames done so far are written. A signal arriving
+    while the outputs are written does not cut them short (the caller's handler only notes it).
+    Raises :class:`CaeloError` (one line) for a bad folder; the folder is then left as it was.
+    """
+    from caelo_graph.pipeline import Odometry
+    from caelo_graph.pipeline import run as run_odometry
+
+    out_cfg, weights = resolved_weights(cfg)
+    inputs = sequence_inputs(seq) + [Path(out_cfg.model.cae2d), Path(out_cfg.model.cae3d)]
+    if config_file:
+        inputs.append(Path(config_file))
+    folder = ResultsFolder.open(out, seq.name, inputs, overwrite=overwrite)
+    info = dict(info or {})
+    try:
+        odo = Odometry(cfg)
+        if on_start is not None:
+            on_start(folder.path)
+        if should_stop():
+            raise CaeloError("stopped before the first frame: nothing written")
+
+        def frame_done(index: int, state: dict[str, Any]) -> None:
+            if on_frame is not None:
+                on_frame(index, state)
+            if should_stop():
+                raise KeyboardInterrupt  # pipeline.run stops and finishes with the frames so far
+
+        recorder = StampRecorder(seq)
+        result = run_odometry(recorder, cfg, on_frame=frame_done, odometry=odo)
+        interrupted = result.interrupted or should_stop()
+        if interrupted and not result.interrupted:
+            result = dataclasses.replace(result, interrupted=True)
+        vmap = None
+        if map_voxel and len(result.poses):
+            asked = should_stop()
+            vmap = build_map(seq, result.poses, map_voxel, cfg.projection.max_range_m,
+                             should_stop=lambda: should_stop() and not asked)
+            if vmap is None:
+                info["map"] = "left out: stopped while fusing the map"
+        metrics = write_run_outputs(folder.staging(), seq, out_cfg, result, command, weights,
+                                    stamps=np.array(recorder.stamps), vmap=vmap, info=info)
+        interrupted = interrupted or should_stop()
+        folder.commit("interrupted" if interrupted else "complete",
+                      {"sequence": seq.name, "frames": len(result.poses), "command": command})
+    except BaseException:
+        folder.abandon()
+        raise
+    return FolderRun(folder.path, metrics, result, interrupted)

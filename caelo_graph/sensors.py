@@ -1,0 +1,100 @@
+"""Beam models of common spinning LiDARs, as spherical-ring geometries (``ProjectionConfig``).
+
+The ring of :mod:`caelo_graph.projection` is built for KITTI's Velodyne HDL-64E (69 x 1800: 64
+beams over +2.0..-24.8 deg, 5 safety rows below, 0.2 deg azimuth). :func:`sensor_projection`
+returns the ring of another sensor through ``dataclasses.replace`` of the projection section:
+``beams``, the vertical field of view, ``cols``, and from them ``rows`` (beams plus the
+HDL-64E's share of safety rows, 5/64, at least 1) and the CAE crop (``crop_rows = beams``,
+``crop_cols``: ``cols - 8`` rounded down to a multiple of 4, as 1792 for 1800).
+
+Beams are modelled as evenly spaced over the field of view (as for the HDL-64E). Ouster presets
+are the current OS1 (rev 6/7) 45 deg uniform field of view in its default 1024 x 10 Hz mode; set
+``--set projection.cols=2048`` for the 2048 mode, ``projection.fov_*`` for a Gen 1 unit (33.2 deg).
+
+The shipped CAE weights were trained on HDL-64E scans only (KITTI, 100 scans); other beam
+counts run (:func:`ring_warning` says so) but their accuracy is not measured by this project.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from caelo_graph.config import ProjectionConfig
+from caelo_graph.errors import ConfigError
+
+TRAINED_BEAMS = 64
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """One LiDAR's ring geometry: beams, vertical field of view (deg, up > down), columns a sweep."""
+
+    name: str
+    beams: int
+    fov_up_deg: float
+    fov_down_deg: float
+    cols: int
+    note: str = ""
+
+
+SENSORS: dict[str, SensorModel] = {
+    s.name: s
+    for s in (
+        SensorModel("HDL-64E", 64, 2.0, -24.8, 1800, "KITTI's sensor; what the shipped weights were trained on"),
+        SensorModel("HDL-32E", 32, 10.67, -30.67, 1800, "1.33 deg beam spacing"),
+        SensorModel("VLP-16", 16, 15.0, -15.0, 1800, "2 deg beam spacing"),
+        SensorModel("OS1-64", 64, 22.5, -22.5, 1024, "rev 6/7, 1024 x 10 Hz mode; 0.71 deg spacing"),
+        SensorModel("OS1-128", 128, 22.5, -22.5, 1024, "rev 6/7, 1024 x 10 Hz mode; 0.35 deg spacing"),
+    )
+}
+DEFAULT_SENSOR = "HDL-64E"
+
+
+def sensor_model(name: str) -> SensorModel:
+    """The preset called ``name`` (case and '-'/'_' insensitive); :class:`ConfigError` listing them."""
+    wanted = name.upper().replace("_", "-")
+    for key, model in SENSORS.items():
+        if key.upper() == wanted or key.upper().replace("-", "") == wanted.replace("-", ""):
+            return model
+    raise ConfigError(f"--sensor: unknown sensor '{name}' (known: {', '.join(SENSORS)})")
+
+
+def sensor_projection(name: str, base: ProjectionConfig | None = None) -> ProjectionConfig:
+    """``base`` (default: :class:`ProjectionConfig`) with the ring geometry of sensor ``name``.
+
+    The HDL-64E gives the default ring exactly (69 x 1800, crop 64 x 1792).
+    """
+    m = sensor_model(name)
+    base = base or ProjectionConfig()
+    safety = max(1, math.ceil(m.beams * 5 / 64))
+    crop_cols = (m.cols - 8) // 4 * 4
+    return dataclasses.replace(
+        base, beams=m.beams, rows=m.beams + safety, fov_up_deg=m.fov_up_deg, fov_down_deg=m.fov_down_deg,
+        cols=m.cols, crop_rows=m.beams, crop_cols=crop_cols,
+    )
+
+
+def projection_overrides(name: str) -> list[str]:
+    """The preset as ``--set`` items (``projection.beams=32``, ...), for :func:`caelo_graph.config.load_config`,
+    so that later ``--set projection.*`` items still override it."""
+    p = sensor_projection(name)
+    keys = ("beams", "rows", "fov_up_deg", "fov_down_deg", "cols", "crop_rows", "crop_cols")
+    return [f"projection.{k}={getattr(p, k)}" for k in keys]
+
+
+def ring_warning(cfg: ProjectionConfig) -> str | None:
+    """A warning for a ring the 2D CAE was not trained for (beams or row spacing other than the
+    HDL-64E's), or None."""
+    ref = ProjectionConfig()
+    spacing = (cfg.fov_up_deg - cfg.fov_down_deg) / (cfg.beams - 1)
+    ref_spacing = (ref.fov_up_deg - ref.fov_down_deg) / (ref.beams - 1)
+    if cfg.beams == TRAINED_BEAMS and abs(spacing - ref_spacing) < 1e-6 and cfg.cols == ref.cols:
+        return None
+    return (
+        f"the ring is {cfg.beams} beams x {cfg.cols} columns ({spacing:.2f} deg rows); the shipped CAE "
+        f"weights were trained on HDL-64E rings only ({ref.beams} x {ref.cols}, {ref_spacing:.2f} deg rows, "
+        "KITTI). Other rings run, but this project has measured no accuracy on them: check the "
+        "trajectory, or train the CAEs on your data (caelo-graph train)"
+    )

@@ -1,0 +1,208 @@
+"""``odom PATH`` on bags and folders written by the libraries gives the KITTI reader's trajectory,
+and the new outputs: poses_tum.txt with real stamps, poses.txt in the stated frame, map.ply from
+the streamed voxel map; ``dump-config``; sensor presets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from caelo_graph import cli
+from caelo_graph.config import ProjectionConfig, config_to_dict, load_config
+from caelo_graph.errors import ConfigError
+from caelo_graph.io.kitti import SAMPLE_ROOT, camera_to_lidar_poses, read_calib_tr
+from caelo_graph.io.maps import VoxelMap, pack_keys, read_ply_points, unpack_keys
+from caelo_graph.io.poses import read_kitti_poses, read_tum_poses
+
+from test_bags import EPOCH, write_bag  # noqa: E402 - the tests' own bag writer (rosbags)
+from test_folders import kitti_scans, write_folder  # noqa: E402
+
+FRAMES = ["--frames", "0:3"]
+TR = read_calib_tr(SAMPLE_ROOT / "sequences" / "00" / "calib.txt")
+
+
+def odom(*args: str) -> None:
+    assert cli.main(["odom", "--no-progress", *args]) == 0
+
+
+@pytest.fixture(scope="module")
+def kitti_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The KITTI reader on the sample's first 3 scans, without KITTI's vertical correction so that
+    it reads the very points the bags and folders carry."""
+    out = tmp_path_factory.mktemp("kitti") / "run"
+    odom(*FRAMES, "--set", "data.vertical_correction_deg=0", "--out", str(out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    pytest.importorskip("rosbags")
+    base = tmp_path_factory.mktemp("inputs")
+    scans = kitti_scans(3)
+    return {
+        "sqlite3": write_bag(base / "drive_sqlite3", "sqlite3", scans),
+        "mcap": write_bag(base / "drive_mcap", "mcap", scans),
+        "ros1": write_bag(base / "drive.bag", "ros1", scans),
+        "pcd": write_folder(base / "pcd", "pcd", scans),
+        "ply": write_folder(base / "ply", "ply", scans),
+    }
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory, inputs: dict[str, Path]) -> dict[str, Path]:
+    outs = {}
+    for kind, path in inputs.items():
+        outs[kind] = tmp_path_factory.mktemp(kind) / "run"
+        odom(str(path), "--out", str(outs[kind]))
+    return outs
+
+
+def lidar_poses_of_kitti_run(run: Path) -> np.ndarray:
+    return camera_to_lidar_poses(read_kitti_poses(run / "poses.txt"), TR)
+
+
+@pytest.mark.parametrize("kind", ["sqlite3", "mcap", "ros1", "pcd", "ply"])
+def test_every_input_gives_the_kitti_readers_trajectory(kitti_run: Path, runs: dict[str, Path], kind: str) -> None:
+    ref = lidar_poses_of_kitti_run(kitti_run)  # the KITTI run writes the camera frame: back with Tr
+    got = read_kitti_poses(runs[kind] / "poses.txt")  # the others write the sensor frame
+    assert got.shape == ref.shape == (3, 4, 4)
+    t_err = np.linalg.norm(got[:, :3, 3] - ref[:, :3, 3], axis=1)
+    assert t_err.max() < 0.005, t_err  # the issue's 5 mm; same scans, same seed: equal in practice
+    np.testing.assert_allclose(got[:, :3, :3], ref[:, :3, :3], atol=1e-4)
+    m = json.loads((runs[kind] / "metrics.json").read_text())
+    assert m["pose_frame"] == "lidar" and m["vertical_correction_deg"] == 0.0
+    assert m["dataloader"] == ("rosbag" if kind in ("sqlite3", "mcap", "ros1") else "folder")
+    assert m["stamps"]["source"] == ("header" if m["dataloader"] == "rosbag" else "index")
+
+
+def test_stamps_in_poses_tum(kitti_run: Path, runs: dict[str, Path]) -> None:
+    times = np.loadtxt(SAMPLE_ROOT / "sequences" / "00" / "times.txt")[:3]
+    stamps, poses = read_tum_poses(kitti_run / "poses_tum.txt")
+    np.testing.assert_allclose(stamps, times, atol=1e-9)
+    np.testing.assert_allclose(poses, read_kitti_poses(kitti_run / "poses.txt"), atol=1e-9)
+    m = json.loads((kitti_run / "metrics.json").read_text())
+    assert m["pose_frame"] == "camera" and m["stamps"]["source"] == "times.txt"
+    bag_stamps, _ = read_tum_poses(runs["mcap"] / "poses_tum.txt")
+    np.testing.assert_allclose(bag_stamps, EPOCH + times, atol=1e-6)  # the headers' stamps
+    folder_stamps, _ = read_tum_poses(runs["pcd"] / "poses_tum.txt")
+    np.testing.assert_allclose(folder_stamps, [0.0, 0.1, 0.2])
+    assert "frame index / 10 Hz" in json.loads((runs["pcd"] / "metrics.json").read_text())["stamps"]["note"]
+
+
+def test_evo_reads_the_pose_files(kitti_run: Path, runs: dict[str, Path]) -> None:
+    file_interface = pytest.importorskip("evo.tools.file_interface")
+    for run in (kitti_run, runs["ros1"]):
+        tum = file_interface.read_tum_trajectory_file(str(run / "poses_tum.txt"))
+        kitti = file_interface.read_kitti_poses_file(str(run / "poses.txt"))
+        assert tum.num_poses == kitti.num_poses == 3
+        np.testing.assert_allclose(np.array(tum.poses_se3), np.array(kitti.poses_se3), atol=1e-9)
+        np.testing.assert_allclose(np.array(kitti.poses_se3), read_kitti_poses(run / "poses.txt"), atol=1e-12)
+
+
+def test_map_ply(kitti_run: Path, runs: dict[str, Path]) -> None:
+    import open3d as o3d
+
+    for run in (kitti_run, runs["mcap"]):
+        m = json.loads((run / "metrics.json").read_text())["map"]
+        assert m["voxel_m"] == 0.2 and m["scans"] == 3
+        pts = read_ply_points(run / "map.ply")
+        assert len(pts) == m["points"] == len(o3d.io.read_point_cloud(str(run / "map.ply")).points)
+        assert m["points"] < m["points_fused"] / 3  # voxel-downsampled
+        # at most one point per 0.2 m voxel
+        assert len(np.unique(np.floor(pts / 0.2 + 1e-6).astype(np.int64), axis=0)) >= 0.99 * len(pts)
+    a, b = read_ply_points(kitti_run / "map.ply"), read_ply_points(runs["mcap"] / "map.ply")
+    assert len(a) == len(b)  # same scans, same poses, same map frame (the first scan's LiDAR frame)
+    np.testing.assert_allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=0.005)
+
+
+def test_map_voxel_zero_writes_no_map(tmp_path: Path) -> None:
+    out = tmp_path / "nomap"
+    odom("--frames", "0:2", "--map-voxel", "0", "--out", str(out))
+    assert not (out / "map.ply").exists() and (out / "poses_tum.txt").is_file()
+
+
+# -- the voxel map alone ----------------------------------------------------------------------------
+def test_voxel_map_is_the_centroid_of_each_voxel() -> None:
+    rng = np.random.default_rng(0)
+    vmap = VoxelMap(0.5, chunk_rows=2000)  # many merges
+    chunks = [rng.uniform(-20, 20, (3000, 3)) for _ in range(12)]
+    for c in chunks:
+        vmap.add(c, np.full(len(c), 0.5, np.float32))
+    xyz, inten, count = vmap.centroids()
+    allp = np.concatenate(chunks)
+    ijk = np.floor(allp / 0.5).astype(np.int64)
+    uniq, inv = np.unique(ijk, axis=0, return_inverse=True)
+    ref = np.zeros((len(uniq), 3))
+    np.add.at(ref, inv.ravel(), allp)
+    ref /= np.bincount(inv.ravel())[:, None]
+    order = np.argsort(pack_keys(uniq))
+    np.testing.assert_allclose(xyz, ref[order], atol=1e-9)
+    assert count.sum() == len(allp) and np.allclose(inten, 0.5)
+    np.testing.assert_array_equal(unpack_keys(pack_keys(uniq)), uniq)
+
+
+def test_voxel_map_memory_grows_with_voxels_not_points() -> None:
+    rng = np.random.default_rng(1)
+    scan = rng.uniform(-30, 30, (20000, 3))
+    vmap = VoxelMap(0.2, chunk_rows=50_000)
+    vmap.add(scan)
+    vmap.flush()
+    one = vmap.nbytes
+    for _ in range(30):  # the same place seen again and again
+        vmap.add(scan + rng.normal(0, 0.01, scan.shape))
+    vmap.flush()
+    assert vmap.points_added == 31 * 20000
+    assert vmap.nbytes < 3 * one  # the jitter adds a few neighbouring voxels, never a copy per scan
+    with pytest.raises(ConfigError):
+        VoxelMap(0.0)
+
+
+# -- dump-config, explicit vertical correction, sensors ---------------------------------------------
+def test_dump_config_prints_the_resolved_config(capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(["dump-config", "--set", "matching.seed=3", "--sensor", "VLP-16"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    expected = load_config(None, ["projection.beams=16", "matching.seed=3"])
+    assert printed["matching"]["seed"] == 3 and printed["projection"]["beams"] == 16
+    assert printed["projection"]["rows"] == 18 and printed["projection"]["fov_up_deg"] == 15.0
+    assert set(printed) == set(config_to_dict(expected))
+    assert cli.main(["dump-config", "--set", "projection.cols=2048", "--sensor", "OS1-64"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["projection"]["cols"] == 2048  # --set beats the preset
+    assert cli.main(["dump-config", "--set", "nope.key=1"]) == 2
+
+
+def test_explicit_vertical_correction(tmp_path: Path) -> None:
+    from caelo_graph.commands.odom import explicit_vertical_correction, odom_config
+
+    def explicit(sets: list[str], config: str | None = None) -> float | None:
+        args = argparse.Namespace(set=sets, config=config, sensor=None)
+        return explicit_vertical_correction(args, odom_config(args))
+
+    assert explicit([]) is None
+    assert explicit(["data.vertical_correction_deg=0.22"]) == 0.22  # named: kept, even at the default
+    assert explicit(["data.vertical_correction_deg=0"]) == 0.0
+    copy = tmp_path / "c.yaml"
+    copy.write_text("data:\n  vertical_correction_deg: 0.22\n")  # e.g. a copy of default.yaml
+    assert explicit([], str(copy)) is None
+    copy.write_text("data:\n  vertical_correction_deg: 0.1\n")
+    assert explicit([], str(copy)) == 0.1
+
+
+def test_sensor_presets() -> None:
+    from caelo_graph.sensors import SENSORS, ring_warning, sensor_projection
+
+    assert sensor_projection("HDL-64E") == ProjectionConfig()  # the default ring, exactly
+    assert ring_warning(ProjectionConfig()) is None
+    for name in SENSORS:
+        p = sensor_projection(name)
+        load_config(None, [f"projection.{k}={getattr(p, k)}" for k in ("beams", "rows", "cols", "crop_rows", "crop_cols")])
+        assert p.crop_rows == p.beams <= p.rows and p.crop_cols <= p.cols and p.crop_cols % 4 == 0
+        if name != "HDL-64E":
+            assert "trained on HDL-64E rings only" in ring_warning(p)
+    assert sensor_projection("vlp16").beams == 16
+    with pytest.raises(ConfigError, match="unknown sensor 'HDL-16'"):
+        sensor_projection("HDL-16")
