@@ -49,6 +49,15 @@ CODE_DIM = 20
 SHAPE_STEP = 128  # encoder batches are padded to a multiple of this many patches (see encode_patches)
 
 
+def _kernels(use_numba: bool | None) -> Any:
+    """:func:`caelo_graph.kernels.load`, without importing numba when ``use_numba`` is False."""
+    if use_numba is False:
+        return None
+    from caelo_graph.kernels import load
+
+    return load(use_numba)
+
+
 @dataclass(frozen=True)
 class SparsePatches:
     """Binary occupancy patches stored as their occupied cells.
@@ -155,6 +164,8 @@ def voxel_patches(
     patch_size: int = 16,
     layout: PatchLayout = "centred",
     max_voxels: int | None = None,
+    *,
+    use_numba: bool | None = None,
 ) -> SparsePatches:
     """Binary occupancy voxel patches around ``centers`` (section 3.3).
 
@@ -174,6 +185,11 @@ def voxel_patches(
     Returns :class:`SparsePatches` with ``count = K``. Vectorised: the scan is voxelised once
     (unique voxel keys), then every keypoint's ``S_P^2`` columns of ``S_P`` voxels along z are
     found by binary search in the sorted keys; there is no loop over keypoints.
+
+    use_numba: None: for the centred layout without ``max_voxels``, the compiled kernels
+    (:func:`caelo_graph.kernels.voxel_keys` and :func:`~caelo_graph.kernels.window_cells`: the
+    same patches, GIL-free) where numba is available; False: the numpy path (their oracle);
+    True: the kernels where they apply.
     """
     points = _as_xyz(points, "points")
     centers = _as_xyz(centers, "centers")
@@ -193,8 +209,8 @@ def voxel_patches(
     empty = SparsePatches(np.zeros(0, np.int64), np.zeros((0, 3), np.int64), K, S)
     if K == 0:
         return empty
-    finite = np.isfinite(points).all(axis=1)
-    if not finite.all():
+    if not np.isfinite(points).all():  # (one flat pass; the per-row test only when needed)
+        finite = np.isfinite(points).all(axis=1)
         logger.warning("voxel_patches: dropping %d non-finite points", int((~finite).sum()))
         points = points[finite]
 
@@ -204,6 +220,11 @@ def voxel_patches(
     span = hi - lo + 1
     if int(span[0]) * int(span[1]) * int(span[2]) >= 2**62:
         raise GeometryError("centers spread too far apart for one voxel key space")
+    kernels = _kernels(use_numba) if layout == "centred" and max_voxels is None else None
+    if kernels is not None:
+        keys = kernels.voxel_keys(np.ascontiguousarray(points), float(voxel_size), lo, span)
+        patch, slot = kernels.window_cells(keys, np.ascontiguousarray(vc - lo), span, S)
+        return SparsePatches(patch, slot, K, S)
     keys = _voxel_keys(points, voxel_size, lo, span)  # sorted occupied voxels in the box
     if len(keys) == 0:
         return empty
@@ -485,6 +506,8 @@ def encode_patches(
     dtype: str = "float32",
     device: str = "cpu",
     deduplicate: bool = True,
+    *,
+    use_numba: bool | None = None,
 ) -> np.ndarray:
     """Table 2 codes of sparse binary patches: (K, 20) float32.
 
@@ -495,6 +518,14 @@ def encode_patches(
     layers (:meth:`Encoder3D.tail`) with bfloat16 weights and activations and float32
     accumulation (codes differ from float32 by ~2e-2 abs; layers 1-2 stay float32 and exact). ``device``: where torch runs; the encoder's parameters
     must already be there. Runs under ``torch.inference_mode()``.
+
+    use_numba: None: on the CPU, where numba is available, layers 1-2 run in one compiled,
+    GIL-free pass straight from the occupied cells (:func:`caelo_graph.kernels.encode_layer12`,
+    the same values as :func:`layer1_pooled`) and the distinct patterns are found by
+    :func:`caelo_graph.kernels.unique_bitmaps` (the same as :func:`_unique_patches`), and in
+    bfloat16 layer 4 (MaxPool + ReLU) by :func:`caelo_graph.kernels.pool_relu_bits`: the codes are
+    those of the torch path, bit for bit; False: the torch path (the kernels' oracle); True: the
+    kernels (CPU only).
     """
     encoder = _encoder_of(encoder)
     dtype = resolve_dtype(dtype, device)
@@ -509,6 +540,9 @@ def encode_patches(
     K = patches.count
     if K == 0:
         return np.zeros((0, CODE_DIM), dtype=np.float32)
+    kernels = _kernels(use_numba)
+    if kernels is not None and dev.type == "cpu":
+        return _encode_compiled(kernels, encoder, patches, batch_size, dtype, deduplicate)
     if deduplicate:
         uniq, inverse = _unique_patches(patches)
     else:
@@ -532,6 +566,68 @@ def encode_patches(
                 z = encoder.tail(p1)
             codes[a:e] = z[: e - a].float().cpu().numpy()
     logger.debug("encode_patches: %d patches, %d distinct", K, U)
+    return codes[inverse]
+
+
+def _encode_compiled(
+    kernels: Any,
+    encoder: Encoder3D,
+    patches: SparsePatches,
+    batch_size: int,
+    dtype: str,
+    deduplicate: bool,
+) -> np.ndarray:
+    """:func:`encode_patches` on the CPU, layers 1-2 in :func:`caelo_graph.kernels.encode_layer12`
+    (straight from the occupied cells, in one GIL-free pass; rounded to bfloat16 there for the
+    bf16 tail), the distinct patterns from :func:`caelo_graph.kernels.unique_bitmaps`."""
+    K = patches.count
+    slot = np.ascontiguousarray(patches.slot, dtype=np.int64)
+    starts = kernels.patch_starts(np.ascontiguousarray(patches.patch, dtype=np.int64), K)
+    if deduplicate:
+        reps, inverse = kernels.unique_bitmaps(slot, starts, patches.size)
+    else:
+        reps = inverse = np.arange(K, dtype=np.int64)
+    conv = encoder.conv1
+    c1 = conv.out_channels
+    tables = _derived(conv, "tap tables numpy", lambda: _tap_tables(conv).cpu().numpy().astype(np.float32))
+    b1 = conv.bias.detach().to("cpu", torch.float32)
+    v1 = encoder.act(b1).numpy()
+    b1 = b1.numpy()
+    bf16 = dtype == "bfloat16"
+    tail = _cached_bf16(encoder) if bf16 else encoder
+    U = len(reps)
+    codes = np.empty((U, CODE_DIM), dtype=np.float32)
+    unused_f = np.empty((0, 512, c1), dtype=np.float32)
+    unused_b = np.empty((0, 512, c1), dtype=np.uint16)
+    with torch.inference_mode():
+        for a in range(0, U, batch_size):
+            e = min(a + batch_size, U)
+            # Padded to a multiple of SHAPE_STEP (oneDNN's per-shape kernel cache, see above);
+            # the padding rows are zeros and their codes are dropped.
+            padded = min(-(-(e - a) // SHAPE_STEP) * SHAPE_STEP, max(batch_size, e - a))
+            p1 = np.empty((padded, 512, c1), dtype=np.uint16 if bf16 else np.float32)
+            p1[e - a :] = 0
+            kernels.encode_layer12(
+                slot, starts, reps[a:e], tables, b1, v1, encoder.activation == "tanh",
+                unused_f if bf16 else p1, p1 if bf16 else unused_b,
+            )
+            x = torch.from_numpy(p1)
+            if bf16:
+                x = x.view(torch.bfloat16)
+            x = x.view(padded, 8, 8, 8, c1).permute(0, 4, 1, 2, 3)  # channels-last memory
+            if bf16 and encoder.activation == "relu":
+                # Layer 3 by oneDNN, layer 4 (MaxPool + ReLU, memory-bound: ~1/3 of the bf16
+                # dense time in torch) by a compiled integer max on the bfloat16 bits.
+                h = tail.conv2(x).permute(0, 2, 3, 4, 1)
+                h = h if h.is_contiguous() else h.contiguous()
+                pooled = np.empty((padded, 4, 4, 4, h.shape[-1]), dtype=np.int16)
+                kernels.pool_relu_bits(h.view(torch.int16).numpy(), pooled)
+                p2 = torch.from_numpy(pooled).view(torch.bfloat16).permute(0, 4, 1, 2, 3)
+                z = tail.tail2(p2)
+            else:
+                z = tail.tail(x)  # float32: torch's layers 3-8 (the exact path)
+            codes[a:e] = z[: e - a].float().numpy()
+    logger.debug("encode_patches: %d patches, %d distinct (compiled layers 1-2)", K, U)
     return codes[inverse]
 
 
@@ -577,6 +673,10 @@ class Describer:
     cfg: voxel sizes (scale order of the descriptor), patch size, batch size, dtype (``self.dtype``
         is what ``"auto"`` resolved to on ``device``).
     patch_layout, max_voxels: see :func:`voxel_patches` (not yet fields of DescriptionConfig).
+    use_numba: the compiled kernels for the patches and layers 1-2 (:mod:`caelo_graph.kernels`,
+        the same descriptors as the numpy / torch paths): None (default) where numba is available,
+        from the describer's second scan on, so that a one-scan run does not pay numba's start-up
+        (~0.6 s); False: never; True: always.
     """
 
     def __init__(
@@ -586,6 +686,7 @@ class Describer:
         device: str = "cpu",
         patch_layout: PatchLayout = "centred",
         max_voxels: int | None = None,
+        use_numba: bool | None = None,
     ) -> None:
         _check_dtype(cfg.dtype)
         if patch_layout not in ("centred", "wrapped"):
@@ -604,6 +705,13 @@ class Describer:
         self.dtype = resolve_dtype(cfg.dtype, self.device)  # what "auto" chose here
         self.patch_layout: PatchLayout = patch_layout
         self.max_voxels = max_voxels
+        self.use_numba = use_numba
+        self._scans = 0  # scans described so far (see use_numba; the count races harmlessly)
+
+    def _kernels_now(self, n: int) -> bool | None:
+        first = self._scans == 0
+        self._scans += n
+        return False if self.use_numba is None and first else self.use_numba
 
     @property
     def dim(self) -> int:
@@ -635,14 +743,16 @@ class Describer:
         return xyz[first], inverse.ravel().astype(np.int64)
 
     def distinct_patches(
-        self, points: np.ndarray, centers: np.ndarray
+        self, points: np.ndarray, centers: np.ndarray, *, use_numba: bool | None = None
     ) -> list[tuple[SparsePatches, np.ndarray]]:
         """Per voxel size: (patches of the distinct keypoint voxels, (K,) inverse), so that
-        ``patches.select(inverse)`` equals :meth:`patches`; what :meth:`describe` encodes."""
+        ``patches.select(inverse)`` equals :meth:`patches`; what :meth:`describe` encodes.
+        ``use_numba``: see :func:`voxel_patches`."""
         def one_scale(size: float) -> tuple[SparsePatches, np.ndarray]:
             uniq, inverse = self._distinct_centers(centers, size)
             patches = voxel_patches(
-                points, uniq, size, self.cfg.patch_size, self.patch_layout, self.max_voxels
+                points, uniq, size, self.cfg.patch_size, self.patch_layout, self.max_voxels,
+                use_numba=use_numba,
             )
             return patches, inverse
 
@@ -661,11 +771,12 @@ class Describer:
         if len(scans) != len(keypoints_list):
             raise ConfigError(f"{len(scans)} scans but {len(keypoints_list)} keypoint sets")
         n_s = len(self.cfg.voxel_sizes_m)
+        use = self._kernels_now(len(scans))
         parts: list[SparsePatches] = []
         rows: list[np.ndarray] = []  # per (scan, scale): each keypoint's row in the codes
         pos = 0
         for scan, kp in zip(scans, keypoints_list):
-            for patches, inverse in self.distinct_patches(scan.points, kp.xyz):
+            for patches, inverse in self.distinct_patches(scan.points, kp.xyz, use_numba=use):
                 parts.append(patches)
                 rows.append(pos + inverse)
                 pos += patches.count
@@ -675,6 +786,7 @@ class Describer:
             self.cfg.batch_size,
             self.dtype,
             self.device,
+            use_numba=use,
         )
         out: list[Descriptors] = []
         for b, kp in enumerate(keypoints_list):

@@ -27,6 +27,7 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -43,6 +44,15 @@ logger = logging.getLogger(__name__)
 SKIPPED = -np.inf
 
 _MODEL_CACHE: dict[str, CAE2D] = {}
+
+
+def _kernels(use_numba: bool | None) -> Any:
+    """:func:`caelo_graph.kernels.load`, without importing numba when ``use_numba`` is False."""
+    if use_numba is False:
+        return None
+    from caelo_graph.kernels import load
+
+    return load(use_numba)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -83,8 +93,28 @@ def _half_offsets(h: int) -> list[tuple[int, int]]:
     return [(dy, dx) for dy in range(h + 1) for dx in range(-h, h + 1) if dy > 0 or dx > 0]
 
 
+def _distance(diff: np.ndarray) -> np.ndarray:
+    """||diff||_2 over the last axis of an (h, w, C) float32 array -> (h, w) float32.
+
+    For C = 8 the squares are summed in a fixed order, ((0 + 4) + (1 + 5)) + ((2 + 6) + (3 + 7))
+    (numpy's einsum order on AVX machines, so the scores are the earlier einsum's there), so that
+    the compiled :func:`caelo_graph.kernels.score_map8` gives the same bits on every machine.
+    """
+    if diff.shape[-1] != 8:
+        return np.sqrt(np.einsum("ijc,ijc->ij", diff, diff))
+    sq = diff * diff
+    return np.sqrt(
+        ((sq[..., 0] + sq[..., 4]) + (sq[..., 1] + sq[..., 5]))
+        + ((sq[..., 2] + sq[..., 6]) + (sq[..., 3] + sq[..., 7]))
+    )
+
+
 def score_map(
-    response: np.ndarray, mask: np.ndarray, cfg: DetectionConfig = DetectionConfig()
+    response: np.ndarray,
+    mask: np.ndarray,
+    cfg: DetectionConfig = DetectionConfig(),
+    *,
+    use_numba: bool | None = None,
 ) -> np.ndarray:
     """Interest score of every pixel (eq. 4).
 
@@ -95,7 +125,10 @@ def score_map(
     frame, ``min_q ||R(p) - R(q)||_2``; every other pixel holds :data:`SKIPPED` (-inf). Neighbours
     outside the image count as invalid (no azimuth wrap: the crop is not the full circle).
 
-    Vectorised over shifted arrays: each +-offset pair is computed once (the distance is symmetric).
+    use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.score_map8`, same scores
+        bit for bit, GIL-free) for 8-D responses where numba is available; False: the numpy path
+        below (its oracle: vectorised over shifted arrays, each +-offset pair computed once, the
+        distance being symmetric); True: the kernel or an error.
     """
     r = np.asarray(response)
     m = np.asarray(mask, dtype=bool)
@@ -106,6 +139,12 @@ def score_map(
     h, bd = cfg.window_half, cfg.border
     if h < 1 or bd < 0:
         raise ConfigError(f"detection: window_half must be >= 1 and border >= 0, got {h} and {bd}")
+    kernels = _kernels(use_numba) if r.shape[2] == 8 else None
+    if kernels is not None:
+        return kernels.score_map8(
+            np.ascontiguousarray(r, dtype=np.float32), np.ascontiguousarray(m), int(h), int(bd),
+            int(cfg.min_valid_neighbours),
+        )
     H, W = m.shape
     score = np.full((H, W), SKIPPED, dtype=np.float32)
     if H - 2 * bd <= 0 or W - 2 * bd <= 0 or not m.any():
@@ -130,8 +169,7 @@ def score_map(
         a = rp[ya:yb, xa:xb]
         b = rp[ya + dy : yb + dy, xa + dx : xb + dx]
         both = mp[ya:yb, xa:xb] & mp[ya + dy : yb + dy, xa + dx : xb + dx]
-        diff = a - b
-        d = np.sqrt(np.einsum("ijc,ijc->ij", diff, diff))
+        d = _distance(a - b)
         d = np.where(both, d, np.float32(np.inf))
         np.minimum(best[ya:yb, xa:xb], d, out=best[ya:yb, xa:xb])
         np.minimum(
@@ -226,6 +264,8 @@ def extended_interest_points(
     ring: SphericalRing,
     cfg: DetectionConfig = DetectionConfig(),
     points: np.ndarray | None = None,
+    *,
+    use_numba: bool | None = None,
 ) -> ExtendedInterestPoints:
     """Extended interest points (section 4.3): valid ring pixels within h_E of each keypoint.
 
@@ -235,6 +275,8 @@ def extended_interest_points(
     Window: the (2 h_E + 1)^2 pixels with |drow|, |dcol| <= h_E (``cfg.eip_half``), the
     keypoint's own pixel included. A pixel in several windows appears **once**, assigned to the
     first (highest-scoring) keypoint. Order: by keypoint, then raster order within the window.
+    use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.eip_pixels`, same EIPs)
+        where numba is available; False: the numpy path below (its oracle); True: the kernel.
     Returns :class:`ExtendedInterestPoints` (xyz (M, 3) float64 LiDAR frame, keypoint (M,) int64).
     """
     he = cfg.eip_half
@@ -244,6 +286,12 @@ def extended_interest_points(
     K = len(keypoints)
     if K == 0:
         return ExtendedInterestPoints(xyz=np.zeros((0, 3)), keypoint=np.zeros(0, dtype=np.int64))
+    kernels = _kernels(use_numba)
+    if kernels is not None:
+        flat, kp = kernels.eip_pixels(
+            np.ascontiguousarray(keypoints.pixel, dtype=np.int64), np.ascontiguousarray(ring.mask), he
+        )
+        return ExtendedInterestPoints(xyz=_pixel_xyz(ring, flat, points).reshape(-1, 3), keypoint=kp)
     off = np.arange(-he, he + 1)
     rr = keypoints.pixel[:, 0, None, None] + off[None, :, None]  # (K, S, 1)
     cc = keypoints.pixel[:, 1, None, None] + off[None, None, :]  # (K, 1, S)
@@ -285,6 +333,10 @@ class Detector:
 
     model: a :class:`CAE2D` (moved to ``device`` and set to eval mode in place).
     batch_size: scans per CNN forward pass in :meth:`detect_batch` / :meth:`detect_rings`.
+    use_numba: the compiled kernels for projection, scores and EIPs (:mod:`caelo_graph.kernels`,
+        the same results as the numpy paths): None (default) where numba is available, from the
+        detector's second scan on, so that a one-scan run does not pay numba's start-up (~0.6 s:
+        its import and its first call); False: never; True: always.
     ``times`` holds the per-stage milliseconds of the last call.
     """
 
@@ -294,6 +346,14 @@ class Detector:
     device: str = "cpu"
     batch_size: int = 8
     times: StageTimes = field(default_factory=StageTimes)
+    use_numba: bool | None = None
+    _scans: int = field(default=0, init=False, repr=False)
+
+    def _kernels_now(self, n: int) -> bool | None:
+        """``use_numba`` for a call on ``n`` more scans (counted; the count races harmlessly)."""
+        first = self._scans == 0
+        self._scans += n
+        return False if self.use_numba is None and first else self.use_numba
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -308,10 +368,11 @@ class Detector:
         """:meth:`detect` plus its stage times, without touching ``self.times`` (thread-safe:
         several threads may call it on one detector)."""
         times = StageTimes()
+        use = self._kernels_now(1)
         t0 = time.perf_counter()
-        ring = project_scan(scan.points, self.projection)
+        ring = project_scan(scan.points, self.projection, use_numba=use)
         times.projection += (time.perf_counter() - t0) * 1e3
-        kps, eips = self._detect_chunk([ring], [scan.points], times)[0]
+        kps, eips = self._detect_chunk([ring], [scan.points], times, use)[0]
         return kps, eips, times
 
     def detect_ring(
@@ -329,10 +390,11 @@ class Detector:
         out: list[tuple[Keypoints, ExtendedInterestPoints]] = []
         for s0 in range(0, len(scans), self.batch_size):
             chunk = scans[s0 : s0 + self.batch_size]
+            use = self._kernels_now(len(chunk))
             t0 = time.perf_counter()
-            rings = [project_scan(s.points, self.projection) for s in chunk]
+            rings = [project_scan(s.points, self.projection, use_numba=use) for s in chunk]
             times.projection += (time.perf_counter() - t0) * 1e3
-            out.extend(self._detect_chunk(rings, [s.points for s in chunk], times))
+            out.extend(self._detect_chunk(rings, [s.points for s in chunk], times, use))
         self.times = times
         return out
 
@@ -346,7 +408,8 @@ class Detector:
         out: list[tuple[Keypoints, ExtendedInterestPoints]] = []
         for s0 in range(0, len(rings), self.batch_size):
             pts = None if points is None else points[s0 : s0 + self.batch_size]
-            out.extend(self._detect_chunk(rings[s0 : s0 + self.batch_size], pts, times))
+            chunk = rings[s0 : s0 + self.batch_size]
+            out.extend(self._detect_chunk(chunk, pts, times, self._kernels_now(len(chunk))))
         self.times = times
         return out
 
@@ -355,6 +418,7 @@ class Detector:
         rings: Sequence[SphericalRing],
         points: Sequence[np.ndarray] | None,
         times: StageTimes,
+        use_numba: bool | None = None,
     ) -> list[tuple[Keypoints, ExtendedInterestPoints]]:
         pc = self.projection
         t = time.perf_counter()
@@ -364,11 +428,13 @@ class Detector:
         for b, ring in enumerate(rings):
             pts = None if points is None else points[b]
             t0 = time.perf_counter()
-            score = score_map(resp[b], ring.mask[: pc.crop_rows, : pc.crop_cols], self.cfg)
+            score = score_map(
+                resp[b], ring.mask[: pc.crop_rows, : pc.crop_cols], self.cfg, use_numba=use_numba
+            )
             t1 = time.perf_counter()
             kps = select_keypoints(score, ring, self.cfg, pts)
             t2 = time.perf_counter()
-            eips = extended_interest_points(kps, ring, self.cfg, pts)
+            eips = extended_interest_points(kps, ring, self.cfg, pts, use_numba=use_numba)
             t3 = time.perf_counter()
             times.scoring += (t1 - t0) * 1e3
             times.selection += (t2 - t1) * 1e3

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -66,6 +66,15 @@ def in_range(points: np.ndarray, max_range_m: float = MAX_RANGE_M) -> np.ndarray
     with np.errstate(over="ignore", invalid="ignore"):
         r2 = np.einsum("ij,ij->i", p, p)
         return r2 <= float(max_range_m) ** 2
+
+
+def _kernels(use_numba: bool | None) -> Any:
+    """:func:`caelo_graph.kernels.load`, without importing numba when ``use_numba`` is False."""
+    if use_numba is False:
+        return None
+    from caelo_graph.kernels import load
+
+    return load(use_numba)
 
 
 def _check_config(cfg: ProjectionConfig) -> None:
@@ -142,6 +151,8 @@ def project_scan(
     cfg: ProjectionConfig = ProjectionConfig(),
     above_fov: AboveFov = "drop",
     max_range_m: float = MAX_RANGE_M,
+    *,
+    use_numba: bool | None = None,
 ) -> SphericalRing:
     """Project a scan onto the spherical ring (eq. 1-2); a pixel's last point wins (sec. 4.1.1).
 
@@ -150,9 +161,15 @@ def project_scan(
         (``"clamp"``).
     max_range_m: points farther from the sensor are dropped (default :data:`MAX_RANGE_M`), as are
         points at the origin and non-finite ones; a scan of only such points gives an empty ring.
+    use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.ring_index`, same ring bit
+        for bit, ~4x faster and GIL-free) where numba is available, False: the numpy path below
+        (its test oracle), True: the kernel or an error.
     Returns a :class:`SphericalRing` with xyz (rows, cols, 3) float32 (zero where empty), mask
     (rows, cols) bool and point_index (rows, cols) int64 (-1 where empty), (69, 1800) by default.
     """
+    kernels = _kernels(use_numba)
+    if kernels is not None:
+        return _project_compiled(kernels, points, cfg, above_fov, max_range_m)
     row, col, keep = pixel_of(points, cfg, above_fov, max_range_m)
     n_pix = cfg.rows * cfg.cols
     index = np.full(n_pix, -1, dtype=np.int64)
@@ -171,6 +188,38 @@ def project_scan(
     return SphericalRing(
         xyz=xyz.reshape(cfg.rows, cfg.cols, 3),
         mask=mask.reshape(cfg.rows, cfg.cols),
+        point_index=index.reshape(cfg.rows, cfg.cols),
+    )
+
+
+def _project_compiled(
+    kernels: Any, points: np.ndarray, cfg: ProjectionConfig, above_fov: AboveFov, max_range_m: float
+) -> SphericalRing:
+    """:func:`project_scan` through :func:`caelo_graph.kernels.ring_index`: the angles by numpy
+    (the same ufuncs as :func:`pixel_of`, so the same bits), the pixel rules in one compiled pass."""
+    _check_config(cfg)
+    if above_fov not in ("drop", "clamp"):
+        raise ConfigError(f"projection: above_fov must be 'drop' or 'clamp', got {above_fov!r}")
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise GeometryError(f"project_scan: points must have shape (N, 3), got {p.shape}")
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        rho = np.hypot(x, y)
+        elev = np.arctan2(z, rho)
+        azim = np.arctan2(y, x)
+    index, xyz, kept = kernels.ring_index(
+        p, rho, elev, azim,
+        float(np.deg2rad(cfg.fov_up_deg)),
+        float(np.deg2rad(vertical_step_deg(cfg))),
+        float(np.deg2rad(horizontal_step_deg(cfg))),
+        int(cfg.rows), int(cfg.cols), float(max_range_m) ** 2, above_fov == "clamp",
+    )
+    if len(p) - kept:
+        logger.debug("project_scan: %d of %d points outside the ring", len(p) - kept, len(p))
+    return SphericalRing(
+        xyz=xyz.reshape(cfg.rows, cfg.cols, 3),
+        mask=(index >= 0).reshape(cfg.rows, cfg.cols),
         point_index=index.reshape(cfg.rows, cfg.cols),
     )
 

@@ -6,6 +6,7 @@
     python scripts/bench.py --kitti-root /tmp/kitti --seq 00 --frames 0:20 --max-gap 3 --synthetic-frames 0
     python scripts/bench.py --set model.cae2d=/tmp/r2.pt --set model.cae3d=/tmp/r3.pt --frames 0:5 \\
         --synthetic-frames 20
+    python scripts/bench.py --kitti-root /tmp/kitti --seq 00 --frames 0:40 --synthetic-frames 0 --max-gap 1
 
 For every dataset (the KITTI sequence or bundled sample, then ``--synthetic-frames`` of the
 simulated drive unless 0) it reports:
@@ -22,6 +23,13 @@ simulated drive unless 0) it reports:
   by default);
 - peak resident memory (``ru_maxrss``, the process's peak so far: after our run, and at the end);
   ``--tracemalloc`` adds the Python-heap peak of our run (slower);
+- ``--kernels both`` (default): our odometry twice in the same process, with the compiled numba
+  kernels (``caelo_graph/kernels.py``, the default) and without them (``CAELO_GRAPH_NUMBA=0``:
+  the numpy / torch paths they replaced, the "before"), with the same poses; ``on`` / ``off``
+  run one of them;
+- the start-up of a one-frame ``caelo-graph odom`` run on the first scan, whole process (twice:
+  the first run may find the OS file cache cold; ``--no-startup`` skips it), and its peak RSS;
+- a summary table: frames/s, the ratio to KISS-ICP in the same run, start-up, peak RSS;
 - the peers on the same scans, in the same process: KISS-ICP (default config) frames/s and ATE;
   Open3D FPFH + RANSAC frames/s, success rate, inlier ratio on the pairs (i, i+k), k = 1..K
   (``--max-gap``); our own ``match_pairs`` figures on the same pairs beside them; and the ratios
@@ -64,6 +72,9 @@ STAGES: list[tuple[str, str]] = [
     ("keyframe_icp", "keyframe ICP"),
     ("backend", "back end"),
 ]
+
+
+KERNEL_SWITCH = "CAELO_GRAPH_NUMBA"  # caelo_graph.kernels.ENV_SWITCH (not imported: numba stays lazy)
 
 
 def peak_rss_mb() -> float:
@@ -183,8 +194,22 @@ def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any
 
     t0 = time.perf_counter()
     res: dict[str, Any] = {"sequence": seq.name, "frames": len(seq)}
-    print(f"[{seq.name}] our odometry on {len(seq)} frames ...", file=sys.stderr, flush=True)
-    res["ours"] = bench_ours(seq, cfg, args.split_frames, args.tracemalloc)
+    # The kernels' run first, so that its peak RSS is its own (ru_maxrss is the process's peak).
+    variants = {"on": [("ours", "1")], "off": [("ours", "0")],
+                "both": [("ours", "1"), ("ours_numpy", "0")]}[args.kernels]
+    before = os.environ.get(KERNEL_SWITCH)
+    try:
+        for key, flag in variants:
+            os.environ[KERNEL_SWITCH] = flag
+            label = "compiled kernels" if flag == "1" else "numpy / torch paths"
+            print(f"[{seq.name}] our odometry on {len(seq)} frames, {label} ...", file=sys.stderr, flush=True)
+            res[key] = bench_ours(seq, cfg, args.split_frames, args.tracemalloc)
+            res[key]["kernels"] = flag == "1"
+    finally:
+        if before is None:
+            os.environ.pop(KERNEL_SWITCH, None)
+        else:
+            os.environ[KERNEL_SWITCH] = before
     if not args.no_peers:
         print(f"[{seq.name}] KISS-ICP ...", file=sys.stderr, flush=True)
         k = kiss_icp_odometry(seq, args.kiss_correction)
@@ -202,15 +227,64 @@ def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any
             res["fpfh_ransac"] = f
         o = res["ours"]
         ratios = {"fps_ours_over_kiss": o["frames_per_second"] / res["kiss_icp"]["frames_per_second"]}
+        if "ours_numpy" in res:
+            ratios["fps_numpy_paths_over_kiss"] = (
+                res["ours_numpy"]["frames_per_second"] / res["kiss_icp"]["frames_per_second"])
         if "fpfh_ransac" in res and res["fpfh_ransac"]["frames_per_second"]:
             ratios["fps_ours_over_fpfh"] = o["frames_per_second"] / res["fpfh_ransac"]["frames_per_second"]
         ko, kk = o["metrics"].get("ate_m"), res["kiss_icp"]["metrics"].get("ate_m")
         if ko is not None and kk:
             ratios["ate_ours_over_kiss"] = ko / kk
         res["ratios"] = ratios
+    if "ours_numpy" in res:
+        res.setdefault("ratios", {})["fps_kernels_over_numpy_paths"] = (
+            res["ours"]["frames_per_second"] / res["ours_numpy"]["frames_per_second"])
     res["peak_rss_mb"] = peak_rss_mb()
     res["seconds"] = time.perf_counter() - t0
     return res
+
+
+def one_frame_startup(seq: Any, args: argparse.Namespace, runs: int = 2) -> dict[str, Any]:
+    """Wall seconds and peak RSS of whole ``caelo-graph odom`` processes on the first scan of
+    ``seq`` (``--frames A:A+1``), ``runs`` times in a row: the first may meet a cold OS file cache."""
+    import subprocess
+    import tempfile
+
+    from caelo_graph.io.datasets import parse_frames
+
+    sl = parse_frames(args.frames) if args.frames else None
+    a = (sl.start or 0) if isinstance(sl, slice) else 0
+    if seq.name == "synthetic":
+        data = ["--seq", "synthetic", "--set", f"synthetic.frames={max(a + 1, 2)}"]
+    else:
+        data = (["--kitti-root", args.kitti_root] if args.kitti_root else []) + (["--seq", args.seq] if args.seq else [])
+    data += ["--config", args.config] if args.config else []
+    for kv in args.set:
+        data += ["--set", kv]
+    # The child reports its own peak RSS (VmHWM of its address space: ru_maxrss of a child would
+    # count the benchmark's pages that the fork shared with it).
+    report = ("import sys, runpy\n"
+              "try:\n    runpy.run_module('caelo_graph.cli', run_name='__main__', alter_sys=True)\n"
+              "finally:\n"
+              "    hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')]\n"
+              "    sys.stderr.write('\\n' + (hwm[0] if hwm else 'VmHWM: 0 kB\\n'))\n")
+    times: list[float] = []
+    rss: list[float] = []
+    for _ in range(runs):
+        with tempfile.TemporaryDirectory() as tmp:
+            args_ = ["odom", *data, "--frames", f"{a}:{a + 1}", "--no-progress", "--out", str(Path(tmp) / "o")]
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-c", report, *args_], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.PIPE, text=True, check=False)
+            dt = time.perf_counter() - t0
+            err = proc.stderr.strip().splitlines()
+            if proc.returncode != 0:
+                return {"error": next((e for e in reversed(err) if not e.startswith("VmHWM")), f"exit {proc.returncode}")}
+            times.append(dt)
+            hwm = [e for e in err if e.startswith("VmHWM")]
+            rss.append(float(hwm[-1].split()[1]) / 1024.0 if hwm else float("nan"))
+    return {"seconds": times, "command": "caelo-graph " + " ".join(shlex.quote(c) for c in args_[:-1]) + " DIR",
+            "peak_rss_mb": rss}
 
 
 def _f(v: Any, spec: str) -> str:
@@ -253,6 +327,27 @@ def print_report(res: dict[str, Any]) -> None:
     if "ratios" in res:
         print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in res["ratios"].items()))
     print(f"peak RSS so far {res['peak_rss_mb']:.0f} MB")
+    print_summary(res)
+
+
+def print_summary(res: dict[str, Any]) -> None:
+    """The before/after table: frames/s, ratio to KISS-ICP (same run), start-up, peak RSS, ATE."""
+    kiss = res.get("kiss_icp", {}).get("frames_per_second")
+    su = res.get("startup", {})
+    start = (" / ".join(f"{t:.2f}" for t in su["seconds"]) + " s") if "seconds" in su else su.get("error", "n/a")
+    print(f"\n{'':<24} {'frames/s':>9} {'after 1st':>9} {'/ KISS-ICP':>10} {'peak RSS MB':>12} {'ATE m':>7}")
+    for key, name in (("ours_numpy", "ours, numpy/torch paths"), ("ours", "ours, compiled kernels")):
+        if key in res:
+            o = res[key]
+            ratio = _f(o["frames_per_second"] / kiss, ".2f") if kiss else "n/a"
+            print(f"{name:<24} {o['frames_per_second']:>9.2f} {_f(o.get('fps_after_first_frame'), '.2f'):>9} "
+                  f"{ratio:>10} {o['peak_rss_mb_after_ours']:>12.0f} {_f(o['metrics'].get('ate_m'), '.3f'):>7}")
+    if kiss:
+        k = res["kiss_icp"]
+        print(f"{'KISS-ICP':<24} {kiss:>9.2f} {'':>9} {'1.00':>10} {'':>12} {_f(k['metrics'].get('ate_m'), '.3f'):>7}")
+    rss = su.get("peak_rss_mb")
+    print(f"one-frame start-up (whole odom process, first scan): {start}"
+          + (f", peak RSS {max(rss):.0f} MB" if rss else "") + (f"  [{su['command']}]" if "command" in su else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -271,6 +366,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-peers", action="store_true", help="only our odometry")
     ap.add_argument("--no-kitti", action="store_true", help="only the synthetic drive")
     ap.add_argument("--tracemalloc", action="store_true", help="also the Python-heap peak (slower)")
+    ap.add_argument("--kernels", choices=["both", "on", "off"], default="both",
+                    help="our odometry with the numba kernels, without (CAELO_GRAPH_NUMBA=0), or both (default)")
+    ap.add_argument("--no-startup", action="store_true", help="skip the one-frame start-up runs")
     ap.add_argument("--json", default=None, help="write all figures here")
     args = ap.parse_args(argv)
 
@@ -304,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     for seq in seqs:
         res = bench_dataset(seq, cfg if seq.name != "synthetic" else scfg, args)
+        if not args.no_startup:
+            print(f"[{seq.name}] one-frame start-up ...", file=sys.stderr, flush=True)
+            res["startup"] = one_frame_startup(seq, args)
         report["datasets"][f"{seq.name}"] = res
         print_report(res)
     report["peak_rss_mb"] = peak_rss_mb()

@@ -12,7 +12,8 @@ steadier one with 1 thread, the wall column tells what 2 threads buy) for
 
 - building the voxel patches at each scale,
 - the dense torch reference ``encoder(dense 16^3 patches)`` (fp32, and bf16 autocast), once,
-- the fast path ``encode_patches`` (sparse layers 1-2, dedup, pool-before-activation tail), fp32
+- the fast path ``encode_patches`` (sparse layers 1-2, dedup, pool-before-activation tail), by
+  torch and with the numba kernels (``use_numba``: layers 1-2 and the bf16 pooling compiled), fp32
   and bf16, and the whole ``Describer.describe`` call,
 
 with the max abs difference of every path's codes to the fp32 dense reference.
@@ -103,12 +104,15 @@ def main() -> None:
         def diff(out: np.ndarray, ref: np.ndarray | None = ref) -> str:
             return "" if ref is None else f"max |diff| {np.abs(out - ref).max():.2e}"
 
-        total_cpu = total_wall = 0.0
-        for s in (0.02, 0.16, 0.64):
-            c, w, p = _best(lambda s=s: voxel_patches(pts, centers, s, layout=a.layout), a.repeats)
-            total_cpu, total_wall = total_cpu + c, total_wall + w
-            rows.append((f"patches {s:.2f} m", c, w, f"mean {p.occupancy().mean():.1f} voxels/patch"))
-        rows.append(("patches, 3 scales", total_cpu, total_wall, ""))
+        for use, tag in ((False, "numpy"), (True, "kernels")):
+            total_cpu = total_wall = 0.0
+            for s in (0.02, 0.16, 0.64):
+                c, w, p = _best(
+                    lambda s=s, u=use: voxel_patches(pts, centers, s, layout=a.layout, use_numba=u), a.repeats
+                )
+                total_cpu, total_wall = total_cpu + c, total_wall + w
+                rows.append((f"patches {s:.2f} m, {tag}", c, w, f"mean {p.occupancy().mean():.1f} voxels/patch"))
+            rows.append((f"patches, 3 scales, {tag}", total_cpu, total_wall, ""))
         if not a.skip_dense:
             c, w, out = _best(lambda: encode_dense(enc, patches, batch_size=256), 1)
             ref = out if ref is None else ref
@@ -117,8 +121,11 @@ def main() -> None:
                 c, w, out = _best(lambda: encode_dense(enc, patches, batch_size=256), 1)
             rows.append(("encode dense reference bf16", c, w, diff(out, ref)))
         for dtype in ("float32", "bfloat16"):
-            c, w, out = _best(lambda d=dtype: encode_patches(enc, patches, dtype=d), a.repeats)
-            rows.append((f"encode fast {dtype}", c, w, diff(out, ref)))
+            for use, tag in ((False, "torch"), (True, "kernels")):
+                c, w, out = _best(
+                    lambda d=dtype, u=use: encode_patches(enc, patches, dtype=d, use_numba=u), a.repeats
+                )
+                rows.append((f"encode fast {dtype}, {tag}", c, w, diff(out, ref)))
         for dtype in ("float32", "bfloat16"):
             desc = Describer(enc, DescriptionConfig(dtype=dtype), patch_layout=a.layout)
             c, w, _ = _best(lambda desc=desc: desc.describe(scan, kp), a.repeats)

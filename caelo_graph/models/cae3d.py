@@ -59,8 +59,14 @@ class Encoder3D(nn.Module):
         The MaxPool runs before the activation: ``pool(act(x)) == act(pool(x))`` for the
         non-decreasing ReLU and tanh, with the activation on 1/8 of the values.
         """
-        h = self.act(self.pool(self.conv2(p1)))
-        h = self.act(self.conv3(h))
+        return self.tail2(self.act(self.pool(self.conv2(p1))))
+
+    def tail2(self, p2: torch.Tensor) -> torch.Tensor:
+        """From the second pooled map, activated, (B, 16, 4, 4, 4), to the (B, 20) code (layers 5-8).
+
+        Split out so that ``description.py`` can pool layer 3's output itself (a compiled kernel).
+        """
+        h = self.act(self.conv3(p2))
         h = self.act(self.fc1(h.flatten(1)))
         code = self.fc2(h)
         return torch.tanh(code) if self.activation == "tanh" else code
