@@ -306,12 +306,20 @@ class Odometry:
         scans and does the sequential part (matching, keyframes, ICP). The poses are those of the
         serial loop run with the same torch thread count. Stage times then overlap: their sum
         exceeds the wall time.
+
+        While it runs, numpy's BLAS is limited to one thread (``threadpoolctl``): its matrices here
+        are small (RANSAC, ICP, matching), and idle OpenBLAS threads busy-wait after every call,
+        taking the cores from the front-end workers (measured: ~270 -> ~200 ms CPU a frame, same
+        poses). The limit is lifted when the generator ends.
         """
+        from threadpoolctl import threadpool_limits
+
         n_workers = frame_workers(self.cfg) if workers is None else int(workers)
         if self.t_start is None:
             self.t_start = time.perf_counter()
-        for scan, fe in parallel_front_ends(self.front_end, scans, n_workers, torch_threads(self.cfg, n_workers)):
-            yield self.register_front_end(scan, fe)
+        with threadpool_limits(limits=1, user_api="blas"):
+            for scan, fe in parallel_front_ends(self.front_end, scans, n_workers, torch_threads(self.cfg, n_workers)):
+                yield self.register_front_end(scan, fe)
 
     def register_front_end(self, scan: Scan, fe: FrontEnd) -> np.ndarray:
         """Steps 3-4 for the next frame j, given its :meth:`front_end`; returns ``T_w_j`` (4, 4).

@@ -16,6 +16,16 @@ def _plt():
     return plt
 
 
+def _figure(figsize: tuple[float, float]):
+    """A figure on matplotlib's Agg canvas without importing pyplot (~1 s of a one-frame run)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def plot_trajectory(
     path: str | Path,
     estimate: np.ndarray,
@@ -25,8 +35,8 @@ def plot_trajectory(
     extra: dict[str, np.ndarray] | None = None,
 ) -> None:
     """Top view of KITTI camera-frame poses (x right, z forward), keyframes marked. Written atomically."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 6.0))
+    fig = _figure((6.5, 6.0))
+    ax = fig.add_subplot(1, 1, 1)
     if ground_truth is not None:
         ax.plot(ground_truth[:, 0, 3], ground_truth[:, 2, 3], "k-", lw=2, label="ground truth")
     for name, poses in (extra or {}).items():
@@ -44,7 +54,6 @@ def plot_trajectory(
     ax.set_title(title)
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
 
 
 def save_figure(fig, path: str | Path, dpi: float | str = 110) -> None:
