@@ -97,3 +97,15 @@ def test_make_sample_on_three_frames(shared_kitti_root: Path, tmp_path: Path) ->
     seq = KittiSequence(out, "01", vertical_correction_deg=0.0)
     assert len(seq) == 3 and seq.gt_poses.shape == (3, 4, 4)
     assert len(seq[2].points) > 1000
+
+
+def test_speed_accuracy_script_runs_on_two_frames(tmp_path: Path, sample_root: Path) -> None:
+    out = tmp_path / "curve.png"
+    res = subprocess.run(
+        [sys.executable, str(SCRIPTS / "speed_accuracy.py"), "--kitti-root", str(sample_root), "--keypoints", "128",
+         "--seqs", "00", "--speed-seq", "00", "--speed-frames", "0:3", "--plot", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert res.returncode == 0, res.stderr
+    row = [ln.split() for ln in res.stdout.splitlines() if ln.strip().startswith("128")]
+    assert len(row) == 1 and float(row[0][1]) > 0 and out.stat().st_size > 1000
