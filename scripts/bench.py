@@ -142,9 +142,11 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
     scans = list(seq)
     load = time.perf_counter() - t_wall
     t1 = time.perf_counter()
+    stamps = []
     for _ in odo.register_frames(scans):
+        stamps.append(time.perf_counter())
         if first is None:
-            first = time.perf_counter() - t1  # includes one-off kernel compilation (oneDNN JIT)
+            first = stamps[-1] - t1  # includes one-off kernel compilation (oneDNN JIT)
     reg = time.perf_counter() - t1
     del scans
     t0 = time.perf_counter()
@@ -165,6 +167,9 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
         "frames_per_second": n / (reg + fin),
         "fps_with_load": n / wall,
         "fps_after_first_frame": (n - 1) / (reg - first + fin) if first is not None and n > 1 else None,
+        # From the 4th pose on: each frame worker's first scan is behind it (the first scan runs
+        # the numpy paths, the second loads the cached numba kernels, ~1.5 s once per process).
+        "fps_sustained": (n - 4) / (stamps[-1] - stamps[3] + fin) if n > 8 else None,
         "first_frame_ms": 1e3 * first if first is not None else None,
         "pipeline_frames_per_second": result.frames_per_second,
         "frame_workers": frame_workers(cfg),
@@ -307,6 +312,8 @@ def print_report(res: dict[str, Any]) -> None:
     if o.get("fps_after_first_frame"):
         print(f"      {o['fps_after_first_frame']:.2f} frames/s after the first frame "
               f"(which took {o['first_frame_ms']:.0f} ms: one-off kernel compilation)")
+    if o.get("fps_sustained"):
+        print(f"      {o['fps_sustained']:.2f} frames/s sustained (from the 4th frame on: the numba kernels loaded)")
     print(f"      ATE {_f(m.get('ate_m'), '.3f')} m, end-point drift {_f(m.get('endpoint_drift_pct'), '.2f')} %, "
           f"t_err {_f(m.get('t_err_pct'), '.2f')} %, peak RSS {o['peak_rss_mb_after_ours']:.0f} MB"
           + (f", Python heap peak {o['python_heap_peak_mb']:.0f} MB" if o["python_heap_peak_mb"] is not None else ""))
@@ -335,13 +342,13 @@ def print_summary(res: dict[str, Any]) -> None:
     kiss = res.get("kiss_icp", {}).get("frames_per_second")
     su = res.get("startup", {})
     start = (" / ".join(f"{t:.2f}" for t in su["seconds"]) + " s") if "seconds" in su else su.get("error", "n/a")
-    print(f"\n{'':<24} {'frames/s':>9} {'after 1st':>9} {'/ KISS-ICP':>10} {'peak RSS MB':>12} {'ATE m':>7}")
+    print(f"\n{'':<24} {'frames/s':>9} {'after 1st':>9} {'sustained':>9} {'/ KISS-ICP':>10} {'peak RSS MB':>12} {'ATE m':>7}")
     for key, name in (("ours_numpy", "ours, numpy/torch paths"), ("ours", "ours, compiled kernels")):
         if key in res:
             o = res[key]
             ratio = _f(o["frames_per_second"] / kiss, ".2f") if kiss else "n/a"
             print(f"{name:<24} {o['frames_per_second']:>9.2f} {_f(o.get('fps_after_first_frame'), '.2f'):>9} "
-                  f"{ratio:>10} {o['peak_rss_mb_after_ours']:>12.0f} {_f(o['metrics'].get('ate_m'), '.3f'):>7}")
+                  f"{_f(o.get('fps_sustained'), '.2f'):>9} {ratio:>10} {o['peak_rss_mb_after_ours']:>12.0f} {_f(o['metrics'].get('ate_m'), '.3f'):>7}")
     if kiss:
         k = res["kiss_icp"]
         print(f"{'KISS-ICP':<24} {kiss:>9.2f} {'':>9} {'1.00':>10} {'':>12} {_f(k['metrics'].get('ate_m'), '.3f'):>7}")

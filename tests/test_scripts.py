@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-STAYING = ["bench", "bench_backend", "bench_description", "import_keras_weights", "make_sample", "memory_scale"]
+STAYING = ["bench", "bench_backend", "bench_description", "import_keras_weights", "make_sample", "memory_scale",
+           "speed_accuracy"]
 
 
 def run_script(name: str, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
