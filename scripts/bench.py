@@ -23,10 +23,11 @@ simulated drive unless 0) it reports:
   by default);
 - peak resident memory (``ru_maxrss``, the process's peak so far: after our run, and at the end);
   ``--tracemalloc`` adds the Python-heap peak of our run (slower);
-- ``--kernels both`` (default): our odometry twice in the same process, with the compiled numba
-  kernels (``caelo_graph/kernels.py``, the default) and without them (``CAELO_GRAPH_NUMBA=0``:
-  the numpy / torch paths they replaced, the "before"), with the same poses; ``on`` / ``off``
-  run one of them;
+- ``--kernels both`` (default): our odometry three times in the same process: with the compiled
+  numba kernels (``caelo_graph/kernels.py``, the default), again with them (``ours_warm``: every
+  numba kernel and oneDNN kernel shape is compiled by then, as in a long sequence after its first
+  frames), and without them (``CAELO_GRAPH_NUMBA=0``: the numpy / torch paths they replaced, the
+  "before"), with the same poses; ``on`` / ``off`` run one of them;
 - the start-up of a one-frame ``caelo-graph odom`` run on the first scan, whole process (twice:
   the first run may find the OS file cache cold; ``--no-startup`` skips it), and its peak RSS;
 - a summary table: frames/s, the ratio to KISS-ICP in the same run, start-up, peak RSS;
@@ -201,12 +202,14 @@ def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any
     res: dict[str, Any] = {"sequence": seq.name, "frames": len(seq)}
     # The kernels' run first, so that its peak RSS is its own (ru_maxrss is the process's peak).
     variants = {"on": [("ours", "1")], "off": [("ours", "0")],
-                "both": [("ours", "1"), ("ours_numpy", "0")]}[args.kernels]
+                "both": [("ours", "1"), ("ours_warm", "1"), ("ours_numpy", "0")]}[args.kernels]
     before = os.environ.get(KERNEL_SWITCH)
     try:
         for key, flag in variants:
             os.environ[KERNEL_SWITCH] = flag
             label = "compiled kernels" if flag == "1" else "numpy / torch paths"
+            if key == "ours_warm":
+                label += ", second pass (every numba kernel and oneDNN shape already compiled)"
             print(f"[{seq.name}] our odometry on {len(seq)} frames, {label} ...", file=sys.stderr, flush=True)
             res[key] = bench_ours(seq, cfg, args.split_frames, args.tracemalloc)
             res[key]["kernels"] = flag == "1"
@@ -343,7 +346,8 @@ def print_summary(res: dict[str, Any]) -> None:
     su = res.get("startup", {})
     start = (" / ".join(f"{t:.2f}" for t in su["seconds"]) + " s") if "seconds" in su else su.get("error", "n/a")
     print(f"\n{'':<24} {'frames/s':>9} {'after 1st':>9} {'sustained':>9} {'/ KISS-ICP':>10} {'peak RSS MB':>12} {'ATE m':>7}")
-    for key, name in (("ours_numpy", "ours, numpy/torch paths"), ("ours", "ours, compiled kernels")):
+    for key, name in (("ours_numpy", "ours, numpy/torch paths"), ("ours", "ours, compiled kernels"),
+                      ("ours_warm", "ours, kernels, warm")):
         if key in res:
             o = res[key]
             ratio = _f(o["frames_per_second"] / kiss, ".2f") if kiss else "n/a"
