@@ -80,6 +80,9 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
                    help="ring preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128; --set projection.* overrides it")
     g.add_argument("--map-voxel", type=_non_negative_float, default=0.2, metavar="M",
                    help="map.ply voxel edge in metres (default 0.2; 0: no map)")
+    g.add_argument("--viz", nargs="?", const="spawn", metavar="FILE.rrd",
+                   help="live viewer (Rerun, pip install 'caelo-graph[viz]'): scan, keypoints, matches, trajectory, "
+                   "keyframes; with FILE.rrd, saved as a recording instead (no display needed)")
 
 
 def _non_negative_float(text: str) -> float:

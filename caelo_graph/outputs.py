@@ -62,14 +62,20 @@ def sequence_inputs(seq: Sequence) -> list[Path]:
 
 
 class StampRecorder:
-    """Iterates a sequence and keeps each scan's stamp (bags know theirs only once read)."""
+    """Iterates a sequence and keeps each scan's stamp (bags know theirs only once read), and the
+    last few scans (for a viewer: the front ends run a few scans ahead of the registered frame)."""
+
+    KEEP = 8
 
     def __init__(self, seq: Sequence) -> None:
         self.seq, self.stamps = seq, []  # type: ignore[var-annotated]
+        self.recent: dict[int, Scan] = {}
 
     def __iter__(self) -> Iterator[Scan]:
-        for scan in self.seq:
+        for k, scan in enumerate(self.seq):
             self.stamps.append(scan.stamp)
+            self.recent[k] = scan
+            self.recent.pop(k - self.KEEP, None)
             yield scan
 
 
@@ -215,7 +221,7 @@ def run_to_folder(
 
         def frame_done(index: int, state: dict[str, Any]) -> None:
             if on_frame is not None:
-                on_frame(index, state)
+                on_frame(index, {**state, "scan": recorder.recent.get(index)})
             if should_stop():
                 raise KeyboardInterrupt  # pipeline.run stops and finishes with the frames so far
 

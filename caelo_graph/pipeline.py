@@ -506,13 +506,17 @@ def run(
     backend: str | None = None,
     odometry: Odometry | None = None,
 ) -> RunResult:
-    """Run the odometry over ``scans``. Ctrl-C stops cleanly: the result covers the frames so far."""
+    """Run the odometry over ``scans``. Ctrl-C stops cleanly: the result covers the frames so far.
+
+    ``on_frame(j, info)`` after each frame j: ``info`` holds the keyframe and failure counts and
+    the :class:`Odometry` itself (read-only use: a viewer, a progress bar)."""
     odo = odometry or Odometry(cfg)
     interrupted = False
     try:
         for _ in odo.register_frames(scans):
             if on_frame is not None:
-                on_frame(len(odo.poses) - 1, {"keyframes": len(odo.keyframes), "failed": len(odo.failed)})
+                on_frame(len(odo.poses) - 1, {"keyframes": len(odo.keyframes), "failed": len(odo.failed),
+                                              "odometry": odo})
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted after %d frames", len(odo.poses))

@@ -81,6 +81,12 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if getattr(args, "sensor", None):
         info["sensor"] = args.sensor
     bar: Any = None
+    viewer: Any = None
+    last: dict[str, Any] = {}
+    if getattr(args, "viz", None):
+        from caelo_graph.live import RerunViewer
+
+        viewer = RerunViewer(args.viz, f"caelo-graph {seq.name}")
 
     def on_start(folder: Path) -> None:
         nonlocal bar
@@ -90,6 +96,9 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
 
     def on_frame(index: int, state: dict[str, Any]) -> None:
         bar.update(1, kf=state["keyframes"], failed=state["failed"])
+        if viewer is not None:
+            viewer.log_frame(index, state["odometry"], state.get("scan"))
+            last["odometry"] = state["odometry"]
 
     with StopSignals() as stop:
         try:
@@ -101,7 +110,11 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         finally:
             if bar is not None:
                 bar.close()
+            if viewer is not None:
+                viewer.close(last.get("odometry"))
     result, metrics = run.result, run.metrics
+    if viewer is not None and viewer.target != "spawn":
+        print(f"viewer recording: {viewer.target} (open it with: rerun {viewer.target})", file=sys.stderr)
     if run.interrupted:
         why = stop.name() or "interrupted"
         print(f"{why}: wrote the {len(result.poses)} frames done so far to {run.folder}", file=sys.stderr)
