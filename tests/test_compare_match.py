@@ -136,10 +136,7 @@ def test_match_seqs_on_the_developer_set(shared_kitti_root: Path, tmp_path: Path
     assert clean["pairs"] == 6 and clean["per_gap"]["1"]["pairs"] == 4 and clean["per_gap"]["2"]["pairs"] == 2
     assert clean == pool_summaries([d["sequences"]["01"], d["sequences"]["02"]], 2)
     assert "pooled, sequences with ground-truth artifacts (08)" in res.stdout
-
-
-@pytest.mark.shared
-def test_gt_artifacts_follow_the_frame_numbers(shared_kitti_root: Path) -> None:
+    # The artifact marking follows the original frame numbers (00 frames 0-15, 08 frames 0-9).
     from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
     from caelo_graph.synthetic import SyntheticSequence
 
@@ -209,18 +206,21 @@ def test_match_seq_and_seqs_exclude_each_other() -> None:
     assert res.returncode == 2 and "not allowed with" in res.stderr
 
 
-@pytest.mark.shared
-def test_seqs_all_is_every_sequence_under_the_root(shared_kitti_root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_seqs_all_is_every_sequence_under_the_root(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
     from argparse import Namespace
 
-    from caelo_graph.io.kitti import ENV_ROOT
+    from caelo_graph.io.kitti import ENV_ROOT, SAMPLE_ROOT
 
     monkeypatch.delenv(ENV_ROOT, raising=False)
     from caelo_graph.commands import compare, match
     from caelo_graph.config import load_config
 
-    every = ["00", "01", "02", "03", "05", "08", "09"]
-    args = Namespace(seqs=["01", "all"], kitti_root=str(shared_kitti_root))
+    root = tmp_path / "kitti"
+    every = ["00", "01", "05", "10"]
+    for s in every:  # sequence folders need only a velodyne/ folder to be listed
+        shutil.copytree(SAMPLE_ROOT / "sequences" / "00", root / "sequences" / s)
+    args = Namespace(seqs=["01", "all"], kitti_root=str(root))
     assert match._sequence_names(args, load_config()) == ["01", *[s for s in every if s != "01"]]
-    assert compare._sequence_names(Namespace(seqs=None, kitti_root=str(shared_kitti_root)), load_config()) == every
+    assert compare._sequence_names(Namespace(seqs=None, kitti_root=str(root)), load_config()) == every
     assert compare._sequence_names(Namespace(seqs=None, kitti_root=None), load_config()) == [None]  # the sample

@@ -66,17 +66,14 @@ def test_bundled_sample_reads_lazily_with_gt(sample_root: Path) -> None:
 
 
 @pytest.mark.shared
-def test_raw_files_read_exactly() -> None:
-    if not RAW.is_dir():
-        pytest.skip("../shared/data/kitti_raw_sample is not here")
+def test_raw_files_read_exactly_and_the_sample_matches_the_developer_set(shared_kitti_root: Path, sample_root: Path) -> None:
+    """The untouched original .bin files read exactly; the bundled (packed) sample equals the developer set."""
+    assert RAW.is_dir(), "../shared/data/kitti_raw_sample is missing beside the developer set"
     seq = KittiSequence(RAW, "00", vertical_correction_deg=0.0)
     raw = np.fromfile(seq.files[0], dtype=np.float32).reshape(-1, 4)
     np.testing.assert_array_equal(seq[0].points, raw[:, :3].astype(np.float64))
     np.testing.assert_array_equal(seq[0].intensity, raw[:, 3])
 
-
-@pytest.mark.shared
-def test_sample_matches_developer_set(shared_kitti_root: Path, sample_root: Path) -> None:
     sample = KittiSequence(sample_root, "00", vertical_correction_deg=0.0)
     full = KittiSequence(shared_kitti_root, "00", frames=slice(16, 36), vertical_correction_deg=0.0)
     assert len(sample) == len(full) == 20

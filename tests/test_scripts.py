@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -81,21 +82,38 @@ def test_bench_backend_on_a_short_chain(tmp_path: Path) -> None:
     assert d["isam2_vs_batch_max_m"] < 0.05
 
 
-@pytest.mark.shared
-def test_bench_description_on_one_scan(shared_kitti_root: Path) -> None:
-    res = run_script("bench_description", "--kitti-root", str(shared_kitti_root), "--seq", "01",
+@pytest.fixture(scope="module")
+def bin_tree(tmp_path_factory: pytest.TempPathFactory, sample_root: Path) -> Path:
+    """The sample's first 3 scans as a plain KITTI tree of .bin files (the scripts read .bin)."""
+    from caelo_graph.io.kitti import read_velodyne
+
+    root = tmp_path_factory.mktemp("bin") / "kitti"
+    velo = root / "sequences" / "00" / "velodyne"
+    velo.mkdir(parents=True)
+    src = sample_root / "sequences" / "00"
+    for k, f in enumerate(sorted((src / "velodyne").iterdir())[:3]):
+        read_velodyne(f).astype(np.float32).tofile(velo / f"{k:06d}.bin")
+    (root / "sequences" / "00" / "calib.txt").write_text((src / "calib.txt").read_text())
+    (root / "sequences" / "00" / "times.txt").write_text("".join((src / "times.txt").read_text().splitlines(True)[:3]))
+    (root / "poses").mkdir()
+    lines = (sample_root / "poses" / "00.txt").read_text().splitlines(True)[:3]
+    (root / "poses" / "00.txt").write_text("".join(lines))
+    return root
+
+
+def test_bench_description_on_one_scan(bin_tree: Path) -> None:
+    res = run_script("bench_description", "--kitti-root", str(bin_tree), "--seq", "00",
                      "--frame", "0", "--keypoints", "64", "--threads", "1", "--repeats", "1", "--skip-dense")
     assert "64 keypoints" in res.stdout and "patches" in res.stdout
 
 
-@pytest.mark.shared
-def test_make_sample_on_three_frames(shared_kitti_root: Path, tmp_path: Path) -> None:
+def test_make_sample_on_three_frames(bin_tree: Path, tmp_path: Path) -> None:
     from caelo_graph.io.kitti import KittiSequence
 
     out = tmp_path / "sample"
-    run_script("make_sample", "--kitti-root", str(shared_kitti_root), "--seq", "01", "--frames", "0:3",
+    run_script("make_sample", "--kitti-root", str(bin_tree), "--seq", "00", "--frames", "0:3",
                "--out", str(out))
-    seq = KittiSequence(out, "01", vertical_correction_deg=0.0)
+    seq = KittiSequence(out, "00", vertical_correction_deg=0.0)
     assert len(seq) == 3 and seq.gt_poses.shape == (3, 4, 4)
     assert len(seq[2].points) > 1000
 
