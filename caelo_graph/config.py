@@ -151,6 +151,12 @@ class BackendConfig:
         rx, ry, rz; metres for each of tx, ty, tz) of the weak factor the graph keeps for a frame
         pair whose RANSAC failed and which carries a constant-velocity prediction instead
         (backend.noise.prediction_information).
+    loop_kernel, loop_kernel_k: the robust kernel of the loop-closure factors and its threshold on
+        a loop's whitened error (sigmas of the loop's information). DCS (dynamic covariance
+        scaling, the closed form of switchable constraints) counts a loop within ``loop_kernel_k``
+        sigmas in full and switches off one far beyond; it works in batch and in iSAM2. The
+        threshold must exceed the drift at loop time in the loop's sigmas. See
+        backend.graph ("why DCS") for the choice and the alternatives.
     """
 
     kind: Literal["backward", "graph", "none"] = "backward"  # measured best: see README
@@ -161,6 +167,8 @@ class BackendConfig:
     relinearize_threshold: float = 0.01
     prediction_sigma_rot_rad: float = 0.05
     prediction_sigma_trans_m: float = 1.0
+    loop_kernel: Literal["none", "huber", "cauchy", "geman_mcclure", "dcs"] = "dcs"
+    loop_kernel_k: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -184,12 +192,70 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class LoopConfig:
+    """Loop closure over keyframes (``odom --loops``; caelo_graph.loops, whose docstring gives the
+    method and the reasons for these defaults).
+
+    enabled: search for loops (``--loops`` sets it; needs ``backend.kind: graph``).
+    context_source: what the polar place context is built from: the keyframe's EIPs (default) or
+        all its scan points (Scan Context's choice).
+    rings, sectors, max_range_m: the context's bins (range rings out to ``max_range_m``, azimuth
+        sectors; 60 sectors = 6 deg yaw steps).
+    sensor_height_m: the sensor's height above the road, the context's zero (KITTI: 1.73 m).
+    skip_recent_s: keyframes younger than this (seconds) are never candidates.
+    prior_radius_m, prior_drift: a candidate's odometry position must lie within
+        ``prior_radius_m + prior_drift * distance travelled since it`` of the query's.
+    retrieval_candidates: nearest ring keys scored by the full context distance;
+        verify_candidates: of those, at most this many below ``max_context_distance`` are verified.
+    redescribe_above_deg: a yaw hypothesis beyond this gets a second description of the query,
+        rotated by it.
+    min_inliers, min_overlap, max_rms_m, overlap_gate_m: acceptance (RANSAC inliers; the ICP's
+        fraction of voxelised EIPs within ``overlap_gate_m`` after the fit, and their RMS).
+    max_distance_m: a verified loop whose two sensors are farther apart than this is refused.
+    sigma_floor_rot_rad, sigma_floor_trans_m: added to the verification's covariance in the loop
+        edge's information (loops.loop_information), so that a true loop stays within the reach
+        of the graph's loop kernel (backend.loop_kernel).
+    database_keypoints, database_voxel_m: what the database keeps per keyframe (the best keypoints
+        by score; the EIPs voxelised at this size).
+    """
+
+    enabled: bool = False
+    context_source: Literal["eips", "points"] = "eips"
+    rings: int = 20
+    sectors: int = 60
+    max_range_m: float = 80.0
+    sensor_height_m: float = 1.73
+    skip_recent_s: float = 30.0
+    prior_radius_m: float = 15.0
+    prior_drift: float = 0.1
+    retrieval_candidates: int = 10
+    verify_candidates: int = 2
+    max_context_distance: float = 0.45
+    redescribe_above_deg: float = 30.0
+    min_inliers: int = 30
+    min_overlap: float = 0.35
+    max_rms_m: float = 0.3
+    overlap_gate_m: float = 0.5
+    max_distance_m: float = 4.5
+    sigma_floor_rot_rad: float = 0.005
+    sigma_floor_trans_m: float = 0.05
+    database_keypoints: int = 448
+    database_voxel_m: float = 0.5
+
+
+@dataclass(frozen=True)
 class SyntheticConfig:
-    """The simulated HDL-64E drive (``--seq synthetic``)."""
+    """The simulated HDL-64E drive (``--seq synthetic``, ``caelo-graph synth``).
+
+    route: the drive's shape (see :mod:`caelo_graph.synthetic`): ``open`` (a street network that
+        never comes back), ``loop`` (a closed circuit of >= 300 m, driven round and round) or
+        ``reverse`` (out along a street, a turnaround, back on the opposite lane, and so on).
+    """
 
     frames: int = 100
     seed: int = 0
     range_noise_m: float = 0.01
+    route: Literal["open", "loop", "reverse"] = "open"
 
 
 @dataclass(frozen=True)
@@ -204,6 +270,7 @@ class PipelineConfig:
     backend: BackendConfig = field(default_factory=BackendConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
 
 
 # --- Validation: the few rules a value must meet (applied by load_config / validate_config) ---
@@ -273,9 +340,29 @@ _RULES: dict[str, _Range] = {
     "registration.min_correspondences": _AT_LEAST_1,
     "registration.point_sigma_floor_m": _POSITIVE,
     "backend.robust_k": _POSITIVE,
+    "loops.rings": _AT_LEAST_1,
+    "loops.sectors": _Range(4),
+    "loops.max_range_m": _POSITIVE,
+    "loops.skip_recent_s": _NON_NEGATIVE,
+    "loops.prior_radius_m": _POSITIVE,
+    "loops.prior_drift": _NON_NEGATIVE,
+    "loops.retrieval_candidates": _AT_LEAST_1,
+    "loops.verify_candidates": _AT_LEAST_1,
+    "loops.max_context_distance": _Range(0, 1),
+    "loops.redescribe_above_deg": _Range(0, 180),
+    "loops.min_inliers": _Range(3),
+    "loops.min_overlap": _Range(0, 1),
+    "loops.max_rms_m": _POSITIVE,
+    "loops.overlap_gate_m": _POSITIVE,
+    "loops.max_distance_m": _POSITIVE,
+    "loops.sigma_floor_rot_rad": _POSITIVE,
+    "loops.sigma_floor_trans_m": _POSITIVE,
+    "loops.database_keypoints": _AT_LEAST_1,
+    "loops.database_voxel_m": _POSITIVE,
     "backend.relinearize_threshold": _NON_NEGATIVE,  # 0: relinearise on every update
     "backend.prediction_sigma_rot_rad": _POSITIVE,
     "backend.prediction_sigma_trans_m": _POSITIVE,
+    "backend.loop_kernel_k": _POSITIVE,  # sigmas; a zero gate switches every loop off
     "model.frame_workers": _NON_NEGATIVE,  # 0: automatic
     "model.threads": _NON_NEGATIVE,  # 0: automatic
     "synthetic.frames": _AT_LEAST_1,

@@ -66,6 +66,8 @@ backend:
   relinearize_threshold: 0.01
   prediction_sigma_rot_rad: 0.05
   prediction_sigma_trans_m: 1.0
+  loop_kernel: dcs
+  loop_kernel_k: 30.0
 model:
   cae2d: cae2d.pt
   cae3d: cae3d.pt
@@ -76,3 +78,27 @@ synthetic:
   frames: 100
   seed: 0
   range_noise_m: 0.01
+  route: open
+loops:
+  enabled: false
+  context_source: eips
+  rings: 20
+  sectors: 60
+  max_range_m: 80.0
+  sensor_height_m: 1.73
+  skip_recent_s: 30.0
+  prior_radius_m: 15.0
+  prior_drift: 0.1
+  retrieval_candidates: 10
+  verify_candidates: 2
+  max_context_distance: 0.45
+  redescribe_above_deg: 30.0
+  min_inliers: 30
+  min_overlap: 0.35
+  max_rms_m: 0.3
+  overlap_gate_m: 0.5
+  max_distance_m: 4.5
+  sigma_floor_rot_rad: 0.005
+  sigma_floor_trans_m: 0.05
+  database_keypoints: 448
+  database_voxel_m: 0.5

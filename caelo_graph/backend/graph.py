@@ -15,40 +15,132 @@ Model
   way from many more correspondences and is therefore much stronger.
 - Optionally a robust kernel (Huber or Cauchy, threshold ``robust_k`` on the whitened error) wraps
   the noise model of the edges flagged robust (``noiseModel.Robust``).
+- Loop closures (:meth:`PoseGraph.add_loop`, or edges of kind ``"loop"``) are between-factors of
+  their own, with their own kernel (``loop_kernel``, default DCS, see below), listed in
+  :attr:`PoseGraph.loops`; after a solve :meth:`PoseGraph.loop_weights` says which of them the
+  kernel switched off. :meth:`PoseGraph.write_g2o` writes the graph in g2o's format.
 - iSAM2 is fed frame by frame as the frames arrive (:func:`feed_isam2`): frame k with the
   odometry's step from the current estimate of frame k-1 as its initial guess, every edge ending at
   k, one update.
 
-Defaults (kernel, relinearisation threshold) are :class:`caelo_graph.config.BackendConfig`'s.
+Defaults (kernels, relinearisation threshold) are :class:`caelo_graph.config.BackendConfig`'s.
 
 GTSAM 4.3 accepts invalid rotations silently and can crash on bad input, so every pose and
 information matrix is validated here before it reaches gtsam.
+
+Robust loop closures: why DCS
+-----------------------------
+One wrong loop that slips through place recognition must bend the map locally, not wreck it. The
+loop factors therefore get a redescending kernel on their whitened error ``e = sqrt(r^T Lambda r)``
+(``r``: the between-factor's 6-D error, ``Lambda``: the loop's information). The default is
+dynamic covariance scaling (DCS; Agarwal, Tipaldi, Spinello, Stachniss, Burgard, "Robust map
+optimization using dynamic covariance scaling", ICRA 2013), GTSAM's ``mEstimator.DCS``: the
+loop's information is scaled by ``s^2`` with ``s = min(1, 2 Phi / (Phi + e^2))``, ``Phi =
+loop_kernel_k^2``. So a loop whose error is within ``loop_kernel_k`` sigmas counts in full (plain
+least squares, no bias on true loops), and beyond it its pull ``s^2 e`` falls as ``e^-3``: a loop
+tens of sigmas beyond the gate no longer moves the map. DCS is the closed form of switchable
+constraints (Suenderhauf and Protzel, IROS 2012): ``s`` is the optimal switch variable for a
+switch prior of information ``Phi``, without adding a variable per loop.
+
+Measured on the drifted circuit of tests/test_graph_loops.py (100 poses, 5 true loops of sigmas
+2 mrad / 2 cm, a false loop claiming that two poses 46 m apart coincide, as confident; seeds 0-3,
+4-20 mrad of rotation noise per step): with DCS (k = 30) the true loops cut the ATE from
+0.77-2.03 m to 0.11-0.53 m, and the false loop changes it by < 1 mm, batch and iSAM2 alike;
+without a kernel the false loop folds the circle (ATE 14.6-19.7 m).
+
+Why not the alternatives:
+
+- GNC (``gtsam.GncLMOptimizer``; Yang, Antonante, Tzoumas, Carlone, RA-L 2020) is the most robust
+  to a bad initial guess, but it is batch only: it re-solves the whole graph for each step of its
+  continuation, so it cannot run inside iSAM2, and this graph must behave the same online and
+  batch.
+- Switchable constraints as explicit switch variables: the same optimum as DCS, one variable and
+  one prior more per loop, slower convergence (Agarwal et al. 2013).
+- Cauchy (``loop_kernel="cauchy"``) down-weights every loop from the first sigma on, so it biases
+  the true loops (k = 1: ATE 0.551 m against 0.525 m for DCS and plain least squares) and iSAM2
+  no longer matches batch (0.276 m against 0.264 m), as the weights move with the linearisation
+  point; its influence decays only as ``1/e``.
+- Geman-McClure (``"geman_mcclure"``) is DCS without the flat top (DCS's weight is
+  ``min(1, 4 w_GM(e))`` with GM's ``c = sqrt(Phi)``): at the same threshold (10) it switched off
+  true loops 240 sigmas off at the odometry estimate that DCS pulled in (ATE 1.44 m against
+  0.11 m).
+- Huber (``"huber"``) bounds a false loop's pull but never removes it: the map bends (ATE 0.18 m
+  -> 0.61 m with the false loop; 0.53 m -> 12.3 m on the roughest drive).
+
+The cost of a redescending kernel: a loop far beyond its gate at the current estimate is hardly
+felt, true or not. DCS still pulled in true loops up to a few ``k^2`` sigmas off at the odometry
+estimate (with the loops' sigmas scaled down: ``k = 10``: 240 yes, 490 no; ``k = 30``: 4,760 yes,
+4,860 no; ``k = 3`` lets the test's loops, ~120 sigmas off, go), as each step raises their
+weight; so ``loop_kernel_k`` must grow with the drift at loop time in the loop's own sigmas (an
+ICP information from thousands of points claims sub-millimetre sigmas: floor them). The other
+side: the DCS loss is capped at ``1.5 k^2``, so a lone false loop is followed when bending the
+chain to it costs less than that (in the chain's own sigmas); true loops around it hold the map.
+iSAM2 evaluates the kernel at its linearisation point, which it moves as a loop pulls the map in.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Iterator, Sequence
-from typing import Literal
+from pathlib import Path
+from typing import Literal, NamedTuple, get_args
 
 import gtsam
 import numpy as np
 
 from caelo_graph import se3
 from caelo_graph.config import BackendConfig
-from caelo_graph.errors import GeometryError
+from caelo_graph.errors import GeometryError, OutputError
 from caelo_graph.information import information_from_sigmas
+from caelo_graph.io.files import atomic_path
 from caelo_graph.types import Edge
 
 logger = logging.getLogger(__name__)
 
 RobustKernel = Literal["none", "huber", "cauchy"]
+LoopKernel = Literal["none", "huber", "cauchy", "geman_mcclure", "dcs"]
 Solver = Literal["batch", "isam2"]
+_LOOP_KERNELS: tuple[str, ...] = get_args(LoopKernel)
 
 #: Default prior on frame 0: 1e-6 rad and 1e-6 m standard deviations (GTSAM order).
 DEFAULT_PRIOR_INFORMATION = information_from_sigmas(1e-6, 1e-6)
 #: Edge kinds that get the robust kernel in :func:`smooth_trajectory` / ``add_edge_obj`` by default.
-ROBUST_EDGE_KINDS = frozenset({"ransac", "prediction", "loop", "custom"})
+#: Edges of kind "loop" are loop factors (:meth:`PoseGraph.add_loop`) with the loop kernel instead.
+ROBUST_EDGE_KINDS = frozenset({"ransac", "prediction", "custom"})
+
+
+class LoopFactor(NamedTuple):
+    """A loop closure in a :class:`PoseGraph`, as added by :meth:`PoseGraph.add_loop`.
+
+    i, j: frame keys; T_i_j: (4, 4) float64, pose of frame j in frame i; information: (6, 6)
+    float64, GTSAM tangent order ``[rx, ry, rz, tx, ty, tz]``; robust: whether the loop kernel
+    wraps it.
+    """
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+    robust: bool
+
+
+def _m_estimator(kernel: str, k: float) -> gtsam.noiseModel.mEstimator.Base | None:
+    """GTSAM m-estimator of ``kernel`` with threshold ``k`` on the whitened error; None for "none".
+
+    DCS's GTSAM parameter is ``Phi`` in squared whitened units (weight 1 while ``e^2 <= Phi``), so
+    it gets ``k^2``: every kernel here then trusts a residual of ``k`` sigmas.
+    """
+    m = gtsam.noiseModel.mEstimator
+    if kernel == "huber":
+        return m.Huber.Create(k)
+    if kernel == "cauchy":
+        return m.Cauchy.Create(k)
+    if kernel == "geman_mcclure":
+        return m.GemanMcClure.Create(k)
+    if kernel == "dcs":
+        return m.DCS.Create(k * k)
+    return None
 
 
 def _check_key(key: object, name: str) -> int:
@@ -119,6 +211,10 @@ class PoseGraph:
         relinearize_threshold: iSAM2 relinearises a variable when its tangent update exceeds this
             (rad / m); below it the linearisation point is kept, so iSAM2 and batch agree to about
             its square times the problem's scale (1e-5 m on a 60-frame chain at the default).
+        loop_kernel: the kernel of the loop factors (:meth:`add_loop`): ``"dcs"`` (default, see the
+            module's "why DCS"), ``"geman_mcclure"``, ``"cauchy"``, ``"huber"`` or ``"none"``.
+        loop_kernel_k: its threshold on the loop's whitened error (sigmas of the loop's
+            information; DCS: a loop within it counts in full).
 
     Example (the README's):
 
@@ -155,6 +251,8 @@ class PoseGraph:
         robust_k: float = BackendConfig.robust_k,
         solver: Solver = BackendConfig.graph_solver,
         relinearize_threshold: float = BackendConfig.relinearize_threshold,
+        loop_kernel: LoopKernel = BackendConfig.loop_kernel,
+        loop_kernel_k: float = BackendConfig.loop_kernel_k,
     ) -> None:
         if robust_kernel not in ("none", "huber", "cauchy"):
             raise GeometryError(
@@ -174,6 +272,17 @@ class PoseGraph:
                 f"got {relinearize_threshold}"
             )
         self.relinearize_threshold = float(relinearize_threshold)
+        if loop_kernel not in _LOOP_KERNELS:
+            raise GeometryError(
+                f"PoseGraph: loop_kernel must be one of {', '.join(_LOOP_KERNELS)}, "
+                f"got {loop_kernel!r}"
+            )
+        if not np.isfinite(loop_kernel_k) or loop_kernel_k <= 0:
+            raise GeometryError(
+                f"PoseGraph: loop_kernel_k must be finite and > 0, got {loop_kernel_k}"
+            )
+        self.loop_kernel: LoopKernel = loop_kernel
+        self.loop_kernel_k = float(loop_kernel_k)
 
         self._initial: dict[int, np.ndarray] = {}
         self._estimate: dict[int, np.ndarray] = {}
@@ -185,6 +294,11 @@ class PoseGraph:
         self._isam: gtsam.ISAM2 | None = None
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._pending_keys: list[int] = []
+        # Every between-factor with its plain Gaussian noise model, for write_g2o (g2o has no
+        # kernels and gtsam.writeG2o refuses a Robust noise model).
+        self._plain_between = gtsam.NonlinearFactorGraph()
+        self._loops: list[LoopFactor] = []
+        self._loop_factors: list[gtsam.BetweenFactorPose3] = []
 
     # ------------------------------------------------------------------ building
     @property
@@ -212,15 +326,16 @@ class PoseGraph:
             raise GeometryError(f"{name}: unknown key {k} (add_pose it first)")
         return k
 
-    def _noise(self, information: np.ndarray, robust: bool) -> gtsam.noiseModel.Base:
+    def _noise(
+        self, information: np.ndarray, robust: bool, kernel: str | None = None, k: float = 0.0
+    ) -> gtsam.noiseModel.Base:
+        """Gaussian noise model of ``information``, wrapped in ``kernel`` (default: the graph's
+        ``robust_kernel``, ``robust_k``) when ``robust``."""
         base = gtsam.noiseModel.Gaussian.Information(information)
-        if not robust or self.robust_kernel == "none":
-            return base
-        if self.robust_kernel == "huber":
-            m = gtsam.noiseModel.mEstimator.Huber.Create(self.robust_k)
-        else:
-            m = gtsam.noiseModel.mEstimator.Cauchy.Create(self.robust_k)
-        return gtsam.noiseModel.Robust.Create(m, base)
+        if kernel is None:
+            kernel, k = self.robust_kernel, self.robust_k
+        m = _m_estimator(kernel, k) if robust else None
+        return base if m is None else gtsam.noiseModel.Robust.Create(m, base)
 
     def _add_factor(self, factor: gtsam.NonlinearFactor, keys: tuple[int, ...]) -> None:
         self._graph.add(factor)
@@ -242,6 +357,31 @@ class PoseGraph:
         self._add_factor(factor, (k,))
         self._prior_keys.add(k)
 
+    def _checked_between(
+        self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray, name: str, what: str
+    ) -> tuple[int, int, np.ndarray, np.ndarray]:
+        """Validate a between-factor's keys, pose and information; nothing is added on error."""
+        if i == j:
+            article = "an" if what[0] in "aeiou" else "a"
+            raise GeometryError(
+                f"{name}: {article} {what} needs two different keys, got {i} and {j}"
+            )
+        unknown = [int(k) for k in (i, j) if _check_key(k, name) not in self._initial]
+        if unknown:
+            raise GeometryError(f"{name}: {what} {i} -> {j} refers to unknown key(s) {unknown}")
+        T = _check_pose(T_i_j, f"{name}: T_i_j of {what} {i} -> {j}")
+        L = check_information(information, f"{name}: information of {what} {i} -> {j}")
+        return int(i), int(j), T, L
+
+    def _add_between(
+        self, i: int, j: int, T: np.ndarray, L: np.ndarray, noise: gtsam.noiseModel.Base
+    ) -> gtsam.BetweenFactorPose3:
+        factor = gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(T), noise)
+        self._add_factor(factor, (i, j))
+        plain = gtsam.noiseModel.Gaussian.Information(L)
+        self._plain_between.add(gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(T), plain))
+        return factor
+
     def add_edge(
         self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray, robust: bool = True
     ) -> None:
@@ -249,18 +389,40 @@ class PoseGraph:
 
         ``robust``: wrap the noise model in the graph's robust kernel (no effect when it is "none").
         """
-        if i == j:
-            raise GeometryError(f"add_edge: an edge needs two different keys, got {i} and {j}")
-        unknown = [int(k) for k in (i, j) if _check_key(k, "add_edge") not in self._initial]
-        if unknown:
-            raise GeometryError(f"add_edge: edge {i} -> {j} refers to unknown key(s) {unknown}")
-        T = _check_pose(T_i_j, f"add_edge: T_i_j of edge {i} -> {j}")
-        L = check_information(information, f"add_edge: information of edge {i} -> {j}")
-        factor = gtsam.BetweenFactorPose3(int(i), int(j), gtsam.Pose3(T), self._noise(L, robust))
-        self._add_factor(factor, (int(i), int(j)))
+        i, j, T, L = self._checked_between(i, j, T_i_j, information, "add_edge", "edge")
+        self._add_between(i, j, T, L, self._noise(L, robust))
+
+    def add_loop(
+        self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray, robust: bool = True
+    ) -> int:
+        """Loop closure: pose of frame j in frame i, ``T_i_j`` (4, 4), with (6, 6) information.
+
+        A between-factor like :meth:`add_edge`'s, wrapped in the graph's *loop* kernel
+        (``loop_kernel``, ``loop_kernel_k``) when ``robust``, so that a wrong loop is switched off
+        rather than followed; ``robust=False``: plain least squares (a loop known to be right).
+        ``information`` is the verification's (RANSAC / ICP), in GTSAM order, as for the other
+        edges. Both keys must exist; in an online graph the loop joins with the later frame.
+        Returns the loop's index in :attr:`loops`, :meth:`loop_residuals` and :meth:`loop_weights`.
+        """
+        i, j, T, L = self._checked_between(i, j, T_i_j, information, "add_loop", "loop")
+        noise = self._noise(L, robust, self.loop_kernel, self.loop_kernel_k)
+        self._loop_factors.append(self._add_between(i, j, T, L, noise))
+        self._loops.append(LoopFactor(i, j, T, L, bool(robust)))
+        return len(self._loops) - 1
+
+    @property
+    def loops(self) -> list[LoopFactor]:
+        """The loop factors added so far, in order: ``(i, j, T_i_j, information, robust)``."""
+        return list(self._loops)
 
     def add_edge_obj(self, edge: Edge, robust: bool | None = None) -> None:
-        """Add a :class:`caelo_graph.types.Edge`; ``robust=None``: robust unless kind is "icp"."""
+        """Add a :class:`caelo_graph.types.Edge`; ``robust=None``: robust unless kind is "icp".
+
+        An edge of kind "loop" becomes a loop factor (:meth:`add_loop`, the loop kernel).
+        """
+        if edge.kind == "loop":
+            self.add_loop(edge.i, edge.j, edge.T_i_j, edge.information, robust=robust is not False)
+            return
         if robust is None:
             robust = edge.kind in ROBUST_EDGE_KINDS
         self.add_edge(edge.i, edge.j, edge.T_i_j, edge.information, robust=robust)
@@ -396,6 +558,72 @@ class PoseGraph:
         self._store(previous)
         return self._stack()
 
+    def _latest_values(self) -> gtsam.Values:
+        """Values of the latest estimate (last :meth:`optimize` / :meth:`update`, else initial)."""
+        values = gtsam.Values()
+        for k in self._initial:
+            values.insert(k, gtsam.Pose3(self._estimate.get(k, self._initial[k])))
+        return values
+
+    def loop_residuals(self) -> np.ndarray:
+        """(L,) float64 whitened error of each loop at the latest estimate, in :attr:`loops` order.
+
+        ``sqrt(r^T Lambda r)`` with ``r`` the between-factor's error (GTSAM order, rad and m) and
+        ``Lambda`` the loop's information: the loop's disagreement with the map in its own sigmas,
+        the quantity the loop kernel acts on. Latest estimate: the last :meth:`optimize` or
+        :meth:`update` (:meth:`push` alone stores none), else the initial guesses.
+        """
+        if not self._loops:
+            return np.zeros(0)
+        values = self._latest_values()
+        out = np.empty(len(self._loops))
+        for n, (loop, factor) in enumerate(zip(self._loops, self._loop_factors)):
+            r = np.asarray(factor.unwhitenedError(values), dtype=np.float64)
+            out[n] = np.sqrt(max(float(r @ loop.information @ r), 0.0))
+        return out
+
+    def loop_weights(self) -> np.ndarray:
+        """(L,) float64 in [0, 1]: the loop kernel's weight of each loop at the latest estimate.
+
+        The factor by which the kernel scales the loop's information at its current residual
+        (:meth:`loop_residuals`): 1 counts in full; near 0 the kernel has switched the loop off
+        (for DCS the weight is ``s^2``, ``s`` the switch value of switchable constraints). Loops
+        added with ``robust=False``, or with ``loop_kernel="none"``, weigh 1.
+        """
+        e = self.loop_residuals()
+        m = _m_estimator(self.loop_kernel, self.loop_kernel_k)
+        return np.array(
+            [
+                m.weight(float(x)) if (m is not None and loop.robust) else 1.0
+                for x, loop in zip(e, self._loops)
+            ],
+            dtype=np.float64,
+        )
+
+    def write_g2o(self, path: str | os.PathLike) -> Path:
+        """Write the graph in g2o's format (``gtsam.writeG2o``), atomically; returns the path.
+
+        ``VERTEX_SE3:QUAT`` lines: every pose at the latest estimate (see :meth:`loop_residuals`);
+        ``EDGE_SE3:QUAT`` lines: every between-factor (odometry, ICP, loops) with its Gaussian
+        information, which g2o stores translation first. Priors and kernels are not part of g2o
+        (``writeG2o`` writes neither), so the file is the raw measurements:
+        ``gtsam.readG2o(path, True)`` gives back as many poses as :attr:`keys` and as many factors
+        as edges plus loops. ``writeG2o`` prints 6 significant digits (1234.57 m: 5 mm at 1 km;
+        quaternions to ~1e-6), so the file is an export for g2o tools, not an exact checkpoint.
+        Written through :func:`caelo_graph.io.files.atomic_path`.
+        """
+        if not self._initial:
+            raise GeometryError("PoseGraph.write_g2o: the graph has no poses")
+        values = self._latest_values()
+        try:
+            with atomic_path(path, suffix=".g2o") as tmp:
+                gtsam.writeG2o(self._plain_between, values, str(tmp))
+        except OSError as err:
+            raise OutputError(f"{path}: cannot write the graph ({err.strerror or err})") from None
+        except RuntimeError as err:
+            raise OutputError(f"{path}: gtsam.writeG2o failed: {_first_line(err)}") from None
+        return Path(path)
+
     def marginals(self, key: int) -> np.ndarray:
         """(6, 6) float64 marginal covariance of ``key`` at the latest estimate.
 
@@ -404,9 +632,7 @@ class PoseGraph:
         """
         k = self._require(key, "marginals")
         self._check_anchored()
-        values = gtsam.Values()
-        for kk in self._initial:
-            values.insert(kk, gtsam.Pose3(self._estimate.get(kk, self._initial[kk])))
+        values = self._latest_values()
         try:
             return np.asarray(gtsam.Marginals(self._graph, values).marginalCovariance(k))
         except RuntimeError as err:
@@ -421,20 +647,28 @@ def smooth_trajectory(
     robust_k: float = BackendConfig.robust_k,
     prior_information: np.ndarray | None = None,
     relinearize_threshold: float = BackendConfig.relinearize_threshold,
+    loop_kernel: LoopKernel | None = None,
+    loop_kernel_k: float | None = None,
 ) -> np.ndarray:
-    """Smooth a whole trajectory with the factor graph (issue 5, deliverable 2).
+    """Smooth a whole trajectory with the factor graph (issue 5, deliverable 2; loops: issue 12).
 
     Args:
         initial_poses: (N, 4, 4) float64 ``T_w_k`` of every frame (the odometry), initial guesses.
             Frame 0's initial pose is also its prior.
         edges: relative-pose measurements between frames in [0, N): frame-to-frame RANSAC edges
-            (robust kernel applied), keyframe ICP edges (``kind="icp"``, no kernel) and any other
-            kind (robust). Each edge's ``information`` is used as is.
+            (robust kernel applied), keyframe ICP edges (``kind="icp"``, no kernel), loop closures
+            (``kind="loop"``: loop factors with the loop kernel, :meth:`PoseGraph.add_loop`) and
+            any other kind (robust). Each edge's ``information`` is used as is.
         solver: ``"batch"`` (Levenberg-Marquardt over everything) or ``"isam2"`` (frames fed one by
             one as they arrive, :func:`feed_isam2`, then iSAM2 updates until it settles).
         robust_kernel, robust_k: see :class:`PoseGraph` (default: the pipeline's, no kernel).
         prior_information: (6, 6) information of the prior on frame 0; default very strong.
         relinearize_threshold: iSAM2's, see :class:`PoseGraph`.
+        loop_kernel, loop_kernel_k: the loop factors' kernel, see :class:`PoseGraph`. ``None``
+            (default): ``robust_kernel`` (and ``robust_k``), the treatment loop edges had before
+            they had their own; pass ``cfg.backend.loop_kernel`` / ``loop_kernel_k`` (DCS) for
+            robust loop closure. A ``loop_kernel`` without ``loop_kernel_k`` gets
+            ``BackendConfig.loop_kernel_k``.
 
     Returns:
         (N, 4, 4) float64 smoothed poses ``T_w_k``.
@@ -449,11 +683,15 @@ def smooth_trajectory(
             raise GeometryError(
                 f"smooth_trajectory: edge {e.i} -> {e.j} refers to unknown frame(s) {bad} (N={N})"
             )
+    if loop_kernel_k is None:
+        loop_kernel_k = robust_k if loop_kernel is None else BackendConfig.loop_kernel_k
     graph = PoseGraph(
         robust_kernel=robust_kernel,
         robust_k=robust_k,
         solver=solver,
         relinearize_threshold=relinearize_threshold,
+        loop_kernel=robust_kernel if loop_kernel is None else loop_kernel,
+        loop_kernel_k=loop_kernel_k,
     )
     if solver == "batch":
         for k in range(N):
@@ -479,9 +717,11 @@ def feed_isam2(
     Frame 0 gets its initial pose and a prior there (``prior_information``, default strong);
     frame k > 0 gets ``estimate(k - 1) @ relative(initial_poses[k - 1], initial_poses[k])`` (the
     odometry's step from the current estimate) as its initial guess. Then every edge whose later
-    frame is k joins (:meth:`PoseGraph.add_edge_obj`: robust by kind) and one iSAM2 update runs
-    (:meth:`PoseGraph.push`); the generator yields k after that update, so the caller can read
-    :meth:`PoseGraph.estimate` or time the frame. Nothing more is solved after the last frame.
+    frame is k joins (:meth:`PoseGraph.add_edge_obj`: robust by kind; a loop edge (i, j) is a loop
+    factor with the graph's loop kernel, joining when frame ``max(i, j)`` arrives) and one iSAM2
+    update runs (:meth:`PoseGraph.push`); the generator yields k after that update, so the caller
+    can read :meth:`PoseGraph.estimate` or time the frame. Nothing more is solved after the last
+    frame.
 
     Args:
         graph: a :class:`PoseGraph` without poses.
