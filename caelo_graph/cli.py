@@ -151,6 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the sequences whose results under --out are complete; run the rest again")
     p.add_argument("--backend", choices=["backward", "graph", "none"], help="back end (default: config's backend.kind)")
     p.add_argument(
+        "--loops", action="store_true",
+        help="loop closure: search earlier keyframes for revisits, verify them by matching + RANSAC and EIP "
+        "ICP, add them as robust factors to the GTSAM graph (implies --backend graph); writes loops.txt and "
+        "graph.g2o too",
+    )
+    p.add_argument(
         "--out", type=Path, metavar="DIR",
         help="output folder: a new or empty one, or an earlier caelo-graph result with --overwrite; never "
         "the data or a folder above it (default results/<seq>_<timestamp>, with a 'results/latest' link)",
@@ -230,9 +236,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser(
+        "synth", help="write the simulated HDL-64E drive as a KITTI odometry tree (scans, calib, times, poses)",
+        description="Simulate a drive (synthetic.route: open, loop or reverse; see caelo_graph.synthetic) and\n"
+        "write it in the KITTI odometry layout: ROOT/sequences/SS/velodyne/NNNNNN.bin (float32 x, y, z,\n"
+        "reflectance; about 2 MB a scan), calib.txt (KITTI 00's P0-P3 and Tr), times.txt, a marker\n"
+        "caelo-synthetic.json (the settings; it makes our reader skip KITTI's vertical correction), and\n"
+        "ROOT/poses/SS.txt (ground truth in the camera frame, as KITTI's). Every tool (ours, KISS-ICP,\n"
+        "KISS-SLAM) then reads the same scans. The sequence is staged and moved in when complete, so a\n"
+        "failure or Ctrl-C writes nothing.",
+        epilog="examples:\n"
+        "  caelo-graph synth --out ~/synth --set synthetic.route=loop --frames 900   # -> sequences/91\n"
+        "  caelo-graph synth --out ~/synth --set synthetic.route=reverse --set synthetic.seed=3 --name 95\n"
+        "  caelo-graph odom --kitti-root ~/synth --seq 91",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="ROOT",
+                   help="KITTI root to write into (made if missing; other sequences in it are left alone)")
+    p.add_argument("--name", metavar="SS",
+                   help="sequence name (default by route: open 90, loop 91, reverse 92, outside KITTI's 00-21)")
+    p.add_argument("--frames", metavar="N", help="number of scans, 10 Hz (default: the config's synthetic.frames, 100)")
+    p.add_argument("--config", metavar="FILE", help="YAML config; only its synthetic section is used")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a synthetic.* value: route (open|loop|reverse), seed, frames, range_noise_m "
+                   "(repeatable)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace sequences/SS and poses/SS.txt when synth wrote them earlier (never other data)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser(
         "train", help="train the 2D or 3D CAE without labels",
         description="Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE "
         "reconstruction of voxel patches around interest points detected by the trained cae2d.",
+        epilog="examples:\n"
+        "  caelo-graph train cae2d --kitti-root ~/kitti --epochs 10 --out runs/cae2d\n"
+        "  caelo-graph train cae3d --kitti-root /data/kitti --ray auto --workers 8 --out /shared/runs/cae3d",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("net", choices=["cae2d", "cae3d"])
     p.add_argument("--kitti-root", metavar="PATH")
@@ -249,6 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="run folder (default runs/<net>); one holding a checkpoint needs --resume")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    g = p.add_argument_group("data-parallel on Ray (pip install 'caelo-graph[ray]')")
+    g.add_argument(
+        "--ray", nargs="?", const="local", metavar="ADDRESS",
+        help="extract the samples with Ray Data and train with Ray Train (DDP): a local Ray sized to the "
+        "machine, or the cluster at ADDRESS ('auto', 'ray://host:10001'); the same files as without it",
+    )
+    g.add_argument("--workers", type=_positive_int, metavar="N",
+                   help="training workers (default 1: the single-process result); --batch-size is per worker")
+    g.add_argument("--cpus-per-worker", type=_positive_int, metavar="C", help="CPUs (torch threads) per worker (default 1)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
     return ap
@@ -299,6 +347,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from caelo_graph.commands import compare
 
     return compare.run(args, _Bar)
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from caelo_graph.commands import synth
+
+    return synth.run(args, _Bar)
 
 
 def cmd_train(args: argparse.Namespace) -> int:

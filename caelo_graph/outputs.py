@@ -112,13 +112,55 @@ def resolved_weights(cfg: PipelineConfig) -> tuple[PipelineConfig, dict[str, Any
     return dataclasses.replace(cfg, model=model), {"cae2d": weights_record(p2), "cae3d": weights_record(p3)}
 
 
+def loops_text(closures: list[Any]) -> str:
+    """``loops.txt``: one accepted loop a line, ``i j inliers overlap rms_m yaw_deg`` with ``i > j``
+    (scan indices: ``i`` the later keyframe, ``j`` the earlier one it revisits); ``#`` header lines."""
+    lines = [
+        "# caelo-graph loop closures (caelo_graph.loops): one accepted loop per line",
+        "# i j inliers fitness rms_m yaw_deg",
+        "#   i > j: scan indices (i the later keyframe, j the earlier one it revisits)",
+        "#   inliers: RANSAC inliers; fitness: ICP overlap (fraction of i's voxelised EIPs within the",
+        "#   gate of j's after the fit); rms_m: their RMS distance; yaw_deg: the context's yaw hypothesis",
+    ]
+    for c in closures:
+        if c.accepted:
+            lines.append(f"{c.query} {c.match} {c.inliers} {c.overlap:.4f} {c.rms_m:.4f} {c.yaw_deg:.1f}")
+    return "\n".join(lines) + "\n"
+
+
+def write_graph_g2o(path: Path, result: Any, cfg: PipelineConfig) -> None:
+    """``graph.g2o``: the graph back end's factors (RANSAC, ICP, predictions, loops) over every frame,
+    at the final poses (LiDAR frame), through :meth:`caelo_graph.backend.graph.PoseGraph.write_g2o`."""
+    from caelo_graph.backend.graph import PoseGraph
+    from caelo_graph.pipeline import graph_edges
+
+    graph = PoseGraph(loop_kernel=cfg.backend.loop_kernel, loop_kernel_k=cfg.backend.loop_kernel_k)
+    for k, T in enumerate(result.poses):
+        graph.add_pose(k, T)
+    graph.add_prior(0, result.poses[0])
+    for e in graph_edges(result.edges, result.keyframe_edges, result.loop_edges, cfg):
+        graph.add_edge_obj(e)
+    graph.write_g2o(path)
+
+
+def loop_metrics(result: Any, gt_lidar: np.ndarray | None) -> dict[str, Any]:
+    """metrics.json's ``loops``: the detector's counts and costs, and with ground truth the largest
+    distance between the two scans of an accepted loop (the issue's 5 m bound)."""
+    out = dict(result.loop_stats)
+    if gt_lidar is not None and result.loops:
+        gaps = [float(np.linalg.norm(gt_lidar[c.query, :3, 3] - gt_lidar[c.match, :3, 3]))
+                for c in result.loops if c.accepted]
+        out["max_gt_distance_m"] = max(gaps) if gaps else None
+    return out
+
+
 def write_run_outputs(
     folder: Path, seq: Sequence, cfg: PipelineConfig, result: Any, command: str = "",
     weights: dict[str, Any] | None = None, stamps: np.ndarray | None = None, vmap: Any = None,
     info: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write poses.txt, poses_f2f.txt, poses_tum.txt, keyframes.txt, config.yaml, metrics.json,
-    trajectory.png and (with ``vmap``) map.ply into ``folder`` (a results folder's staging
+    trajectory.png, (with ``vmap``) map.ply and (with loop closure) loops.txt and graph.g2o into ``folder`` (a results folder's staging
     folder). ``stamps``: (N,) s of the scans run (None: ``seq[i].stamp``). Returns the metrics."""
     from caelo_graph.evaluation import evaluate
     from caelo_graph.io.poses import write_kitti_poses, write_tum_poses
@@ -133,6 +175,10 @@ def write_run_outputs(
     stamps = np.asarray(stamps, dtype=np.float64)[: len(est)]
     write_tum_poses(folder / "poses_tum.txt", stamps, est)
     write_text_atomic(folder / "keyframes.txt", "\n".join(str(k) for k in result.keyframes) + "\n")
+    if result.loop_stats is not None:
+        write_text_atomic(folder / "loops.txt", loops_text(result.loops))
+        if len(result.poses):
+            write_graph_g2o(folder / "graph.g2o", result, cfg)
     dump_config(cfg, folder / "config.yaml")
     source = stamp_source(seq)
     metrics: dict[str, Any] = {
@@ -161,6 +207,9 @@ def write_run_outputs(
     else:
         metrics["note"] = "no ground truth for this sequence"
     metrics["frame_to_frame"] = result.f2f_stats()
+    if result.loop_stats is not None:
+        gt_lidar = seq.gt_poses[: len(result.poses)] if seq.gt_poses is not None else None
+        metrics["loops"] = loop_metrics(result, gt_lidar)
     write_text_atomic(folder / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     # poses.txt starts at the identity (pure odometry); the plot starts it at the GT's first pose.
     anchor = gt[0] @ se3.inverse(est[0]) if gt is not None else np.eye(4)
@@ -168,6 +217,8 @@ def write_run_outputs(
         folder / "trajectory.png", anchor @ est, gt, result.keyframes,
         title=f"seq {seq.name}: {result.backend} back end, {len(est)} frames",
         extra={"frame-to-frame": anchor @ est_f2f},
+        loops=[(c.query, c.match) for c in result.loops if c.accepted],
+        plane=(0, 2) if pose_frame(seq) == "camera" else (0, 1),
     )
     return metrics
 

@@ -32,7 +32,7 @@ import logging
 import os
 import time
 from collections import defaultdict, deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -145,6 +145,13 @@ class RunResult:
     backend: str = "none"
     rejected_refinements: list[tuple[int, int]] = field(default_factory=list)
     descriptor_dtype: str = "float32"  # what description.dtype ("auto") resolved to
+    loops: list[Any] = field(default_factory=list)  # loops.LoopClosure, accepted or not (--loops)
+    loop_stats: dict[str, Any] | None = None  # None without --loops
+
+    @property
+    def loop_edges(self) -> list[Edge]:
+        """The accepted loop edges (kind "loop", i < j)."""
+        return [c.edge for c in self.loops if c.accepted and c.edge is not None]
 
     def f2f_stats(self) -> dict[str, Any]:
         ransac = [e for e in self.edges if e.kind == "ransac" and e.success]
@@ -242,6 +249,14 @@ class Odometry:
         self.last_motion = np.eye(4)
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
+        self.travelled_m: list[float] = []  # odometry path length up to each frame
+        self.loops = None  # loops.LoopDetector with cfg.loops.enabled
+        self.scans: dict[int, Scan] = {}  # with loops: the window's scans (a second description)
+        if cfg.loops.enabled:
+            from caelo_graph.loops import LoopDetector
+
+            self.loops = LoopDetector(cfg.loops, cfg.matching, cfg.registration, self.describer,
+                                      cfg.loops.sensor_height_m)
 
     @property
     def flags(self) -> dict[int, list[str]]:
@@ -334,12 +349,16 @@ class Odometry:
         j = len(self.poses)
         self.marks.front_end(j, scan, fe)
         self.window[j] = fe
+        if self.loops is not None:
+            self.scans[j] = scan
         if self.prev is None:
             self.poses.append(np.eye(4))
+            self.travelled_m.append(0.0)
         else:
             edge = self._match_previous(j, scan, fe)
             self.edges.append(edge)
             self.poses.append(self.poses[-1] @ edge.T_i_j)
+            self.travelled_m.append(self.travelled_m[-1] + float(np.linalg.norm(edge.T_i_j[:3, 3])))
             self.selector.push(edge)
             # One edge can decide two keyframes (a transfer that dies at a failed edge): diff the list.
             for k in self.selector.keyframes:
@@ -377,7 +396,22 @@ class Odometry:
         self.keyframes.append(k)
         if self.cfg.registration.enabled and k0 in self.window and k in self.window:
             self._refine_keyframe_edge(k0, k)
+        if self.loops is not None:
+            if len(self.keyframes) == 2 and k0 in self.window and k0 in self.scans:
+                self._search_loops(k0)  # the first keyframe joins the database too
+            if k in self.window and k in self.scans:
+                self._search_loops(k)
         self._forget_before(k)
+
+    def _search_loops(self, k: int) -> None:
+        """Query the keyframe database with keyframe k, verify, store k (caelo_graph.loops)."""
+        assert self.loops is not None
+        t = time.perf_counter()
+        fe = self.window[k]
+        if len(fe.keypoints):
+            self.loops.add_keyframe(k, self.scans[k], fe.keypoints, fe.descriptors, fe.eips,
+                                    self.poses[k][:3, 3], self.travelled_m[k])
+        self.timer.add("loops", t)
 
     def _refine_keyframe_edge(self, k0: int, k: int) -> None:
         """EIP ICP with the decaying threshold of eq. 7 from the frame-to-frame estimate."""
@@ -401,6 +435,8 @@ class Odometry:
         the selector has consumed: memory then grows only by poses and edge transforms."""
         for f in [f for f in self.window if f < k]:
             del self.window[f]
+        for f in [f for f in self.scans if f < k]:
+            del self.scans[f]
         for m in range(self._edges_stripped, min(k, len(self.edges))):
             e = self.edges[m]
             if len(e.inlier_pairs):
@@ -421,7 +457,10 @@ class Odometry:
         poses_f2f = np.stack(self.poses)
         kind = backend or self.cfg.backend.kind
         t = time.perf_counter()
-        poses = apply_backend(kind, poses_f2f, self.keyframes, self.edges, self.keyframe_edges, self.cfg)
+        closures = list(self.loops.closures) if self.loops is not None else []
+        loop_edges = [c.edge for c in closures if c.accepted and c.edge is not None]
+        poses = apply_backend(kind, poses_f2f, self.keyframes, self.edges, self.keyframe_edges, self.cfg,
+                              loop_edges=loop_edges)
         self.timer.add("backend", t)
         total = time.perf_counter() - (self.t_start or time.perf_counter())
         return RunResult(
@@ -438,6 +477,8 @@ class Odometry:
             backend=kind,
             rejected_refinements=list(self.rejected),
             descriptor_dtype=str(getattr(self.describer, "dtype", self.cfg.description.dtype)),
+            loops=closures,
+            loop_stats=None if self.loops is None else self.loops.summary(n),
         )
 
 
@@ -455,6 +496,21 @@ def refined_keyframe_chain(
     return out
 
 
+def graph_edges(
+    edges: Sequence[Edge], keyframe_edges: Iterable[Edge], loop_edges: Sequence[Edge], cfg: PipelineConfig
+) -> list[Edge]:
+    """The factors of the graph back end: the successful RANSAC edges, the refined keyframe edges
+    (ICP), a weak prediction factor for each frame pair whose RANSAC failed, and the loops."""
+    from caelo_graph.backend.noise import prediction_information
+
+    usable = [e for e in edges if e.success and np.any(e.information)]
+    usable += sorted(keyframe_edges, key=lambda e: (e.j, e.i))
+    # Frames whose only link is a prediction (RANSAC failed) keep a weak prediction factor.
+    weak = prediction_information(cfg.backend)
+    usable += [Edge(e.i, e.j, e.T_i_j, weak, kind="prediction", success=False) for e in edges if not e.success]
+    return usable + list(loop_edges)
+
+
 def apply_backend(
     kind: str,
     poses_f2f: np.ndarray,
@@ -462,8 +518,16 @@ def apply_backend(
     edges: list[Edge],
     keyframe_edges: dict[int, Edge],
     cfg: PipelineConfig,
+    loop_edges: Sequence[Edge] = (),
 ) -> np.ndarray:
-    """The back end of section 3.4 (``backward``), a factor graph (``graph``) or the snap (``none``)."""
+    """The back end of section 3.4 (``backward``), a factor graph (``graph``) or the snap (``none``).
+
+    ``loop_edges`` (kind "loop", from :mod:`caelo_graph.loops`) join the graph only: the other back
+    ends have no place for them (a :class:`ConfigError` when given)."""
+    if loop_edges and kind != "graph":
+        from caelo_graph.errors import ConfigError
+
+        raise ConfigError(f"loop closures need the graph back end, not '{kind}'")
     if len(poses_f2f) < 2 or len(keyframes) < 2:
         return poses_f2f.copy()
     refined = refined_keyframe_chain(poses_f2f, keyframes, keyframe_edges)
@@ -481,18 +545,12 @@ def apply_backend(
         return apply_backward_updates(poses_f2f, keyframes, refined, cfg.backend.backward_form)
     if kind == "graph":
         from caelo_graph.backend.graph import smooth_trajectory
-        from caelo_graph.backend.noise import prediction_information
 
-        usable = [e for e in edges if e.success and np.any(e.information)]
-        usable += [keyframe_edges[k] for k in sorted(keyframe_edges)]
-        # Frames whose only link is a prediction (RANSAC failed) keep a weak prediction factor.
-        weak = prediction_information(cfg.backend)
-        usable += [
-            Edge(e.i, e.j, e.T_i_j, weak, kind="prediction", success=False) for e in edges if not e.success
-        ]
+        usable = graph_edges(edges, keyframe_edges.values(), loop_edges, cfg)
         return smooth_trajectory(
             poses_f2f, usable, cfg.backend.graph_solver, cfg.backend.robust_kernel, cfg.backend.robust_k,
             relinearize_threshold=cfg.backend.relinearize_threshold,
+            loop_kernel=cfg.backend.loop_kernel, loop_kernel_k=cfg.backend.loop_kernel_k,
         )
     from caelo_graph.errors import ConfigError
 

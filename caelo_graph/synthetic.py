@@ -18,12 +18,36 @@ Sensor model (HDL-64E, simplified)
 [2, 80] m, no motion distortion (each scan is taken at ``gt_poses[i]``). Reflectance is a value per
 surface (kind plus a per-object offset) plus small noise, float32 in [0, 1].
 
+Routes (``route``, config ``synthetic.route``)
+---------------------------------------------
+- ``open`` (default): straights and curves (radius 15-40 m) laid so that the road keeps 30 m
+  away from itself (:func:`build_path`): it never comes back. Its length follows ``frames``.
+- ``loop``: a closed circuit, a rounded rectangle (long sides 75-110 m, short sides from 15 m,
+  corner radii 15-30 m, left or right round; 330-555 m a lap) with smoothed curvature; frame 0
+  is in the middle of a long side. The drive goes round and round: laps repeat exactly (same
+  road, same objects), so a drive longer than a lap passes its start again in the same direction
+  and goes on over the first part of the lap. A lap takes 500-670 frames (seeds 0-39; 8 m/s on
+  average, slower in the corners); fewer frames than a lap never get back to the start.
+- ``reverse``: a street (110-320 m, 2-3 curves of radius 30-60 m) driven out on its right lane, a
+  left turnaround at its end (a circle of radius 10 m with 12 m flares, 92 m), back along the
+  opposite lane (2.5 m from the first: :data:`LANE_HALF_M` either side of the street's centre
+  line), then a turnaround at the start end and out again: that lap repeats exactly. Frame 0 is
+  30 m into the outbound lane. A lap is 400-820 m; back past frame 0 after 480-760 frames
+  (seeds 0-39); fewer frames end on the way out or back.
+
+``frames`` decides how far every route drives, at 3-12 m/s (slower in curves: lateral acceleration
+<= 3 m/s^2); ``SyntheticSequence.lap_length_m`` is a closed route's lap, ``arc_length_m`` each
+frame's distance along the road.
+
 Scene
 -----
 Generated along the trajectory (both sides of the road): building facades with gaps, setbacks,
 varying depths and heights, low walls in some gaps, parked cars (body + cabin boxes), poles, traffic
 signs, trees (trunk cylinder + crown sphere), bins and bollards. Every object keeps a clearance from
 the whole driven path (also where the path comes back near itself), so nothing sits on the road.
+The closed routes are furnished once, along one lap (the loop) or along the street and the
+outsides of the turnarounds (reverse; a tree on each turnaround's island), and every object lies
+within its stretch: where the road is driven again, the same objects are seen again, none twice.
 
 Ray casting is vectorised numpy: objects are culled by distance to the sensor, and each object is
 only tested against the beams and azimuth columns its bounding angles cover (slab method for
@@ -37,6 +61,7 @@ import functools
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -341,6 +366,272 @@ def _speed_profile(
 
 
 # --------------------------------------------------------------------------------------------------
+# Routes that come back: a closed circuit (loop) and a street driven out and back (reverse)
+# --------------------------------------------------------------------------------------------------
+
+Route = Literal["open", "loop", "reverse"]
+ROUTES: tuple[str, ...] = get_args(Route)
+
+_SMOOTH_M = 8.0  # curvature smoothing (clothoid-like transitions), as build_path's
+_FINE_DS_M = 0.05  # the reverse route's pieces are built this finely, then resampled
+#: Reverse route: the two lanes lie this far either side of the street's centre line, so the two
+#: passes are 2.5 m apart (a narrow two-lane street; a revisit stays within 3 m).
+LANE_HALF_M = 1.25
+_TURN_RADIUS_M = 10.0  # reverse route: radius of the turnaround's circle
+_FLARE_RADIUS_M = 12.0  # ... of the right-hand flares into and out of it
+_TURN_STRAIGHT_M = 10.0  # ... straight past the street's end before and after it
+_REVERSE_START_M = 30.0  # frame 0 this far along the outbound lane (street behind it too)
+
+
+@dataclass(frozen=True)
+class RoutePlan:
+    """A drive's road and what to furnish (map frame, metres; s = 0 at frame 0's position).
+
+    path: the driven centre line, frame 0 at the origin heading +x; for a closed route it repeats
+        with period ``lap_m`` (positions exactly; the heading grows by 2 pi a lap).
+    lap_m: length of one lap (None for the open route).
+    streets: the stretches :func:`build_route_scene` lines with objects, each once.
+    clearance_xy: (K, 2) the whole road (one lap), from which every object keeps its clearance.
+    islands: (I, 2) centres of the reverse route's turnaround circles (a tree stands on each).
+    """
+
+    path: Path2D
+    lap_m: float | None
+    streets: tuple[Street, ...]
+    clearance_xy: np.ndarray
+    islands: np.ndarray
+
+
+def _cell_curvature(segs: list[tuple[float, float]], n: int, ds: float, periodic: bool
+                    ) -> np.ndarray:
+    """Mean curvature (1/m) of segments (length m, curvature 1/m) over the cells
+    ``[k ds - ds/2, k ds + ds/2]``, k = 0..n-1: each curve turns by exactly its angle in total.
+    ``periodic``: the segments form one lap, cells wrap around; else the ends are extended flat."""
+    bounds = np.cumsum([0.0] + [length for length, _ in segs])
+    theta = np.cumsum([0.0] + [length * k for length, k in segs])
+    edges = (np.arange(n + 1) - 0.5) * ds
+    if periodic:
+        laps = np.floor(edges / bounds[-1])
+        turning = np.interp(edges - laps * bounds[-1], bounds, theta) + laps * theta[-1]
+    else:
+        turning = np.interp(edges, bounds, theta)
+    return np.diff(turning) / ds
+
+
+def _smooth(x: np.ndarray, ds: float, periodic: bool) -> np.ndarray:
+    """Centred moving average over ~``_SMOOTH_M`` (an odd number of samples, so symmetric)."""
+    width = int(round(_SMOOTH_M / ds)) | 1
+    pad = width // 2
+    xp = np.pad(x, pad, mode="wrap" if periodic else "edge")
+    c = np.cumsum(np.concatenate([[0.0], xp]))
+    return (c[width:] - c[:-width]) / width
+
+
+def _integrate(kappa: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Heading (n,) and positions (n, 2) of samples ``ds`` apart with curvature ``kappa`` (n,),
+    from the origin heading +x (trapezoidal heading, midpoint positions, as build_path)."""
+    yaw = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
+    mid = 0.5 * (yaw[1:] + yaw[:-1])
+    step = ds * np.stack([np.cos(mid), np.sin(mid)], -1)
+    return yaw, np.concatenate([np.zeros((1, 2)), np.cumsum(step, axis=0)])
+
+
+def _place(xy: np.ndarray, yaw: np.ndarray, x0: np.ndarray, yaw0: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """A piece built from the origin heading +x, moved to start at ``x0`` heading ``yaw0``."""
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    return xy @ np.array([[c, s], [-s, c]]) + x0, yaw + yaw0
+
+
+def _tile(lap_xy: np.ndarray, lap_yaw: np.ndarray, lap_kappa: np.ndarray, ds: float, turn: float,
+          length_m: float) -> Path2D:
+    """A Path2D of whole laps (samples ``ds`` apart, sample 0 at s = 0), one lap behind s = 0 and
+    on to beyond ``length_m``: positions repeat exactly, the heading grows by ``turn`` a lap."""
+    m = len(lap_xy)
+    k = np.arange(-m, int(np.ceil(length_m / ds)) + 2 * m)
+    lap, idx = np.divmod(k, m)
+    return Path2D(s=k * ds, xy=lap_xy[idx], yaw=lap_yaw[idx] + lap * turn, curvature=lap_kappa[idx])
+
+
+def _loop_lap(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """One lap of a rounded rectangle: (xy (M, 2), yaw (M,), curvature (M,), ds, turn).
+
+    Long sides 75-110 m, short sides from 15 m, four 90-degree corners of radius 15-30 m each,
+    turning left or right; starts (origin, heading +x) in the middle of a long side. The two sides
+    after the first corners are sized so that the lap closes; the closing error of the smoothed
+    curvature is then iterated away, and what is left (sub-millimetre) spread along the lap.
+    """
+    sign = float(rng.choice([-1.0, 1.0]))
+    r = rng.uniform(15.0, 30.0, size=4)
+    a1, b1 = rng.uniform(75.0, 110.0), rng.uniform(45.0, 70.0)
+    # Closure with sharp corners: each corner moves (r, r) in its own frame.
+    a2 = a1 + r[0] - r[1] - r[2] + r[3]
+    b2 = b1 + r[0] + r[1] - r[2] - r[3]
+    quarter = np.pi / 2
+    for _ in range(4):
+        corner = [(quarter * radius, sign / radius) for radius in r]
+        segs = [(a1 / 2, 0.0), corner[0], (b1, 0.0), corner[1], (a2, 0.0), corner[2], (b2, 0.0),
+                corner[3], (a1 / 2, 0.0)]
+        total = sum(length for length, _ in segs)
+        m = int(round(total / _PATH_DS_M))
+        ds = total / m
+        kappa = _smooth(_cell_curvature(segs, m, ds, periodic=True), ds, periodic=True)
+        yaw, xy = _integrate(np.append(kappa, kappa[0]), ds)
+        err = xy[-1] - xy[0]
+        # a2 runs along -x; b2 along -y (left circuit) or +y (right): lengthen them to close.
+        a2 += err[0]
+        b2 += sign * err[1]
+    xy = xy[:-1] - np.outer(np.arange(m) / m, err)
+    return xy, yaw[:-1], kappa, ds, float(2 * np.pi * sign)
+
+
+def _turnaround(gap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """A left turnaround from the right lane into the opposite one ``gap`` m to its left.
+
+    ``_TURN_STRAIGHT_M`` straight on, a right flare (radius ``_FLARE_RADIUS_M``) of angle alpha, a
+    left circle (radius ``_TURN_RADIUS_M``) of pi + 2 alpha, a right flare of alpha, the straight
+    again; alpha solved (bisection) so that it ends ``gap`` to the left heading back (about 54
+    degrees for 2.5 m: a 92 m piece reaching 38 m past its start, 20 m wide). Returns
+    (xy (n, 2), yaw (n,), curvature (n,), ds) from the origin heading +x; the curvature profile is
+    symmetric, so the end lies at x = 0 (to rounding).
+    """
+
+    def build(alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        rf, rt = _FLARE_RADIUS_M, _TURN_RADIUS_M
+        flare = (rf * alpha, -1.0 / rf)
+        segs = [(_TURN_STRAIGHT_M, 0.0), flare, (rt * (np.pi + 2 * alpha), 1.0 / rt), flare,
+                (_TURN_STRAIGHT_M, 0.0)]
+        total = sum(length for length, _ in segs)
+        n = int(round(total / _FINE_DS_M))
+        ds = total / n
+        kappa = _smooth(_cell_curvature(segs, n + 1, ds, periodic=False), ds, periodic=False)
+        yaw, xy = _integrate(kappa, ds)
+        return xy, yaw, kappa, ds
+
+    lo, hi = 0.0, np.pi / 2  # the end's lateral offset falls from ~2 radii (alpha 0) to below 0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if build(mid)[0][-1, 1] > gap else (lo, mid)
+    return build(0.5 * (lo + hi))
+
+
+def _street(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The reverse route's street centre line: (xy (n, 2), yaw (n,), curvature (n,), ds).
+
+    A straight of 40-55 m, then 2-3 curves (radius 30-60 m, 20-45 degrees, alternating) each
+    followed by a straight of 25-50 m: 110-320 m, starting and ending straight."""
+    segs: list[tuple[float, float]] = [(rng.uniform(40.0, 55.0), 0.0)]
+    sign = float(rng.choice([-1.0, 1.0]))
+    for _ in range(int(rng.integers(2, 4))):
+        radius, angle = rng.uniform(30.0, 60.0), np.deg2rad(rng.uniform(20.0, 45.0))
+        segs += [(radius * angle, sign / radius), (rng.uniform(25.0, 50.0), 0.0)]
+        sign = -sign
+    total = sum(length for length, _ in segs)
+    n = int(round(total / _FINE_DS_M))
+    ds = total / n
+    kappa = _smooth(_cell_curvature(segs, n + 1, ds, periodic=False), ds, periodic=False)
+    yaw, xy = _integrate(kappa, ds)
+    return xy, yaw, kappa, ds
+
+
+def _loop_plan(rng: np.random.Generator, length_m: float) -> RoutePlan:
+    """The closed circuit of :func:`_loop_lap`, furnished once along one lap."""
+    xy, yaw, kappa, ds, turn = _loop_lap(rng)
+    path = _tile(xy, yaw, kappa, ds, turn, length_m)
+    lap = len(xy) * ds
+    return RoutePlan(path=path, lap_m=lap, streets=(Street(path, (0.0, lap)),), clearance_xy=xy,
+                     islands=np.zeros((0, 2)))
+
+
+def _reverse_plan(rng: np.random.Generator, length_m: float) -> RoutePlan:
+    """Out along a street (:func:`_street`) on its right lane, a left turnaround at its end
+    (:func:`_turnaround`), back along the other lane, a turnaround at its start, and so on (one
+    lap: twice the street and two turnarounds). Frame 0 is ``_REVERSE_START_M`` into the outbound
+    lane. The street is furnished once (its objects ``LANE_HALF_M`` further out than on the open
+    drive, so each lane sees them as near as there), each turnaround on its outside, with a tree
+    on its island."""
+    d = LANE_HALF_M
+    cxy, cyaw, ckap, du = _street(rng)
+    normal = np.stack([-np.sin(cyaw), np.cos(cyaw)], -1)
+    # Outbound: right of the centre line. Back: left of it, driven the other way.
+    out_xy, out_kap = cxy - d * normal, ckap / (1.0 + d * ckap)
+    back_xy, back_yaw = (cxy + d * normal)[::-1], (cyaw + np.pi)[::-1]
+    back_kap = (-ckap / (1.0 - d * ckap))[::-1]
+    txy, tyaw, tkap, dv = _turnaround(2 * d)
+    a_xy, a_yaw = _place(txy, tyaw, out_xy[-1], float(cyaw[-1]))
+    b_xy, b_yaw = _place(txy, tyaw, back_xy[-1], float(back_yaw[-1]))
+    i0 = int(round(_REVERSE_START_M / du))
+    # One lap from frame 0 round to it again, without the junctions' duplicate samples.
+    pieces = [
+        (out_xy[i0:], cyaw[i0:], out_kap[i0:]),
+        (a_xy[1:], a_yaw[1:], tkap[1:]),
+        (back_xy[1:], back_yaw[1:], back_kap[1:]),
+        (b_xy[1:], b_yaw[1:], tkap[1:]),
+        (out_xy[1:i0], cyaw[1:i0] + 2 * np.pi, out_kap[1:i0]),
+    ]
+    xy = np.concatenate([p[0] for p in pieces] + [out_xy[i0 : i0 + 1]])
+    yaw = np.concatenate([p[1] for p in pieces] + [cyaw[i0 : i0 + 1] + 2 * np.pi])
+    kap = np.concatenate([p[2] for p in pieces] + [out_kap[i0 : i0 + 1]])
+    s_fine = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    lap = float(s_fine[-1])
+    m = int(round(lap / _PATH_DS_M))
+    ds = lap / m
+    sq = np.arange(m) * ds
+    lap_xy = np.stack([np.interp(sq, s_fine, xy[:, 0]), np.interp(sq, s_fine, xy[:, 1])], -1)
+    lap_yaw, lap_kap = np.interp(sq, s_fine, yaw), np.interp(sq, s_fine, kap)
+    # Frame 0 at the origin heading +x.
+    x0, yaw0 = lap_xy[0].copy(), float(lap_yaw[0])
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    rot = np.array([[c, -s], [s, c]])  # (p - x0) @ rot: into the frame of frame 0
+
+    def to_map(p: np.ndarray) -> np.ndarray:
+        return (p - x0) @ rot
+
+    path = _tile(to_map(lap_xy), lap_yaw - yaw0, lap_kap, ds, 2 * np.pi, length_m)
+    street_len = (len(cxy) - 1) * du
+    centre = _path2d(to_map(cxy), cyaw - yaw0, ckap, np.arange(len(cxy)) * du)
+    turn_len = (len(txy) - 1) * dv
+    v = np.arange(len(txy)) * dv
+    margin = _TURN_STRAIGHT_M + 2.0
+    streets = [Street(centre, (0.0, street_len), widen_m=d)]
+    islands = []
+    for pxy, pyaw in ((a_xy, a_yaw), (b_xy, b_yaw)):
+        piece = _path2d(to_map(pxy), pyaw - yaw0, tkap, v)
+        streets.append(Street(piece, (margin, turn_len - margin), sides=(-1.0,)))
+        mid_xy, mid_yaw = piece.at(np.array([turn_len / 2]))
+        left = np.array([-np.sin(mid_yaw[0]), np.cos(mid_yaw[0])])
+        islands.append(mid_xy[0] + _TURN_RADIUS_M * left)
+    return RoutePlan(path=path, lap_m=lap, streets=tuple(streets), clearance_xy=to_map(lap_xy),
+                     islands=np.array(islands))
+
+
+def _path2d(xy: np.ndarray, yaw: np.ndarray, kappa: np.ndarray, s: np.ndarray) -> Path2D:
+    return Path2D(s=np.asarray(s, np.float64), xy=np.ascontiguousarray(xy), yaw=yaw,
+                  curvature=kappa)
+
+
+def build_route(route: Route, rng: np.random.Generator, length_m: float) -> RoutePlan:
+    """The road of a ``loop`` or ``reverse`` drive, long enough for ``length_m`` metres from frame 0
+    (laps repeat); see the module docstring. The open drive is :func:`build_path`."""
+    if route == "loop":
+        return _loop_plan(rng, length_m)
+    if route == "reverse":
+        return _reverse_plan(rng, length_m)
+    raise ConfigError(f"synthetic.route: {route!r} has no route plan (loop, reverse)")
+
+
+def build_route_scene(rng: np.random.Generator, plan: RoutePlan) -> Scene:
+    """The objects along each of ``plan.streets`` (once) and on its islands, clear of its road."""
+    b = _SceneBuilder(rng)
+    for street in plan.streets:
+        _furnish(b, street)
+    for x, y in plan.islands:
+        b.add([b.cyl("trunk", x, y, 0.35, 0.0, 3.8), b.sph("crown", np.array([x, y, 5.0]), 2.6)],
+              _ROAD_HALF_M + 0.5)
+    return b.finish(plan.clearance_xy)
+
+
+# --------------------------------------------------------------------------------------------------
 # Scene
 # --------------------------------------------------------------------------------------------------
 
@@ -451,35 +742,73 @@ def build_scene(rng: np.random.Generator, path: Path2D, s_range: tuple[float, fl
     s_range: arc-length interval (metres) to furnish; objects keep clear of the whole path.
     """
     b = _SceneBuilder(rng)
-    s0, s1 = s_range
+    _furnish(b, Street(path, s_range, clip=False))
+    keep = (path.s >= s_range[0] - 20.0) & (path.s <= s_range[1] + 20.0)
+    return b.finish(path.xy[keep])
+
+
+@dataclass(frozen=True)
+class Street:
+    """A stretch of road that :func:`_furnish` lines with objects (map frame, metres).
+
+    path: its centre line; s_range: the arc-length interval along ``path`` to furnish; sides: which
+    sides (+1 left, -1 right of the direction of ``path``); widen_m: added to every lateral offset
+    (a street whose two lanes lie ``widen_m`` either side of ``path``). clip: every object lies
+    within ``s_range`` along the path (so that streets that meet, or the two ends of a closed
+    circuit, do not get objects on top of each other); without it (the open drive) an object may
+    start near ``s_range[1]`` and reach beyond it.
+    """
+
+    path: Path2D
+    s_range: tuple[float, float]
+    sides: tuple[float, ...] = (1.0, -1.0)
+    widen_m: float = 0.0
+    clip: bool = True
+
+
+def _furnish(b: _SceneBuilder, street: Street) -> None:
+    """Candidate objects along ``street`` into ``b`` (the draws of the open drive, unchanged)."""
+    rng = b.rng
+    path, widen, clip = street.path, street.widen_m, street.clip
+    s0, s1 = street.s_range
 
     def frame_at(s: float, side: float, offset: float) -> tuple[float, float, float]:
         xy, yaw = path.at(np.array([s]))
         n = np.array([-np.sin(yaw[0]), np.cos(yaw[0])])
-        p = xy[0] + side * offset * n
+        p = xy[0] + side * (offset + widen) * n
         return float(p[0]), float(p[1]), float(yaw[0])
 
-    for side in (1.0, -1.0):
+    def fits(a: float, z: float) -> bool:
+        """Whether an object spanning arc lengths [a, z] may be placed (always, unless clip)."""
+        return not clip or (a >= s0 and z <= s1)
+
+    for side in street.sides:
         # Building facades: blocks with setbacks, depths, heights; gaps and low walls in some gaps.
         s = s0
         while s < s1:
             if rng.random() < 0.18:
                 gap = rng.uniform(4.0, 16.0)
+                if clip:
+                    gap = min(gap, s1 - s)
                 if rng.random() < 0.5:  # a low wall or fence along the gap
                     sc = s + gap / 2
                     off = _FACADE_M + rng.uniform(0.0, 1.0)
                     x, y, yaw = frame_at(sc, side, off + 0.15)
                     h = rng.uniform(0.7, 2.0)
-                    b.add([b.box("wall", x, y, 0.0, (gap * 0.9, 0.3, h), yaw)], _SIDEWALK_M[0])
+                    if gap >= 1.0:
+                        b.add([b.box("wall", x, y, 0.0, (gap * 0.9, 0.3, h), yaw)], _SIDEWALK_M[0])
                 s += gap
                 continue
             length = rng.uniform(7.0, 28.0)
             setback = rng.uniform(0.0, 4.0) if rng.random() < 0.75 else rng.uniform(4.0, 11.0)
             depth = rng.uniform(7.0, 18.0)
             height = rng.uniform(4.0, 22.0)
+            if clip and s + length > s1:
+                length = s1 - s  # the last block ends where the street does
             x, y, yaw = frame_at(s + length / 2, side, _FACADE_M + setback + depth / 2)
             yaw += rng.normal(0.0, np.deg2rad(1.5))
-            b.add([b.box("building", x, y, 0.0, (length, depth, height), yaw)], _SIDEWALK_M[0])
+            if length >= 3.0:
+                b.add([b.box("building", x, y, 0.0, (length, depth, height), yaw)], _SIDEWALK_M[0])
             s += length + (rng.uniform(0.0, 3.0) if rng.random() < 0.6 else 0.0)
 
         # Parked cars in the parking lane, in runs with empty stretches.
@@ -495,9 +824,10 @@ def build_scene(rng: np.random.Generator, path: Path2D, s_range: tuple[float, fl
             cabin_l = rng.uniform(0.45, 0.6) * L
             shift = rng.uniform(-0.1, 0.05) * L
             cx2, cy2 = x + shift * np.cos(yaw), y + shift * np.sin(yaw)
-            b.add([b.box("car", x, y, 0.15, (L, W, body_h - 0.15), yaw),
-                   b.box("car", cx2, cy2, body_h, (cabin_l, W * 0.9, H - body_h), yaw)],
-                  _ROAD_HALF_M)
+            parts = [b.box("car", x, y, 0.15, (L, W, body_h - 0.15), yaw),
+                     b.box("car", cx2, cy2, body_h, (cabin_l, W * 0.9, H - body_h), yaw)]
+            if fits(s - L / 2 - 0.4, s + L / 2 + 0.4):
+                b.add(parts, _ROAD_HALF_M)
             s += L + rng.uniform(0.8, 4.0)
 
         # Street-light poles, some with a traffic sign.
@@ -509,7 +839,8 @@ def build_scene(rng: np.random.Generator, path: Path2D, s_range: tuple[float, fl
             if rng.random() < 0.3:
                 parts = [b.cyl("pole", x, y, 0.05, 0.0, 2.8)]
                 parts.append(b.box("sign", x, y, 2.2, (0.05, 0.7, 0.7), yaw))
-            b.add(parts, _ROAD_HALF_M + 1.0)
+            if fits(s - 0.5, s + 0.5):
+                b.add(parts, _ROAD_HALF_M + 1.0)
             s += rng.uniform(15.0, 35.0)
 
         # Trees on the sidewalk: trunk + crown.
@@ -519,8 +850,9 @@ def build_scene(rng: np.random.Generator, path: Path2D, s_range: tuple[float, fl
                 x, y, _ = frame_at(s, side, rng.uniform(6.6, _SIDEWALK_M[1]))
                 rt, ht = rng.uniform(0.12, 0.3), rng.uniform(2.2, 3.6)
                 rc = rng.uniform(1.2, 2.4)
-                b.add([b.cyl("trunk", x, y, rt, 0.0, ht + 0.3 * rc),
-                       b.sph("crown", np.array([x, y, ht + 0.7 * rc]), rc)], _ROAD_HALF_M + 0.5)
+                if fits(s - rc, s + rc):
+                    b.add([b.cyl("trunk", x, y, rt, 0.0, ht + 0.3 * rc),
+                           b.sph("crown", np.array([x, y, ht + 0.7 * rc]), rc)], _ROAD_HALF_M + 0.5)
             s += rng.uniform(7.0, 22.0)
 
         # Clutter: bins (boxes or cylinders) and rows of bollards.
@@ -530,20 +862,20 @@ def build_scene(rng: np.random.Generator, path: Path2D, s_range: tuple[float, fl
             u = rng.random()
             if u < 0.4:
                 size = (rng.uniform(0.5, 1.2), rng.uniform(0.5, 0.9), rng.uniform(0.8, 1.3))
-                b.add([b.box("bin", x, y, 0.0, size, yaw + rng.uniform(-0.5, 0.5))], _ROAD_HALF_M)
+                parts = [b.box("bin", x, y, 0.0, size, yaw + rng.uniform(-0.5, 0.5))]
+                extent = (s - 0.7, s + 0.7)
             elif u < 0.75:
-                b.add([b.cyl("bin", x, y, rng.uniform(0.25, 0.45), 0.0, rng.uniform(0.8, 1.2))],
-                      _ROAD_HALF_M)
+                parts = [b.cyl("bin", x, y, rng.uniform(0.25, 0.45), 0.0, rng.uniform(0.8, 1.2))]
+                extent = (s - 0.5, s + 0.5)
             else:
                 parts = []
                 for k in range(int(rng.integers(3, 7))):
                     xb, yb, _ = frame_at(s + 1.5 * k, side, _SIDEWALK_M[0] - 0.2)
                     parts.append(b.cyl("bin", xb, yb, 0.1, 0.0, 0.9))
+                extent = (s - 0.2, s + 1.5 * (len(parts) - 1) + 0.2)
+            if fits(*extent):
                 b.add(parts, _ROAD_HALF_M)
             s += rng.uniform(6.0, 25.0)
-
-    keep = (path.s >= s0 - 20.0) & (path.s <= s1 + 20.0)
-    return b.finish(path.xy[keep])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -756,6 +1088,8 @@ class SyntheticSequence:
     range_noise_m: standard deviation of the range noise (metres, along the ray).
     tilt_deg: amplitude of the smooth pitch and roll (degrees; both are 0 at frame 0).
     reflectance_noise: standard deviation of the per-point reflectance noise.
+    route: ``open``, ``loop`` or ``reverse`` (see the module docstring); ``open`` is the drive of
+    earlier versions, to the bit.
 
     The trajectory and scene are built at construction, in time linear in ``frames`` (measured
     0.1 s for 1,000 frames, 1.3 s for 16,000, 8 s for 100,000); scans are ray cast on access,
@@ -773,7 +1107,10 @@ class SyntheticSequence:
         *,
         tilt_deg: float = 0.5,
         reflectance_noise: float = 0.02,
+        route: Route = "open",
     ) -> None:
+        if route not in ROUTES:
+            raise ConfigError(f"synthetic.route: {route!r} is not one of {', '.join(ROUTES)}")
         if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
             raise ConfigError(f"synthetic.frames must be a positive integer, got {frames!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -786,9 +1123,17 @@ class SyntheticSequence:
         self.seed = int(seed)
         self.range_noise_m = float(range_noise_m)
         self.reflectance_noise = float(reflectance_noise)
+        self.route: Route = route
         dt = 1.0 / FRAME_RATE_HZ
         rng = np.random.default_rng([self.seed, 0x5CE2E])
-        self.path = build_path(rng, length_m=self.frames * dt * 12.0 + 10.0)
+        plan = None
+        if route == "open":
+            self.path = build_path(rng, length_m=self.frames * dt * 12.0 + 10.0)
+        else:
+            plan = build_route(route, rng, length_m=self.frames * dt * 12.0 + 10.0)
+            self.path = plan.path
+        #: Length of one lap (metres) of a closed route; None for the open one.
+        self.lap_length_m: float | None = None if plan is None else plan.lap_m
         self._s = _speed_profile(rng, self.path, self.frames, dt)
         xy, yaw = self.path.at(self._s)
         t = np.arange(self.frames) * dt
@@ -804,11 +1149,14 @@ class SyntheticSequence:
         self._T_map_lidar = T
         self._T_world_map = inverse(T[0])
         self._gt = self._T_world_map @ T
-        self.scene = build_scene(rng, self.path, (-_LEAD_IN_M, float(self._s[-1]) + 90.0))
+        if plan is None:
+            self.scene = build_scene(rng, self.path, (-_LEAD_IN_M, float(self._s[-1]) + 90.0))
+        else:
+            self.scene = build_route_scene(rng, plan)
         self._caster = RayCaster(self.scene)
         logger.debug(
-            "synthetic seed=%d frames=%d path=%.1f m objects=%s",
-            self.seed, self.frames, self.path_length_m, self.scene.counts,
+            "synthetic route=%s seed=%d frames=%d path=%.1f m objects=%s",
+            self.route, self.seed, self.frames, self.path_length_m, self.scene.counts,
         )
 
     def __len__(self) -> int:
@@ -832,6 +1180,12 @@ class SyntheticSequence:
     def stamps(self) -> np.ndarray:
         """(N,) float64 seconds, ``i / 10``."""
         return np.arange(self.frames) / FRAME_RATE_HZ
+
+    @property
+    def arc_length_m(self) -> np.ndarray:
+        """(N,) float64 distance (metres) of every frame along the road from frame 0 (``path.s``);
+        for a closed route, ``arc_length_m % lap_length_m`` is the place on the lap."""
+        return self._s.copy()
 
     @property
     def path_length_m(self) -> float:

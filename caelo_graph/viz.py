@@ -33,21 +33,32 @@ def plot_trajectory(
     keyframes: list[int] | None = None,
     title: str = "",
     extra: dict[str, np.ndarray] | None = None,
+    loops: list[tuple[int, int]] | None = None,
+    plane: tuple[int, int] = (0, 2),
 ) -> None:
-    """Top view of KITTI camera-frame poses (x right, z forward), keyframes marked. Written atomically."""
+    """Top view of the poses, keyframes marked, accepted loops drawn as lines between the two
+    poses of the estimate. Written atomically.
+
+    plane: the two position axes of the top view: (0, 2) for KITTI camera-frame poses (x right,
+    z forward), (0, 1) for LiDAR-frame poses (x forward, y left)."""
+    a, b = plane
+    names = "xyz"
     fig = _figure((6.5, 6.0))
     ax = fig.add_subplot(1, 1, 1)
     if ground_truth is not None:
-        ax.plot(ground_truth[:, 0, 3], ground_truth[:, 2, 3], "k-", lw=2, label="ground truth")
+        ax.plot(ground_truth[:, a, 3], ground_truth[:, b, 3], "k-", lw=2, label="ground truth")
     for name, poses in (extra or {}).items():
-        ax.plot(poses[:, 0, 3], poses[:, 2, 3], "--", lw=1, label=name)
-    ax.plot(estimate[:, 0, 3], estimate[:, 2, 3], "-", color="tab:red", lw=1.5, label="estimate")
+        ax.plot(poses[:, a, 3], poses[:, b, 3], "--", lw=1, label=name)
+    ax.plot(estimate[:, a, 3], estimate[:, b, 3], "-", color="tab:red", lw=1.5, label="estimate")
     if keyframes:
         k = np.asarray(keyframes)
-        ax.plot(estimate[k, 0, 3], estimate[k, 2, 3], "o", color="tab:blue", ms=4, label="keyframes")
-    ax.plot(estimate[0, 0, 3], estimate[0, 2, 3], "ks", ms=6, label="start")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("z [m]")
+        ax.plot(estimate[k, a, 3], estimate[k, b, 3], "o", color="tab:blue", ms=4, label="keyframes")
+    for n, (i, j) in enumerate(loops or []):
+        ax.plot(estimate[[i, j], a, 3], estimate[[i, j], b, 3], "-", color="tab:green", lw=1.2,
+                label=f"loops ({len(loops or [])})" if n == 0 else None)
+    ax.plot(estimate[0, a, 3], estimate[0, b, 3], "ks", ms=6, label="start")
+    ax.set_xlabel(f"{names[a]} [m]")
+    ax.set_ylabel(f"{names[b]} [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)

@@ -51,6 +51,21 @@ def explicit_vertical_correction(args: argparse.Namespace, cfg: PipelineConfig) 
     return None
 
 
+def backend_sets(args: argparse.Namespace) -> list[str]:
+    """The ``--set`` items that ``--backend`` and ``--loops`` stand for. ``--loops`` turns the loop
+    search on and picks the graph back end, the only one that takes loop factors; with
+    ``--backend backward`` or ``none`` it is a :class:`ConfigError`."""
+    from caelo_graph.errors import ConfigError
+
+    backend = getattr(args, "backend", None)
+    if getattr(args, "loops", False):
+        if backend not in (None, "graph"):
+            raise ConfigError(f"--loops needs the graph back end (loop factors join the GTSAM graph); "
+                              f"drop --backend {backend} or pass --backend graph")
+        return ["backend.kind=graph", "loops.enabled=true"]
+    return [f"backend.kind={backend}"] if backend else []
+
+
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.outputs import run_to_folder
     from caelo_graph.sensors import ring_warning
@@ -58,7 +73,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     seqs = args.seq if isinstance(args.seq, list) else ([args.seq] if args.seq else [])
     if len(seqs) > 1 or getattr(args, "ray", None) or getattr(args, "resume", False):
         return run_batch_command(args, bar_cls, seqs)
-    cfg = odom_config(args, [f"backend.kind={args.backend}"] if args.backend else [])
+    cfg = odom_config(args, backend_sets(args))
     path = getattr(args, "path", None)
     seq = open_sequence(
         seqs[0] if seqs else None, cfg, args.kitti_root, parse_frames(args.frames), path=path,
@@ -123,6 +138,10 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
           f"{len(result.failed_frames)} failed pairs, {result.frames_per_second:.2f} frames/s")
     if "ate_m" in metrics:
         print(format_metrics(metrics))
+    if result.loop_stats is not None:
+        ls = result.loop_stats
+        print(f"  loops: {ls['accepted']} accepted, {ls['rejected']} rejected of {ls['candidates']} candidates "
+              f"({ls['queries']} keyframes searched, {ls['ms_per_frame']:.1f} ms/frame)")
     if stats["flags"]:
         print(f"  marked frames: {stats['flags']}")
     print(f"outputs: {run.folder}")
@@ -142,7 +161,7 @@ def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -
         raise ConfigError("--ray / --resume need the sequences: --seq 00 01 ...")
     if len(set(seqs)) != len(seqs):
         raise ConfigError(f"--seq names a sequence twice: {' '.join(seqs)}")
-    sets = [*(args.set or []), *([f"backend.kind={args.backend}"] if args.backend else [])]
+    sets = [*(args.set or []), *backend_sets(args)]
     load_config(getattr(args, "config", None), sets)  # every value checked before anything runs
     root = ResultsFolder.open(args.out, "batch", overwrite=args.overwrite or args.resume)
     tasks, skipped = [], []

@@ -10,7 +10,8 @@ Guessing, in this order (``--dataloader`` overrides it):
 - ``folder``: a folder of ``.bin``/``.pcd``/``.ply``/``.npy`` scans (:mod:`caelo_graph.io.folders`).
 
 Vertical correction (``data.vertical_correction_deg``, 0.22 deg by default) is KITTI's
-intrinsic-calibration fix: KITTI trees get the config's value; every other input gets 0 unless
+intrinsic-calibration fix: KITTI trees get the config's value (a tree written by ``caelo-graph
+synth`` gets 0, see :class:`~caelo_graph.io.kitti.KittiSequence`); every other input gets 0 unless
 the value was set explicitly. :func:`open_path` takes that as ``vertical_correction_deg`` (the
 CLI passes the config's value when ``--set data.vertical_correction_deg=...`` or the ``--config``
 file names the key, so an explicit 0.22 is kept); left None, a value that differs from the
@@ -112,13 +113,14 @@ def open_sequence(
         from caelo_graph.synthetic import SyntheticSequence
 
         syn = SyntheticSequence(
-            frames=cfg.synthetic.frames, seed=cfg.synthetic.seed, range_noise_m=cfg.synthetic.range_noise_m
+            frames=cfg.synthetic.frames, seed=cfg.synthetic.seed, range_noise_m=cfg.synthetic.range_noise_m,
+            route=cfg.synthetic.route,
         )
         return syn if frames is None else _Sliced(syn, frames)
     root = resolve_root(kitti_root, cfg.data.kitti_root)
     if seq is None:
         seq = SAMPLE_SEQUENCE if root == SAMPLE_ROOT else "00"
-    vc = cfg.data.vertical_correction_deg if vertical_correction_deg is None else vertical_correction_deg
+    vc = resolve_vertical_correction("kitti", cfg, vertical_correction_deg)
     return KittiSequence(root, seq, frames=frames, vertical_correction_deg=vc)
 
 
@@ -163,16 +165,17 @@ def guess_dataloader(path: str | os.PathLike) -> Dataloader:
     )
 
 
-def resolve_vertical_correction(kind: Dataloader, cfg: PipelineConfig, explicit: float | None) -> float:
+def resolve_vertical_correction(kind: Dataloader, cfg: PipelineConfig, explicit: float | None) -> float | None:
     """The vertical correction (deg) for a dataloader: ``explicit`` when given; else the config's
-    value for KITTI trees, and for other inputs 0 unless the config's value differs from the
-    default (then the user set it)."""
+    value when it differs from the default (then the user set it); else None for KITTI trees (the
+    reader's default: 0.22 deg, 0 for a tree written by ``caelo-graph synth``) and 0 for other
+    inputs."""
     if explicit is not None:
         return float(explicit)
     value = cfg.data.vertical_correction_deg
-    if kind == "kitti":
+    if value != DataConfig().vertical_correction_deg:
         return value
-    return value if value != DataConfig().vertical_correction_deg else 0.0
+    return None if kind == "kitti" else 0.0
 
 
 def open_path(

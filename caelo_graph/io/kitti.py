@@ -20,10 +20,16 @@ Ground truth is converted between the camera and the LiDAR frame here and only h
 
 The bundled sample stores scans as ``NNNNNN.xz`` (millimetre-quantised, lzma-packed; see
 :func:`pack_scan`); the reader takes either form.
+
+Vertical correction: KITTI's scans need a 0.22 deg fix (:func:`correct_vertical_angle`), which
+:class:`KittiSequence` applies by default. A sequence folder holding :data:`SYNTHETIC_MARKER`
+was written by ``caelo-graph synth`` (:mod:`caelo_graph.io.kitti_export`): simulated scans that
+need none, so the default there is 0. A value passed explicitly wins in both cases.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import lzma
 import os
@@ -43,6 +49,10 @@ log = logging.getLogger(__name__)
 SAMPLE_ROOT = Path(__file__).resolve().parent.parent / "data" / "kitti_sample"
 SAMPLE_SEQUENCE = "00"
 ENV_ROOT = "CAELO_KITTI_ROOT"
+#: KITTI's intrinsic-calibration fix (degrees), the default for a KITTI tree.
+KITTI_VERTICAL_CORRECTION_DEG = 0.22
+#: In a sequence folder: written by ``caelo-graph synth``; JSON with what was simulated.
+SYNTHETIC_MARKER = "caelo-synthetic.json"
 _PACK_MAGIC = b"CGS1"
 _DIGITS = re.compile(r"([0-9]+)")
 
@@ -170,6 +180,22 @@ def read_velodyne(path: Path) -> np.ndarray:
     return np.frombuffer(blob, dtype=np.float32).reshape(-1, 4).copy()
 
 
+def read_synthetic_marker(seq_dir: Path) -> dict | None:
+    """The :data:`SYNTHETIC_MARKER` of a sequence folder as a dict; None when there is none.
+
+    A marker that is not a JSON object still marks the folder (an empty dict, with a warning).
+    """
+    path = Path(seq_dir) / SYNTHETIC_MARKER
+    if not path.is_file():
+        return None
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        log.warning("%s: unreadable (%s); taking the folder as synthetic all the same", path, err)
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
 def read_times(path: Path, n: int) -> np.ndarray:
     if not path.is_file():
         return np.arange(n) * 0.1
@@ -233,7 +259,10 @@ class KittiSequence:
     """A KITTI odometry sequence read lazily: ``len(seq)``, ``seq[i] -> Scan``, ``iter(seq)``.
 
     root: KITTI root; seq: sequence name ("00"); frames: a Python slice over scan positions
-    (``--frames A:B``); vertical_correction_deg: see :func:`correct_vertical_angle` (0 disables).
+    (``--frames A:B``); vertical_correction_deg: see :func:`correct_vertical_angle` (0 disables;
+    None: KITTI's 0.22 deg, or 0 for a folder written by ``caelo-graph synth``).
+    ``synthetic_info``: that folder's :data:`SYNTHETIC_MARKER` as a dict (route, seed, frames...),
+    None for any other folder.
 
     Scan files (``.bin`` or ``.xz``) are taken in :func:`natural_key` order of their names; a
     warning is logged once when that differs from the plain text order (names not zero-padded).
@@ -250,11 +279,10 @@ class KittiSequence:
         root: str | os.PathLike,
         seq: str,
         frames: slice | None = None,
-        vertical_correction_deg: float = 0.22,
+        vertical_correction_deg: float | None = None,
     ) -> None:
         self.root = Path(root)
         self.name = str(seq)
-        self.vertical_correction_deg = float(vertical_correction_deg)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: KITTI root not found")
         seq_dir = self.root / "sequences" / self.name
@@ -267,6 +295,11 @@ class KittiSequence:
                     f" pass --kitti-root PATH or set {ENV_ROOT}"
                 )
             raise DatasetError(msg)
+        self.synthetic_info = read_synthetic_marker(seq_dir)
+        if vertical_correction_deg is None:
+            synthetic = self.synthetic_info is not None
+            vertical_correction_deg = 0.0 if synthetic else KITTI_VERTICAL_CORRECTION_DEG
+        self.vertical_correction_deg = float(vertical_correction_deg)
         velo = seq_dir / "velodyne"
         if not velo.is_dir():
             raise DatasetError(f"{velo}: velodyne folder not found")

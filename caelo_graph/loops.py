@@ -1,0 +1,487 @@
+"""Loop closure over keyframes: place recognition from the front end's output, then geometric
+verification with the odometry's own matching + RANSAC and EIP ICP (issue 12).
+
+The CAE-LO paper stops at odometry; this module turns its features into loop edges for the GTSAM
+graph (:mod:`caelo_graph.backend.graph`). Per keyframe k (:meth:`LoopDetector.add_keyframe`):
+
+1. **Place signature.** A polar context of the keyframe's extended interest points (EIPs, section
+   4.3), as Scan Context (Kim & Kim, IROS 2018) builds one from a whole scan: ``rings`` x
+   ``sectors`` bins over the ground plane out to ``max_range_m``, each holding the highest EIP above
+   the road (``z + sensor_height_m``, 0 where empty). EIPs are the ring pixels around the 2D CAE's
+   interest points (eq. 3-5), so the context keeps the structure the front end found salient (poles,
+   corners, facade edges) and drops most of the road. Its ring key (the mean of each ring) does not
+   change with yaw.
+2. **Candidates.** Keyframes at least ``skip_recent_s`` older than k (the recent ones are the
+   odometry's own neighbours), whose odometry position lies within
+   ``prior_radius_m + prior_drift * (distance travelled since them)`` of k's: a position prior whose
+   uncertainty grows with the distance travelled, so it only narrows the search and never relies on
+   the odometry being nearly drift-free. Among them, the ``retrieval_candidates`` nearest ring keys,
+   then the Scan Context distance (the mean cosine distance of the sector columns, minimised over
+   column shifts, :func:`align_contexts`) keeps the ``verify_candidates`` best below
+   ``max_context_distance``.
+3. **Yaw hypothesis.** The 3D CAE descriptors are computed in the sensor's axes, so they are not
+   invariant to yaw (measured on KITTI 00 with one scan rotated: RANSAC keeps 35 % inliers at
+   0 deg, 27 % at 20, 12 % at 45, and fails at 90). The best column shift gives the yaw of k in the
+   candidate's axes (``sectors`` = 60: 6 deg steps). When it exceeds ``redescribe_above_deg``, k's
+   scan and keypoints are rotated by that yaw and described again, so both descriptor sets share
+   (nearly) the same axes; the relative pose found is then composed with the rotation.
+4. **Verification.** Descriptor matching + RANSAC (:func:`caelo_graph.matching.match_frames`) on
+   the candidate's stored keypoints, then EIP ICP with the decaying threshold of eq. 7
+   (:func:`caelo_graph.registration.icp_decaying`) on the voxelised EIPs. Accepted when RANSAC keeps
+   ``min_inliers`` inliers, the ICP's overlap (the fraction of k's voxelised EIPs within
+   ``overlap_gate_m`` of the candidate's after the fit) reaches ``min_overlap``, their RMS residual is
+   at most ``max_rms_m``, ICP moved the RANSAC estimate by less than the registration's
+   ``max_correction_deg`` / ``max_correction_m``, and the two sensors are at most
+   ``max_distance_m`` apart (a loop is a revisit of the same place; a wrong fit between two
+   places tends to give a large offset). The loop edge's information comes from the final
+   ICP correspondences (:func:`caelo_graph.information.information_from_correspondences`), as for
+   the keyframe edges.
+
+Alternatives weighed for the yaw (written down, as the issue asks): (a) rotation-invariant
+descriptors (re-train the 3D CAE on yaw-augmented patches, or align each patch to a local reference
+frame as SHOT does) would avoid the second description but change the odometry's descriptors, whose
+accuracy is measured; (b) describing every keyframe at several yaws costs a full description per
+yaw on every keyframe; (c) matching on the EIPs alone (ICP from the context's yaw) needs the
+translation too, which the context does not give to better than a few metres. The column shift + a
+second description only where the shift is large costs one description per opposite-direction
+candidate.
+
+The database keeps per keyframe what verification needs, compressed (:class:`KeyframeEntry`,
+~92 KB at the defaults): the ``database_keypoints`` best keypoints by score with float16
+descriptors, the EIPs voxelised at ``database_voxel_m``, both in int16 units of 5 mm, and the
+context.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from caelo_graph import se3
+from caelo_graph.config import LoopConfig, MatchingConfig, RegistrationConfig
+from caelo_graph.types import Descriptors, Edge, Keypoints, Scan
+
+log = logging.getLogger(__name__)
+
+#: Unit of the stored coordinates (metres): int16 then covers +-163 m, beyond the HDL-64E's range.
+COORD_UNIT_M = 0.005
+
+
+# ------------------------------------------------------------------ place signature
+
+
+def polar_context(
+    points: np.ndarray, rings: int, sectors: int, max_range_m: float, sensor_height_m: float
+) -> np.ndarray:
+    """Scan Context of ``points`` (N, 3) LiDAR frame: (rings, sectors) float32.
+
+    Bin (r, s) covers ranges ``[r, r + 1) * max_range_m / rings`` in the ground plane and azimuths
+    ``[s, s + 1) * 2 pi / sectors`` counter-clockwise from +x; it holds the highest
+    ``z + sensor_height_m`` among its points (clipped at 0), 0 where empty. A yaw of the sensor by
+    ``+d`` moves the content ``d / (2 pi / sectors)`` columns towards lower sector indices.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    ctx = np.zeros((rings, sectors), dtype=np.float32)
+    if len(p) == 0:
+        return ctx
+    rng = np.hypot(p[:, 0], p[:, 1])
+    keep = np.isfinite(rng) & (rng < max_range_m) & np.isfinite(p[:, 2])
+    p, rng = p[keep], rng[keep]
+    ring = np.minimum((rng * (rings / max_range_m)).astype(np.int64), rings - 1)
+    az = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2 * np.pi)
+    sector = np.minimum((az * (sectors / (2 * np.pi))).astype(np.int64), sectors - 1)
+    height = np.maximum(p[:, 2] + sensor_height_m, 0.0).astype(np.float32)
+    np.maximum.at(ctx.reshape(-1), ring * sectors + sector, height)
+    return ctx
+
+
+def ring_key(context: np.ndarray) -> np.ndarray:
+    """(rings,) float32 mean of each ring of a context: invariant to yaw (column shifts)."""
+    return context.mean(axis=1).astype(np.float32)
+
+
+def align_contexts(query: np.ndarray, candidate: np.ndarray) -> tuple[float, int]:
+    """Scan Context distance and the best column shift (Kim & Kim 2018, eq. 5-6).
+
+    Returns ``(d, shift)``: ``d`` in [0, 1], the mean over sector columns with content in both of
+    ``1 - cos`` between the query's columns rolled by ``shift`` and the candidate's, minimised over
+    all shifts; ``np.roll(query, shift, axis=1)`` then lines up with ``candidate``. 1.0 when no
+    columns overlap.
+    """
+    S = query.shape[1]
+    q = query / np.maximum(np.linalg.norm(query, axis=0, keepdims=True), 1e-9)
+    c = candidate / np.maximum(np.linalg.norm(candidate, axis=0, keepdims=True), 1e-9)
+    q_on = np.any(query > 0, axis=0)
+    c_on = np.any(candidate > 0, axis=0)
+    # rolled[s] = np.roll(q, s, axis=1) for every s: index (s, :, col) = q[:, (col - s) % S].
+    idx = (np.arange(S)[None, :] - np.arange(S)[:, None]) % S
+    rolled = q[:, idx].transpose(1, 0, 2)  # (S shifts, rings, S)
+    cos = np.einsum("krc,rc->kc", rolled, c)
+    both = q_on[idx] & c_on[None, :]
+    n = both.sum(axis=1)
+    dist = np.where(n > 0, np.sum(np.where(both, 1.0 - cos, 0.0), axis=1) / np.maximum(n, 1), 1.0)
+    best = int(np.argmin(dist))
+    return float(dist[best]), best
+
+
+def yaw_of_shift(shift: int, sectors: int) -> float:
+    """Yaw (rad, in (-pi, pi]) of the query sensor in the candidate's axes from the best column
+    shift of :func:`align_contexts`: rolling the query by ``shift`` columns undoes its yaw."""
+    yaw = shift * (2 * np.pi / sectors)
+    return float(np.arctan2(np.sin(yaw), np.cos(yaw)))
+
+
+def yaw_pose(yaw: float) -> np.ndarray:
+    """(4, 4) rotation about z by ``yaw`` (rad)."""
+    T = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def loop_information(information: np.ndarray, floor_rot_rad: float, floor_trans_m: float) -> np.ndarray:
+    """(6, 6) information of a loop edge: the verification's covariance plus a floor,
+    ``inv(inv(information) + diag(floor_rot^2 x 3, floor_trans^2 x 3))`` (GTSAM order).
+
+    The ICP's information treats its thousands of EIP pairs as independent, so it claims
+    sub-millimetre sigmas. A loop then sits thousands of sigmas from a drifted odometry, where the
+    graph's robust loop kernel (DCS, :mod:`caelo_graph.backend.graph`) would switch it off. The floor
+    stands for what the verification cannot see (the two scans' different sampling of the scene,
+    the voxelised database EIPs), and keeps a true loop within the kernel's reach.
+    """
+    cov = np.linalg.inv(information)
+    cov = 0.5 * (cov + cov.T) + np.diag([floor_rot_rad**2] * 3 + [floor_trans_m**2] * 3)
+    out = np.linalg.inv(cov)
+    return 0.5 * (out + out.T)
+
+
+# ------------------------------------------------------------------ the keyframe database
+
+
+@dataclass(frozen=True)
+class KeyframeEntry:
+    """What the database keeps of one keyframe (see :attr:`nbytes`).
+
+    index, stamp: the keyframe's frame index and time (s).
+    position: (3,) float64 odometry position, world frame (the position prior's centre).
+    travelled_m: odometry path length from frame 0 to this keyframe.
+    context: (rings, sectors) float32 polar context; key: (rings,) float32 ring key.
+    keypoints: (K, 3) int16, LiDAR frame in units of :data:`COORD_UNIT_M`, the best ``K`` by score.
+    descriptors: (K, D) float16, rows aligned with ``keypoints``.
+    eips: (M, 3) int16, the EIPs voxelised at ``database_voxel_m``, units of :data:`COORD_UNIT_M`.
+    """
+
+    index: int
+    stamp: float
+    position: np.ndarray
+    travelled_m: float
+    context: np.ndarray
+    key: np.ndarray
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    eips: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        arrays = (self.position, self.context, self.key, self.keypoints, self.descriptors, self.eips)
+        return int(sum(a.nbytes for a in arrays)) + 32
+
+    def keypoint_xyz(self) -> np.ndarray:
+        return self.keypoints.astype(np.float64) * COORD_UNIT_M
+
+    def eip_xyz(self) -> np.ndarray:
+        return self.eips.astype(np.float64) * COORD_UNIT_M
+
+
+def _to_units(xyz: np.ndarray) -> np.ndarray:
+    q = np.round(np.asarray(xyz, dtype=np.float64) / COORD_UNIT_M)
+    return np.clip(q, -32767, 32767).astype(np.int16)
+
+
+@dataclass(frozen=True)
+class LoopClosure:
+    """One verified candidate: ``query`` (the later keyframe) against ``match`` (the earlier one).
+
+    edge: kind "loop", ``i = match``, ``j = query``, ``T_i_j`` the query in the match's frame.
+    accepted: it passed every threshold; ``reason`` names the first that failed otherwise.
+    inliers: RANSAC inliers; overlap, rms_m: the ICP's (see the module docstring).
+    context_distance, yaw_deg: the retrieval's distance and yaw hypothesis.
+    """
+
+    query: int
+    match: int
+    edge: Edge | None
+    accepted: bool
+    reason: str
+    inliers: int
+    overlap: float
+    rms_m: float
+    context_distance: float
+    yaw_deg: float
+    redescribed: bool
+
+
+@dataclass
+class LoopStats:
+    queries: int = 0
+    candidates: int = 0
+    redescribed: int = 0
+    time_s: float = 0.0
+    database_bytes: int = 0
+    times_ms: dict[str, float] = field(default_factory=lambda: {"context": 0.0, "search": 0.0,
+                                                                "describe": 0.0, "ransac": 0.0,
+                                                                "icp": 0.0})
+
+
+class LoopDetector:
+    """Place recognition + verification over keyframes; see the module docstring.
+
+    Feed keyframes in order with :meth:`add_keyframe`: it queries the database, verifies the
+    candidates, then stores the keyframe. :attr:`closures` lists every verified candidate, accepted
+    or not; :attr:`accepted` the loop edges.
+
+    Args:
+        cfg: the ``loops`` section.
+        matching, registration: the odometry's sections (RANSAC, ICP schedule, correction bounds).
+        describer: the odometry's :class:`caelo_graph.description.Describer` (for a second
+            description at the yaw hypothesis); None disables it (candidates beyond
+            ``redescribe_above_deg`` are then rejected).
+        sensor_height_m: the sensor's height above the road (the context's zero).
+    """
+
+    def __init__(
+        self,
+        cfg: LoopConfig,
+        matching: MatchingConfig,
+        registration: RegistrationConfig,
+        describer: object | None = None,
+        sensor_height_m: float = 1.73,
+    ) -> None:
+        self.cfg = cfg
+        self.matching = matching
+        self.registration = registration
+        self.describer = describer
+        self.sensor_height_m = float(sensor_height_m)
+        self.database: list[KeyframeEntry] = []
+        self.closures: list[LoopClosure] = []
+        self.stats = LoopStats()
+        self.rng = np.random.default_rng([matching.seed, 0x100F])
+
+    def summary(self, frames: int) -> dict[str, object]:
+        """Counts and costs for metrics.json: accepted / rejected closures (by reason), queries,
+        candidates, second descriptions, ms per frame amortised over ``frames``, database size."""
+        rejected: dict[str, int] = {}
+        for c in self.closures:
+            if not c.accepted:
+                rejected[c.reason] = rejected.get(c.reason, 0) + 1
+        s = self.stats
+        return {
+            "accepted": sum(c.accepted for c in self.closures),
+            "rejected": sum(rejected.values()),
+            "rejected_by": rejected,
+            "queries": s.queries,
+            "candidates": s.candidates,
+            "redescribed": s.redescribed,
+            "ms_per_frame": 1e3 * s.time_s / max(frames, 1),
+            "stage_ms_total": {k: round(v, 3) for k, v in s.times_ms.items()},
+            "database_keyframes": len(self.database),
+            "database_bytes": s.database_bytes,
+            "bytes_per_keyframe": s.database_bytes / max(len(self.database), 1),
+        }
+
+    @property
+    def accepted(self) -> list[Edge]:
+        return [c.edge for c in self.closures if c.accepted and c.edge is not None]
+
+    def context_of(self, scan: Scan, eips: np.ndarray) -> np.ndarray:
+        c = self.cfg
+        source = eips if c.context_source == "eips" else scan.points
+        return polar_context(source, c.rings, c.sectors, c.max_range_m, self.sensor_height_m)
+
+    def add_keyframe(
+        self,
+        index: int,
+        scan: Scan,
+        keypoints: Keypoints,
+        descriptors: Descriptors,
+        eips: np.ndarray,
+        position: np.ndarray,
+        travelled_m: float,
+    ) -> list[LoopClosure]:
+        """Query with keyframe ``index``, verify its candidates, then store it.
+
+        ``position`` (3,) and ``travelled_m`` come from the odometry (world frame, metres); the
+        scan is needed only for a second description at the yaw hypothesis. Returns the
+        closures verified for this keyframe (accepted or not).
+        """
+        t0 = time.perf_counter()
+        times = self.stats.times_ms
+        ctx = self.context_of(scan, eips)
+        key = ring_key(ctx)
+        t1 = time.perf_counter()
+        times["context"] += (t1 - t0) * 1e3
+        candidates = self._candidates(scan.stamp, np.asarray(position, dtype=np.float64), travelled_m, ctx, key)
+        times["search"] += (time.perf_counter() - t1) * 1e3
+        self.stats.queries += 1
+        self.stats.candidates += len(candidates)
+        voxel_eips = self._voxelised(eips)
+        found = [
+            self._verify(index, scan, keypoints, descriptors, voxel_eips, entry, dist, shift)
+            for entry, dist, shift in candidates
+        ]
+        self.closures.extend(found)
+        self._store(index, scan.stamp, position, travelled_m, ctx, key, keypoints, descriptors, voxel_eips)
+        self.stats.time_s += time.perf_counter() - t0
+        return found
+
+    # -- retrieval ---------------------------------------------------------------------------
+    def _candidates(
+        self, stamp: float, position: np.ndarray, travelled_m: float, ctx: np.ndarray, key: np.ndarray
+    ) -> list[tuple[KeyframeEntry, float, int]]:
+        c = self.cfg
+        eligible = [
+            e for e in self.database
+            if e.stamp <= stamp - c.skip_recent_s
+            and np.linalg.norm(e.position - position) <= c.prior_radius_m + c.prior_drift * (travelled_m - e.travelled_m)
+        ]
+        if not eligible:
+            return []
+        keys = np.stack([e.key for e in eligible])
+        order = np.argsort(np.linalg.norm(keys - key, axis=1), kind="stable")[: c.retrieval_candidates]
+        scored = []
+        for n in order:
+            dist, shift = align_contexts(ctx, eligible[n].context)
+            if dist <= c.max_context_distance:
+                scored.append((eligible[n], dist, shift))
+        scored.sort(key=lambda t: t[1])
+        return scored[: c.verify_candidates]
+
+    # -- verification ------------------------------------------------------------------------
+    def _verify(
+        self,
+        index: int,
+        scan: Scan,
+        keypoints: Keypoints,
+        descriptors: Descriptors,
+        voxel_eips: np.ndarray,
+        entry: KeyframeEntry,
+        dist: float,
+        shift: int,
+    ) -> LoopClosure:
+        from caelo_graph.matching import match_frames
+
+        c = self.cfg
+        times = self.stats.times_ms
+        yaw = yaw_of_shift(shift, c.sectors)
+        yaw_deg = float(np.degrees(yaw))
+        redescribe = abs(yaw_deg) > c.redescribe_above_deg
+
+        def closure(edge: Edge | None, ok: bool, reason: str, inliers: int = 0, overlap: float = 0.0,
+                    rms: float = float("nan")) -> LoopClosure:
+            return LoopClosure(index, entry.index, edge, ok, reason, inliers, overlap, rms, dist, yaw_deg, redescribe)
+
+        R = yaw_pose(yaw) if redescribe else np.eye(4)
+        kp_q, desc_q = keypoints, descriptors
+        if redescribe:
+            if self.describer is None:
+                return closure(None, False, "yaw beyond redescribe_above_deg and no describer")
+            t = time.perf_counter()
+            rot = R[:3, :3]
+            rotated = dataclasses.replace(scan, points=scan.points @ rot.T)
+            kp_q = Keypoints(keypoints.xyz @ rot.T, keypoints.pixel, keypoints.score)
+            desc_q = self.describer.describe(rotated, kp_q)  # type: ignore[attr-defined]
+            self.stats.redescribed += 1
+            times["describe"] += (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        kp_db = Keypoints(entry.keypoint_xyz(), np.zeros((len(entry.keypoints), 2), np.int64),
+                          np.zeros(len(entry.keypoints), np.float32))
+        desc_db = Descriptors(entry.descriptors.astype(np.float32))
+        ransac = match_frames(entry.index, index, kp_db, desc_db, kp_q, desc_q, self.matching, self.rng)
+        times["ransac"] += (time.perf_counter() - t) * 1e3
+        inliers = len(ransac.inlier_pairs)
+        if not ransac.success or inliers < c.min_inliers:
+            return closure(None, False, "inliers", inliers)
+        T0 = ransac.T_i_j @ R  # the query's own axes: p_rotated = R p
+        t = time.perf_counter()
+        try:
+            result = self._icp(voxel_eips, entry.eip_xyz(), T0)
+        finally:
+            times["icp"] += (time.perf_counter() - t) * 1e3
+        if result is None:
+            return closure(None, False, "icp", inliers)
+        T, src_corr, tgt_corr, overlap, rms = result
+        corr = se3.relative(T0, T)
+        if (np.degrees(se3.rotation_angle(corr[:3, :3])) > self.registration.max_correction_deg
+                or np.linalg.norm(corr[:3, 3]) > self.registration.max_correction_m):
+            return closure(None, False, "icp_correction", inliers, overlap, rms)
+        if np.linalg.norm(T[:3, 3]) > c.max_distance_m:
+            return closure(None, False, "distance", inliers, overlap, rms)
+        if overlap < c.min_overlap:
+            return closure(None, False, "overlap", inliers, overlap, rms)
+        if rms > c.max_rms_m:
+            return closure(None, False, "rms", inliers, overlap, rms)
+        from caelo_graph.information import information_from_correspondences
+
+        info = loop_information(
+            information_from_correspondences(
+                src_corr, tgt_corr, T, self.registration.point_sigma_floor_m, f"loop ({entry.index}, {index})"
+            ),
+            c.sigma_floor_rot_rad, c.sigma_floor_trans_m,
+        )
+        edge = Edge(entry.index, index, T, info, inlier_ratio=overlap, iterations=inliers, kind="loop")
+        log.info("loop %d -> %d: %d inliers, overlap %.2f, rms %.3f m, yaw %.0f deg",
+                 index, entry.index, inliers, overlap, rms, yaw_deg)
+        return closure(edge, True, "accepted", inliers, overlap, rms)
+
+    def _icp(
+        self, src: np.ndarray, tgt: np.ndarray, T0: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float] | None:
+        """EIP ICP (eq. 7) of the query's voxelised EIPs onto the candidate's, then the overlap and
+        RMS at ``overlap_gate_m``."""
+        from scipy.spatial import cKDTree
+
+        from caelo_graph.registration import icp_decaying
+
+        rc = self.registration
+        if len(src) < rc.min_correspondences or len(tgt) < rc.min_correspondences:
+            return None
+        # Voxelised clouds are ~one voxel apart: the eq. 7 schedule stops at the voxel size.
+        cfg = dataclasses.replace(rc, min_threshold_m=max(rc.min_threshold_m, self.cfg.overlap_gate_m))
+        res = icp_decaying(src, tgt, T0, cfg, None, None, rc.min_correspondences, rc.metric)
+        if res.iterations == 0:
+            return None
+        moved = src @ res.T[:3, :3].T + res.T[:3, 3]
+        d, nn = cKDTree(tgt).query(moved, distance_upper_bound=self.cfg.overlap_gate_m)
+        near = np.isfinite(d)
+        if near.sum() < rc.min_correspondences:
+            return None
+        rms = float(np.sqrt(np.mean(d[near] ** 2)))
+        return res.T, src[near], tgt[nn[near]], float(near.mean()), rms
+
+    # -- storage -----------------------------------------------------------------------------
+    def _voxelised(self, eips: np.ndarray) -> np.ndarray:
+        from caelo_graph.registration import voxel_downsample
+
+        if len(eips) == 0:
+            return np.zeros((0, 3))
+        return voxel_downsample(np.asarray(eips, dtype=np.float64), self.cfg.database_voxel_m)
+
+    def _store(
+        self, index: int, stamp: float, position: np.ndarray, travelled_m: float, ctx: np.ndarray,
+        key: np.ndarray, keypoints: Keypoints, descriptors: Descriptors, voxel_eips: np.ndarray,
+    ) -> None:
+        k = min(self.cfg.database_keypoints, len(keypoints))
+        best = np.argsort(-keypoints.score, kind="stable")[:k]
+        entry = KeyframeEntry(
+            index=int(index), stamp=float(stamp), position=np.array(position, dtype=np.float64)[:3],
+            travelled_m=float(travelled_m), context=ctx, key=key,
+            keypoints=_to_units(keypoints.xyz[best]),
+            descriptors=descriptors.values[best].astype(np.float16),
+            eips=_to_units(voxel_eips),
+        )
+        self.database.append(entry)
+        self.stats.database_bytes += entry.nbytes

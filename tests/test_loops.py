@@ -1,0 +1,205 @@
+"""Loop closure (caelo_graph.loops, odom --loops): the place context and its yaw, verification of
+real revisits at any heading, refusal of wrong candidates, the database's size, the CLI outputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from caelo_graph import se3
+from caelo_graph.config import load_config
+from caelo_graph.loops import (
+    KeyframeEntry,
+    LoopDetector,
+    align_contexts,
+    loop_information,
+    polar_context,
+    ring_key,
+    yaw_of_shift,
+    yaw_pose,
+)
+from caelo_graph.types import Scan
+
+SECTOR_DEG = 6.0  # the default 60 sectors
+
+
+def yawed(scan: Scan, deg: float, index: int, stamp: float) -> Scan:
+    """The scan seen by a sensor yawed by ``deg`` at the same place: ``T_scan_new = Rz(deg)``."""
+    R = se3.inverse(yaw_pose(np.radians(deg)))[:3, :3]
+    return Scan(index, stamp, scan.points @ R.T, scan.intensity)
+
+
+@pytest.mark.parametrize("deg", [0.0, 30.0, 90.0, 180.0, -120.0])
+def test_context_column_shift_gives_the_yaw(sample_scan, deg: float) -> None:
+    ref = polar_context(sample_scan.points, 20, 60, 80.0, 1.73)
+    query = polar_context(yawed(sample_scan, deg, 1, 0.0).points, 20, 60, 80.0, 1.73)
+    dist, shift = align_contexts(query, ref)
+    err = (yaw_of_shift(shift, 60) - np.radians(deg) + np.pi) % (2 * np.pi) - np.pi
+    assert abs(np.degrees(err)) <= SECTOR_DEG
+    assert dist < 0.1  # the same scan: only the binning of the rotated points differs
+    assert np.allclose(ring_key(query), ring_key(ref), atol=0.05)
+
+
+def test_context_of_nothing_is_empty() -> None:
+    ctx = polar_context(np.zeros((0, 3)), 20, 60, 80.0, 1.73)
+    assert ctx.shape == (20, 60) and not ctx.any()
+    assert align_contexts(ctx, ctx)[0] == 1.0  # no columns in common: as far as it gets
+
+
+@pytest.fixture(scope="module")
+def front_ends(sample_scans):
+    from caelo_graph.pipeline import Odometry
+
+    odo = Odometry(load_config(None, []))
+    return odo, {i: odo.front_end(sample_scans[i]) for i in (0, 3)}
+
+
+def detector(odo, **loops) -> LoopDetector:
+    cfg = load_config(None, [])
+    lc = dataclasses.replace(cfg.loops, skip_recent_s=0.0, **loops)
+    return LoopDetector(lc, cfg.matching, cfg.registration, odo.describer)
+
+
+def revisit(odo, fe, scans, deg: float, **loops):
+    """Keyframe 0 = sample scan 0; the query = sample scan 3 (3 m on) seen yawed by ``deg``."""
+    det = detector(odo, **loops)
+    a, b = scans[0], yawed(scans[3], deg, 1, 100.0)
+    det.add_keyframe(0, a, fe[0].keypoints, fe[0].descriptors, fe[0].eips, np.zeros(3), 0.0)
+    fb = odo.front_end(b)
+    found = det.add_keyframe(1, b, fb.keypoints, fb.descriptors, fb.eips, np.zeros(3), 500.0)
+    return det, found
+
+
+@pytest.mark.parametrize("deg", [0.0, 180.0, 100.0])
+def test_revisit_is_verified_at_any_heading(front_ends, sample_scans, sample_seq, deg: float) -> None:
+    odo, fe = front_ends
+    det, found = revisit(odo, fe, sample_scans, deg)
+    assert len(found) == 1 and found[0].accepted, found
+    c = found[0]
+    assert c.redescribed == (abs(deg) > det.cfg.redescribe_above_deg)
+    truth = se3.relative(sample_seq.gt_poses[0], sample_seq.gt_poses[3]) @ yaw_pose(np.radians(deg))
+    err = se3.relative(truth, c.edge.T_i_j)
+    assert np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5
+    assert np.linalg.norm(err[:3, 3]) < 0.2
+    assert (c.edge.i, c.edge.j, c.edge.kind) == (0, 1, "loop")
+    # The database keeps <= 100 KB a keyframe (the issue's bound).
+    assert det.stats.database_bytes / len(det.database) <= 100_000
+
+
+def test_a_crossing_heading_needs_the_second_description(front_ends, sample_scans) -> None:
+    """At 90 deg the descriptors of the two scans share no axes: without the second description
+    RANSAC finds too few inliers (at 180 deg this street's symmetry still lets it through)."""
+    odo, fe = front_ends
+    _, found = revisit(odo, fe, sample_scans, 90.0, redescribe_above_deg=180.0)
+    assert len(found) == 1 and not found[0].accepted and not found[0].redescribed
+
+
+def test_a_different_place_is_refused(front_ends, sample_scans) -> None:
+    """A synthetic street against a KITTI scan, forced through retrieval: verification refuses."""
+    from caelo_graph.synthetic import SyntheticSequence
+
+    odo, fe = front_ends
+    det = detector(odo, max_context_distance=1.0, prior_radius_m=1e6)
+    det.add_keyframe(0, sample_scans[0], fe[0].keypoints, fe[0].descriptors, fe[0].eips, np.zeros(3), 0.0)
+    syn = SyntheticSequence(frames=40, seed=3)
+    for k in (10, 39):
+        scan = dataclasses.replace(syn[k], index=k, stamp=100.0 + k)
+        f = odo.front_end(scan)
+        det.add_keyframe(k, scan, f.keypoints, f.descriptors, f.eips, np.zeros(3), 0.0)
+    tried = [c for c in det.closures if c.match == 0]
+    assert len(tried) == 2 and not any(c.accepted for c in tried)
+
+
+def _entry(index: int, stamp: float, xy: tuple[float, float], travelled: float) -> KeyframeEntry:
+    ctx = np.ones((20, 60), np.float32)
+    return KeyframeEntry(index, stamp, np.array([*xy, 0.0]), travelled, ctx, ring_key(ctx),
+                         np.zeros((0, 3), np.int16), np.zeros((0, 60), np.float16), np.zeros((0, 3), np.int16))
+
+
+def test_candidates_skip_recent_keyframes_and_respect_the_growing_position_prior() -> None:
+    cfg = load_config(None, [])
+    det = LoopDetector(cfg.loops, cfg.matching, cfg.registration)  # skip 30 s, 15 m + 10 % of travel
+    det.database = [
+        _entry(0, 0.0, (0.0, 0.0), 0.0),      # old, here: a candidate
+        _entry(1, 50.0, (0.0, 0.0), 400.0),   # too recent (t = 60 s)
+        _entry(2, 5.0, (40.0, 0.0), 100.0),   # 40 m away, 300 m travelled since: 15 + 30 = 45 m
+        _entry(3, 5.0, (40.0, 0.0), 350.0),   # 40 m away, 50 m travelled since: 15 + 5 = 20 m
+    ]
+    ctx = np.ones((20, 60), np.float32)
+    found = det._candidates(60.0, np.zeros(3), 400.0, ctx, ring_key(ctx))
+    assert sorted(e.index for e, _, _ in found) == [0, 2]
+
+
+def test_loop_information_has_the_floor() -> None:
+    from caelo_graph.information import information_from_sigmas
+
+    info = loop_information(information_from_sigmas(1e-5, 1e-4), 0.005, 0.05)
+    sigmas = np.sqrt(np.diag(np.linalg.inv(info)))
+    assert np.all(sigmas[:3] >= 0.005) and np.all(sigmas[3:] >= 0.05)
+    assert np.allclose(info, info.T)
+
+
+def test_revisits_in_a_real_drive_become_graph_loops(sample_scans, sample_seq) -> None:
+    """KITTI 00 frames 16-35 driven forward on the even scans, then backward on the odd ones:
+    every place is seen twice, never from the same scan. Accepted loops join the graph; each
+    links two scans within 4.5 m in ground truth with the right relative pose."""
+    from caelo_graph.pipeline import run
+
+    order = list(range(0, 20, 2)) + list(range(19, 0, -2))
+    scans = [dataclasses.replace(sample_scans[i], index=n, stamp=0.5 * n) for n, i in enumerate(order)]
+    gt = sample_seq.gt_poses[order]
+    cfg = load_config(None, ["backend.kind=graph", "loops.enabled=true", "loops.skip_recent_s=2",
+                             "keyframes.max_gap=3"])
+    result = run(scans, cfg)
+    loops = result.loop_edges
+    assert len(loops) >= 2, [(c.query, c.match, c.reason) for c in result.loops]
+    for e in loops:
+        assert np.linalg.norm(gt[e.i, :3, 3] - gt[e.j, :3, 3]) <= 4.5
+        err = se3.relative(se3.relative(gt[e.i], gt[e.j]), e.T_i_j)
+        assert np.linalg.norm(err[:3, 3]) < 0.3 and np.degrees(se3.rotation_angle(err[:3, :3])) < 1.0
+    assert result.loop_stats["accepted"] == len(loops)
+
+
+def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "caelo_graph.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=600)
+
+
+def test_odom_loops_with_the_backward_back_end_is_a_clear_error(tmp_path: Path) -> None:
+    r = cli("odom", "--frames", "0:2", "--loops", "--backend", "backward", "--out", str(tmp_path / "o"),
+            cwd=tmp_path)
+    assert r.returncode == 2
+    assert "--loops needs the graph back end" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_odom_loops_writes_loops_graph_and_counts(tmp_path: Path) -> None:
+    import gtsam
+
+    out = tmp_path / "with"
+    r = cli("odom", "--frames", "0:12", "--loops", "--set", "loops.skip_recent_s=0.3", "--set",
+            "keyframes.max_gap=3", "--out", str(out), "--no-progress", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = (out / "loops.txt").read_text().splitlines()
+    assert lines[0].startswith("#")
+    for line in (ln for ln in lines if not ln.startswith("#")):
+        i, j, inliers, fitness, *_ = line.split()
+        assert int(i) > int(j) and int(inliers) >= 30 and 0 < float(fitness) <= 1
+    graph, values = gtsam.readG2o(str(out / "graph.g2o"), True)
+    assert values.size() == 12 and graph.size() >= 11
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frame_to_frame"]["backend"] == "graph"
+    assert {"accepted", "rejected", "ms_per_frame", "bytes_per_keyframe"} <= set(metrics["loops"])
+    assert metrics["loops"]["queries"] >= 2
+
+    plain = tmp_path / "without"
+    r = cli("odom", "--frames", "0:12", "--backend", "graph", "--out", str(plain), "--no-progress", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert not (plain / "loops.txt").exists() and not (plain / "graph.g2o").exists()
+    assert "loops" not in json.loads((plain / "metrics.json").read_text())
