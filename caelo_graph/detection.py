@@ -370,7 +370,7 @@ class Detector:
         times = StageTimes()
         use = self._kernels_now(1)
         t0 = time.perf_counter()
-        ring = project_scan(scan.points, self.projection, use_numba=use)
+        ring = project_scan(scan.points, self.projection, use_numba=use, ring=scan.ring)
         times.projection += (time.perf_counter() - t0) * 1e3
         kps, eips = self._detect_chunk([ring], [scan.points], times, use)[0]
         return kps, eips, times
@@ -392,7 +392,7 @@ class Detector:
             chunk = scans[s0 : s0 + self.batch_size]
             use = self._kernels_now(len(chunk))
             t0 = time.perf_counter()
-            rings = [project_scan(s.points, self.projection, use_numba=use) for s in chunk]
+            rings = [project_scan(s.points, self.projection, use_numba=use, ring=s.ring) for s in chunk]
             times.projection += (time.perf_counter() - t0) * 1e3
             out.extend(self._detect_chunk(rings, [s.points for s in chunk], times, use))
         self.times = times

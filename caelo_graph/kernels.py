@@ -6,6 +6,7 @@ Each kernel replaces a numpy / torch path that stays in its module as the kernel
 | kernel                | replaces (oracle)                                         | agreement |
 |-----------------------|-----------------------------------------------------------|-----------|
 | :func:`ring_index`    | ``projection.project_scan`` (pixel rules, last point wins)  | identical |
+| :func:`ring_index_rows` | ``projection.project_scan`` with ``ring=`` (given rows)   | identical |
 | :func:`score_map8`    | ``detection.score_map`` (eq. 4), 8-D responses              | identical |
 | :func:`eip_pixels`    | ``detection.extended_interest_points`` (section 4.3)        | identical |
 | :func:`voxel_keys`    | ``description._voxel_keys`` (numpy's sort inside)           | identical |
@@ -127,6 +128,34 @@ def ring_index(points, rho, elev, azim, up, dv, dh, rows, cols, max_r2, clamp): 
                 continue
         col = int(np.floor((math.pi - azim[i]) / dh)) % cols
         index[int(row) * cols + col] = i  # ascending i: the last point of a pixel wins
+        kept += 1
+    xyz = np.zeros((npix, 3), np.float32)
+    for p in range(npix):
+        j = index[p]
+        if j >= 0:
+            xyz[p, 0] = np.float32(points[j, 0])
+            xyz[p, 1] = np.float32(points[j, 1])
+            xyz[p, 2] = np.float32(points[j, 2])
+    return index, xyz, kept
+
+
+@_kernel
+def ring_index_rows(points, row, azim, dh, rows, cols):  # noqa: ANN001
+    """:func:`ring_index` with the rows given (``projection.ring_rows``, per-point beam rows).
+
+    points: (N, 3) float64; row: (N,) int64 row of each point, -1 for a dropped one; azim =
+    atan2(y, x): (N,) float64 (numpy's); dh: radians. Returns (index, xyz, n_kept) as
+    :func:`ring_index`.
+    """
+    n = points.shape[0]
+    npix = rows * cols
+    index = np.full(npix, -1, np.int64)
+    kept = 0
+    for i in range(n):
+        if row[i] < 0:
+            continue
+        col = int(np.floor((math.pi - azim[i]) / dh)) % cols
+        index[row[i] * cols + col] = i  # ascending i: the last point of a pixel wins
         kept += 1
     xyz = np.zeros((npix, 3), np.float32)
     for p in range(npix):

@@ -29,6 +29,18 @@ Conventions (all angles in the LiDAR frame: x forward, y left, z up):
 * Several points in one pixel: the **last** one (highest index in ``Scan.points``) wins
   (section 4.1.1), done with ``np.maximum.at`` on the point indices, which is order-independent
   and so guaranteed (fancy assignment with repeated indices is not).
+* Per-point ring ids (``Scan.ring``, passed as ``ring=``): the row of a point is its beam's row
+  instead of eq. 1's elevation row, so that one beam fills one row even where the beams are not
+  evenly spaced (the HDL-64E's are not) and points at nearly equal elevations of two beams
+  cannot swap rows. Ring ids are driver numbering, not elevation order (HDL-64E drivers
+  interleave the upper and lower blocks), so :func:`ring_rows` sorts the ids present in the
+  scan by their mean elevation (highest first): with all ``beams`` ids present the k-th is row
+  k; with fewer (beams without returns), the k-th of K goes to eq. 1's row of its mean
+  elevation, clipped to k..beams - K + k and pushed down to one below the row above where it
+  would not be, so that the rows stay in elevation order, one per id. Every kept point then has
+  a beam row: ``above_fov`` does not apply and the safety rows stay empty. Ids outside 0..beams - 1
+  (a ring of another sensor), or a ring array of the wrong shape, fall back to eq. 1 with a
+  warning (once a process). Without ``ring`` the projection is eq. 1-2 exactly as above.
 """
 
 from __future__ import annotations
@@ -105,20 +117,74 @@ def horizontal_step_deg(cfg: ProjectionConfig = ProjectionConfig()) -> float:
     return 360.0 / cfg.cols
 
 
+_RING_WARNED: set[str] = set()  # the ring fall-backs already warned about (once a process)
+
+
+def _warn_ring_once(kind: str, message: str) -> None:
+    if kind not in _RING_WARNED:
+        _RING_WARNED.add(kind)
+        logger.warning("%s; rows from elevation (eq. 1) instead (said once)", message)
+
+
+def ring_rows(
+    ring: np.ndarray, elevation: np.ndarray, valid: np.ndarray, cfg: ProjectionConfig = ProjectionConfig()
+) -> np.ndarray | None:
+    """The ring row of every point from its beam id (see the module docstring), or None where the
+    ids do not fit the configured ring (then eq. 1 applies; warned once).
+
+    ring: (N,) integer beam ids (``Scan.ring``); elevation: (N,) float64 ``atan2(z, hypot(x, y))``,
+    radians; valid: (N,) bool, the points that count (in range, not at the origin).
+    Returns (N,) float64 rows in 0..beams - 1 (0 where not ``valid``).
+    """
+    r = np.asarray(ring)
+    if r.shape != valid.shape or r.dtype.kind not in "iu":
+        _warn_ring_once("shape", f"project_scan: ring of {r.dtype} {r.shape} does not fit {valid.shape[0]} points")
+        return None
+    ids = r[valid].astype(np.int64)
+    if len(ids) == 0:
+        return np.zeros(len(r), np.float64)
+    lo, hi = int(ids.min()), int(ids.max())
+    if lo < 0 or hi >= cfg.beams:
+        _warn_ring_once("range", f"project_scan: ring ids {lo}..{hi} are outside 0..{cfg.beams - 1} "
+                        f"of the configured {cfg.beams}-beam ring")
+        return None
+    count = np.bincount(ids, minlength=cfg.beams)
+    mean = np.bincount(ids, weights=elevation[valid], minlength=cfg.beams) / np.maximum(count, 1)
+    present = np.flatnonzero(count)
+    order = present[np.lexsort((present, -mean[present]))]  # highest mean elevation first, ties by id
+    k = np.arange(len(order))
+    if len(order) == cfg.beams:
+        rows = k.astype(np.float64)
+    else:  # beams without returns: eq. 1's row of each mean, strictly increasing, in 0..beams - 1
+        dv = np.deg2rad(vertical_step_deg(cfg))
+        target = np.floor((np.deg2rad(cfg.fov_up_deg) - mean[order]) / dv + 0.5)
+        slack = np.clip(target - k, 0, cfg.beams - len(order))  # row - k, non-decreasing below
+        rows = np.maximum.accumulate(slack) + k
+    row_of_id = np.zeros(cfg.beams, np.float64)
+    row_of_id[order] = rows
+    return np.where(valid, row_of_id[np.where(valid, r, 0)], 0.0)
+
+
 def pixel_of(
     points: np.ndarray,
     cfg: ProjectionConfig = ProjectionConfig(),
     above_fov: AboveFov = "drop",
     max_range_m: float = MAX_RANGE_M,
+    *,
+    ring: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ring pixel of every point (eq. 1-2).
 
     points: (N, 3) float, LiDAR frame, metres.
     max_range_m: points farther from the sensor are dropped (default :data:`MAX_RANGE_M`).
+    ring: (N,) beam ids (``Scan.ring``) or None: rows from :func:`ring_rows` instead of eq. 1
+        where they fit the configured ring (see the module docstring).
     Returns ``(row, col, keep)``: (N,) int64 row and column (meaningful where ``keep``), and
     (N,) bool ``keep``, False for points the ring has no pixel for (see the module docstring).
     """
     _check_config(cfg)
+    if above_fov not in ("drop", "clamp"):
+        raise ConfigError(f"projection: above_fov must be 'drop' or 'clamp', got {above_fov!r}")
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise GeometryError(f"project_scan: points must have shape (N, 3), got {p.shape}")
@@ -129,18 +195,21 @@ def pixel_of(
     # Points beyond ~1e154 m overflow hypot (and NaN rows are invalid): both are dropped below.
     with np.errstate(over="ignore", invalid="ignore"):
         rho = np.hypot(x, y)
+        elev = np.arctan2(z, rho)
         # eq. 1: rows centred on the beam elevations; floor(t + 0.5) == round half up.
-        row = np.floor((up - np.arctan2(z, rho)) / dv + 0.5)
+        row = np.floor((up - elev) / dv + 0.5)
         # eq. 2: column 0 at theta = +pi, clockwise.
         col = np.floor((np.pi - np.arctan2(y, x)) / dh)
         keep = in_range(p, max_range_m) & ((rho > 0) | (z != 0))
-        keep &= row < cfg.rows
-        if above_fov == "clamp":
-            row = np.maximum(row, 0.0)
-        elif above_fov == "drop":
-            keep &= row >= 0
+        beam_row = None if ring is None else ring_rows(ring, elev, keep, cfg)
+        if beam_row is not None:
+            row = beam_row  # every kept point has its beam's row: above_fov does not apply
         else:
-            raise ConfigError(f"projection: above_fov must be 'drop' or 'clamp', got {above_fov!r}")
+            keep &= row < cfg.rows
+            if above_fov == "clamp":
+                row = np.maximum(row, 0.0)
+            else:
+                keep &= row >= 0
     row_i = np.where(keep, row, 0).astype(np.int64)
     col_i = np.where(keep, col, 0).astype(np.int64) % cfg.cols
     return row_i, col_i, keep
@@ -153,6 +222,7 @@ def project_scan(
     max_range_m: float = MAX_RANGE_M,
     *,
     use_numba: bool | None = None,
+    ring: np.ndarray | None = None,
 ) -> SphericalRing:
     """Project a scan onto the spherical ring (eq. 1-2); a pixel's last point wins (sec. 4.1.1).
 
@@ -164,13 +234,15 @@ def project_scan(
     use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.ring_index`, same ring bit
         for bit, ~4x faster and GIL-free) where numba is available, False: the numpy path below
         (its test oracle), True: the kernel or an error.
+    ring: (N,) per-point beam ids (``Scan.ring``), or None: see :func:`ring_rows`; without it the
+        ring is eq. 1-2's, bit for bit.
     Returns a :class:`SphericalRing` with xyz (rows, cols, 3) float32 (zero where empty), mask
     (rows, cols) bool and point_index (rows, cols) int64 (-1 where empty), (69, 1800) by default.
     """
     kernels = _kernels(use_numba)
     if kernels is not None:
-        return _project_compiled(kernels, points, cfg, above_fov, max_range_m)
-    row, col, keep = pixel_of(points, cfg, above_fov, max_range_m)
+        return _project_compiled(kernels, points, cfg, above_fov, max_range_m, ring)
+    row, col, keep = pixel_of(points, cfg, above_fov, max_range_m, ring=ring)
     n_pix = cfg.rows * cfg.cols
     index = np.full(n_pix, -1, dtype=np.int64)
     kept = np.flatnonzero(keep)
@@ -193,10 +265,13 @@ def project_scan(
 
 
 def _project_compiled(
-    kernels: Any, points: np.ndarray, cfg: ProjectionConfig, above_fov: AboveFov, max_range_m: float
+    kernels: Any, points: np.ndarray, cfg: ProjectionConfig, above_fov: AboveFov, max_range_m: float,
+    ring: np.ndarray | None = None,
 ) -> SphericalRing:
     """:func:`project_scan` through :func:`caelo_graph.kernels.ring_index`: the angles by numpy
-    (the same ufuncs as :func:`pixel_of`, so the same bits), the pixel rules in one compiled pass."""
+    (the same ufuncs as :func:`pixel_of`, so the same bits), the pixel rules in one compiled pass;
+    with a ring that fits, the rows of :func:`ring_rows` through
+    :func:`caelo_graph.kernels.ring_index_rows`."""
     _check_config(cfg)
     if above_fov not in ("drop", "clamp"):
         raise ConfigError(f"projection: above_fov must be 'drop' or 'clamp', got {above_fov!r}")
@@ -208,13 +283,23 @@ def _project_compiled(
         rho = np.hypot(x, y)
         elev = np.arctan2(z, rho)
         azim = np.arctan2(y, x)
-    index, xyz, kept = kernels.ring_index(
-        p, rho, elev, azim,
-        float(np.deg2rad(cfg.fov_up_deg)),
-        float(np.deg2rad(vertical_step_deg(cfg))),
-        float(np.deg2rad(horizontal_step_deg(cfg))),
-        int(cfg.rows), int(cfg.cols), float(max_range_m) ** 2, above_fov == "clamp",
-    )
+        beam_row = None
+        if ring is not None:
+            valid = in_range(p, max_range_m) & ((rho > 0) | (z != 0))
+            beam_row = ring_rows(ring, elev, valid, cfg)
+    if beam_row is not None:
+        rows_i = np.where(valid, beam_row, -1).astype(np.int64)
+        index, xyz, kept = kernels.ring_index_rows(
+            p, rows_i, azim, float(np.deg2rad(horizontal_step_deg(cfg))), int(cfg.rows), int(cfg.cols),
+        )
+    else:
+        index, xyz, kept = kernels.ring_index(
+            p, rho, elev, azim,
+            float(np.deg2rad(cfg.fov_up_deg)),
+            float(np.deg2rad(vertical_step_deg(cfg))),
+            float(np.deg2rad(horizontal_step_deg(cfg))),
+            int(cfg.rows), int(cfg.cols), float(max_range_m) ** 2, above_fov == "clamp",
+        )
     if len(p) - kept:
         logger.debug("project_scan: %d of %d points outside the ring", len(p) - kept, len(p))
     return SphericalRing(

@@ -21,6 +21,9 @@ class Scan:
     points: (N, 3) float64, metres, LiDAR frame (x forward, y left, z up).
     intensity: (N,) float32 reflectance in [0, 1].
     flags: notes set by the reader, e.g. ``"empty"``.
+    ring: (N,) int32 beam id of each point from the sensor driver (a PointCloud2, PCD or PLY
+        ``ring`` field), or None where the data has none; an id, not a ring row
+        (:func:`caelo_graph.projection.pixel_of` maps ids to rows by elevation).
     """
 
     index: int
@@ -28,6 +31,7 @@ class Scan:
     points: np.ndarray
     intensity: np.ndarray
     flags: tuple[str, ...] = ()
+    ring: np.ndarray | None = None
 
     @property
     def is_empty(self) -> bool:

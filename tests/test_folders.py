@@ -119,3 +119,43 @@ def test_kitti_paths_are_guessed_with_kitti_vertical_correction() -> None:
     # read as a plain folder, the same .xz scans are not known: .xz is KITTI-only
     with pytest.raises(DatasetError, match="no .bin/.pcd/.ply/.npy scan files"):
         open_path(seq_dir / "velodyne", load_config(), "folder")
+
+
+def test_readers_fill_scan_ring(tmp_path: Path, scans: list) -> None:
+    """A ring field (.pcd/.ply written by Open3D, a structured .npy, a PointCloud2 'ring') fills
+    Scan.ring, in step with the points where non-finite ones are dropped; none without one."""
+    import open3d as o3d
+
+    s = scans[0]
+    ring = (np.arange(len(s.points)) % 64).astype(np.uint16)
+    pts = s.points.astype(np.float32)
+    pts[[5, 17]] = np.nan  # dropped by the reader, with their ring ids
+    keep = np.isfinite(pts).all(axis=1)
+    for ext in ("pcd", "ply"):
+        cloud = o3d.t.geometry.PointCloud()
+        cloud.point["positions"] = o3d.core.Tensor(pts)
+        cloud.point["intensity"] = o3d.core.Tensor(s.intensity[:, None])
+        cloud.point["ring"] = o3d.core.Tensor(ring[:, None])
+        (tmp_path / ext).mkdir()
+        assert o3d.t.io.write_point_cloud(str(tmp_path / ext / f"000000.{ext}"), cloud)
+        got = FolderSequence(tmp_path / ext)[0]
+        assert got.ring.dtype == np.int32 and len(got.ring) == len(got.points) == keep.sum()
+        np.testing.assert_array_equal(got.ring, ring[keep])
+        np.testing.assert_array_equal(got.points, pts[keep].astype(np.float64))
+    rec = np.zeros(len(pts), [("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("ring", "u2")])
+    rec["x"], rec["y"], rec["z"], rec["ring"] = pts[:, 0], pts[:, 1], pts[:, 2], ring
+    (tmp_path / "npy").mkdir()
+    np.save(tmp_path / "npy" / "0.npy", rec)
+    np.testing.assert_array_equal(FolderSequence(tmp_path / "npy")[0].ring, ring[keep])
+    assert FolderSequence(write_folder(tmp_path / "plain", "pcd", scans[:1]))[0].ring is None
+
+
+def test_bag_ring_fills_scan_ring(tmp_path: Path, scans: list) -> None:
+    from test_bags import ring_of, write_bag
+
+    from caelo_graph.io.bags import BagSequence
+
+    seq = BagSequence(write_bag(tmp_path / "bag", "mcap", scans[:1]))
+    got = seq[0]
+    assert got.ring.dtype == np.int32
+    np.testing.assert_array_equal(got.ring, ring_of(got.points.astype(np.float32)))  # as written

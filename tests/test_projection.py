@@ -165,3 +165,97 @@ def test_real_scan_is_self_consistent(sample_scan):
     # The 64 beam rows hold almost all of the scan; the safety rows little.
     assert ring.mask[:64].sum() > 0.95 * ring.mask.sum()
     assert keep.mean() > 0.95
+
+
+# -- per-point ring ids (Scan.ring) ----------------------------------------------------------------
+def _rings_equal(a, b) -> bool:
+    return (np.array_equal(a.point_index, b.point_index) and np.array_equal(a.mask, b.mask)
+            and np.array_equal(a.xyz, b.xyz))
+
+
+def _beams(elev_deg: np.ndarray, cols: int = 1800, noise_deg: float = 0.0, seed: int = 0) -> tuple:
+    """One full sweep per beam at ``elev_deg`` (one point a column, 20-40 m, elevation noise):
+    (points (B * cols, 3), beam index (B * cols,))."""
+    rng = np.random.default_rng(seed)
+    beam = np.repeat(np.arange(len(elev_deg)), cols)
+    az = np.pi - (np.tile(np.arange(cols), len(elev_deg)) + 0.5) * 2 * np.pi / cols
+    el = np.deg2rad(elev_deg[beam] + rng.uniform(-noise_deg, noise_deg, len(beam)))
+    r = rng.uniform(20, 40, len(beam))
+    pts = r[:, None] * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    return pts, beam
+
+
+@pytest.fixture()
+def fresh_ring_warnings(monkeypatch: pytest.MonkeyPatch) -> None:
+    import caelo_graph.projection as projection
+
+    monkeypatch.setattr(projection, "_RING_WARNED", set())
+
+
+@pytest.mark.parametrize("use_numba", [False, True])
+def test_ring_that_agrees_with_elevation_gives_the_same_ring(sample_scan, use_numba: bool) -> None:
+    """A real scan whose ring ids are its eq. 1 rows, numbered out of elevation order (as HDL-64E
+    drivers do): the ring image is the one without the ids, bit for bit."""
+    pts = np.asarray(sample_scan.points)
+    row, _, keep = pixel_of(pts)
+    inside = keep & (row < 64)  # points with a beam row (no safety rows, none above the top)
+    pts, row = pts[inside], row[inside]
+    ids = np.random.default_rng(3).permutation(64)[row].astype(np.int32)
+    plain = project_scan(pts, use_numba=use_numba)
+    assert _rings_equal(project_scan(pts, use_numba=use_numba, ring=ids), plain)
+    # without a few beams (no returns: open sky), the others keep their rows
+    some = ~np.isin(row, [0, 1, 2, 40])
+    assert _rings_equal(project_scan(pts[some], use_numba=use_numba, ring=ids[some]),
+                        project_scan(pts[some], use_numba=use_numba))
+
+
+@pytest.mark.parametrize("use_numba", [False, True])
+def test_ring_gives_each_beam_its_row_where_elevation_is_ambiguous(use_numba: bool) -> None:
+    """Beams at the row centres with +-0.7 row of elevation noise: neighbours overlap in elevation,
+    so eq. 1 puts points of one beam into the next row; the ring ids put every point in its beam's
+    row (ids numbered against elevation order: id 63 is the top beam)."""
+    dv = vertical_step_deg(CFG)
+    pts, beam = _beams(CFG.fov_up_deg - np.arange(64) * dv, noise_deg=0.7 * dv)
+    ids = (63 - beam).astype(np.uint16)
+    plain = project_scan(pts, use_numba=use_numba)
+    mixed = plain.mask & (beam[plain.point_index] != np.arange(69)[:, None])
+    assert mixed.sum() > 10_000  # eq. 1 alone mixes the beams
+    ring = project_scan(pts, use_numba=use_numba, ring=ids)
+    assert ring.mask[:64].all() and not ring.mask[64:].any()
+    np.testing.assert_array_equal(beam[ring.point_index[:64]], np.repeat(np.arange(64)[:, None], 1800, axis=1))
+    np.testing.assert_array_equal(ring.xyz[:64], pts[ring.point_index[:64]].astype(np.float32))
+
+
+def test_ring_rows_follow_elevation_on_uneven_beams() -> None:
+    """HDL-64E-like uneven beams (upper block 1/3 deg apart, lower block 1/2 deg, two beams 0.01 deg
+    apart at the junction), ids interleaved as HDL-64E drivers number them: row k holds the k-th
+    beam from the top, where eq. 1 leaves rows empty and merges beams."""
+    upper = 2.0 - np.arange(32) / 3
+    lower = upper[-1] - 0.01 - np.arange(32) / 2
+    pts, beam = _beams(np.concatenate([upper, lower]), cols=900, seed=1)
+    ids = np.where(beam < 32, 2 * beam, 2 * (beam - 32) + 1).astype(np.int32)
+    plain = project_scan(pts)
+    assert not plain.mask[:64].all(axis=1).all()  # eq. 1: rows without a full sweep
+    ring = project_scan(pts, ring=ids)
+    assert ring.mask[:64].sum() == len(pts)  # every point has its own pixel: beam row x column
+    rows, cols = np.nonzero(ring.mask)
+    np.testing.assert_array_equal(beam[ring.point_index[rows, cols]], rows)
+
+
+def test_ring_ids_that_do_not_fit_fall_back_to_elevation(fresh_ring_warnings, caplog) -> None:
+    dv = vertical_step_deg(CFG)
+    pts, beam = _beams(CFG.fov_up_deg - np.arange(64) * dv, cols=90)
+    plain = project_scan(pts, use_numba=False)
+    with caplog.at_level("WARNING", logger="caelo_graph.projection"):
+        for use in (False, True):  # ids of a 128-beam sensor in a 64-beam ring
+            assert _rings_equal(project_scan(pts, use_numba=use, ring=beam * 2), plain)
+        assert _rings_equal(project_scan(pts, ring=beam[:10]), plain)  # wrong length
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 2  # once per kind
+    assert "ring ids 0..126 are outside 0..63" in warned[0] and "elevation" in warned[0]
+    assert "does not fit 5760 points" in warned[1]
+    # ids of dropped points (origin, non-finite) do not count
+    bad = np.concatenate([pts, [[0.0, 0.0, 0.0], [np.nan, 1.0, 1.0]]])
+    ids = np.concatenate([63 - beam, [999, -5]])
+    ring = project_scan(bad, ring=ids)
+    assert ring.mask[:64].sum() == len(pts) and not ring.mask[64:].any()

@@ -211,7 +211,8 @@ class BagSequence:
 
     ``gt_poses`` is None. ``stamp_source`` is ``"header"``. ``frame_id`` is the first message's
     ``header.frame_id``; ``ring_count`` the number of distinct rings in it (None without a ring
-    field). Scan points are (N, 3) float64 in the sensor frame.
+    field). Scan points are (N, 3) float64 in the sensor frame; ``Scan.ring`` is the cloud's ring
+    field (None without one).
     """
 
     stamp_source = "header"
@@ -325,7 +326,7 @@ class BagSequence:
             log.warning("%s: message %d of %s: empty scan (0 points)", self.path, int(self.positions[i]), self.topic)
             flags = ("empty",)
         points = correct_vertical_angle(cloud.xyz, self.vertical_correction_deg)
-        return Scan(index=i, stamp=stamp, points=points, intensity=cloud.intensity, flags=flags)
+        return Scan(index=i, stamp=stamp, points=points, intensity=cloud.intensity, flags=flags, ring=cloud.ring)
 
     def __iter__(self) -> Iterator[Scan]:
         if len(self.positions) > 1 and np.any(np.diff(self.positions) <= 0):

@@ -20,6 +20,7 @@ default counts as explicit.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Iterator, Literal, Protocol, get_args
@@ -274,7 +275,7 @@ class _Sliced:
 
     def __getitem__(self, i: int) -> Scan:
         s = self.base[int(self.positions[i])]
-        return Scan(index=i, stamp=s.stamp, points=s.points, intensity=s.intensity, flags=s.flags)
+        return dataclasses.replace(s, index=i)
 
     def __iter__(self) -> Iterator[Scan]:
         for i in range(len(self)):

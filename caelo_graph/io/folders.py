@@ -3,11 +3,13 @@
 Formats, by extension:
 
 - ``.bin``: KITTI's float32 records x, y, z, reflectance (:func:`caelo_graph.io.kitti.read_velodyne`);
-- ``.pcd``, ``.ply``: Open3D's tensor readers (``open3d.t.io.read_point_cloud``); the
-  ``intensity`` (or ``reflectance``, ``reflectivity``, ``scalar_intensity``) attribute is kept
-  where present, else zeros;
+- ``.pcd``, ``.ply``: :func:`caelo_graph.io.pointclouds.read_point_cloud`: numpy readers of the
+  common variants (binary, ascii, PCD binary_compressed), Open3D's tensor readers
+  (``open3d.t.io.read_point_cloud``) for the rest; the ``intensity`` (or ``reflectance``,
+  ``reflectivity``, ``scalar_intensity``, ``i``) field is kept as recorded where present, else
+  zeros; a ``ring`` (``channel``, ``line``) field fills ``Scan.ring``;
 - ``.npy``: an (N, 3) or (N, >= 4) array (column 3: intensity), or a structured array with fields
-  x, y, z (and intensity).
+  x, y, z (and intensity, ring).
 
 A folder holds one of these kinds (a mix is a one-line :class:`DatasetError` naming the counts).
 Scans load lazily, one at a time, in :func:`caelo_graph.io.kitti.natural_key` order of the file
@@ -18,6 +20,7 @@ KITTI reader; non-finite points are dropped. Stamps are ``index / 10`` s (no sta
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from collections import Counter
@@ -28,13 +31,13 @@ import numpy as np
 
 from caelo_graph.errors import DatasetError
 from caelo_graph.io.kitti import natural_key, read_velodyne, scan_from_file, select_positions
+from caelo_graph.io.pointclouds import INTENSITY_FIELDS, RING_FIELDS, read_point_cloud
 from caelo_graph.types import Scan
 
 log = logging.getLogger(__name__)
 
 SCAN_EXTENSIONS = (".bin", ".pcd", ".ply", ".npy")
 FRAME_RATE_HZ = 10.0
-_INTENSITY = ("intensity", "reflectance", "reflectivity", "scalar_intensity", "i")
 
 
 def scan_files(folder: Path) -> list[Path]:
@@ -54,24 +57,7 @@ def scan_files(folder: Path) -> list[Path]:
     return sorted(found, key=lambda p: natural_key(p.name))
 
 
-def _open3d_scan(path: Path) -> np.ndarray:
-    import open3d as o3d
-
-    cloud = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in cloud.point:
-        if path.stat().st_size == 0:
-            return np.zeros((0, 4), np.float32)
-        raise DatasetError(f"{path}: Open3D cannot read it")
-    xyz = cloud.point["positions"].numpy()
-    out = np.zeros((len(xyz), 4), np.float64)
-    out[:, :3] = xyz
-    name = next((n for n in _INTENSITY if n in cloud.point), None)
-    if name is not None:
-        out[:, 3] = cloud.point[name].numpy().reshape(len(xyz), -1)[:, 0]
-    return out
-
-
-def _npy_scan(path: Path) -> np.ndarray:
+def _npy_scan(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as err:
@@ -82,34 +68,60 @@ def _npy_scan(path: Path) -> np.ndarray:
         out = np.zeros((arr.size, 4), np.float64)
         for k, c in enumerate("xyz"):
             out[:, k] = arr[c].reshape(-1)
-        name = next((n for n in _INTENSITY if n in arr.dtype.names), None)
+        name = next((n for n in INTENSITY_FIELDS if n in arr.dtype.names), None)
         if name is not None:
             out[:, 3] = arr[name].reshape(-1)
-        return out
+        ring = next((n for n in RING_FIELDS if n in arr.dtype.names), None)
+        return out, None if ring is None else arr[ring].reshape(-1).astype(np.int32)
     if arr.ndim != 2 or arr.shape[1] < 3 or arr.dtype.kind not in "fiu":
         raise DatasetError(f"{path}: expected an (N, 3) or (N, 4) numeric array, got {arr.dtype} {arr.shape}")
     out = np.zeros((len(arr), 4), np.float64)
     out[:, : min(arr.shape[1], 4)] = arr[:, :4]
-    return out
+    return out, None
 
 
-def read_scan_file(path: str | os.PathLike) -> np.ndarray:
-    """One scan file -> (N, 4) (x, y, z, intensity), float32 for ``.bin``, float64 otherwise.
+def read_scan_columns(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """One scan file -> ``(xyzi, ring)``: (N, 4) x, y, z, intensity (float32 for ``.bin``, float32 or
+    float64 for ``.pcd``/``.ply`` (:class:`~caelo_graph.io.pointclouds.PointColumns`), float64 for
+    ``.npy``; rows as stored) and the (N,) int32 ring of each row, or None without a ring field.
 
     Raises :class:`DatasetError` for a file that cannot be read.
     """
     path = Path(path)
     ext = path.suffix.lower()
     if ext == ".bin":
-        return read_velodyne(path)
+        return read_velodyne(path), None
     if ext == ".npy":
         return _npy_scan(path)
     if ext in (".pcd", ".ply"):
-        try:
-            return _open3d_scan(path)
-        except OSError as err:
-            raise DatasetError(f"{path}: cannot read scan ({err.strerror or err})") from None
+        cols = read_point_cloud(path)
+        return cols.xyzi, cols.ring
     raise DatasetError(f"{path}: unknown scan format '{ext}' (expected {', '.join(SCAN_EXTENSIONS)})")
+
+
+def read_scan_file(path: str | os.PathLike) -> np.ndarray:
+    """One scan file -> (N, 4) (x, y, z, intensity), float32 or float64 (:func:`read_scan_columns`
+    without the ring). Raises :class:`DatasetError` for a file that
+    cannot be read."""
+    return read_scan_columns(path)[0]
+
+
+def read_scan(path: Path, index: int, stamp: float, vertical_correction_deg: float) -> Scan:
+    """One scan file as a :class:`Scan` (:func:`caelo_graph.io.kitti.scan_from_file`'s rules:
+    unreadable and empty flags, non-finite points dropped), ``ring`` filled where the file has one."""
+    read: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+
+    def columns(p: Path) -> np.ndarray:
+        read["data"] = read_scan_columns(p)
+        return read["data"][0]
+
+    scan = scan_from_file(path, columns, index, stamp, vertical_correction_deg)
+    data, ring = read.get("data", (None, None))
+    if ring is None or data is None or "unreadable" in scan.flags:
+        return scan
+    if len(ring) != len(scan.points):  # scan_from_file dropped the non-finite points
+        ring = ring[np.all(np.isfinite(data[:, :3]), axis=1)]
+    return dataclasses.replace(scan, ring=ring)
 
 
 class FolderSequence:
@@ -155,5 +167,4 @@ class FolderSequence:
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         i = i % len(self)
-        return scan_from_file(self._files[i], read_scan_file, i, float(self.positions[i]) / FRAME_RATE_HZ,
-                              self.vertical_correction_deg)
+        return read_scan(self._files[i], i, float(self.positions[i]) / FRAME_RATE_HZ, self.vertical_correction_deg)

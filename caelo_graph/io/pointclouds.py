@@ -1,0 +1,412 @@
+"""Fast numpy readers of ``.pcd`` and ``.ply`` scan files, with Open3D's readers as the fallback.
+
+:func:`read_point_cloud` reads one file into :class:`PointColumns`: x, y, z and, where present,
+intensity and ring. The numpy fast path (:func:`read_pcd_fast`, :func:`read_ply_fast`) covers:
+
+- PCD (v0.5-0.7): ``DATA binary`` (little-endian, packed records), ``DATA ascii`` and
+  ``DATA binary_compressed`` (LZF, decoded by a numba kernel; without numba, or with a ``_``
+  padding field, Open3D reads it); fields of TYPE F (4, 8 bytes), I and U (1, 2, 4, 8 bytes),
+  any COUNT, ``_`` padding fields; VIEWPOINT is ignored (as Open3D does);
+- PLY: ``binary_little_endian``, ``binary_big_endian`` and ``ascii`` vertex elements with scalar
+  properties of any PLY type (``char`` .. ``double`` and ``int8`` .. ``float64``); elements after
+  the vertices are ignored, fixed-size elements before them are skipped.
+
+Anything else (a vertex element with a list property, a truncated or malformed file, an unknown
+type) goes to Open3D (``open3d.t.io.read_point_cloud``), which reads it or raises the one-line
+:class:`DatasetError` of :func:`read_open3d`. Both paths give the same numbers on the files
+Open3D writes (tests/test_pointclouds.py). On a KITTI-size scan (~124k points; 2 shared cores)
+the fast path reads a binary PCD in 1.5 ms and a binary PLY in 1.7 ms where Open3D takes 24 and
+12 ms; binary_compressed 7 ms (Open3D 30), ascii 40-60 ms (Open3D 85-120: text parsing is slow
+either way; ``python scripts/bench_io.py``).
+
+Columns, in either path:
+
+- x, y, z: the fields ``x``, ``y``, ``z`` (first element where COUNT > 1), as stored (ascii text
+  rounded to the field's declared type, as Open3D does);
+- intensity: the first of :data:`INTENSITY_FIELDS` present, first element, **as recorded** (an
+  integer field is not rescaled: a ``uint8`` 255 reads 255.0); 0 where there is none;
+- ring: the first of :data:`RING_FIELDS` present, as int32 (the driver's beam id, not a ring
+  row: :func:`caelo_graph.projection.pixel_of` maps it), or None.
+"""
+
+from __future__ import annotations
+
+import functools
+import io
+import logging
+import os
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from caelo_graph.errors import DatasetError
+
+log = logging.getLogger(__name__)
+
+INTENSITY_FIELDS = ("intensity", "reflectance", "reflectivity", "scalar_intensity", "i")
+RING_FIELDS = ("ring", "channel", "line")
+
+# PCD (TYPE, SIZE) and PLY type names -> numpy kinds (byte order added by the reader).
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
+              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
+              "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2", "uint16": "u2",
+              "int32": "i4", "uint32": "u4", "float32": "f4", "float64": "f8"}
+_MAX_HEADER = 1 << 16  # bytes; a longer "header" is not one
+
+
+@dataclass(frozen=True)
+class PointColumns:
+    """One scan file's points.
+
+    xyzi: (N, 4): x, y, z (metres, sensor frame) and intensity as recorded (0 without an
+        intensity field); rows as stored, non-finite ones included (the caller drops them).
+        float32 where all four are float32 or 8-/16-bit integer fields (exact: half the bytes to
+        write and read again), else float64.
+    ring: (N,) int32 beam id per point, or None without a ring field.
+    has_intensity: whether the file has an intensity field.
+    reader: ``"numpy"`` (the fast path) or ``"open3d"`` (the fallback).
+    """
+
+    xyzi: np.ndarray
+    ring: np.ndarray | None
+    has_intensity: bool
+    reader: str
+
+
+class _Unsupported(Exception):
+    """A variant the fast path leaves to Open3D (never leaves this module)."""
+
+
+def _first(names: Any, candidates: tuple[str, ...]) -> str | None:
+    return next((c for c in candidates if c in names), None)
+
+
+def _exact_in_float32(dtype: np.dtype) -> bool:
+    """Whether every value of ``dtype`` is a float32 (float32, 8- and 16-bit integers)."""
+    return dtype == np.float32 or (dtype.kind in "iu" and dtype.itemsize <= 2)
+
+
+def _columns(get: Callable[[str], np.ndarray], names: Any, n: int, reader: str) -> PointColumns:
+    """PointColumns from a column getter: ``get(name)`` is field ``name``'s (N,) or (N, C) values."""
+    if not {"x", "y", "z"} <= set(names):
+        raise _Unsupported("no x, y, z fields")
+
+    def first_col(name: str) -> np.ndarray:
+        col = get(name)
+        return col if col.ndim == 1 else col.reshape(n, -1)[:, 0]
+
+    inten = _first(names, INTENSITY_FIELDS)
+    cols = [first_col(c) for c in ("x", "y", "z", inten) if c is not None]
+    out = np.zeros((n, 4), np.float32 if all(_exact_in_float32(c.dtype) for c in cols) else np.float64)
+    for k, col in enumerate(cols):
+        out[:, k] = col
+    ring_name = _first(names, RING_FIELDS)
+    with np.errstate(invalid="ignore"):  # a NaN ring (of a NaN padding point) casts to anything
+        ring = None if ring_name is None else first_col(ring_name).astype(np.int32)
+    return PointColumns(out, ring, inten is not None, reader)
+
+
+def _header_lines(blob: bytes, last: Callable[[str], bool]) -> tuple[list[str], int]:
+    """The header lines of ``blob`` up to and including the first for which ``last(line)`` holds,
+    and the byte offset just after it."""
+    lines: list[str] = []
+    pos = 0
+    while pos < min(len(blob), _MAX_HEADER):
+        end = blob.find(b"\n", pos)
+        if end < 0:
+            break
+        try:
+            line = blob[pos:end].decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise _Unsupported("binary bytes in the header") from None
+        pos = end + 1
+        lines.append(line)
+        if last(line):
+            return lines, pos
+    raise _Unsupported("no end of header")
+
+
+def _ascii_values(text: bytes, n_lines: int, per_line: int, skip: int = 0) -> np.ndarray:
+    """Lines ``skip`` .. ``skip + n_lines`` of ``text``, whitespace-separated numbers, as an
+    (n_lines, per_line) float64 array (``np.loadtxt``: decimal text to float64, correctly rounded)."""
+    if n_lines == 0:
+        return np.zeros((0, per_line), np.float64)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            values = np.loadtxt(io.BytesIO(text), dtype=np.float64, comments=None, skiprows=skip,
+                                max_rows=n_lines, ndmin=2)
+    except (ValueError, UserWarning) as err:
+        raise _Unsupported(f"ascii data ({err})") from None
+    if values.shape != (n_lines, per_line):
+        raise _Unsupported(f"ascii data of shape {values.shape}, expected {(n_lines, per_line)}")
+    return values
+
+
+def _ascii_get(values: np.ndarray, start: dict[str, int], kinds: dict[str, np.dtype]) -> Callable[[str], np.ndarray]:
+    """Column getter of a parsed ascii table: field values rounded to the field's declared type
+    first (as Open3D stores them), so that both readers give the same numbers."""
+
+    def get(name: str) -> np.ndarray:
+        t = kinds[name]
+        a, b = start[name], start[name] + (t.shape[0] if t.shape else 1)
+        base = t.base if t.shape else t
+        col = values[:, a:b] if b - a > 1 else values[:, a]
+        if base.kind in "iu":
+            with np.errstate(invalid="ignore"):
+                return np.nan_to_num(col).astype(base)
+        return col.astype(base)
+
+    return get
+
+
+# -- PCD ---------------------------------------------------------------------------------------
+def _pcd_header(blob: bytes) -> tuple[dict[str, list[str]], int]:
+    lines, data_at = _header_lines(blob, lambda ln: ln.upper().startswith("DATA"))
+    head: dict[str, list[str]] = {}
+    for line in lines:
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        head[key.upper()] = vals
+    return head, data_at
+
+
+def read_pcd_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
+    """A ``.pcd`` file through numpy (see the module docstring); raises ``_Unsupported`` for what
+    it leaves to Open3D. ``blob``: the file's bytes, if already read."""
+    blob = Path(path).read_bytes() if blob is None else blob
+    if not blob:
+        raise _Unsupported("empty file")
+    head, data_at = _pcd_header(blob)
+    names = head.get("FIELDS", [])
+    sizes, types = head.get("SIZE", []), head.get("TYPE", [])
+    counts = head.get("COUNT", ["1"] * len(names))
+    if not names or not (len(sizes) == len(types) == len(counts) == len(names)):
+        raise _Unsupported("FIELDS, SIZE, TYPE, COUNT disagree")
+    try:
+        width, height = int(head["WIDTH"][0]), int(head.get("HEIGHT", ["1"])[0])
+        n = int(head["POINTS"][0]) if "POINTS" in head else width * height
+        kinds = [np.dtype("<" + _PCD_TYPES[(t.upper(), int(s))]) for t, s in zip(types, sizes)]
+        counts_i = [int(c) for c in counts]
+    except (KeyError, ValueError, IndexError):
+        raise _Unsupported("bad WIDTH, HEIGHT, POINTS, SIZE or TYPE") from None
+    if n < 0 or min(counts_i) < 1:
+        raise _Unsupported("negative point or field count")
+    mode = head["DATA"][0].lower() if head.get("DATA") else ""
+    fields: dict[str, np.dtype] = {}
+    offsets: dict[str, int] = {}
+    start: dict[str, int] = {}
+    offset = column = 0
+    for name, kind, count in zip(names, kinds, counts_i):
+        fmt = kind if count == 1 else np.dtype((kind, (count,)))
+        if name != "_" and name not in fields:  # "_": padding; a repeated name: the first wins
+            fields[name], offsets[name], start[name] = fmt, offset, column
+        offset += fmt.itemsize
+        column += count
+    if mode == "binary":
+        rec = np.dtype({"names": list(fields), "formats": list(fields.values()),
+                        "offsets": list(offsets.values()), "itemsize": offset})
+        if len(blob) - data_at < n * offset:
+            raise _Unsupported("data shorter than POINTS records")
+        pts = np.frombuffer(blob, rec, count=n, offset=data_at)
+        return _columns(lambda c: pts[c], fields, n, "numpy")
+    if mode == "ascii":
+        values = _ascii_values(blob[data_at:], n, column)
+        return _columns(_ascii_get(values, start, fields), fields, n, "numpy")
+    if mode == "binary_compressed":
+        if "_" in names or len(fields) != len(names):
+            raise _Unsupported("padding fields in a compressed PCD")
+        raw = _lzf_payload(blob, data_at, n * offset)
+        parts: dict[str, np.ndarray] = {}
+        at = 0
+        for name, fmt in fields.items():  # the fields one after the other, n records each
+            base, count = (fmt.base, fmt.shape[0]) if fmt.shape else (fmt, 1)
+            parts[name] = np.frombuffer(raw, base, count=n * count, offset=at).reshape((n, count) if fmt.shape else n)
+            at += n * fmt.itemsize
+        return _columns(lambda c: parts[c], fields, n, "numpy")
+    raise _Unsupported(f"DATA {mode}")
+
+
+def _lzf_decompress(src: np.ndarray, out: np.ndarray) -> int:
+    """LZF (liblzf's ``lzf_decompress``) of ``src`` (uint8) into ``out`` (uint8): the number of
+    bytes written, or -1 for a corrupt stream. Control byte c < 32: c + 1 literal bytes follow;
+    else a back reference of length (c >> 5) + 2 (7: plus the next byte) at distance
+    ((c & 31) << 8) + next byte + 1."""
+    i = 0
+    o = 0
+    n = src.shape[0]
+    m = out.shape[0]
+    while i < n:
+        ctrl = np.int64(src[i])
+        i += 1
+        if ctrl < 32:
+            length = ctrl + 1
+            if i + length > n or o + length > m:
+                return -1
+            for k in range(length):
+                out[o + k] = src[i + k]
+            i += length
+            o += length
+        else:
+            length = ctrl >> 5
+            ref = o - ((ctrl & 31) << 8) - 1
+            if length == 7:
+                if i >= n:
+                    return -1
+                length += np.int64(src[i])
+                i += 1
+            if i >= n:
+                return -1
+            ref -= np.int64(src[i])
+            i += 1
+            length += 2
+            if ref < 0 or o + length > m:
+                return -1
+            for k in range(length):  # byte by byte: the source may overlap the output
+                out[o + k] = out[ref + k]
+            o += length
+    return o
+
+
+@functools.cache
+def _lzf_kernel() -> Callable[[np.ndarray, np.ndarray], int] | None:
+    """:func:`_lzf_decompress` compiled by numba (``CAELO_GRAPH_NUMBA`` honoured), else None."""
+    from caelo_graph.kernels import enabled
+
+    if not enabled():
+        return None
+    import numba
+
+    try:
+        return numba.njit(nogil=True, cache=True)(_lzf_decompress)
+    except RuntimeError:  # no cache folder: compile per process
+        return numba.njit(nogil=True)(_lzf_decompress)
+
+
+def _lzf_payload(blob: bytes, at: int, expected: int) -> np.ndarray:
+    """The decompressed data of a binary_compressed PCD: uint32 compressed and uncompressed sizes,
+    then the LZF stream; (uncompressed size,) uint8."""
+    kernel = _lzf_kernel()
+    if kernel is None:
+        raise _Unsupported("no numba for LZF")
+    if len(blob) < at + 8:
+        raise _Unsupported("truncated compressed header")
+    sizes = np.frombuffer(blob, "<u4", count=2, offset=at)
+    packed, unpacked = int(sizes[0]), int(sizes[1])
+    if unpacked != expected or len(blob) < at + 8 + packed:
+        raise _Unsupported("compressed sizes disagree with the header")
+    out = np.empty(unpacked, np.uint8)
+    if unpacked and kernel(np.frombuffer(blob, np.uint8, count=packed, offset=at + 8), out) != unpacked:
+        raise _Unsupported("corrupt LZF stream")
+    return out
+
+
+# -- PLY ---------------------------------------------------------------------------------------
+def read_ply_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
+    """A ``.ply`` file through numpy (see the module docstring); raises ``_Unsupported`` for what
+    it leaves to Open3D. ``blob``: the file's bytes, if already read."""
+    blob = Path(path).read_bytes() if blob is None else blob
+    if not blob.startswith(b"ply"):
+        raise _Unsupported("not a PLY")
+    lines, data_at = _header_lines(blob, lambda ln: ln == "end_header")
+    fmt = ""
+    elements: list[tuple[str, int, list[tuple[str, str]]]] = []  # name, count, [(type, name)]
+    for line in lines[1:-1]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3:
+            try:
+                elements.append((words[1], int(words[2]), []))
+            except ValueError:
+                raise _Unsupported("bad element count") from None
+        elif words[0] == "property" and elements:
+            if words[1] == "list":
+                elements[-1][2].append(("list", words[-1]))
+            elif len(words) == 3:
+                elements[-1][2].append((words[1], words[2]))
+            else:
+                raise _Unsupported(f"bad property line '{line}'")
+        else:
+            raise _Unsupported(f"unknown header line '{line}'")
+    order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "="}.get(fmt)
+    if order is None:
+        raise _Unsupported(f"format {fmt}")
+    vertex = next((k for k, e in enumerate(elements) if e[0] == "vertex"), None)
+    if vertex is None:
+        raise _Unsupported("no vertex element")
+
+    def record(props: list[tuple[str, str]]) -> np.dtype:
+        if any(t == "list" or t not in _PLY_TYPES for t, _ in props):
+            raise _Unsupported("list or unknown property type")
+        names = [p for _, p in props]
+        if len(set(names)) != len(names):
+            raise _Unsupported("repeated property name")
+        bo = "<" if order == "=" else order
+        return np.dtype([(p, bo + _PLY_TYPES[t]) for t, p in props])
+
+    _, n, props = elements[vertex]
+    rec = record(props)
+    if order == "=":
+        skip = sum(e[1] for e in elements[:vertex])  # the lines of the elements before the vertices
+        values = _ascii_values(blob[data_at:], n, len(props), skip)
+        kinds = {p: rec.fields[p][0] for p in rec.names}
+        return _columns(_ascii_get(values, {p: k for k, p in enumerate(rec.names)}, kinds), rec.names, n, "numpy")
+    at = data_at + sum(e[1] * record(e[2]).itemsize for e in elements[:vertex])
+    if len(blob) - at < n * rec.itemsize:
+        raise _Unsupported("data shorter than the vertex records")
+    pts = np.frombuffer(blob, rec, count=n, offset=at)
+    return _columns(lambda c: pts[c], rec.names, n, "numpy")
+
+
+# -- Open3D and the dispatch -------------------------------------------------------------------
+def read_open3d(path: str | os.PathLike) -> PointColumns:
+    """A ``.pcd`` / ``.ply`` file through ``open3d.t.io.read_point_cloud`` (the fallback).
+
+    An empty (0-byte) file is 0 points; a file Open3D gives no positions for is a one-line
+    :class:`DatasetError`.
+    """
+    import open3d as o3d
+
+    path = Path(path)
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in cloud.point:
+        if path.stat().st_size == 0:
+            return PointColumns(np.zeros((0, 4), np.float64), None, False, "open3d")
+        raise DatasetError(f"{path}: Open3D cannot read it")
+    xyz = cloud.point["positions"].numpy()
+    n = len(xyz)
+    have = set(cloud.point)
+    parts = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
+    for name in (_first(have, INTENSITY_FIELDS), _first(have, RING_FIELDS)):
+        if name is not None:
+            parts[name] = cloud.point[name].numpy()
+    return _columns(lambda c: parts[c], parts, n, "open3d")
+
+
+def read_point_cloud(path: str | os.PathLike, fast: bool = True) -> PointColumns:
+    """One ``.pcd`` / ``.ply`` file -> :class:`PointColumns`: the numpy fast path where it handles
+    the variant (``fast=True``), else Open3D. Raises :class:`DatasetError` (one line) for a file
+    neither can read, or that cannot be opened."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in (".pcd", ".ply"):
+        raise DatasetError(f"{path}: not a .pcd or .ply file")
+    try:
+        if fast:
+            blob = path.read_bytes()
+            try:
+                return (read_pcd_fast if ext == ".pcd" else read_ply_fast)(path, blob)
+            except _Unsupported as why:
+                log.debug("%s: %s; reading it with Open3D", path, why)
+        return read_open3d(path)
+    except OSError as err:
+        raise DatasetError(f"{path}: cannot read scan ({err.strerror or err})") from None
