@@ -15,6 +15,8 @@ failing sequence is recorded with its one-line error; the others complete.
 Ray (``pip install caelo-graph[ray]``) is imported only when ``ray_address`` is not None: a local
 Ray sized to the machine (``"local"``) or a cluster (``"auto"`` or ``"ray://host:port"``). Each task
 asks for ``cpus_per_task`` CPUs, so on a 2-core machine the tasks run one at a time, as serially.
+:func:`start_ray` and :func:`ray_map` are shared with ``match --seqs --ray``
+(:mod:`caelo_graph.commands.match`) and ``train --ray`` (:mod:`caelo_graph.ray_training`).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -36,6 +38,8 @@ from caelo_graph.io.results import read_marker
 log = logging.getLogger(__name__)
 
 SUMMARY = "summary.json"
+NOT_RUN = "not run: the batch was stopped"
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -89,11 +93,14 @@ def run_sequence_task(
     return TaskResult(task.seq, True, task.out, run.metrics)
 
 
-def _ray_module(address: str) -> Any:
+def start_ray(address: str) -> Any:
+    """The ``ray`` module, connected: a local Ray sized to the machine (``"local"``) or the cluster
+    at ``address`` (``"auto"``, ``"ray://host:10001"``); an already connected session is reused.
+    A one-line :class:`ConfigError` when Ray is not installed."""
     try:
         import ray
     except ImportError:
-        raise ConfigError("--ray needs Ray: pip install 'caelo-graph[ray]' (or pip install 'ray>=2.9')") from None
+        raise ConfigError("--ray needs Ray: pip install 'caelo-graph[ray]' (or pip install 'ray[data,train]>=2.9')") from None
     if not ray.is_initialized():
         kw: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
         if address == "local":
@@ -101,6 +108,50 @@ def _ray_module(address: str) -> Any:
         else:
             ray.init(address=address, **kw)
     return ray
+
+
+_ray_module = start_ray  # the earlier name
+
+
+def ray_map(
+    fn: Callable[[Any], R],
+    tasks: list[Any],
+    ray_address: str,
+    failed: Callable[[Any, str], R],
+    cpus_per_task: int = 2,
+    on_done: Callable[[R], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> list[R]:
+    """``fn(task)`` for every task as one Ray task each; the results in task order.
+
+    A task whose worker raised (a crash, not a result that says it failed) gives ``failed(task,
+    one-line error)``; ``on_done`` is called as each ends, in completion order. Once
+    ``should_stop()`` is true the tasks still running are cancelled and give ``failed(task, "not
+    run: the batch was stopped")``. Each task asks for ``cpus_per_task`` CPUs (at most the machine's).
+    """
+    ray = start_ray(ray_address)
+    remote = ray.remote(num_cpus=min(cpus_per_task, os.cpu_count() or 1))(fn)
+    refs = {remote.remote(t): k for k, t in enumerate(tasks)}
+    out: list[Any] = [None] * len(tasks)
+    pending = list(refs)
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+        if should_stop():
+            for ref in pending:
+                ray.cancel(ref)
+                k = refs[ref]
+                out[k] = failed(tasks[k], NOT_RUN)
+            pending = []
+        for ref in done:
+            k = refs[ref]
+            try:
+                r = ray.get(ref)
+            except Exception as err:  # noqa: BLE001 - a worker crash fails that task only
+                r = failed(tasks[k], f"{type(err).__name__}: {(str(err).splitlines() or [''])[0]}")
+            out[k] = r
+            if on_done:
+                on_done(r)
+    return [r for r in out if r is not None]
 
 
 def run_batch(
@@ -117,12 +168,11 @@ def run_batch(
     sequence ends, in completion order. Once ``should_stop()`` is true, the running sequence
     writes its frames so far (serial) and the sequences not started are reported as not run.
     """
-    not_run = "not run: the batch was stopped"
     if ray_address is None:
         results = []
         for t in tasks:
             if should_stop():
-                results.append(TaskResult(t.seq, False, t.out, error=not_run))
+                results.append(TaskResult(t.seq, False, t.out, error=NOT_RUN))
                 continue
             hook = (lambda i, info, s=t.seq: on_frame(s, i, info)) if on_frame else None
             r = run_sequence_task(t, hook, should_stop)
@@ -130,29 +180,8 @@ def run_batch(
             if on_done:
                 on_done(r)
         return results
-    ray = _ray_module(ray_address)
-    remote = ray.remote(num_cpus=min(cpus_per_task, os.cpu_count() or 1))(run_sequence_task)
-    refs = {remote.remote(t): k for k, t in enumerate(tasks)}
-    out: list[TaskResult | None] = [None] * len(tasks)
-    pending = list(refs)
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
-        if should_stop():
-            for ref in pending:
-                ray.cancel(ref)
-                k = refs[ref]
-                out[k] = TaskResult(tasks[k].seq, False, tasks[k].out, error=not_run)
-            pending = []
-        for ref in done:
-            k = refs[ref]
-            try:
-                r = ray.get(ref)
-            except Exception as err:  # noqa: BLE001 - a worker crash fails that sequence only
-                r = TaskResult(tasks[k].seq, False, tasks[k].out, error=f"{type(err).__name__}: {str(err).splitlines()[0]}")
-            out[k] = r
-            if on_done:
-                on_done(r)
-    return [r for r in out if r is not None]
+    return ray_map(run_sequence_task, tasks, ray_address, lambda t, err: TaskResult(t.seq, False, t.out, error=err),
+                   cpus_per_task, on_done, should_stop)
 
 
 def pooled_summary(results: list[TaskResult], sequences: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, Any]:

@@ -195,11 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Match frame pairs (i, i+k) for k = 1..K with descriptors + RANSAC and report RTE,\n"
         "RRE, success rate, inlier ratio and RANSAC iterations per gap and overall. With --seqs: per\n"
         "sequence and pooled (RTE/RRE: means over the successful pairs of all the sequences), the clean\n"
-        "sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames 0-9).",
+        "sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames 0-9).\n"
+        "A sequence that fails is reported and the others complete (exit code 1).",
         epilog="examples:\n"
         "  caelo-graph match --kitti-root ~/kitti --seq 00 --max-gap 9 --json match.json\n"
         "  caelo-graph match --kitti-root ~/kitti --seqs 00 01 02 03 05 08 09 --max-gap 9 --repeatability\n"
-        "  caelo-graph match --kitti-root ~/kitti --seqs all --weights authors   # from the repository root",
+        "  caelo-graph match --kitti-root ~/kitti --seqs all --weights authors   # from the repository root\n"
+        "  caelo-graph match --kitti-root /data/kitti --seqs all --max-gap 9 --ray auto   # a Ray cluster",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_data_args(p, seqs=", each and pooled")
@@ -211,6 +213,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--repeatability", action="store_true",
                    help="also the keypoint repeatability (share of frame i's keypoints within 0.5 m of frame i+1's)")
+    p.add_argument(
+        "--ray", nargs="?", const="local", metavar="ADDRESS",
+        help="with --seqs: each sequence one Ray task, a local Ray sized to the machine, or the cluster at "
+        "ADDRESS ('auto', 'ray://host:10001'); the same figures; needs pip install 'caelo-graph[ray]'",
+    )
     p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_match)

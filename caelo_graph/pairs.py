@@ -1,16 +1,22 @@
 """The paper's Table 3 protocol on frame pairs (i, i+k), k = 1..K: RTE, RRE, success, inlier ratio,
-RANSAC iterations, per gap and overall (section 4.2)."""
+RANSAC iterations, per gap and overall (section 4.2).
+
+:func:`match_sequence_task` is one sequence of ``match --seqs`` (one after another, or one Ray task
+each: :func:`caelo_graph.batch.ray_map`); :func:`pool_summaries` pools their summaries.
+"""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from caelo_graph import se3
 from caelo_graph.config import PipelineConfig
-from caelo_graph.errors import ConfigError, DatasetError
+from caelo_graph.errors import CaeloError, ConfigError, DatasetError
 from caelo_graph.io.datasets import Sequence
 
 
@@ -139,3 +145,58 @@ def pool_summaries(results: list[dict[str, Any]], max_gap: int) -> dict[str, Any
     out["note"] = ("RTE/RRE: means over the successful pairs of all sequences; inlier ratio, iterations: "
                    "over all pairs")
     return out
+
+
+@dataclass(frozen=True)
+class MatchTask:
+    """One sequence of ``match --seqs``: everything a worker needs (picklable; paths absolute,
+    since a Ray worker runs in another folder).
+
+    cfg: the resolved config (weights files as absolute paths); kitti_root: the resolved root.
+    """
+
+    seq: str
+    cfg: PipelineConfig
+    kitti_root: str | None = None
+    frames: slice | None = None
+    max_gap: int = 1
+    repeatability: bool = False
+
+
+@dataclass
+class MatchResult:
+    """A sequence's :func:`match_pairs` summary (``ok``), or its one-line ``error``.
+
+    summary: with ``repeatability_pct`` when asked for; gt_artifact: the sequence has known
+    ground-truth artifacts (:func:`caelo_graph.io.kitti.has_gt_artifacts`).
+    """
+
+    seq: str
+    ok: bool
+    summary: dict[str, Any] = field(default_factory=dict)
+    gt_artifact: bool = False
+    error: str = ""
+
+
+def match_sequence_task(
+    task: MatchTask,
+    on_open: Callable[[Sequence], None] | None = None,
+    on_frame: Callable[[int], None] | None = None,
+) -> MatchResult:
+    """Open ``task.seq`` (then ``on_open(seq)``) and run the Table 3 protocol on it (``on_frame(i)``
+    per scan described); a :class:`CaeloError` (a sequence that does not open, one without ground
+    truth) becomes a failed result, so the other sequences of a batch complete."""
+    from caelo_graph.io.datasets import open_sequence
+    from caelo_graph.io.kitti import has_gt_artifacts
+
+    try:
+        seq = open_sequence(task.seq, task.cfg, task.kitti_root, task.frames)
+        if on_open:
+            on_open(seq)
+        res = match_pairs(seq, task.cfg, task.max_gap, on_frame=on_frame)
+        if task.repeatability:
+            share = keypoint_repeatability(seq, task.cfg)
+            res["repeatability_pct"] = None if share is None else 100.0 * share
+        return MatchResult(seq.name, True, res, has_gt_artifacts(seq))
+    except CaeloError as err:
+        return MatchResult(task.seq, False, error=str(err))

@@ -200,33 +200,23 @@ def training_patches(
     trained 2D CAE (eq. 3-5), a random subset of at most ``patches_per_scan`` of them per scan
     (``np.random.default_rng(seed)``), and a centred binary occupancy patch around each at every voxel
     size (0.02, 0.16, 0.64 m) -> ``len(scans) * min(K, patches_per_scan) * 3`` patches.
-    """
-    from caelo_graph.description import voxel_patches
-    from caelo_graph.detection import Detector
-    from caelo_graph.projection import project_scan
 
+    The three steps are :func:`scan_keypoints`, :func:`pick_centers` and :func:`scan_patches`
+    (``train --ray`` runs the first and the last as Ray Data stages, with the same result).
+    """
     if len(scans) == 0:
         raise DatasetError("training set is empty: no scans given")
     if patches_per_scan < 1:
         raise ConfigError(f"patches_per_scan must be >= 1, got {patches_per_scan}")
-    rng = np.random.default_rng(seed)
-    det = Detector(cae2d, detection, projection, device=device, batch_size=batch_size)
+    keypoints = scan_keypoints(scans, cae2d, device, detection, projection, batch_size)
+    centers = pick_centers(keypoints, patches_per_scan, seed)
     parts, scales = [], []
-    n_kp = 0
-    for s0 in range(0, len(scans), batch_size):
-        chunk = [scans[i] for i in range(s0, min(len(scans), s0 + batch_size))]
-        rings = [project_scan(s.points, projection) for s in chunk]
-        results = det.detect_rings(rings, [s.points for s in chunk])
-        for scan, (kps, _eips) in zip(chunk, results):
-            k = len(kps)
-            if k == 0:
-                continue
-            pick = np.sort(rng.choice(k, size=min(k, patches_per_scan), replace=False))
-            centers = kps.xyz[pick]
-            n_kp += len(pick)
-            for si, vs in enumerate(voxel_sizes):
-                parts.append(voxel_patches(scan.points, centers, vs, patch_size, layout="centred"))
+    for i, c in enumerate(centers):
+        if len(c):
+            for si, part in enumerate(scan_patches(scans[i].points, c, voxel_sizes, patch_size)):
+                parts.append(part)
                 scales.append(si)
+    n_kp = sum(len(c) for c in centers)
     if n_kp == 0:
         raise DatasetError(f"no training patches: the 2D CAE found no interest points in {len(scans)} scans")
     ps = PatchSet.from_sparse(parts, scales)
@@ -235,6 +225,50 @@ def training_patches(
         len(ps), n_kp, len(voxel_sizes), 100 * ps.occupied_fraction,
     )
     return ps
+
+
+def scan_keypoints(
+    scans: Sequence[Scan],
+    cae2d: CAE2D,
+    device: str = "cpu",
+    detection: DetectionConfig = _DETECTION,
+    projection: ProjectionConfig = _PROJECTION,
+    batch_size: int = 4,
+) -> list[np.ndarray]:
+    """Every scan's interest points (eq. 3-5) as (K, 3) xyz (``Keypoints.xyz``), K <= 1024, in scan order.
+    A scan's points do not depend on the scans it is batched with."""
+    from caelo_graph.detection import Detector
+    from caelo_graph.projection import project_scan
+
+    det = Detector(cae2d, detection, projection, device=device, batch_size=batch_size)
+    out: list[np.ndarray] = []
+    for s0 in range(0, len(scans), batch_size):
+        chunk = [scans[i] for i in range(s0, min(len(scans), s0 + batch_size))]
+        rings = [project_scan(s.points, projection) for s in chunk]
+        out.extend(kps.xyz for kps, _ in det.detect_rings(rings, [s.points for s in chunk]))
+    return out
+
+
+def pick_centers(keypoints: Sequence[np.ndarray], patches_per_scan: int, seed: int) -> list[np.ndarray]:
+    """A sorted random subset of at most ``patches_per_scan`` of each scan's keypoints, drawn in scan
+    order from one ``np.random.default_rng(seed)`` (a scan without keypoints draws nothing)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for xyz in keypoints:
+        k = len(xyz)
+        if k == 0:
+            out.append(np.zeros((0, 3)))
+            continue
+        out.append(xyz[np.sort(rng.choice(k, size=min(k, patches_per_scan), replace=False))])
+    return out
+
+
+def scan_patches(points: np.ndarray, centers: np.ndarray, voxel_sizes: Sequence[float] = _DESCRIPTION.voxel_sizes_m,
+                 patch_size: int = _DESCRIPTION.patch_size) -> list[Any]:
+    """One ``description.SparsePatches`` per voxel size: a centred occupancy patch around each centre."""
+    from caelo_graph.description import voxel_patches
+
+    return [voxel_patches(points, centers, vs, patch_size, layout="centred") for vs in voxel_sizes]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -253,9 +287,14 @@ def masked_mse(recon: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | N
 
 def auto_pos_weight(patches: PatchSet) -> float:
     """``sqrt(n_empty / n_occupied)`` over the training patches (see the module docstring)."""
-    occ = max(len(patches.flat), 1)
-    empty = len(patches) * patches.size**3 - len(patches.flat)
-    return float(math.sqrt(max(empty, 1) / occ))
+    return pos_weight_from_counts(len(patches), len(patches.flat), patches.size)
+
+
+def pos_weight_from_counts(n_patches: int, n_occupied: int, size: int = 16) -> float:
+    """:func:`auto_pos_weight` from the counts: ``n_patches`` patches of ``size**3`` cells of which
+    ``n_occupied`` are occupied."""
+    empty = n_patches * size**3 - n_occupied
+    return float(math.sqrt(max(empty, 1) / max(n_occupied, 1)))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -289,6 +328,50 @@ def save_loss_curve(step_losses: Sequence[float], epoch_losses: Sequence[float],
 
     save_figure(fig, path, dpi="figure")
     return path
+
+
+@dataclass
+class Replica:
+    """This process's place in a data-parallel run (:mod:`caelo_graph.ray_training`).
+
+    rank, world_size: of this worker; samples: the training samples of all workers (this one holds
+    its share); wrap: the model -> its DDP wrapper; mean: a scalar tensor -> its mean over the workers
+    (a float, the same on every worker); checkpoint: the run's checkpoint to resume (read once by
+    the driver, :func:`read_checkpoint`), or None.
+    """
+
+    rank: int
+    world_size: int
+    samples: int
+    wrap: Callable[[nn.Module], nn.Module]
+    mean: Callable[[torch.Tensor], float]
+    checkpoint: dict[str, Any] | None = None
+
+
+def checkpoint_identity(kind: Kind, samples: int, batch_size: int, seed: int, workers: int = 1) -> dict[str, Any]:
+    """What a checkpoint must match to be resumed. A run on several workers adds ``workers``
+    (its shuffling depends on it); one worker's is a single-process run's, so either resumes the other."""
+    identity: dict[str, Any] = {"kind": kind, "samples": samples, "batch_size": batch_size, "seed": seed}
+    if workers > 1:
+        identity["workers"] = workers
+    return identity
+
+
+def read_checkpoint(path: Path) -> dict[str, Any] | None:
+    """The checkpoint at ``path`` (None when there is none); a one-line error when it is unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise DatasetError(f"{path}: unreadable checkpoint ({type(err).__name__})") from err
+
+
+def shuffle_seed(seed: int, epoch: int, rank: int = 0) -> list[int]:
+    """The seed of epoch ``epoch``'s shuffling: ``[seed, epoch]`` (a single process and rank 0),
+    ``[seed, epoch, rank]`` on the other workers of a data-parallel run."""
+    return [seed, epoch] if rank == 0 else [seed, epoch, rank]
 
 
 class _Deterministic:
@@ -327,8 +410,14 @@ def _fit(
     max_steps: int | None,
     checkpoint_every: int,
     meta: dict[str, Any],
+    replica: Replica | None = None,
 ) -> TrainResult:
-    """Adam on ``loss_fn(model, *batch_fn(index))``, with checkpoints, resume and a loss curve."""
+    """Adam on ``loss_fn(model, *batch_fn(index))``, with checkpoints, resume and a loss curve.
+
+    With ``replica`` (a data-parallel run, :mod:`caelo_graph.ray_training`): ``n_samples`` are this
+    worker's, the model is ``replica.wrap(model)`` (DDP), the losses are the mean over the workers,
+    the checkpoint to resume comes from ``replica.checkpoint``, and only rank 0 writes and calls
+    ``hooks``; the files are those of a single-process run."""
     if epochs < 1:
         raise ConfigError(f"epochs must be >= 1, got {epochs}")
     if batch_size < 1:
@@ -337,24 +426,27 @@ def _fit(
         raise ConfigError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
     if max_steps is not None and max_steps < 0:
         raise ConfigError(f"max_steps must be >= 0, got {max_steps}")
-    hooks = hooks or _NoHooks()
+    rank0 = replica is None or replica.rank == 0
+    hooks = (hooks or _NoHooks()) if rank0 else _NoHooks()
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if rank0:
+        out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / CHECKPOINT_NAME
     steps_per_epoch = math.ceil(n_samples / batch_size)
     total = epochs * steps_per_epoch if max_steps is None else min(max_steps, epochs * steps_per_epoch)
     model.to(device)
+    net = model if replica is None else replica.wrap(model)
     optim = torch.optim.Adam(model.parameters(), lr=lr)
-    identity = {"kind": kind, "samples": n_samples, "batch_size": batch_size, "seed": seed}
+    samples = n_samples if replica is None else replica.samples
+    identity = checkpoint_identity(kind, samples, batch_size, seed, 1 if replica is None else replica.world_size)
 
     epoch, step_in_epoch, step = 0, 0, 0
     step_losses: list[float] = []
     epoch_losses: list[float] = []
-    if resume and ckpt_path.is_file():
-        try:
-            ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        except Exception as err:
-            raise DatasetError(f"{ckpt_path}: unreadable checkpoint ({type(err).__name__})") from err
+    ck = None
+    if resume:
+        ck = replica.checkpoint if replica is not None else read_checkpoint(ckpt_path)
+    if ck is not None:
         if ck.get("identity") != identity:
             raise ConfigError(f"{ckpt_path}: checkpoint of a different run {ck.get('identity')}, this is {identity}")
         model.load_state_dict(ck["model"])
@@ -367,10 +459,12 @@ def _fit(
         logger.info("%s: resumed from %s at epoch %d, step %d", kind, ckpt_path, epoch, step)
     elif resume:
         logger.info("%s: no checkpoint in %s, starting afresh", kind, out_dir)
-    elif ckpt_path.is_file():
+    elif rank0 and ckpt_path.is_file():
         logger.warning("%s: %s exists and resume is off: starting afresh, overwriting it", kind, ckpt_path)
 
     def checkpoint() -> None:
+        if not rank0:
+            return
         atomic_torch_save(
             {
                 "identity": identity,
@@ -383,31 +477,33 @@ def _fit(
                 "epoch_losses": epoch_losses,
                 "torch_rng": torch.get_rng_state(),
                 "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-                "shuffle": f"np.random.default_rng([{seed}, epoch]).permutation({n_samples})",
+                "shuffle": f"np.random.default_rng([{seed}, epoch{f', {rank}' if rank else ''}]).permutation({n_samples})",
             },
             ckpt_path,
         )
 
+    rank = 0 if replica is None else replica.rank
     t_run = time.perf_counter()
     steps_run = 0
     model.train()
     with _Deterministic(device):
         while epoch < epochs and (max_steps is None or step < max_steps):
-            order = np.random.default_rng([seed, epoch]).permutation(n_samples)
+            order = np.random.default_rng(shuffle_seed(seed, epoch, rank)).permutation(n_samples)
             first = step - step_in_epoch  # global index of this epoch's first step
             while step_in_epoch < steps_per_epoch and (max_steps is None or step < max_steps):
                 idx = order[step_in_epoch * batch_size : (step_in_epoch + 1) * batch_size]
                 batch = [t.to(device) for t in batch_fn(idx)]
                 optim.zero_grad(set_to_none=True)
-                loss = loss_fn(model, *batch)
-                if not torch.isfinite(loss):
-                    raise DatasetError(f"{kind}: the loss became {loss.item()} at step {step + 1}; lower lr")
+                loss = loss_fn(net, *batch)
+                value = float(loss.item()) if replica is None else replica.mean(loss.detach())
+                if not math.isfinite(value):  # the same value on every worker: all stop
+                    raise DatasetError(f"{kind}: the loss became {value} at step {step + 1}; lower lr")
                 loss.backward()
                 optim.step()
                 step += 1
                 step_in_epoch += 1
                 steps_run += 1
-                step_losses.append(float(loss.item()))
+                step_losses.append(value)
                 hooks.on_step(step, total, step_losses[-1])
                 if step % checkpoint_every == 0 and step_in_epoch < steps_per_epoch:
                     checkpoint()
@@ -433,12 +529,15 @@ def _fit(
         "lr": lr,
         "seed": seed,
         "optimizer": "Adam",
-        "samples": n_samples,
+        "samples": samples,
         "device": device,
     }
-    weights = save_weights(model, out_dir / f"{kind}.pt", kind, meta=full_meta)
-    curve = save_loss_curve(step_losses, epoch_losses, steps_per_epoch, out_dir / f"loss_{kind}.png",
-                            f"{kind}: {n_samples} samples, batch {batch_size}")
+    weights = out_dir / f"{kind}.pt"
+    curve: Path | None = out_dir / f"loss_{kind}.png"
+    if rank0:
+        save_weights(model, weights, kind, meta=full_meta)
+        curve = save_loss_curve(step_losses, epoch_losses, steps_per_epoch, curve,
+                                f"{kind}: {samples} samples, batch {batch_size}")
     return TrainResult(
         weights=weights,
         checkpoint=ckpt_path,
@@ -448,7 +547,7 @@ def _fit(
         final_loss=final_loss,
         step_losses=step_losses,
         epoch_losses=epoch_losses,
-        samples=n_samples,
+        samples=samples,
         seconds_per_step=seconds / steps_run if steps_run else float("nan"),
         meta=full_meta,
     )
@@ -472,10 +571,11 @@ def fit_cae2d(
     checkpoint_every: int = 10,
     model: CAE2D | None = None,
     meta: dict[str, Any] | None = None,
+    replica: Replica | None = None,
 ) -> TrainResult:
     """Train the 2D CAE on precomputed crops (B, 3, H, W) float32 (H, W divisible by 4) and their
     valid-pixel masks (B, H, W) bool (None: the authors' unmasked MSE). ``model`` defaults to a fresh
-    CAE2D initialised under ``torch.manual_seed(seed)``."""
+    CAE2D initialised under ``torch.manual_seed(seed)``. ``replica``: see :func:`_fit`."""
     crops = np.asarray(crops)
     if len(crops) == 0:
         raise DatasetError("training set is empty: no ring crops")
@@ -498,7 +598,7 @@ def fit_cae2d(
 
     meta = {"loss": "masked MSE (valid pixels)" if masks is not None else "MSE (all pixels)", **(meta or {})}
     return _fit("cae2d", model, len(crops), batch_fn, loss_fn, out_dir, epochs, batch_size, lr, seed,
-                device, resume, hooks, max_steps, checkpoint_every, meta)
+                device, resume, hooks, max_steps, checkpoint_every, meta, replica)
 
 
 def fit_cae3d(
@@ -516,9 +616,11 @@ def fit_cae3d(
     pos_weight: float | Literal["auto"] | None = "auto",
     model: CAE3D | None = None,
     meta: dict[str, Any] | None = None,
+    replica: Replica | None = None,
 ) -> TrainResult:
     """Train the 3D CAE (paper activations, ReLU) on precomputed patches with BCE on the logits.
-    ``model`` defaults to a fresh CAE3D initialised under ``torch.manual_seed(seed)``."""
+    ``model`` defaults to a fresh CAE3D initialised under ``torch.manual_seed(seed)``.
+    ``replica``: see :func:`_fit` (give it the ``pos_weight`` of all workers' patches)."""
     if len(patches) == 0:
         raise DatasetError("training set is empty: no voxel patches")
     pw = auto_pos_weight(patches) if pos_weight == "auto" else pos_weight
@@ -544,7 +646,7 @@ def fit_cae3d(
         **(meta or {}),
     }
     return _fit("cae3d", model, len(patches), batch_fn, loss_fn, out_dir, epochs, batch_size, lr, seed,
-                device, resume, hooks, max_steps, checkpoint_every, meta)
+                device, resume, hooks, max_steps, checkpoint_every, meta, replica)
 
 
 def train_cae2d(

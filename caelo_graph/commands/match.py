@@ -1,11 +1,13 @@
 """``caelo-graph match``: the paper's Table 3 protocol on one sequence (``--seq``) or several
-(``--seqs``, pooled per gap), printed and optionally as JSON."""
+(``--seqs``, pooled per gap; one after another, or one Ray task each with ``--ray``), printed and
+optionally as JSON."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +17,6 @@ from caelo_graph.commands.common import command_line
 from caelo_graph.config import PipelineConfig, load_config
 from caelo_graph.errors import ConfigError, OutputError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
-from caelo_graph.io.kitti import has_gt_artifacts
 from caelo_graph.pairs import keypoint_repeatability, pool_summaries
 
 # ``--weights authors``: the authors' Keras weights as scripts/import_keras_weights.py ports them
@@ -111,6 +112,8 @@ def _match_one(seq: Sequence, cfg: PipelineConfig, max_gap: int, bar_cls: Any, p
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.io.files import write_text_atomic
 
+    if getattr(args, "ray", None) and not getattr(args, "seqs", None):
+        raise ConfigError("--ray runs the sequences of --seqs as Ray tasks: give --seqs SS ...")
     spec = getattr(args, "weights", None)
     cfg = load_config(getattr(args, "config", None), [*weights_overrides(spec), *getattr(args, "set", [])])
     json_path = check_output_file(args.json, "--json") if args.json else None
@@ -141,48 +144,99 @@ def _pct(share: float | None) -> float | None:
 
 def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | None,
               weights: dict[str, Any], json_path: Path | None, bar_cls: Any) -> int:
+    """``--seqs``: each sequence one task (one after another, or one Ray task each with ``--ray``),
+    the same figures either way (the runs are deterministic); a sequence that fails is reported
+    and the others complete. Exit code 1 when any failed."""
+    from caelo_graph import batch
     from caelo_graph.io.files import write_text_atomic
+    from caelo_graph.io.kitti import resolve_root
+    from caelo_graph.outputs import resolved_weights
+    from caelo_graph.pairs import MatchResult, MatchTask, match_sequence_task
 
-    # Every sequence is opened (and so checked) before the first one is matched.
-    seqs = [open_sequence(name, cfg, args.kitti_root, frames) for name in _sequence_names(args, cfg)]
-    per_seq: dict[str, dict[str, Any]] = {}
-    for seq in seqs:
-        res = _match_one(seq, cfg, args.max_gap, bar_cls, not args.no_progress)
-        if args.repeatability:
-            res["repeatability_pct"] = _pct(keypoint_repeatability(seq, cfg))
-        per_seq[seq.name] = res
+    names = _sequence_names(args, cfg)
+    ray_address = getattr(args, "ray", None)
+    # A Ray worker runs in another folder: the root and the weights go to it as absolute paths.
+    root = str(Path(resolve_root(args.kitti_root, cfg.data.kitti_root)).resolve())
+    task_cfg = resolved_weights(cfg)[0]
+    tasks = [MatchTask(name, task_cfg, root, frames, args.max_gap, args.repeatability) for name in names]
+    progress = not args.no_progress
+
+    def report(r: MatchResult) -> None:
+        if not r.ok:
+            print(f"caelo-graph match: sequence {r.seq} failed: {r.error}", file=sys.stderr, flush=True)
+            return
+        res = r.summary
         g1 = res["per_gap"]["1"]
         rep = (f", repeatability {_fmt(res['repeatability_pct'], '.1f')} %"
                if "repeatability_pct" in res else "")
-        print(f"sequence {seq.name}: {res['pairs']} pairs, success {_fmt(res['success_pct'], '.1f')} %, "
+        print(f"sequence {r.seq}: {res['pairs']} pairs, success {_fmt(res['success_pct'], '.1f')} %, "
               f"RTE {_fmt(res['rte_mean_m'], '.3f')} m, RRE {_fmt(res['rre_mean_deg'], '.3f')} deg, "
               f"inliers {_fmt(res['inlier_ratio_pct'], '.1f')} %, iterations {_fmt(res['iterations_mean'], '.1f')}, "
               f"gap-1 success {_fmt(g1['success_pct'], '.1f')} %{rep}", flush=True)
-    out: dict[str, Any] = {"command": command_line(), "weights": weights, "max_gap": args.max_gap,
-                           "sequences": per_seq, "pooled": {}}
-    artifact = {seq.name: has_gt_artifacts(seq) for seq in seqs}
-    for name, res in per_seq.items():
-        res["gt_artifact"] = artifact[name]
-    groups = {
-        "clean": [r for n, r in per_seq.items() if not artifact[n]],
-        "gt_artifact": [r for n, r in per_seq.items() if artifact[n]],
-    }
+
+    if ray_address is None:
+        results = []
+        for t in tasks:
+            bars: list[Any] = []
+            try:
+                r = match_sequence_task(
+                    t, on_open=lambda seq: bars.append(bar_cls(len(seq), f"{seq.name} features", "frame", progress)),
+                    on_frame=lambda i: bars[0].update(1))
+            finally:
+                for b in bars:
+                    b.close()
+            report(r)
+            results.append(r)
+    else:
+        print(f"caelo-graph match: {len(tasks)} sequence(s), Ray ({ray_address})", file=sys.stderr)
+        bar = bar_cls(len(tasks), "sequences", "seq", progress)
+
+        def on_done(r: MatchResult) -> None:
+            bar.update(1, last=f"{r.seq} {'ok' if r.ok else 'failed'}")
+            report(r)
+
+        try:
+            results = batch.ray_map(match_sequence_task, tasks, ray_address,
+                                    lambda t, err: MatchResult(t.seq, False, error=err), on_done=on_done)
+        finally:
+            bar.close()
+    out = pooled_matches(results, args.max_gap, args.repeatability)
+    out = {"command": command_line(), "weights": weights, "max_gap": args.max_gap, **out}
     labels = {"clean": "clean sequences", "gt_artifact": "sequences with ground-truth artifacts"}
-    for group, results in groups.items():
-        if not results:
-            continue
-        pooled = pool_summaries(results, args.max_gap)
-        out["pooled"][group] = pooled
+    for group, pooled in out["pooled"].items():
         print(f"\npooled, {labels[group]} ({' '.join(pooled['sequences'])}): {pooled['note']}")
         print(gap_table(pooled))
     if args.repeatability:
-        reps = [r["repeatability_pct"] for r in per_seq.values() if r.get("repeatability_pct") is not None]
-        out["repeatability_mean_pct"] = float(np.mean(reps)) if reps else None
-        print(f"\nkeypoint repeatability, mean over the {len(reps)} sequences: "
+        n = sum(r.get("repeatability_pct") is not None for r in out["sequences"].values())
+        print(f"\nkeypoint repeatability, mean over the {n} sequences: "
               f"{_fmt(out['repeatability_mean_pct'], '.1f')} %")
     print("paper (Table 3, CAE+CAE, KITTI 00-10, gap 1): success 99.80 %, RTE 0.054 m, RRE 0.178 deg, "
           "inliers 65.7 %, 100.8 iterations")
+    if out["failed"]:
+        print(f"{len(out['failed'])} sequence(s) failed: "
+              + ", ".join(f"{f['sequence']} ({f['error']})" for f in out["failed"]))
     if json_path is not None:
         write_text_atomic(json_path, json.dumps(out, indent=2) + "\n")
         print(f"wrote {json_path}")
-    return 0
+    return 1 if out["failed"] else 0
+
+
+def pooled_matches(results: list[Any], max_gap: int, repeatability: bool = False) -> dict[str, Any]:
+    """``sequences`` (each summary, with ``gt_artifact``), ``pooled`` (:func:`pool_summaries` of the
+    clean sequences and, apart, of those with ground-truth artifacts), ``failed`` (sequence, error),
+    and with ``repeatability`` its mean over the sequences; from :class:`caelo_graph.pairs.MatchResult`
+    in the order given."""
+    per_seq: dict[str, dict[str, Any]] = {}
+    for r in results:
+        if r.ok:
+            per_seq[r.seq] = {**r.summary, "gt_artifact": r.gt_artifact}
+    out: dict[str, Any] = {"sequences": per_seq, "pooled": {}}
+    for group, artifact in (("clean", False), ("gt_artifact", True)):
+        sel = [res for res in per_seq.values() if res["gt_artifact"] is artifact]
+        if sel:
+            out["pooled"][group] = pool_summaries(sel, max_gap)
+    if repeatability:
+        reps = [r["repeatability_pct"] for r in per_seq.values() if r.get("repeatability_pct") is not None]
+        out["repeatability_mean_pct"] = float(np.mean(reps)) if reps else None
+    out["failed"] = [{"sequence": r.seq, "error": r.error} for r in results if not r.ok]
+    return out

@@ -1,15 +1,18 @@
-"""``caelo-graph train cae2d|cae3d``: unsupervised training with progress, checkpoints and resume."""
+"""``caelo-graph train cae2d|cae3d``: unsupervised training with progress, checkpoints and resume;
+in one process (:mod:`caelo_graph.training`) or, with ``--ray``, data-parallel on Ray workers
+(:mod:`caelo_graph.ray_training`), writing the same files."""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
 from caelo_graph.commands.common import command_line, config_from_args
 from caelo_graph.config import PipelineConfig
-from caelo_graph.errors import DatasetError, OutputError
+from caelo_graph.errors import ConfigError, DatasetError, OutputError
 from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
 
 log = logging.getLogger(__name__)
@@ -74,7 +77,17 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.models.loading import load_cae2d
 
     cfg = config_from_args(args)
-    device = check_device(args.device, "--device")
+    ray_address = getattr(args, "ray", None)
+    if ray_address is None and (getattr(args, "workers", None) or getattr(args, "cpus_per_worker", None)):
+        raise ConfigError("--workers and --cpus-per-worker need --ray")
+    if ray_address is not None:
+        args.workers, args.cpus_per_worker = args.workers or 1, args.cpus_per_worker or 1
+        # The GPUs are the workers', which this machine need not have: checked against the cluster.
+        device = args.device
+        if device not in ("cpu", "cuda", "auto"):
+            raise ConfigError(f"--device {device}: with --ray, cpu, cuda or auto (one GPU per worker)")
+    else:
+        device = check_device(args.device, "--device")
     out = Path(args.out or Path("runs") / args.net)
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: is a file, not a folder")
@@ -87,7 +100,17 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if args.batch_size is not None:
         kw["batch_size"] = args.batch_size
     try:
-        if args.net == "cae2d":
+        if ray_address is not None:
+            from caelo_graph.ray_training import train_on_ray
+
+            print(f"caelo-graph train {args.net}: Ray ({ray_address}), {args.workers} worker(s) x "
+                  f"{args.cpus_per_worker} CPU, device {device}, {data} -> {out}", file=sys.stderr)
+            res = train_on_ray(args.net, scans.seqs, out, address=ray_address, workers=args.workers,
+                               cpus_per_worker=args.cpus_per_worker, progress=not args.no_progress,
+                               cae2d=load_cae2d(args.cae2d, "cpu") if args.net == "cae3d" else None,
+                               detection=cfg.detection, description=cfg.description,
+                               projection=cfg.projection, **kw)
+        elif args.net == "cae2d":
             res = training.train_cae2d(scans, out, projection=cfg.projection, **kw)
         else:
             res = training.train_cae3d(scans, load_cae2d(args.cae2d, device), out,
@@ -95,6 +118,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
                                        projection=cfg.projection, **kw)
     finally:
         hooks.close()
-    print(f"{args.net}: {res.epochs} epochs, {res.steps} steps, {res.samples} samples, final loss {res.final_loss:.5g}")
+    print(f"{args.net}: {res.epochs} epochs, {res.steps} steps, {res.samples} samples, final loss {res.final_loss:.5g}, "
+          f"{res.seconds_per_step:.3g} s/step")
     print(f"weights: {res.weights}\ncheckpoint: {res.checkpoint}\nloss curve: {res.curve}")
     return 0

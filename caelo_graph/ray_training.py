@@ -1,0 +1,428 @@
+"""``caelo-graph train cae2d|cae3d --ray [ADDRESS] --workers N``: the CAEs trained data-parallel on
+Ray (a local Ray sized to the machine, or a cluster; ``pip install 'caelo-graph[ray]'``).
+
+Two steps, both on Ray:
+
+1. **Data**, a Ray Data pipeline over the scan files: ``ray.data.from_items`` (one item per scan:
+   its file and its index in the training set) then ``map_batches`` extracting each scan's samples:
+
+   - cae2d: its ring crop and valid-pixel mask (:func:`caelo_graph.training.ring_crops`);
+   - cae3d: its interest points (:func:`caelo_graph.training.scan_keypoints`, the 2D CAE sent with
+     the tasks); then the subset drawn in scan order on the driver, the same draws as a single
+     process (:func:`caelo_graph.training.pick_centers`); then a second pass cutting the voxel
+     patches (:func:`caelo_graph.training.scan_patches`), one row per patch.
+
+   Every row carries its index in the single-process training set. The materialised set is split
+   into ``N`` equal contiguous parts (``Dataset.split(equal=True)``: at most ``N - 1`` samples are
+   left out), and each worker's dataset shard is its part, sorted by that index.
+2. **Training**, Ray Train's ``TorchTrainer``: one DDP replica per worker (CPU workers; GPU workers,
+   ``use_gpu``, when the device is cuda) running the single-process loop
+   (:func:`caelo_graph.training.fit_cae2d` / ``fit_cae3d`` with a :class:`caelo_graph.training.Replica`):
+   ``batch_size`` samples per worker and step (a step sees ``N * batch_size``), each worker shuffles
+   its part (rank 0 with the single-process seed), DDP averages the gradients, the logged loss is
+   the mean over the workers. Rank 0 writes ``checkpoint.pt``, the weights and the loss curve into
+   ``out_dir`` atomically, in the single-process formats: a Ray-trained model loads everywhere, and
+   a one-worker checkpoint resumes as a single-process run and vice versa. ``resume``: the driver
+   reads ``out_dir/checkpoint.pt`` and hands it to every worker.
+
+One worker gives the single-process result: the same samples in the same order, and DDP over one
+process all-reduces each gradient with itself and divides it by 1, which leaves every bit as it was;
+equal on the same device and thread count (a worker runs ``cpus_per_worker`` torch threads).
+
+Ray Train's own storage (``RunConfig.storage_path``) is a temporary folder, removed afterwards;
+nothing goes to ``~/ray_results``. ``out_dir`` must be reachable by the rank-0 worker at the same
+path: on one machine it is; on a cluster it is on a shared filesystem, like the KITTI tree.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from caelo_graph import training
+from caelo_graph.config import DescriptionConfig, DetectionConfig, ProjectionConfig
+from caelo_graph.errors import CaeloError, ConfigError, DatasetError
+
+log = logging.getLogger(__name__)
+
+SHARD = "train_{rank}"  # each worker's dataset: its part of the training set
+
+
+def scan_items(sequences: Iterable[Any]) -> list[dict[str, Any]]:
+    """One item per scan of ``sequences`` (KITTI sequences: scan files), in training-set order:
+    ``index``, ``path`` (absolute: a Ray worker runs in another folder), ``vc`` (the sequence's
+    vertical correction, degrees)."""
+    items: list[dict[str, Any]] = []
+    for seq in sequences:
+        files = getattr(seq, "files", None)
+        if files is None:
+            raise ConfigError(f"train --ray: sequence {getattr(seq, 'name', seq)} has no scan files; "
+                              "--ray trains on KITTI trees")
+        vc = float(getattr(seq, "vertical_correction_deg", 0.0) or 0.0)
+        for f in files:
+            items.append({"index": len(items), "path": str(Path(f).resolve()), "vc": vc})
+    return items
+
+
+def _read_scans(batch: dict[str, np.ndarray]) -> list[Any]:
+    from caelo_graph.io.kitti import read_velodyne, scan_from_file
+
+    return [scan_from_file(Path(str(p)), read_velodyne, int(i), 0.0, float(v))
+            for i, p, v in zip(batch["index"], batch["path"], batch["vc"])]
+
+
+def _ragged(arrays: list[np.ndarray]) -> np.ndarray:
+    """A 1-D object array holding ``arrays`` (Ray Data's variable-shaped tensor column)."""
+    out = np.empty(len(arrays), dtype=object)
+    for k, a in enumerate(arrays):
+        out[k] = a
+    return out
+
+
+def _crops_batch(batch: dict[str, np.ndarray], projection: ProjectionConfig) -> dict[str, np.ndarray]:
+    crops, masks = training.ring_crops(_read_scans(batch), projection)
+    return {"index": np.asarray(batch["index"], dtype=np.int64), "crop": crops, "mask": masks}
+
+
+def _keypoints_batch(batch: dict[str, np.ndarray], cae2d: Any, detection: DetectionConfig,
+                     projection: ProjectionConfig) -> dict[str, np.ndarray]:
+    xyz = training.scan_keypoints(_read_scans(batch), cae2d, "cpu", detection, projection)
+    return {"index": np.asarray(batch["index"], dtype=np.int64), "xyz": _ragged(xyz)}
+
+
+def _patches_batch(batch: dict[str, np.ndarray], voxel_sizes: tuple[float, ...],
+                   patch_size: int) -> dict[str, np.ndarray]:
+    """One row per patch: ``index`` (its place in the single-process :class:`PatchSet`: scan by
+    scan, scale by scale, keypoint by keypoint), ``cells`` (its occupied flat cells, int16),
+    ``scale`` and ``occupied`` (the number of cells)."""
+    index, cells, scale = [], [], []
+    for scan, centers, first in zip(_read_scans(batch), batch["centers"], batch["first"]):
+        centers = np.asarray(centers)
+        for si, part in enumerate(training.scan_patches(scan.points, centers, voxel_sizes, patch_size)):
+            bounds = np.concatenate([[0], np.cumsum(np.bincount(part.patch, minlength=part.count))])
+            flat = part.flat
+            for k in range(part.count):
+                index.append(int(first) + si * part.count + k)
+                cells.append(flat[bounds[k]:bounds[k + 1]].astype(np.int16))
+                scale.append(si)
+    return {"index": np.asarray(index, dtype=np.int64), "cells": _ragged(cells),
+            "scale": np.asarray(scale, dtype=np.int64),
+            "occupied": np.asarray([len(c) for c in cells], dtype=np.int64)}
+
+
+def _columns(batches: Iterable[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Batches of one dataset -> its columns, sorted by ``index``."""
+    parts = list(batches)
+    if not parts:
+        return {}
+    cols = {k: np.concatenate([np.asarray(b[k]) for b in parts]) for k in parts[0]}
+    order = np.argsort(cols["index"], kind="stable")
+    return {k: v[order] for k, v in cols.items()}
+
+
+def crops_dataset(ray_data: Any, items: list[dict[str, Any]], projection: ProjectionConfig) -> Any:
+    """The cae2d training set as a Ray Dataset: rows ``index``, ``crop`` (3, 64, 1792), ``mask``."""
+    return ray_data.from_items(items).map_batches(
+        _crops_batch, fn_kwargs={"projection": projection}, batch_size=4, batch_format="numpy")
+
+
+def patches_dataset(ray_data: Any, items: list[dict[str, Any]], cae2d: Any, patches_per_scan: int, seed: int,
+                    detection: DetectionConfig, description: DescriptionConfig,
+                    projection: ProjectionConfig) -> tuple[Any, int]:
+    """The cae3d training set as a Ray Dataset (rows of :func:`_patches_batch`) and its number of
+    keypoints; the same patches, in the same order, as :func:`caelo_graph.training.training_patches`."""
+    cae2d = cae2d.to("cpu").eval()
+    kp = ray_data.from_items(items).map_batches(
+        _keypoints_batch, fn_kwargs={"cae2d": cae2d, "detection": detection, "projection": projection},
+        batch_size=4, batch_format="numpy")
+    found = _columns(kp.iter_batches(batch_size=None, batch_format="numpy"))
+    centers = training.pick_centers(list(found["xyz"]), patches_per_scan, seed)
+    scales = len(description.voxel_sizes_m)
+    jobs, first = [], 0
+    for item, c in zip(items, centers):
+        if len(c):
+            jobs.append({**item, "centers": c, "first": first})
+            first += scales * len(c)
+    n_kp = sum(len(c) for c in centers)
+    if n_kp == 0:
+        raise DatasetError(f"no training patches: the 2D CAE found no interest points in {len(items)} scans")
+    ds = ray_data.from_items(jobs).map_batches(
+        _patches_batch, fn_kwargs={"voxel_sizes": tuple(description.voxel_sizes_m),
+                                   "patch_size": description.patch_size},
+        batch_size=4, batch_format="numpy")
+    return ds, n_kp
+
+
+class _QueueHooks:
+    """Rank 0's progress, sent to the driver through a Ray queue (the driver calls the real hooks)."""
+
+    def __init__(self, queue: Any) -> None:
+        self.queue = queue
+
+    def on_step(self, step: int, total: int, loss: float) -> None:
+        self.queue.put(("step", step, total, loss))
+
+    def on_epoch(self, epoch: int, loss: float) -> None:
+        self.queue.put(("epoch", epoch, loss))
+
+
+def _worker_loop(config: dict[str, Any]) -> None:
+    """One Ray Train worker: its part of the training set, then the single-process loop under DDP."""
+    import ray.train
+    import torch
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+
+    torch.set_num_threads(config["threads"])
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    device = "cpu"
+    if config["use_gpu"]:
+        import ray.train.torch
+
+        device = str(ray.train.torch.get_device())
+    cols = _columns(ray.train.get_dataset_shard(SHARD.format(rank=rank)).iter_batches(
+        batch_size=None, batch_format="numpy"))
+
+    def wrap(model: torch.nn.Module) -> torch.nn.Module:
+        ids = [torch.device(device).index] if device != "cpu" else None
+        return DistributedDataParallel(model, device_ids=ids)
+
+    def mean(value: torch.Tensor) -> float:
+        if world == 1:
+            return float(value.item())
+        total = value.detach().clone()
+        dist.all_reduce(total)
+        return float(total.item()) / world
+
+    replica = training.Replica(rank, world, config["samples"], wrap, mean, config["checkpoint"])
+    hooks = _QueueHooks(config["queue"]) if rank == 0 else None
+    kw = dict(epochs=config["epochs"], batch_size=config["batch_size"], lr=config["lr"], seed=config["seed"],
+              device=device, resume=config["resume"], hooks=hooks, max_steps=config["max_steps"],
+              checkpoint_every=config["checkpoint_every"], meta=config["meta"], replica=replica)
+    out = Path(config["out_dir"])
+    if config["kind"] == "cae2d":
+        masks = cols["mask"] if config["masked"] else None
+        res = training.fit_cae2d(cols["crop"], masks, out, **kw)
+    else:
+        cells = [np.asarray(c, dtype=np.int64) for c in cols["cells"]]
+        offsets = np.concatenate([[0], np.cumsum([len(c) for c in cells])]).astype(np.int64)
+        flat = np.concatenate(cells) if cells else np.zeros(0, np.int64)
+        patches = training.PatchSet(flat, offsets, np.asarray(cols["scale"], dtype=np.int64), config["patch_size"])
+        res = training.fit_cae3d(patches, out, pos_weight=config["pos_weight"], **kw)
+    if rank == 0:
+        config["queue"].put(("result", {
+            "epochs": res.epochs, "steps": res.steps, "final_loss": res.final_loss,
+            "step_losses": res.step_losses, "epoch_losses": res.epoch_losses,
+            "seconds_per_step": res.seconds_per_step, "meta": res.meta,
+            "curve": None if res.curve is None else str(res.curve),
+        }))
+
+
+def _relay(queue: Any, hooks: Any, done: threading.Event, result: dict[str, Any]) -> None:
+    """Driver side of :class:`_QueueHooks`: calls ``hooks`` until ``done`` and the queue is empty."""
+    from ray.util.queue import Empty
+
+    while True:
+        try:
+            event = queue.get(timeout=0.5)
+        except Empty:
+            if done.is_set():
+                return
+            continue
+        except Exception:  # noqa: BLE001 - the queue went away with the cluster: stop relaying
+            return
+        if event[0] == "step" and hooks is not None:
+            hooks.on_step(*event[1:])
+        elif event[0] == "epoch" and hooks is not None:
+            hooks.on_epoch(*event[1:])
+        elif event[0] == "result":
+            result.update(event[1])
+
+
+def _default(fn: Any, name: str) -> Any:
+    return inspect.signature(fn).parameters[name].default
+
+
+def _failure(err: BaseException) -> CaeloError:
+    """A Ray Train failure as one line; a caelo-graph error raised in a worker keeps its class."""
+    seen: list[BaseException] = []
+    stack: list[Any] = [err]
+    while stack:
+        e = stack.pop()
+        if not isinstance(e, BaseException) or e in seen:
+            continue
+        seen.append(e)
+        if isinstance(e, CaeloError):
+            return type(e)(str(e))
+        stack += [e.__cause__, e.__context__, *getattr(e, "worker_failures", {}).values()]
+    text = next((ln.strip() for ln in str(err).splitlines() if ln.strip()), "")
+    return CaeloError(f"training on Ray failed: {type(err).__name__}: {text}")
+
+
+def train_on_ray(
+    kind: Literal["cae2d", "cae3d"],
+    sequences: Iterable[Any],
+    out_dir: Path,
+    epochs: int,
+    address: str = "local",
+    workers: int = 1,
+    cpus_per_worker: int = 1,
+    batch_size: int | None = None,
+    lr: float = 1e-3,
+    seed: int = 0,
+    device: str = "cpu",
+    resume: bool = False,
+    hooks: training.TrainHooks | None = None,
+    max_steps: int | None = None,
+    checkpoint_every: int | None = None,
+    masked: bool = True,
+    cae2d: Any = None,
+    patches_per_scan: int = 64,
+    pos_weight: float | Literal["auto"] | None = "auto",
+    detection: DetectionConfig = training._DETECTION,
+    description: DescriptionConfig = training._DESCRIPTION,
+    projection: ProjectionConfig = training._PROJECTION,
+    data: str = "",
+    command: str = "",
+    progress: bool = True,
+) -> training.TrainResult:
+    """Train ``kind`` on the scans of ``sequences`` (KITTI sequences) with ``workers`` Ray Train
+    workers; the arguments and the files written are those of :func:`caelo_graph.training.train_cae2d`
+    / ``train_cae3d`` (``batch_size``: per worker). ``cae2d``: the trained 2D CAE (cae3d only).
+    ``device``: ``cpu``, ``cuda`` (one GPU per worker) or ``auto`` (cuda where the cluster has a GPU
+    for every worker). See the module docstring."""
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if cpus_per_worker < 1:
+        raise ConfigError(f"--cpus-per-worker must be >= 1, got {cpus_per_worker}")
+    if kind == "cae3d" and cae2d is None:
+        raise ConfigError("train cae3d --ray: the trained 2D CAE is needed for the interest points")
+    if device not in ("cpu", "cuda", "auto"):
+        raise ConfigError(f"--device {device}: with --ray, cpu, cuda or auto (one GPU per worker)")
+    fit = training.fit_cae2d if kind == "cae2d" else training.fit_cae3d
+    batch_size = batch_size or _default(fit, "batch_size")
+    checkpoint_every = checkpoint_every or _default(fit, "checkpoint_every")
+    out_dir = Path(out_dir).expanduser().resolve()  # a worker runs in another folder
+
+    from caelo_graph.batch import start_ray
+
+    ray = start_ray(address)
+    try:
+        import ray.data as ray_data
+        import ray.train
+        import ray.train.torch
+        from ray.util.queue import Queue
+    except ImportError as err:
+        raise ConfigError(f"train --ray needs Ray Train and Ray Data ({err.name} is missing): "
+                          "pip install 'caelo-graph[ray]'") from None
+    have = ray.cluster_resources()
+    use_gpu = device == "cuda" or (device == "auto" and have.get("GPU", 0) >= workers)
+    need = {"CPU": workers * cpus_per_worker, **({"GPU": workers} if use_gpu else {})}
+    for res, n in need.items():
+        if have.get(res, 0) < n:
+            raise ConfigError(f"--workers {workers}: needs {n} {res}(s), the Ray cluster has {have.get(res, 0):g}")
+    ray_data.DataContext.get_current().execution_options.preserve_order = True
+    ray_data.DataContext.get_current().enable_progress_bars = progress
+    if not progress:
+        logging.getLogger("ray.data").setLevel(logging.ERROR)
+
+    items = scan_items(sequences)
+    if not items:
+        raise DatasetError("training set is empty: no scans given")
+    t0 = time.perf_counter()
+    extra: dict[str, Any] = {}
+    if kind == "cae2d":
+        ds = crops_dataset(ray_data, items, projection)
+    else:
+        ds, n_kp = patches_dataset(ray_data, items, cae2d, patches_per_scan, seed, detection, description,
+                                   projection)
+        extra = {"patches_per_scan": patches_per_scan, "voxel_sizes_m": list(description.voxel_sizes_m)}
+    ds = ds.materialize()
+    samples = ds.count()
+    if kind == "cae3d":
+        occupied = int(ds.sum("occupied"))
+        size = description.patch_size
+        if pos_weight == "auto":
+            pos_weight = training.pos_weight_from_counts(samples, occupied, size)
+        extra["occupied_fraction"] = occupied / max(1, samples * size**3)
+        log.info("train_cae3d: %d patches (%d keypoints) on Ray in %.1f s", samples, n_kp, time.perf_counter() - t0)
+    else:
+        log.info("train_cae2d: %d ring crops on Ray in %.1f s", samples, time.perf_counter() - t0)
+    if samples < workers:
+        raise DatasetError(f"{samples} training samples for {workers} workers")
+    if samples % workers:
+        log.info("%d of the %d samples left out: %d for each of the %d workers", samples % workers, samples,
+                 samples // workers, workers)
+    parts = ds.split(workers, equal=True)
+
+    ckpt = training.read_checkpoint(out_dir / training.CHECKPOINT_NAME) if resume else None
+    identity = training.checkpoint_identity(kind, samples, batch_size, seed, workers)
+    if ckpt is not None and ckpt.get("identity") != identity:
+        raise ConfigError(f"{out_dir / training.CHECKPOINT_NAME}: checkpoint of a different run "
+                          f"{ckpt.get('identity')}, this is {identity}")
+    queue = Queue(actor_options={"num_cpus": 0})
+    meta = {"data": data or f"{len(items)} scans", "command": command, **extra,
+            "ray": {"address": address, "workers": workers, "cpus_per_worker": cpus_per_worker,
+                    "samples_per_worker": samples // workers, "global_batch": workers * batch_size}}
+    config = {
+        "kind": kind, "out_dir": str(out_dir), "epochs": epochs, "batch_size": batch_size, "lr": lr, "seed": seed,
+        "resume": resume, "max_steps": max_steps, "checkpoint_every": checkpoint_every, "masked": masked,
+        "pos_weight": pos_weight, "patch_size": description.patch_size, "samples": samples,
+        "checkpoint": ckpt, "queue": queue, "meta": meta, "threads": cpus_per_worker, "use_gpu": use_gpu,
+    }
+    storage = tempfile.mkdtemp(prefix="caelo-ray-train-")
+    result: dict[str, Any] = {}
+    done = threading.Event()
+    relay = threading.Thread(target=_relay, args=(queue, hooks, done, result), daemon=True)
+    relay.start()
+    try:
+        trainer = ray.train.torch.TorchTrainer(
+            _worker_loop,
+            train_loop_config=config,
+            scaling_config=ray.train.ScalingConfig(num_workers=workers, use_gpu=use_gpu,
+                                                   resources_per_worker={"CPU": cpus_per_worker}),
+            run_config=ray.train.RunConfig(storage_path=storage, name=f"caelo-{kind}"),
+            datasets={SHARD.format(rank=r): p for r, p in enumerate(parts)},
+            dataset_config=ray.train.DataConfig(datasets_to_split=[]),
+        )
+        try:
+            fitted = trainer.fit()
+        except CaeloError:
+            raise
+        except Exception as err:  # noqa: BLE001 - Ray's wrapper of a worker's failure: one line
+            raise _failure(err) from None
+        if getattr(fitted, "error", None) is not None:  # Ray Train 1 reports it here
+            raise _failure(fitted.error)
+    finally:
+        done.set()
+        relay.join(timeout=30)
+        shutil.rmtree(storage, ignore_errors=True)
+        try:
+            queue.shutdown()
+        except Exception:  # noqa: BLE001 - the cluster may be gone already
+            pass
+    if not result:
+        raise CaeloError("training on Ray ended without a result from rank 0")
+    return training.TrainResult(
+        weights=out_dir / f"{kind}.pt",
+        checkpoint=out_dir / training.CHECKPOINT_NAME,
+        curve=None if result["curve"] is None else Path(result["curve"]),
+        epochs=result["epochs"],
+        steps=result["steps"],
+        final_loss=result["final_loss"],
+        step_losses=list(result["step_losses"]),
+        epoch_losses=list(result["epoch_losses"]),
+        samples=samples,
+        seconds_per_step=result["seconds_per_step"],
+        meta=result["meta"],
+    )
