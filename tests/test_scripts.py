@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-STAYING = ["bench", "bench_backend", "bench_description", "import_keras_weights", "make_sample", "memory_scale",
-           "speed_accuracy"]
+STAYING = ["bench", "bench_backend", "bench_description", "bench_io", "eval_loops", "import_keras_weights",
+           "make_sample", "memory_scale", "speed_accuracy"]
 
 
 def run_script(name: str, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -82,6 +82,19 @@ def test_bench_backend_on_a_short_chain(tmp_path: Path) -> None:
     assert d["isam2_vs_batch_max_m"] < 0.05
 
 
+def test_bench_io_on_two_scans_and_a_three_frame_map(tmp_path: Path) -> None:
+    out = tmp_path / "io.json"
+    res = run_script("bench_io", "--scans", "2", "--repeats", "1", "--map-frames", "3", "--json", str(out))
+    d = json.loads(out.read_text())
+    assert d["map"]["frames"] == 3 and d["map"]["voxels"] > 0 and d["map"]["peak_rss_mb"] > 0
+    formats = d["reading"]["formats"]
+    assert d["reading"]["scans"] == 2 and set(formats) >= {"bin", "npy", "pcd binary", "pcd ascii", "ply binary",
+                                                           "ply ascii"}
+    assert all(f["scan_ms"] > 0 for f in formats.values())
+    assert formats["pcd binary"]["fast_ms"] > 0 and formats["ply ascii"]["open3d_ms"] > 0
+    assert "pcd compressed" in res.stdout and "synthetic drive" in res.stdout
+
+
 @pytest.fixture(scope="module")
 def bin_tree(tmp_path_factory: pytest.TempPathFactory, sample_root: Path) -> Path:
     """The sample's first 3 scans as a plain KITTI tree of .bin files (the scripts read .bin)."""
@@ -128,3 +141,18 @@ def test_speed_accuracy_script_runs_on_two_frames(tmp_path: Path, sample_root: P
     assert res.returncode == 0, res.stderr
     row = [ln.split() for ln in res.stdout.splitlines() if ln.strip().startswith("128")]
     assert len(row) == 1 and float(row[0][1]) > 0 and out.stat().st_size > 1000
+
+
+def test_eval_loops_on_a_short_loop_drive(tmp_path: Path) -> None:
+    """30 frames of the loop route (no revisit yet) and the bundled sample: the table, the JSON and
+    the figure; KISS-SLAM reported as not run when its executable is absent."""
+    out = tmp_path / "eval"
+    res = run_script("eval_loops", "--out", str(out), "--drives", "loop", "--frames", "30",
+                     "--kiss-slam", str(tmp_path / "no-such-kiss-slam"), cwd=tmp_path)
+    report = json.loads((out / "eval_loops.json").read_text())
+    loop = report["drives"]["loop"]
+    assert loop["accepted"] == 0 and loop["ate_loops_m"] == pytest.approx(loop["ate_no_loops_m"])
+    assert "note" in loop["kiss_slam"] and report["kitti"]["00"]["accepted"] == 0
+    assert (out / "eval_loops.png").stat().st_size > 10_000
+    assert "ATE no loops" in res.stdout
+
