@@ -73,6 +73,10 @@ class RerunViewer:
         rr.log("world/trajectory", rr.LineStrips3D([xyz], colors=[220, 30, 30], radii=0.05))
         kf = [k for k in odometry.keyframes if k < len(xyz)]
         rr.log("world/keyframes", rr.Points3D(xyz[kf], colors=[30, 110, 255], radii=0.3))
+        detector = getattr(odometry, "loops", None)
+        loops = [e for e in detector.accepted if e.j < len(xyz)] if detector is not None else []
+        if loops:  # the accepted loop closures, between the two keyframes' odometry poses
+            rr.log("world/loops", rr.LineStrips3D([xyz[[e.i, e.j]] for e in loops], colors=[0, 170, 60], radii=0.15))
 
     def close(self, odometry: Any = None) -> None:
         if odometry is not None and odometry.poses:

@@ -252,6 +252,7 @@ class Odometry:
         self.travelled_m: list[float] = []  # odometry path length up to each frame
         self.loops = None  # loops.LoopDetector with cfg.loops.enabled
         self.scans: dict[int, Scan] = {}  # with loops: the window's scans (a second description)
+        self.online: Any = None  # with loops: backend.graph.PoseGraph over the keyframes (iSAM2)
         if cfg.loops.enabled:
             from caelo_graph.loops import LoopDetector
 
@@ -408,10 +409,49 @@ class Odometry:
         assert self.loops is not None
         t = time.perf_counter()
         fe = self.window[k]
+        found = []
         if len(fe.keypoints):
-            self.loops.add_keyframe(k, self.scans[k], fe.keypoints, fe.descriptors, fe.eips,
-                                    self.poses[k][:3, 3], self.travelled_m[k])
+            found = self.loops.add_keyframe(k, self.scans[k], fe.keypoints, fe.descriptors, fe.eips,
+                                            self.poses[k][:3, 3], self.travelled_m[k])
+        self._update_online(k, [c.edge for c in found if c.accepted and c.edge is not None])
         self.timer.add("loops", t)
+
+    def _update_online(self, k: int, loops: list[Edge]) -> None:
+        """The online keyframe graph (iSAM2, with loops): keyframe k joins with its chain factor
+        from the keyframe before it (the refined ICP edge, or the composed frame-to-frame edges with
+        their covariances summed) and its accepted loops, then one iSAM2 update. Its estimate is
+        :meth:`online_pose`; the whole-trajectory graph is still solved at :meth:`finish`."""
+        from caelo_graph.backend.graph import PoseGraph
+        from caelo_graph.backend.noise import prediction_information
+
+        b = self.cfg.backend
+        if self.online is None:
+            self.online = PoseGraph(solver="isam2", relinearize_threshold=b.relinearize_threshold,
+                                    loop_kernel=b.loop_kernel, loop_kernel_k=b.loop_kernel_k)
+            self.online.add_pose(k, self.poses[k])
+            self.online.add_prior(k, self.poses[k])
+        else:
+            k0 = max(key for key in self.online.keys if key < k)
+            edge = self.keyframe_edges.get(k)
+            if edge is not None and edge.i == k0:
+                T, info = edge.T_i_j, edge.information
+            else:
+                weak = np.linalg.inv(prediction_information(b))
+                cov = sum((np.linalg.inv(e.information) if e.success and np.any(e.information) else weak)
+                          for e in self.edges[k0:k])
+                T, info = se3.relative(self.poses[k0], self.poses[k]), np.linalg.inv(cov)
+            self.online.add_pose(k, self.online.estimate(k0) @ T)
+            self.online.add_edge(k0, k, T, 0.5 * (info + info.T), robust=False)
+        for e in loops:
+            if e.i in self.online.keys:
+                self.online.add_loop(e.i, e.j, e.T_i_j, e.information)
+        self.online.push()
+
+    def online_pose(self, k: int) -> np.ndarray:
+        """(4, 4) T_w_k of keyframe k in the online keyframe graph (with loops; ``--loops`` only)."""
+        if self.online is None:
+            raise ValueError("no online graph: loop closure is off")
+        return self.online.estimate(k)
 
     def _refine_keyframe_edge(self, k0: int, k: int) -> None:
         """EIP ICP with the decaying threshold of eq. 7 from the frame-to-frame estimate."""

@@ -99,21 +99,27 @@ def run_ours(seq, cfg: PipelineConfig) -> tuple[RunResult, float]:
     return result, time.perf_counter() - t
 
 
-def run_kiss_slam(exe: str | None, root: Path, name: str, work: Path) -> dict[str, Any]:
+def run_kiss_slam(exe: str | None, root: Path, name: str, work: Path, gt_lidar: np.ndarray) -> dict[str, Any]:
     if exe is None or shutil.which(exe) is None:
         return {"note": f"not run: no kiss_slam_pipeline{f' at {exe}' if exe else ''} (install caelo-graph[peers] in an environment of its "
                         "own and pass --kiss-slam PATH)"}
     cwd = work / f"kiss_slam_{name}"
     cwd.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    proc = subprocess.run([exe, str(root), "--dataloader", "kitti", "--sequence", name], cwd=cwd,
-                          capture_output=True, text=True)
+    try:
+        proc = subprocess.run([exe, str(root), "--dataloader", "kitti", "--sequence", name], cwd=cwd,
+                              capture_output=True, text=True)
+    except OSError as err:
+        return {"note": f"failed to start {exe}: {err}"}
     wall = time.perf_counter() - t
     out = cwd / "slam_output" / "latest"
     if proc.returncode != 0 or not (out / f"{name}_poses.npy").exists():
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         return {"note": f"failed (rc {proc.returncode}): {tail[0][:200]}"}
-    poses, gt = np.load(out / f"{name}_poses.npy"), np.load(out / f"{name}_gt.npy")
+    poses = np.load(out / f"{name}_poses.npy")
+    # KISS-ICP's KITTI loader reads ground truth for sequences 00-10 only; else ours (LiDAR frame,
+    # as its poses: both start at the identity at scan 0).
+    gt = np.load(out / f"{name}_gt.npy") if (out / f"{name}_gt.npy").exists() else gt_lidar
     log = (out / "result_metrics.log").read_text() if (out / "result_metrics.log").exists() else ""
     m = re.search(r"Number of closures found\s*\|\s*(\d+)", log)
     return {"ate_m": ate(gt[: len(poses)], poses), "closures": int(m.group(1)) if m else None,
@@ -194,8 +200,10 @@ def main(argv: list[str] | None = None) -> int:
                    "frames_per_second": len(seq) / wall, **scores,
                    "loop_stats": result.loop_stats}
             row["ate_ratio"] = row["ate_loops_m"] / row["ate_no_loops_m"]
+            print(f"[{route}] ours: ATE {row['ate_no_loops_m']:.3f} m without loops, {row['ate_loops_m']:.3f} m with "
+                  f"{row['accepted']} loops ({wall:.0f} s)", file=sys.stderr, flush=True)
             print(f"[{route}] KISS-SLAM...", file=sys.stderr, flush=True)
-            kiss = run_kiss_slam(exe, work / "kitti", name, work)
+            kiss = run_kiss_slam(exe, work / "kitti", name, work, gt)
             row["kiss_slam"] = {k: v for k, v in kiss.items() if k not in ("poses", "gt")}
             report["drives"][route] = row
             panels.append({"title": f"{route}: {len(seq)} frames, {syn.path_length_m:.0f} m", "gt": gt,

@@ -149,14 +149,15 @@ def test_revisits_in_a_real_drive_become_graph_loops(sample_scans, sample_seq) -
     """KITTI 00 frames 16-35 driven forward on the even scans, then backward on the odd ones:
     every place is seen twice, never from the same scan. Accepted loops join the graph; each
     links two scans within 4.5 m in ground truth with the right relative pose."""
-    from caelo_graph.pipeline import run
+    from caelo_graph.pipeline import Odometry, run
 
     order = list(range(0, 20, 2)) + list(range(19, 0, -2))
     scans = [dataclasses.replace(sample_scans[i], index=n, stamp=0.5 * n) for n, i in enumerate(order)]
     gt = sample_seq.gt_poses[order]
     cfg = load_config(None, ["backend.kind=graph", "loops.enabled=true", "loops.skip_recent_s=2",
                              "keyframes.max_gap=3"])
-    result = run(scans, cfg)
+    odo = Odometry(cfg)
+    result = run(scans, cfg, odometry=odo)
     loops = result.loop_edges
     assert len(loops) >= 2, [(c.query, c.match, c.reason) for c in result.loops]
     for e in loops:
@@ -164,6 +165,11 @@ def test_revisits_in_a_real_drive_become_graph_loops(sample_scans, sample_seq) -
         err = se3.relative(se3.relative(gt[e.i], gt[e.j]), e.T_i_j)
         assert np.linalg.norm(err[:3, 3]) < 0.3 and np.degrees(se3.rotation_angle(err[:3, :3])) < 1.0
     assert result.loop_stats["accepted"] == len(loops)
+    # The online keyframe graph (iSAM2) took every searched keyframe and every loop, and agrees
+    # with the batch solve over all frames at the end.
+    assert len(odo.online.loops) == len(loops) and set(odo.online.keys) <= set(result.keyframes)
+    last = max(odo.online.keys)
+    assert np.linalg.norm(odo.online_pose(last)[:3, 3] - result.poses[last, :3, 3]) < 0.1
 
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
