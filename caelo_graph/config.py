@@ -230,7 +230,7 @@ class LoopConfig:
     prior_drift: float = 0.1
     retrieval_candidates: int = 10
     verify_candidates: int = 2
-    max_context_distance: float = 0.45
+    max_context_distance: float = 0.55
     redescribe_above_deg: float = 30.0
     min_inliers: int = 30
     min_overlap: float = 0.35

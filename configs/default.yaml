@@ -91,7 +91,7 @@ loops:
   prior_drift: 0.1
   retrieval_candidates: 10
   verify_candidates: 2
-  max_context_distance: 0.45
+  max_context_distance: 0.55
   redescribe_above_deg: 30.0
   min_inliers: 30
   min_overlap: 0.35

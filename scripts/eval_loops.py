@@ -10,7 +10,10 @@ Drives: the synthetic ``loop`` and ``reverse`` routes (``--frames``, default 900
 its start again after ~600 frames and drives on; the reverse drive comes back along the street
 the other way), exported with :func:`caelo_graph.io.kitti_export.write_kitti_sequence` so that
 every tool reads the same scans. KITTI snippets: every sequence of ``--kitti-root`` (the bundled
-sample when not given); they hold no revisits, so nothing should be accepted there.
+sample when not given); they hold no revisits, so nothing should be accepted there. They are short
+(1-4 s), so ``skip_recent_s`` leaves no candidate in them; the cross-sequence check therefore
+forces wrong candidates through verification: 3 scans of each sequence against every scan of the
+other sequences, every pair a different place.
 
 Ours: one run of ``odom --loops`` per drive (default config, graph back end); "without loops" is
 the same run's graph solved again without the loop factors (same front end, same edges).
@@ -126,6 +129,41 @@ def run_kiss_slam(exe: str | None, root: Path, name: str, work: Path, gt_lidar: 
             "frames_per_second": len(poses) / wall, "poses": poses, "gt": gt}
 
 
+def cross_sequence(seqs: list, cfg: PipelineConfig, per_seq: int = 3) -> dict[str, Any]:
+    """Wrong candidates on purpose: ``per_seq`` scans of every KITTI sequence, each verified against
+    every scan of the other sequences (retrieval and the position prior bypassed: every pair is a
+    candidate). Different places, so every acceptance is a false loop."""
+    import dataclasses as dc
+
+    from caelo_graph.loops import LoopDetector
+    from caelo_graph.pipeline import Odometry
+
+    odo = Odometry(cfg)
+    lc = dc.replace(cfg.loops, skip_recent_s=0.0, prior_radius_m=1e9, max_context_distance=1.0,
+                    retrieval_candidates=10**6, verify_candidates=10**6)
+    items = []
+    for seq in seqs:
+        for i in np.linspace(0, len(seq) - 1, min(per_seq, len(seq))).astype(int):
+            scan = seq[int(i)]
+            items.append((seq.name, scan, odo.front_end(scan)))
+    accepted, tried, best = 0, 0, {"inliers": 0, "overlap": 0.0}
+    for q, (name_q, scan_q, fe_q) in enumerate(items):
+        det = LoopDetector(lc, cfg.matching, cfg.registration, odo.describer)
+        for n, (name_d, scan_d, fe_d) in enumerate(items):
+            if name_d != name_q:
+                det._store(n, 0.0, np.zeros(3), 0.0, det.context_of(scan_d, fe_d.eips),
+                           np.zeros(lc.rings, np.float32), fe_d.keypoints, fe_d.descriptors, det._voxelised(fe_d.eips))
+        query = dc.replace(scan_q, stamp=1e6)
+        found = det.add_keyframe(len(items) + q, query, fe_q.keypoints, fe_q.descriptors, fe_q.eips, np.zeros(3), 0.0)
+        tried += len(found)
+        accepted += sum(c.accepted for c in found)
+        for c in found:
+            best["inliers"] = max(best["inliers"], c.inliers)
+            best["overlap"] = max(best["overlap"], c.overlap)
+    return {"scans": len(items), "pairs_verified": tried, "accepted": accepted,
+            "max_inliers": best["inliers"], "max_overlap": best["overlap"]}
+
+
 def plot(path: Path, panels: list[dict[str, Any]]) -> None:
     from caelo_graph.viz import _figure, save_figure
 
@@ -169,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--kitti-root", help="also every KITTI sequence under this root (default: the bundled sample)")
     ap.add_argument("--kiss-slam", help="kiss_slam_pipeline executable (default: on PATH)")
+    ap.add_argument("--no-cross", action="store_true",
+                    help="skip the cross-sequence check (every KITTI sequence's scans verified against the others')")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for our runs")
     a = ap.parse_args(argv)
     if a.out.exists() and any(a.out.iterdir()):
@@ -224,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
                                      "ate_loops_m": ate(seq.gt_poses, result.poses),
                                      **loop_scores(result, seq.gt_poses, seq.stamps),
                                      "loop_stats": result.loop_stats}
+        kitti_seqs = [KittiSequence(root, name) for name in names]
+        if len(kitti_seqs) > 1 and not a.no_cross:
+            print("[KITTI] cross-sequence candidates...", file=sys.stderr, flush=True)
+            report["cross_sequence"] = cross_sequence(kitti_seqs, cfg)
     if panels:
         plot(a.out / "eval_loops.png", panels)
     (a.out / "eval_loops.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
@@ -245,6 +289,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{pct(rec['same']['recall']):>6} {rec['same']['found']}/{rec['same']['revisits']:<2}"
               f"{pct(rec['opposite']['recall']):>5} {rec['opposite']['found']}/{rec['opposite']['revisits']:<2}"
               f"{v['loop_stats']['ms_per_frame']:>9.1f}{kate:>15}{str(ks.get('closures', '-')):>9}")
+    if "cross_sequence" in report:
+        x = report["cross_sequence"]
+        print(f"KITTI cross-sequence (wrong on purpose): {x['accepted']} of {x['pairs_verified']} pairs accepted "
+              f"({x['scans']} scans; best wrong pair: {x['max_inliers']} inliers, overlap {x['max_overlap']:.2f})")
     for key, v in report["drives"].items():
         if "note" in v["kiss_slam"]:
             print(f"KISS-SLAM on {key}: {v['kiss_slam']['note']}")
