@@ -132,7 +132,9 @@ def run_kiss_slam(exe: str | None, root: Path, name: str, work: Path, gt_lidar: 
 def cross_sequence(seqs: list, cfg: PipelineConfig, per_seq: int = 3) -> dict[str, Any]:
     """Wrong candidates on purpose: ``per_seq`` scans of every KITTI sequence, each verified against
     every scan of the other sequences (retrieval and the position prior bypassed: every pair is a
-    candidate). Different places, so every acceptance is a false loop."""
+    candidate). Different places, so every acceptance is a false loop. The inlier gate is lowered to 3
+    so that every pair also reaches the ICP: ``accepted`` counts the pairs that pass every default
+    threshold, ``without_inlier_gate`` those that pass all but the inlier count."""
     import dataclasses as dc
 
     from caelo_graph.loops import LoopDetector
@@ -140,13 +142,13 @@ def cross_sequence(seqs: list, cfg: PipelineConfig, per_seq: int = 3) -> dict[st
 
     odo = Odometry(cfg)
     lc = dc.replace(cfg.loops, skip_recent_s=0.0, prior_radius_m=1e9, max_context_distance=1.0,
-                    retrieval_candidates=10**6, verify_candidates=10**6)
+                    retrieval_candidates=10**6, verify_candidates=10**6, min_inliers=3)
     items = []
     for seq in seqs:
         for i in np.linspace(0, len(seq) - 1, min(per_seq, len(seq))).astype(int):
             scan = seq[int(i)]
             items.append((seq.name, scan, odo.front_end(scan)))
-    accepted, tried, best = 0, 0, {"inliers": 0, "overlap": 0.0}
+    accepted, loose, tried, best = 0, 0, 0, {"inliers": 0, "overlap": 0.0}
     for q, (name_q, scan_q, fe_q) in enumerate(items):
         det = LoopDetector(lc, cfg.matching, cfg.registration, odo.describer)
         for n, (name_d, scan_d, fe_d) in enumerate(items):
@@ -156,11 +158,12 @@ def cross_sequence(seqs: list, cfg: PipelineConfig, per_seq: int = 3) -> dict[st
         query = dc.replace(scan_q, stamp=1e6)
         found = det.add_keyframe(len(items) + q, query, fe_q.keypoints, fe_q.descriptors, fe_q.eips, np.zeros(3), 0.0)
         tried += len(found)
-        accepted += sum(c.accepted for c in found)
+        accepted += sum(c.accepted and c.inliers >= cfg.loops.min_inliers for c in found)
+        loose += sum(c.accepted for c in found)
         for c in found:
             best["inliers"] = max(best["inliers"], c.inliers)
             best["overlap"] = max(best["overlap"], c.overlap)
-    return {"scans": len(items), "pairs_verified": tried, "accepted": accepted,
+    return {"scans": len(items), "pairs_verified": tried, "accepted": accepted, "without_inlier_gate": loose,
             "max_inliers": best["inliers"], "max_overlap": best["overlap"]}
 
 
@@ -291,8 +294,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{v['loop_stats']['ms_per_frame']:>9.1f}{kate:>15}{str(ks.get('closures', '-')):>9}")
     if "cross_sequence" in report:
         x = report["cross_sequence"]
-        print(f"KITTI cross-sequence (wrong on purpose): {x['accepted']} of {x['pairs_verified']} pairs accepted "
-              f"({x['scans']} scans; best wrong pair: {x['max_inliers']} inliers, overlap {x['max_overlap']:.2f})")
+        print(f"KITTI cross-sequence (wrong on purpose): {x['accepted']} of {x['pairs_verified']} pairs accepted, "
+              f"{x['without_inlier_gate']} without the inlier gate ({x['scans']} scans; most inliers "
+              f"{x['max_inliers']}, highest ICP overlap {x['max_overlap']:.2f})")
     for key, v in report["drives"].items():
         if "note" in v["kiss_slam"]:
             print(f"KISS-SLAM on {key}: {v['kiss_slam']['note']}")
