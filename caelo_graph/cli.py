@@ -390,5 +390,24 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The console script (and ``python -m caelo_graph.cli``): :func:`main`, then the process ends
+    without the interpreter's teardown. With torch loaded that teardown (freeing ~200k objects
+    module by module, then torch's C++ registries) takes ~0.5 s of a one-frame run (issue 11).
+    The atexit handlers still run and the streams are flushed; main() itself, as called by
+    tests and scripts, returns as before."""
+    import atexit
+    import os
+
+    code = main()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

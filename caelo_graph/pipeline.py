@@ -229,7 +229,9 @@ class Odometry:
         from caelo_graph.keyframes import KeyframeSelector
         from caelo_graph.stages import build_describer, build_detector
 
-        # Imported here, not in the first frame: registration imports Open3D (~0.5 s).
+        # Imported here, not in the first frame's worker threads. Open3D (~0.6 s) is not: the
+        # registration imports it at the first keyframe ICP, which a one-frame run never reaches
+        # (its ground extraction is numpy).
         import caelo_graph.matching  # noqa: F401
         import caelo_graph.registration  # noqa: F401
 

@@ -39,16 +39,18 @@ Iteration stops at ``max_iterations``, when the update falls below 1e-6 rad and 
 fewer than ``min_correspondences`` EIP pairs survive the threshold (then the last pose is kept).
 
 Open3D objects are created and consumed here only; the public API takes and returns numpy.
+Open3D (~0.6 s to import) is imported on first use, by the ICP (:func:`icp_decaying`) and
+:func:`voxel_downsample`: the ground extraction is numpy (:func:`voxel_centroids`), so that a run
+that never refines a keyframe edge (a one-frame run) never loads it.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import open3d as o3d
 
 from caelo_graph import se3
 from caelo_graph.config import RegistrationConfig
@@ -56,6 +58,9 @@ from caelo_graph.errors import GeometryError
 from caelo_graph.information import information_from_correspondences
 from caelo_graph.projection import MAX_RANGE_M, in_range
 from caelo_graph.types import Edge
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +111,8 @@ def _drop_far(a: np.ndarray, name: str) -> np.ndarray:
 def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
     """(N, 3) -> Open3D cloud. Open3D refuses read-only arrays (memory maps, frozen fixtures):
     those are copied, writable float64 C arrays are passed as they are."""
+    import open3d as o3d
+
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.require(points, np.float64, ["C", "W"])))
 
 
@@ -113,25 +120,90 @@ def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
 _O3D_MAX_VOXELS = 2**31 - 1
 
 
+def _bounds(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) per-axis minimum and maximum of (N, 3) ``pts``, column by column (numpy's axis-0
+    reduction of an (N, 3) array is ~10x slower)."""
+    lo = np.array([pts[:, c].min() for c in range(3)])
+    hi = np.array([pts[:, c].max() for c in range(3)])
+    return lo, hi
+
+
+def _check_voxel_grid(lo: np.ndarray, hi: np.ndarray, voxel_m: float, name: str) -> float:
+    """``voxel_m`` as a float, after the checks of Open3D's voxel grid over the bounds ``lo``,
+    ``hi`` of a cloud: ``voxel_m > 0``, and no more than 2^31 - 1 voxels along an axis
+    (GeometryError otherwise)."""
+    if not voxel_m > 0:
+        raise GeometryError(f"{name}: voxel_m must be > 0, got {voxel_m}")
+    with np.errstate(over="ignore"):
+        extent = float(np.max(hi - lo)) / float(voxel_m)
+    if not extent + 2.0 < _O3D_MAX_VOXELS:  # Open3D pads the grid by half a voxel each side
+        raise GeometryError(
+            f"{name}: the cloud spans {extent:.3g} voxels of {voxel_m} m along an axis, "
+            f"more than Open3D's voxel grid can index ({_O3D_MAX_VOXELS})"
+        )
+    return float(voxel_m)
+
+
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """(N, 3) float64 -> (M, 3) float64 voxel-grid centroids (Open3D), metres, same frame.
+    """(N, 3) float64 -> (M, 3) float64 voxel-grid centroids (Open3D), metres, same frame, in the
+    order of Open3D's hash map (:func:`voxel_centroids` gives the same points in numpy, sorted).
 
     Raises GeometryError (instead of Open3D's RuntimeError) when the cloud spans more than
-    2^31 - 1 voxels along an axis; :func:`extract_ground` never passes such a cloud.
+    2^31 - 1 voxels along an axis.
     """
     pts = _check_cloud(points, "voxel_downsample: points")
     if len(pts) == 0:
         return pts.reshape(0, 3)
-    if not voxel_m > 0:
-        raise GeometryError(f"voxel_downsample: voxel_m must be > 0, got {voxel_m}")
-    with np.errstate(over="ignore"):
-        extent = float(np.max(pts.max(axis=0) - pts.min(axis=0))) / float(voxel_m)
-    if not extent + 2.0 < _O3D_MAX_VOXELS:  # Open3D pads the grid by half a voxel each side
-        raise GeometryError(
-            f"voxel_downsample: the cloud spans {extent:.3g} voxels of {voxel_m} m along an axis, "
-            f"more than Open3D's voxel grid can index ({_O3D_MAX_VOXELS})"
-        )
-    return np.asarray(_pcd(pts).voxel_down_sample(float(voxel_m)).points, dtype=np.float64)
+    v = _check_voxel_grid(*_bounds(pts), voxel_m, "voxel_downsample")
+    return np.asarray(_pcd(pts).voxel_down_sample(v).points, dtype=np.float64)
+
+
+def voxel_centroids(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(N, 3) float64 -> (M, 3) float64 voxel-grid centroids in numpy: the points of
+    :func:`voxel_downsample` (Open3D's ``voxel_down_sample``), bit for bit, sorted by voxel index.
+
+    Open3D's grid and arithmetic: the grid starts half a voxel below the cloud's minimum, point p
+    falls in voxel ``floor((p - (min - voxel_m / 2)) / voxel_m)``, and a voxel's point is the sum
+    of its points (in input order, as ``np.bincount`` adds them) divided by their count. Only the
+    order differs: Open3D returns its hash map's order, this the lexicographic (i, j, k) order, which
+    depends on the points alone. Raises GeometryError as :func:`voxel_downsample` does.
+    """
+    pts = _check_cloud(points, "voxel_centroids: points")
+    if len(pts) == 0:
+        return pts.reshape(0, 3)
+    lo, hi = _bounds(pts)
+    return _voxel_centroids(pts, lo, _check_voxel_grid(lo, hi, voxel_m, "voxel_centroids"))
+
+
+def _voxel_centroids(pts: np.ndarray, lo: np.ndarray, v: float) -> np.ndarray:
+    """:func:`voxel_centroids` of checked, finite, non-empty (N, 3) float64 ``pts`` whose per-axis
+    minimum is ``lo``."""
+    q = pts - (lo - v * 0.5)  # >= 0: the grid's origin is at or below every point
+    q /= v
+    ijk = q.astype(np.int64)  # truncation = floor for q >= 0
+    n = [int(ijk[:, c].max()) + 1 for c in range(3)]
+    if n[0] * n[1] * n[2] < 2**63:  # one int64 key, in (i, j, k) order
+        keys = ijk[:, 0] * (n[1] * n[2])
+        keys += ijk[:, 1] * n[2]
+        keys += ijk[:, 2]
+        order = np.argsort(keys)
+        sorted_keys = keys[order]
+        first = np.empty(len(keys), bool)  # first point of a voxel in key order
+        first[0] = True
+        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+        voxel = np.cumsum(first)
+        voxel -= 1
+        inverse = np.empty(len(keys), np.int64)
+        inverse[order] = voxel
+        counts = np.diff(np.append(np.flatnonzero(first), len(keys)))
+    else:
+        _, inverse, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.reshape(-1)
+    out = np.empty((len(counts), 3), np.float64)
+    for c in range(3):
+        out[:, c] = np.bincount(inverse, weights=pts[:, c], minlength=len(counts))
+    out /= counts[:, None]
+    return out
 
 
 def extract_ground(
@@ -144,9 +216,10 @@ def extract_ground(
     The points with ``z < z_max_m`` (``RegistrationConfig.ground_z_max_m``, default -1.2 m: the
     KITTI sensor is 1.73 m high) within
     :data:`~caelo_graph.projection.MAX_RANGE_M` (1 km) of the sensor, voxel-grid downsampled at
-    ``voxel_m`` (``RegistrationConfig.ground_voxel_m``). Points that are not finite or lie beyond
-    that range are dropped (a corrupt scan may hold them): they are no ground, and one of them
-    would stretch the voxel grid past what Open3D can index. A scan with no such point gives (0, 3).
+    ``voxel_m`` (``RegistrationConfig.ground_voxel_m``) by :func:`voxel_centroids` (Open3D's
+    centroids, in numpy: the front end does not load Open3D). Points that are not finite or lie
+    beyond that range are dropped (a corrupt scan may hold them): they are no ground, and one of
+    them would stretch the voxel grid. A scan with no such point gives (0, 3).
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -154,11 +227,17 @@ def extract_ground(
     ok = in_range(pts)
     with np.errstate(invalid="ignore"):
         ok &= pts[:, 2] < z_max_m
-    return voxel_downsample(pts[ok], voxel_m)
+    ground = pts[ok]  # finite (in range)
+    if len(ground) == 0:
+        return ground.reshape(0, 3)
+    lo, hi = _bounds(ground)
+    return _voxel_centroids(ground, lo, _check_voxel_grid(lo, hi, voxel_m, "extract_ground"))
 
 
 def _normals(points: np.ndarray, radius_m: float) -> np.ndarray:
     """(G, 3) unit normals (Open3D PCA on <= 20 neighbours within ``radius_m``), oriented to +z."""
+    import open3d as o3d
+
     pc = _pcd(points)
     pc.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius_m), max_nn=NORMAL_MAX_NN)
@@ -172,14 +251,15 @@ class _Index:
     """Nearest-neighbour index over a fixed (M, 3) cloud (Open3D core NNS)."""
 
     def __init__(self, points: np.ndarray) -> None:
-        self._nns = o3d.core.nns.NearestNeighborSearch(
-            o3d.core.Tensor(np.ascontiguousarray(points))
-        )
+        import open3d as o3d
+
+        self._tensor = o3d.core.Tensor
+        self._nns = o3d.core.nns.NearestNeighborSearch(self._tensor(np.ascontiguousarray(points)))
         self._nns.knn_index()
 
     def nearest(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(Q,) int64 index and (Q,) float64 squared distance of each query's nearest point."""
-        idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(query)), 1)
+        idx, d2 = self._nns.knn_search(self._tensor(np.ascontiguousarray(query)), 1)
         return idx.numpy()[:, 0].astype(np.int64), d2.numpy()[:, 0].astype(np.float64)
 
 

@@ -28,8 +28,12 @@ simulated drive unless 0) it reports:
   numba kernel and oneDNN kernel shape is compiled by then, as in a long sequence after its first
   frames), and without them (``CAELO_GRAPH_NUMBA=0``: the numpy / torch paths they replaced, the
   "before"), with the same poses; ``on`` / ``off`` run one of them;
-- the start-up of a one-frame ``caelo-graph odom`` run on the first scan, whole process (twice:
-  the first run may find the OS file cache cold; ``--no-startup`` skips it), and its peak RSS;
+- the start-up of a one-frame ``caelo-graph odom`` run on the first scan, whole process, and its
+  peak RSS: one cold run, then ``--startup-runs`` warm ones (median, min-max). Cold here means the
+  first such process of the benchmark, with an empty numba cache (``NUMBA_CACHE_DIR`` a new empty
+  folder); the OS file cache is left as it is (dropping it needs root and disturbs other work), so
+  files read by the benchmark before are cached. Warm: the next runs, numba cache as the cold run
+  left it. ``--no-startup`` skips them;
 - a summary table: frames/s, the ratio to KISS-ICP in the same run, start-up, peak RSS;
 - the peers on the same scans, in the same process: KISS-ICP (default config) frames/s and ATE;
   Open3D FPFH + RANSAC frames/s, success rate, inlier ratio on the pairs (i, i+k), k = 1..K
@@ -252,9 +256,12 @@ def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any
     return res
 
 
-def one_frame_startup(seq: Any, args: argparse.Namespace, runs: int = 2) -> dict[str, Any]:
+def one_frame_startup(seq: Any, args: argparse.Namespace, warm_runs: int = 3) -> dict[str, Any]:
     """Wall seconds and peak RSS of whole ``caelo-graph odom`` processes on the first scan of
-    ``seq`` (``--frames A:A+1``), ``runs`` times in a row: the first may meet a cold OS file cache."""
+    ``seq`` (``--frames A:A+1``): one cold run, then ``warm_runs`` warm ones (see the module
+    docstring for what cold means here)."""
+    import shutil
+    import statistics
     import subprocess
     import tempfile
 
@@ -270,29 +277,54 @@ def one_frame_startup(seq: Any, args: argparse.Namespace, runs: int = 2) -> dict
     for kv in args.set:
         data += ["--set", kv]
     # The child reports its own peak RSS (VmHWM of its address space: ru_maxrss of a child would
-    # count the benchmark's pages that the fork shared with it).
-    report = ("import sys, runpy\n"
-              "try:\n    runpy.run_module('caelo_graph.cli', run_name='__main__', alter_sys=True)\n"
-              "finally:\n"
-              "    hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')]\n"
-              "    sys.stderr.write('\\n' + (hwm[0] if hwm else 'VmHWM: 0 kB\\n'))\n")
+    # count the benchmark's pages that the fork shared with it), from an atexit handler: it runs
+    # last, also when the command ends the process without the interpreter's teardown.
+    report = ("import atexit, runpy, sys\n"
+              "def hwm():\n"
+              "    lines = [l for l in open('/proc/self/status') if l.startswith('VmHWM')]\n"
+              "    sys.stderr.write('\\n' + (lines[0] if lines else 'VmHWM: 0 kB\\n'))\n"
+              "    sys.stderr.flush()\n"
+              "atexit.register(hwm)\n"
+              "runpy.run_module('caelo_graph.cli', run_name='__main__', alter_sys=True)\n")
     times: list[float] = []
     rss: list[float] = []
-    for _ in range(runs):
-        with tempfile.TemporaryDirectory() as tmp:
-            args_ = ["odom", *data, "--frames", f"{a}:{a + 1}", "--no-progress", "--out", str(Path(tmp) / "o")]
-            t0 = time.perf_counter()
-            proc = subprocess.run([sys.executable, "-c", report, *args_], stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.PIPE, text=True, check=False)
-            dt = time.perf_counter() - t0
-            err = proc.stderr.strip().splitlines()
-            if proc.returncode != 0:
-                return {"error": next((e for e in reversed(err) if not e.startswith("VmHWM")), f"exit {proc.returncode}")}
-            times.append(dt)
-            hwm = [e for e in err if e.startswith("VmHWM")]
-            rss.append(float(hwm[-1].split()[1]) / 1024.0 if hwm else float("nan"))
-    return {"seconds": times, "command": "caelo-graph " + " ".join(shlex.quote(c) for c in args_[:-1]) + " DIR",
+    numba_cache = tempfile.mkdtemp(prefix="caelo-startup-numba-")  # empty: the cold run's
+    env = {**os.environ, "NUMBA_CACHE_DIR": numba_cache}
+    try:
+        for _ in range(1 + max(0, warm_runs)):
+            with tempfile.TemporaryDirectory() as tmp:
+                args_ = ["odom", *data, "--frames", f"{a}:{a + 1}", "--no-progress", "--out", str(Path(tmp) / "o")]
+                t0 = time.perf_counter()
+                proc = subprocess.run([sys.executable, "-c", report, *args_], stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.PIPE, text=True, check=False, env=env)
+                dt = time.perf_counter() - t0
+                err = proc.stderr.strip().splitlines()
+                if proc.returncode != 0:
+                    return {"error": next((e for e in reversed(err) if e.strip() and not e.startswith("VmHWM")),
+                                          f"exit {proc.returncode}")}
+                times.append(dt)
+                hwm = [e for e in err if e.startswith("VmHWM")]
+                rss.append(float(hwm[-1].split()[1]) / 1024.0 if hwm else float("nan"))
+    finally:
+        shutil.rmtree(numba_cache, ignore_errors=True)
+    warm = times[1:]
+    return {"seconds": times, "cold_s": times[0], "warm_s": warm,
+            "warm_median_s": statistics.median(warm) if warm else None,
+            "warm_min_s": min(warm) if warm else None, "warm_max_s": max(warm) if warm else None,
+            "cold_means": "first run, empty numba cache (NUMBA_CACHE_DIR), OS file cache as it was",
+            "command": "caelo-graph " + " ".join(shlex.quote(c) for c in args_[:-1]) + " DIR",
             "peak_rss_mb": rss}
+
+
+def startup_text(su: dict[str, Any]) -> str:
+    """The start-up figures in one line: cold, then warm median (min-max, runs)."""
+    if "cold_s" not in su:
+        return su.get("error", "n/a")
+    text = f"cold {su['cold_s']:.2f} s"
+    if su.get("warm_s"):
+        text += (f", warm median {su['warm_median_s']:.2f} s ({su['warm_min_s']:.2f}-{su['warm_max_s']:.2f}, "
+                 f"{len(su['warm_s'])} runs)")
+    return text
 
 
 def _f(v: Any, spec: str) -> str:
@@ -344,7 +376,7 @@ def print_summary(res: dict[str, Any]) -> None:
     """The before/after table: frames/s, ratio to KISS-ICP (same run), start-up, peak RSS, ATE."""
     kiss = res.get("kiss_icp", {}).get("frames_per_second")
     su = res.get("startup", {})
-    start = (" / ".join(f"{t:.2f}" for t in su["seconds"]) + " s") if "seconds" in su else su.get("error", "n/a")
+    start = startup_text(su)
     print(f"\n{'':<24} {'frames/s':>9} {'after 1st':>9} {'sustained':>9} {'/ KISS-ICP':>10} {'peak RSS MB':>12} {'ATE m':>7}")
     for key, name in (("ours_numpy", "ours, numpy/torch paths"), ("ours", "ours, compiled kernels"),
                       ("ours_warm", "ours, kernels, warm")):
@@ -380,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kernels", choices=["both", "on", "off"], default="both",
                     help="our odometry with the numba kernels, without (CAELO_GRAPH_NUMBA=0), or both (default)")
     ap.add_argument("--no-startup", action="store_true", help="skip the one-frame start-up runs")
+    ap.add_argument("--startup-runs", type=int, default=3,
+                    help="warm one-frame start-up runs after the cold one (default 3)")
     ap.add_argument("--json", default=None, help="write all figures here")
     args = ap.parse_args(argv)
 
@@ -415,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
         res = bench_dataset(seq, cfg if seq.name != "synthetic" else scfg, args)
         if not args.no_startup:
             print(f"[{seq.name}] one-frame start-up ...", file=sys.stderr, flush=True)
-            res["startup"] = one_frame_startup(seq, args)
+            res["startup"] = one_frame_startup(seq, args, args.startup_runs)
         report["datasets"][f"{seq.name}"] = res
         print_report(res)
     report["peak_rss_mb"] = peak_rss_mb()

@@ -15,6 +15,7 @@ from caelo_graph.registration import (
     icp_decaying,
     refine_keyframe_edge,
     threshold_schedule,
+    voxel_centroids,
     voxel_downsample,
 )
 
@@ -155,3 +156,68 @@ def test_icp_converges_on_real_kitti_pair(kitti_pair):
     dt, dr = _pose_error(gt, e.T_i_j)
     assert dt < 0.05 and dr < 0.2, (dt, dr)
     assert np.all(np.linalg.eigvalsh(e.information) > 0)
+
+
+def _rows(a: np.ndarray) -> np.ndarray:
+    """The rows of ``a`` in lexicographic order (to compare point sets bit for bit)."""
+    return a[np.lexsort(a.T[::-1])]
+
+
+@pytest.mark.parametrize("voxel_m", [0.05, 0.2, 0.5, 1.0 / 3.0, 7.0])
+def test_voxel_centroids_are_open3d_points_bit_for_bit(voxel_m):
+    """The numpy voxel grid of the ground extraction gives Open3D's ``voxel_down_sample`` points,
+    bit for bit (same grid, same sums and divisions), sorted by voxel index instead of Open3D's
+    hash-map order; points on voxel faces and repeated points included."""
+    rng = np.random.default_rng(int(voxel_m * 1000))
+    for trial in range(12):
+        n = int(rng.integers(1, 4000))
+        pts = rng.normal(size=(n, 3)) * rng.uniform(0.1, 60.0, 3) + rng.uniform(-500, 500, 3)
+        if trial % 3 == 0:  # on the faces of the voxel grid
+            pts = np.round(pts / voxel_m) * voxel_m
+        if trial % 4 == 0:  # repeated points
+            pts = np.concatenate([pts, pts[: n // 2]])
+        got = voxel_centroids(pts, voxel_m)
+        ref = voxel_downsample(pts, voxel_m)
+        assert got.shape == ref.shape and got.dtype == np.float64
+        np.testing.assert_array_equal(_rows(got), _rows(ref))
+        # Sorted by voxel index (i, j, k) of Open3D's grid.
+        ijk = np.floor((got - (pts.min(axis=0) - voxel_m * 0.5)) / voxel_m).astype(np.int64)
+        np.testing.assert_array_equal(ijk, _rows(ijk))
+        assert len(np.unique(ijk, axis=0)) == len(ijk)
+
+
+def test_voxel_centroids_edge_cases():
+    assert voxel_centroids(np.zeros((0, 3)), 0.5).shape == (0, 3)
+    np.testing.assert_array_equal(voxel_centroids(np.array([[1.0, -2.0, 3.0]]), 0.5), [[1.0, -2.0, 3.0]])
+    frozen = np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)
+    frozen.setflags(write=False)  # read-only float32 input is fine
+    np.testing.assert_array_equal(_rows(voxel_centroids(frozen, 0.3)), _rows(voxel_downsample(frozen, 0.3)))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(GeometryError):
+            voxel_centroids(np.ones((3, 3)), bad)
+    wide = np.array([[0.0, 0.0, 0.0], [1e6, 0.0, 0.0]])  # more voxels than Open3D's grid indexes
+    for f in (voxel_centroids, voxel_downsample):
+        with pytest.raises(GeometryError, match="voxel grid"):
+            f(wide, 1e-4)
+    with pytest.raises(GeometryError):
+        voxel_centroids(np.array([[0.0, np.nan, 0.0]]), 0.5)
+    # A grid of more than 2^63 voxels in all (one int64 key no longer fits): the same points.
+    rng = np.random.default_rng(5)
+    sparse = np.concatenate([rng.uniform(-5e5, 5e5, size=(200, 3)), rng.normal(size=(300, 3)) * 1e-3])
+    got = voxel_centroids(sparse, 1e-3)
+    np.testing.assert_array_equal(_rows(got), _rows(voxel_downsample(sparse, 1e-3)))
+    ijk = np.floor((got - (sparse.min(axis=0) - 0.5e-3)) / 1e-3).astype(np.int64)
+    np.testing.assert_array_equal(ijk, _rows(ijk))
+
+
+def test_extract_ground_is_open3d_ground_on_a_kitti_scan(sample_scan):
+    """extract_ground (numpy) = Open3D's voxel grid of the same ground points, as a set."""
+    from caelo_graph.projection import in_range
+
+    pts = np.asarray(sample_scan.points, dtype=np.float64)
+    cfg = RegistrationConfig()
+    ground = extract_ground(sample_scan.points, cfg.ground_voxel_m, cfg.ground_z_max_m)
+    keep = in_range(pts) & (pts[:, 2] < cfg.ground_z_max_m)
+    ref = voxel_downsample(pts[keep], cfg.ground_voxel_m)
+    assert len(ground) > 1000
+    np.testing.assert_array_equal(_rows(ground), _rows(ref))

@@ -13,6 +13,7 @@ voxel map, :mod:`caelo_graph.io.maps`); ``keyframes.txt``, ``config.yaml``, ``me
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import sys
 from pathlib import Path
@@ -105,6 +106,10 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
 
     def on_start(folder: Path) -> None:
         nonlocal bar
+        # Start-up is over (torch, the models, the data): those objects live as long as the run.
+        # Out of the collector's sight from here on, then collection resumes (see gc.disable below).
+        gc.freeze()
+        gc.enable()
         print(f"caelo-graph odom: sequence {seq.name}, {len(seq)} scans, back end {cfg.backend.kind} "
               f"-> {folder}", file=sys.stderr)
         bar = bar_cls(len(seq), "odom", "frame", not args.no_progress)
@@ -115,6 +120,9 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
             viewer.log_frame(index, state["odometry"], state.get("scan"))
             last["odometry"] = state["odometry"]
 
+    # No collection during the start-up's imports (~1M long-lived objects: three full collections,
+    # ~0.3 s of a one-frame run, issue 11); on_start freezes them and turns it back on.
+    gc.disable()
     with StopSignals() as stop:
         try:
             run = run_to_folder(
@@ -123,6 +131,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
                 on_start=on_start, on_frame=on_frame, should_stop=lambda: stop.requested,
             )
         finally:
+            gc.enable()
             if bar is not None:
                 bar.close()
             if viewer is not None:

@@ -1,0 +1,65 @@
+"""Start-up of a one-frame run (issue 11): imports stay lazy.
+
+A one-frame ``caelo-graph odom`` needs torch (the CAEs) and matplotlib (trajectory.png). It must
+not load Open3D (only the keyframe ICP uses it; the ground extraction is numpy), numba (the kernels
+start with a run's second scan), gtsam (the graph back end; the default is backward) or torch's
+compiler stack. Checked in a fresh process through ``sys.modules``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from caelo_graph.io.kitti import SAMPLE_ROOT
+
+#: Loaded only where used; a one-frame run uses none of them.
+NOT_LOADED = ("open3d", "numba", "gtsam", "torch._dynamo", "torch._inductor", "matplotlib.pyplot")
+#: What a one-frame run does load (so that the check above is not vacuous).
+LOADED = ("torch", "matplotlib.figure", "caelo_graph.registration", "caelo_graph.description")
+
+# The modules are listed by an atexit handler: it runs last, also if the command ends the process
+# without the interpreter's teardown.
+_RUN = """
+import atexit, json, runpy, sys
+def modules():
+    print("MODULES " + json.dumps(sorted(sys.modules)), flush=True)
+atexit.register(modules)
+runpy.run_module("caelo_graph.cli", run_name="__main__", alter_sys=True)
+"""
+
+
+def _modules(stdout: str) -> set[str]:
+    line = next(x for x in stdout.splitlines() if x.startswith("MODULES "))
+    return set(json.loads(line[len("MODULES "):]))
+
+
+def test_one_frame_odom_loads_no_open3d_numba_or_gtsam(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, "-c", _RUN, "odom", "--kitti-root", str(SAMPLE_ROOT), "--seq", "00",
+         "--frames", "0:1", "--no-progress", "--out", str(out)],
+        capture_output=True, text=True, timeout=600, check=False,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    mods = _modules(res.stdout)
+    assert [m for m in LOADED if m not in mods] == []
+    assert [m for m in NOT_LOADED if m in mods] == []
+    # The outputs of a one-frame run are all there: the lazy paths did not skip any.
+    assert len((out / "poses.txt").read_text().splitlines()) == 1
+    for name in ("map.ply", "trajectory.png", "metrics.json", "config.yaml", "keyframes.txt"):
+        assert (out / name).stat().st_size > 0, name
+
+
+def test_ground_extraction_and_registration_import_no_open3d() -> None:
+    code = (
+        "import sys, numpy as np\n"
+        "from caelo_graph.registration import extract_ground, voxel_centroids\n"
+        "pts = np.random.default_rng(0).normal(size=(5000, 3)) * [20, 20, 1] - [0, 0, 1.7]\n"
+        "assert len(extract_ground(pts)) > 100 and len(voxel_centroids(pts, 0.3)) > 100\n"
+        "print(sorted(m for m in ('open3d', 'numba', 'torch') if m in sys.modules))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert res.stdout.strip() == "[]"
