@@ -222,11 +222,15 @@ class LoopClosure:
     rms_m: float
     context_distance: float
     yaw_deg: float
-    redescribed: bool
+    redescribed: bool  # the query was described again at the yaw hypothesis
 
 
 @dataclass
 class LoopStats:
+    """Running counts of a :class:`LoopDetector`: keyframes queried, candidates verified, second
+    descriptions, wall time in :meth:`LoopDetector.add_keyframe` (s), database bytes, and the
+    total ms per stage (context, search, describe, ransac, icp)."""
+
     queries: int = 0
     candidates: int = 0
     redescribed: int = 0

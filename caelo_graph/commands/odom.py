@@ -115,7 +115,9 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         bar = bar_cls(len(seq), "odom", "frame", not args.no_progress)
 
     def on_frame(index: int, state: dict[str, Any]) -> None:
-        bar.update(1, kf=state["keyframes"], failed=state["failed"])
+        loops = getattr(state["odometry"], "loops", None)
+        extra = {"loops": len(loops.accepted)} if loops is not None else {}
+        bar.update(1, kf=state["keyframes"], failed=state["failed"], **extra)
         if viewer is not None:
             viewer.log_frame(index, state["odometry"], state.get("scan"))
             last["odometry"] = state["odometry"]
