@@ -104,6 +104,8 @@ class MatchingConfig:
     refine_iterations: int = 10
     seed: int = 0
     point_sigma_floor_m: float = 0.05
+    max_step_change_m: float = 0.3  # refuse a RANSAC step this far off the prediction (0: off; pipeline)
+    max_step_change_deg: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -328,6 +330,8 @@ _RULES: dict[str, _Range] = {
     "matching.refine_iterations": _NON_NEGATIVE,
     "matching.seed": _NON_NEGATIVE,  # np.random.default_rng refuses negative seeds
     "matching.point_sigma_floor_m": _POSITIVE,  # a zero sigma is an infinite information
+    "matching.max_step_change_m": _NON_NEGATIVE,  # 0: off
+    "matching.max_step_change_deg": _NON_NEGATIVE,
     "keyframes.min_gap": _AT_LEAST_1,
     "keyframes.max_gap": _AT_LEAST_1,
     "registration.initial_threshold_m": _POSITIVE,

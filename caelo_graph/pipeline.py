@@ -249,6 +249,7 @@ class Odometry:
         self.keyframe_edges: dict[int, Edge] = {}  # refined (k_prev, k), keyed by k
         self.rejected: list[tuple[int, int]] = []
         self.last_motion = np.eye(4)
+        self._plausible_steps = 0  # RANSAC steps accepted so far
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
         self.travelled_m: list[float] = []  # odometry path length up to each frame
@@ -383,13 +384,36 @@ class Odometry:
             self.cfg.matching, self.rng,
         )
         self.timer.add("match_ransac", t)
+        if edge.success and self._implausible_step(edge.T_i_j, j):
+            self.marks.failed.append(j)
+            self.marks.mark(j, "implausible_step")
+            return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
         if edge.success:
             self.last_motion = edge.T_i_j
+            self._plausible_steps += 1
             return edge
         self.marks.failed.append(j)
         self.marks.mark(j, "ransac_failed")
         log.warning("frame %d: RANSAC failed, constant-velocity prediction", j)
         return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
+
+    def _implausible_step(self, T: np.ndarray, j: int) -> bool:
+        """``matching.max_step_change_m`` / ``_deg`` (0: off): a RANSAC step that differs from the
+        last accepted one (the constant-velocity prediction) by more than this is refused, once
+        a step has been accepted. A vehicle's step changes by ~0.1 m a frame at 1 g and 10 Hz; a
+        step far off is a match to similar-looking structure (a scene symmetric about an axis,
+        such as a circular turnaround, gives a near-identity step while the car moves)."""
+        mc = self.cfg.matching
+        if self._plausible_steps == 0 or (mc.max_step_change_m <= 0 and mc.max_step_change_deg <= 0):
+            return False
+        d = se3.relative(self.last_motion, T)
+        moved = float(np.linalg.norm(d[:3, 3]))
+        turned = float(np.degrees(se3.rotation_angle(d[:3, :3])))
+        if (0 < mc.max_step_change_m < moved) or (0 < mc.max_step_change_deg < turned):
+            log.warning("frame %d: RANSAC step %.2f m / %.2f deg off the prediction; constant-velocity "
+                        "prediction instead", j, moved, turned)
+            return True
+        return False
 
     def _close_keyframe(self, k: int) -> None:
         """Keyframe k is decided: refine (k_prev, k) by EIP ICP (eq. 7), then forget what k ends."""

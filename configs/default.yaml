@@ -40,6 +40,8 @@ matching:
   refine_iterations: 10
   seed: 0
   point_sigma_floor_m: 0.05
+  max_step_change_m: 0.3
+  max_step_change_deg: 2.0
 keyframes:
   max_gap: 20
   min_gap: 1
