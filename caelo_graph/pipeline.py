@@ -176,6 +176,10 @@ class RunResult:
 
 
 _NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
+#: After this many steps refused in a row the next RANSAC step is taken as it is: the gate must not
+#: lock the odometry on a prediction that the motion has left (the prediction follows the one-step
+#: keyframe ICP edges of the refused frames meanwhile).
+MAX_REFUSED_IN_A_ROW = 10
 
 
 def scan_digest(points: np.ndarray) -> tuple[int, float]:
@@ -250,6 +254,7 @@ class Odometry:
         self.rejected: list[tuple[int, int]] = []
         self.last_motion = np.eye(4)
         self._plausible_steps = 0  # RANSAC steps accepted so far
+        self._refused_in_a_row = 0  # consecutive steps refused by _implausible_step
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
         self.travelled_m: list[float] = []  # odometry path length up to each frame
@@ -384,13 +389,15 @@ class Odometry:
             self.cfg.matching, self.rng,
         )
         self.timer.add("match_ransac", t)
-        if edge.success and self._implausible_step(edge.T_i_j, j):
+        if edge.success and self._refused_in_a_row < MAX_REFUSED_IN_A_ROW and self._implausible_step(edge.T_i_j, j):
+            self._refused_in_a_row += 1
             self.marks.failed.append(j)
             self.marks.mark(j, "implausible_step")
             return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
         if edge.success:
             self.last_motion = edge.T_i_j
             self._plausible_steps += 1
+            self._refused_in_a_row = 0
             return edge
         self.marks.failed.append(j)
         self.marks.mark(j, "ransac_failed")
@@ -494,6 +501,10 @@ class Odometry:
             self.rejected.append((k0, k))
         else:
             self.keyframe_edges[k] = edge
+            if k - k0 == 1 and k == len(self.poses) - 1:
+                # A one-step keyframe edge (every refused or failed step is a keyframe): its ICP
+                # motion is the best prediction for the next step (see _implausible_step).
+                self.last_motion = edge.T_i_j
         self.timer.add("keyframe_icp", t)
 
     def _forget_before(self, k: int) -> None:
