@@ -365,12 +365,13 @@ def _derived(module: torch.nn.Module, tag: str, build: Callable[[], Any]) -> Any
 
     Keyed by the module's identity and every parameter's version counter (bumped by in-place
     updates such as an optimiser step or ``load_state_dict``), so inference reuses the result.
+    Built outside inference mode, so that what it builds can itself key a later ``_derived``.
     """
     key = (id(module), tag, tuple(p._version for p in module.parameters()))
     hit = _DERIVED.get(key)
     if hit is not None and hit[0] is module:
         return hit[1]
-    with torch.no_grad():
+    with torch.inference_mode(False), torch.no_grad():
         value = build()
     if len(_DERIVED) >= 16:
         _DERIVED.clear()
@@ -390,6 +391,37 @@ def _cached_bf16(encoder: Encoder3D) -> Encoder3D:
     (measured: 21 against 47 ms for the tail of 2,345 patches on 2 cores with AMX).
     """
     return _derived(encoder, "bfloat16", lambda: copy.deepcopy(encoder).to(torch.bfloat16).eval())
+
+
+def _fc1_channels_last(encoder: Encoder3D, channels: int, cells: tuple[int, ...]) -> torch.Tensor:
+    """Layer 7's weight (200, 2048) with its columns in the channels-last order (d, h, w, c) of
+    layer 5's output instead of Flatten's (c, d, h, w) (cached, see :func:`_derived`)."""
+    fc1 = encoder.fc1
+
+    def build() -> torch.Tensor:
+        w = fc1.weight.view(fc1.out_features, channels, *cells)
+        return w.permute(0, *range(2, 2 + len(cells)), 1).reshape(fc1.out_features, -1).contiguous()
+
+    return _derived(fc1, f"channels-last columns {channels} {cells}", build)
+
+
+def _tail2_inference(encoder: Encoder3D, p2: torch.Tensor) -> torch.Tensor:
+    """:meth:`Encoder3D.tail2` (Table 2 layers 5-8) for inference on a channels-last ``p2``
+    (B, 16, 4, 4, 4): the activations in place, and layer 6's Flatten read in the channels-last
+    memory order of layer 5's output, with layer 7's columns permuted to match
+    (:func:`_fc1_channels_last`), so that no (B, 2048) copy is made. The same function; the
+    sums of layer 7 run in another order (the bfloat16 path's codes move by ~1 bfloat16 ulp at
+    most, measured 2e-3). Used by both bfloat16 paths of :func:`encode_patches`.
+    """
+    relu = encoder.activation == "relu"
+    h = encoder.conv3(p2)
+    h = torch.relu_(h) if relu else torch.tanh_(h)
+    B, C = h.shape[0], h.shape[1]
+    flat = h.permute(0, *range(2, h.dim()), 1).reshape(B, -1)  # a view when h is channels-last
+    h = torch.nn.functional.linear(flat, _fc1_channels_last(encoder, C, tuple(h.shape[2:])), encoder.fc1.bias)
+    h = torch.relu_(h) if relu else torch.tanh_(h)
+    code = encoder.fc2(h)
+    return code if relu else torch.tanh_(code)
 
 
 def layer1_pooled(
@@ -560,7 +592,8 @@ def encode_patches(
             part = SparsePatches(uniq.patch[lo:hi] - a, uniq.slot[lo:hi], padded, uniq.size)
             if dtype == "bfloat16":
                 p1 = layer1_pooled(encoder, part, dev, torch.bfloat16)
-                z = _cached_bf16(encoder).tail(p1)
+                tail = _cached_bf16(encoder)
+                z = _tail2_inference(tail, tail.act(tail.pool(tail.conv2(p1))))
             else:
                 p1 = layer1_pooled(encoder, part, dev)
                 z = encoder.tail(p1)
@@ -623,7 +656,9 @@ def _encode_compiled(
                 pooled = np.empty((padded, 4, 4, 4, h.shape[-1]), dtype=np.int16)
                 kernels.pool_relu_bits(h.view(torch.int16).numpy(), pooled)
                 p2 = torch.from_numpy(pooled).view(torch.bfloat16).permute(0, 4, 1, 2, 3)
-                z = tail.tail2(p2)
+                z = _tail2_inference(tail, p2)
+            elif bf16:
+                z = _tail2_inference(tail, tail.act(tail.pool(tail.conv2(x))))
             else:
                 z = tail.tail(x)  # float32: torch's layers 3-8 (the exact path)
             codes[a:e] = z[: e - a].float().numpy()

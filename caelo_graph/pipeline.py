@@ -84,14 +84,28 @@ def _set_torch_threads(n: int) -> int:
     return before
 
 
+#: Scans queued to the front-end workers beyond one each. The consuming thread refines a keyframe
+#: edge by ICP (~0.3-0.5 s, one core) about every 10-20 frames; with only ``workers`` scans in
+#: flight the workers then finish theirs and wait, and a core idles. With this many more queued
+#: they go on through the next scans (measured on KITTI 00 frames 0-39, 2 cores: the CPU time used
+#: per wall second rose from ~1.4-1.7 to ~1.85 cores). The results do not depend on it.
+FRONT_END_LOOKAHEAD = 4
+
+
 def parallel_front_ends(
-    front_end: Callable[[Scan], FrontEnd], scans: Iterable[Scan], workers: int, threads: int
+    front_end: Callable[[Scan], FrontEnd],
+    scans: Iterable[Scan],
+    workers: int,
+    threads: int,
+    lookahead: int = FRONT_END_LOOKAHEAD,
 ) -> Iterator[tuple[Scan, FrontEnd]]:
     """``(scan, front_end(scan))`` in scan order, computing up to ``workers`` front ends at once in
-    threads, each torch op on ``threads`` threads (restored afterwards).
+    threads, each torch op on ``threads`` threads (restored afterwards), with up to
+    ``workers + lookahead`` scans taken from ``scans`` and not yet yielded.
 
-    On Ctrl-C (KeyboardInterrupt in the consuming thread) the front ends already running finish,
-    those done are still yielded in order, then the interrupt is raised again.
+    On Ctrl-C (KeyboardInterrupt in the consuming thread) the scans already read (at most
+    ``workers + lookahead``, well under a second of work) are finished and yielded in order, up to
+    the first that failed, then the interrupt is raised again.
     """
     if workers < 1:
         from caelo_graph.errors import ConfigError
@@ -108,15 +122,15 @@ def parallel_front_ends(
         try:
             for scan in scans:
                 pending.append((scan, pool.submit(front_end, scan)))
-                if len(pending) >= workers:
+                if len(pending) >= workers + max(0, lookahead):
                     done, fut = pending.popleft()
                     yield done, fut.result()
             while pending:
                 done, fut = pending.popleft()
                 yield done, fut.result()
         except KeyboardInterrupt:
-            pool.shutdown(wait=True, cancel_futures=True)
-            while pending and pending[0][1].done() and not pending[0][1].cancelled():
+            pool.shutdown(wait=True)  # the scans already read: their front ends finish
+            while pending and not pending[0][1].cancelled():
                 done, fut = pending.popleft()
                 if fut.exception() is not None:
                     break
