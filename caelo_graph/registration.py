@@ -8,8 +8,7 @@ k (0-based) a correspondence is kept only when the nearest target point lies wit
 
 (``RegistrationConfig.initial_threshold_m``, ``decay``, ``max_iterations``).
 
-Each iteration: nearest neighbours (Open3D's ``core.nns.NearestNeighborSearch``, the target index
-built once), then the update:
+Each iteration: nearest neighbours within d_k (the target index built once), then the update:
 
 - ``metric="plane"`` (default): one Gauss-Newton step on point-to-plane EIP residuals
   ``n_q . (T p - q)`` (target normals from Open3D's ``estimate_normals``, <= 20 neighbours within
@@ -35,6 +34,15 @@ taken from the spherical ring, never contain any, so this changes nothing on rea
 one garbage point out of Open3D's voxel grid (whose index overflows beyond ~1e9 voxels), the k-d
 trees and the Gauss-Newton normal equations.
 
+Compiled path (``use_numba=None``, the default where numba is installed; it replaces a path that
+spent most of its ~0.5 s a call in ~80 Open3D kNN searches of ~8 ms): the nearest neighbours come
+from a k-d tree that tracks the moving source between iterations (:class:`_KdTracker`: a query is searched, within
+d_k only, when the triangle inequality cannot prove that its last answer still holds), and the
+normal equations are summed in one compiled pass over the kept pairs (:func:`_gn_accumulate`),
+without gathering them. The numpy / Open3D path it replaces (Open3D's kNN, :class:`_Index`, and
+:func:`_gn_step`) stays as its oracle (``use_numba=False``): on 28 KITTI keyframe pairs (00, 01, 02,
+03, 05, 08, 09) the same correspondences and iterations, T within 1.5e-15, at ~4x less time a call.
+
 Iteration stops at ``max_iterations``, when the update falls below 1e-6 rad and 1e-5 m, or when
 fewer than ``min_correspondences`` EIP pairs survive the threshold (then the last pose is kept).
 
@@ -46,9 +54,12 @@ that never refines a keyframe edge (a one-frame run) never loads it.
 
 from __future__ import annotations
 
+import functools
 import logging
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -210,6 +221,8 @@ def extract_ground(
     points: np.ndarray,
     voxel_m: float = RegistrationConfig.ground_voxel_m,
     z_max_m: float = RegistrationConfig.ground_z_max_m,
+    *,
+    use_numba: bool | None = None,
 ) -> np.ndarray:
     """Ground points for the point-to-plane terms (section 4.3): (G, 3) float64, LiDAR frame.
 
@@ -220,18 +233,44 @@ def extract_ground(
     centroids, in numpy: the front end does not load Open3D). Points that are not finite or lie
     beyond that range are dropped (a corrupt scan may hold them): they are no ground, and one of
     them would stretch the voxel grid. A scan with no such point gives (0, 3).
+
+    use_numba: None: the compiled kernels (:func:`caelo_graph.kernels.ground_points`,
+    :func:`~caelo_graph.kernels.voxel_grid_keys`, :func:`~caelo_graph.kernels.centroids_by_key`;
+    the same points bit for bit, ~2.5x faster) where numba is available and the kernels module is
+    already loaded, so that the first scan of a run does not pay numba's import; False: numpy
+    (the oracle); True: the kernels.
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise GeometryError(f"extract_ground: points: expected shape (M, 3), got {pts.shape}")
-    ok = in_range(pts)
-    with np.errstate(invalid="ignore"):
-        ok &= pts[:, 2] < z_max_m
-    ground = pts[ok]  # finite (in range)
+    kernels = _ground_kernels(use_numba)
+    if kernels is not None:
+        ground = kernels.ground_points(np.ascontiguousarray(pts), float(z_max_m), MAX_RANGE_M**2)
+    else:
+        ok = in_range(pts)
+        with np.errstate(invalid="ignore"):
+            ok &= pts[:, 2] < z_max_m
+        ground = pts[ok]  # finite (in range)
     if len(ground) == 0:
         return ground.reshape(0, 3)
     lo, hi = _bounds(ground)
-    return _voxel_centroids(ground, lo, _check_voxel_grid(lo, hi, voxel_m, "extract_ground"))
+    v = _check_voxel_grid(lo, hi, voxel_m, "extract_ground")
+    if kernels is not None:
+        keys, ok_grid = kernels.voxel_grid_keys(ground, lo, v)
+        if ok_grid:
+            return kernels.centroids_by_key(ground, keys, np.argsort(keys))
+    return _voxel_centroids(ground, lo, v)
+
+
+def _ground_kernels(use_numba: bool | None) -> Any:
+    """:mod:`caelo_graph.kernels` for :func:`extract_ground`, or None (see its ``use_numba``)."""
+    if use_numba is False:
+        return None
+    if use_numba is None and "caelo_graph.kernels" not in sys.modules:
+        return None
+    from caelo_graph.kernels import load
+
+    return load(use_numba)
 
 
 def _normals(points: np.ndarray, radius_m: float) -> np.ndarray:
@@ -248,7 +287,8 @@ def _normals(points: np.ndarray, radius_m: float) -> np.ndarray:
 
 
 class _Index:
-    """Nearest-neighbour index over a fixed (M, 3) cloud (Open3D core NNS)."""
+    """Nearest-neighbour index over a fixed (M, 3) cloud (Open3D core NNS): the path that
+    :class:`_KdTracker` replaces, kept as its oracle (``icp_decaying(..., use_numba=False)``)."""
 
     def __init__(self, points: np.ndarray) -> None:
         import open3d as o3d
@@ -261,6 +301,304 @@ class _Index:
         """(Q,) int64 index and (Q,) float64 squared distance of each query's nearest point."""
         idx, d2 = self._nns.knn_search(self._tensor(np.ascontiguousarray(query)), 1)
         return idx.numpy()[:, 0].astype(np.int64), d2.numpy()[:, 0].astype(np.float64)
+
+    def within(self, query: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
+        """(Q,) bool: the query's nearest point is closer than ``d`` (squared distance < d * d);
+        (Q,) int64: that nearest point (whatever its distance)."""
+        idx, d2 = self.nearest(query)
+        return d2 < d * d, idx
+
+
+#: Leaf size of the compiled k-d tree (:func:`_kd_build`).
+_KD_LEAF = 16
+#: Margin (m) of :func:`_kd_track`'s proofs over rounding (~1e-15 m on distances below 1 km).
+_TRACK_EPS_M = 1e-9
+
+
+def _kd_build(pts: np.ndarray, leaf: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Compiled (see :func:`_jit_kd`): an implicit, balanced k-d tree over (M, 3) float64 ``pts``.
+
+    Node n covers ``perm[lo:hi]`` and splits it at ``mid = (lo + hi) // 2`` along ``dims[n]`` (the
+    widest axis of its points): its children 2n + 1 (``[lo, mid)``, coordinates <= ``splits[n]``) and
+    2n + 2 (``[mid, hi)``, coordinates >= ``splits[n]``); nodes of at most ``leaf`` points are
+    leaves. Returns (perm (M,) int64, dims, splits, ``pts[perm]``).
+    """
+    m = pts.shape[0]
+    depth = 0
+    s = m
+    while s > leaf:
+        s = (s + 1) // 2
+        depth += 1
+    n_nodes = (1 << (depth + 1)) - 1
+    dims = np.zeros(n_nodes, np.int64)
+    splits = np.zeros(n_nodes, np.float64)
+    perm = np.arange(m)
+    stack = np.empty((2 * depth + 2, 3), np.int64)
+    stack[0, 0], stack[0, 1], stack[0, 2] = 0, 0, m
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        node, lo, hi = stack[sp, 0], stack[sp, 1], stack[sp, 2]
+        if hi - lo <= leaf:
+            continue
+        dim = 0
+        widest = -1.0
+        for c in range(3):
+            a = pts[perm[lo], c]
+            b = a
+            for t in range(lo + 1, hi):
+                v = pts[perm[t], c]
+                a = min(a, v)
+                b = max(b, v)
+            if b - a > widest:
+                widest = b - a
+                dim = c
+        mid = (lo + hi) // 2
+        left, right = lo, hi - 1  # Hoare's selection: perm[mid] to its place along dim
+        while left < right:
+            pivot = pts[perm[(left + right) // 2], dim]
+            a, b = left, right
+            while a <= b:
+                while pts[perm[a], dim] < pivot:
+                    a += 1
+                while pts[perm[b], dim] > pivot:
+                    b -= 1
+                if a <= b:
+                    t = perm[a]
+                    perm[a] = perm[b]
+                    perm[b] = t
+                    a += 1
+                    b -= 1
+            if mid <= b:
+                right = b
+            elif mid >= a:
+                left = a
+            else:
+                break
+        dims[node] = dim
+        splits[node] = pts[perm[mid], dim]
+        stack[sp, 0], stack[sp, 1], stack[sp, 2] = 2 * node + 1, lo, mid
+        stack[sp + 1, 0], stack[sp + 1, 1], stack[sp + 1, 2] = 2 * node + 2, mid, hi
+        sp += 2
+    ordered = np.empty((m, 3), np.float64)
+    for t in range(m):
+        for c in range(3):
+            ordered[t, c] = pts[perm[t], c]
+    return perm, dims, splits, ordered
+
+
+def _kd_track(
+    perm: np.ndarray,
+    dims: np.ndarray,
+    splits: np.ndarray,
+    ordered: np.ndarray,
+    leaf: int,
+    query: np.ndarray,
+    r2: float,
+    eps: float,
+    prev: np.ndarray,
+    nearest: np.ndarray,
+    others: np.ndarray,
+) -> np.ndarray:
+    """Compiled (see :func:`_jit_kd`): each (Q, 3) ``query`` point's nearest tree point among those
+    at squared distance ``(dx*dx + dy*dy) + dz*dz < r2`` (Open3D's sum, bit for bit): (Q,) int64
+    index into the tree's cloud, -1 where none. A query is searched only when the state of the last
+    calls cannot prove its answer; the state, updated in place:
+
+    prev (Q, 3): the queries of the last call (the same cloud, moved since);
+    nearest (Q,) int64: the nearest point found by the query's last search (-1: none within it);
+    others (Q,) float64: a lower bound on the distance (m) from the query, where it is now, to every
+        tree point but ``nearest``: at a search, the second-nearest distance, or sqrt(r2) when
+        no second point lies within sqrt(r2); then less each call's displacement of the query.
+
+    A query with ``nearest`` j whose distance now, ``r``, is below ``others`` (by 2 ``eps``, a
+    margin far above rounding) still has j as its nearest (every other point is at ``>= others``);
+    a query with ``others >= sqrt(r2)`` (by ``eps``) and j beyond ``r2`` (or none) has no point
+    within ``sqrt(r2)``. The others are searched (2 nearest within ``sqrt(r2)``, pruned by the
+    second) and their state reset. Ties of equal distance keep the first point found.
+    """
+    m = ordered.shape[0]
+    nq = query.shape[0]
+    out = np.full(nq, -1, np.int64)
+    r = np.sqrt(r2)
+    depth = 0
+    s = m
+    while s > leaf:
+        s = (s + 1) // 2
+        depth += 1
+    st_i = np.empty((depth + 2, 3), np.int64)
+    st_b = np.empty(depth + 2, np.float64)
+    for i in range(nq):
+        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
+        dx = qx - prev[i, 0]
+        dy = qy - prev[i, 1]
+        dz = qz - prev[i, 2]
+        prev[i, 0], prev[i, 1], prev[i, 2] = qx, qy, qz
+        lower = others[i] - np.sqrt((dx * dx + dy * dy) + dz * dz)
+        others[i] = lower
+        j = nearest[i]
+        if j >= 0:
+            dx = qx - ordered[j, 0]  # ``nearest`` holds positions in ``ordered``
+            dy = qy - ordered[j, 1]
+            dz = qz - ordered[j, 2]
+            d2 = (dx * dx + dy * dy) + dz * dz
+            if np.sqrt(d2) < lower - 2.0 * eps:  # j is still the nearest
+                if d2 < r2:
+                    out[i] = perm[j]
+                continue
+            if lower - eps >= r and not d2 < r2:  # nothing within r
+                continue
+        elif lower - eps >= r:
+            continue
+        best1 = r2
+        best2 = r2
+        b1 = -1
+        st_i[0, 0], st_i[0, 1], st_i[0, 2] = 0, 0, m
+        st_b[0] = 0.0
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            if st_b[sp] >= best2:
+                continue
+            node, lo, hi = st_i[sp, 0], st_i[sp, 1], st_i[sp, 2]
+            if hi - lo <= leaf:
+                for t in range(lo, hi):
+                    dx = qx - ordered[t, 0]
+                    dy = qy - ordered[t, 1]
+                    dz = qz - ordered[t, 2]
+                    d2 = (dx * dx + dy * dy) + dz * dz
+                    if d2 < best1:
+                        best2 = best1
+                        best1 = d2
+                        b1 = t
+                    elif d2 < best2:
+                        best2 = d2
+                continue
+            dim = dims[node]
+            diff = (qx if dim == 0 else qy if dim == 1 else qz) - splits[node]
+            mid = (lo + hi) // 2
+            bound = st_b[sp]
+            if diff < 0.0:  # near: left [lo, mid), pushed last; far: right
+                st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 2, mid, hi
+                st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 1, lo, mid
+            else:
+                st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 1, lo, mid
+                st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 2, mid, hi
+            st_b[sp] = max(bound, diff * diff)
+            st_b[sp + 1] = bound
+            sp += 2
+        nearest[i] = b1
+        others[i] = np.sqrt(best2)
+        if b1 >= 0:
+            out[i] = perm[b1]
+    return out
+
+
+def _gn_accumulate(
+    moved: np.ndarray,
+    tgt: np.ndarray,
+    normals: np.ndarray,
+    idx: np.ndarray,
+    weight: float,
+    point: bool,
+    H: np.ndarray,
+    g: np.ndarray,
+) -> None:
+    """Compiled (see :func:`_jit_kd`): add the pairs ``(moved[i], tgt[idx[i]])`` with
+    ``idx[i] >= 0`` to the Gauss-Newton system ``H`` (6, 6; upper triangle only), ``g`` (6,) of
+    :func:`_gn_step`, in place, each term weighted by ``weight``.
+
+    point=False: the point-to-plane residual ``e = n . (p' - q)``, ``n = normals[idx[i]]``,
+    ``J = [p' x n, n]``; point=True: the three point-to-point residuals of ``p' - q``, which are
+    point-to-plane residuals with the unit axes as normals (row k of ``[-[p']x, I]`` is
+    ``[p' x e_k, e_k]``). The same sums as :func:`_gn_step`'s, in another order (equal to rounding).
+    """
+    jac = np.empty(6)
+    for i in range(moved.shape[0]):
+        j = idx[i]
+        if j < 0:
+            continue
+        px, py, pz = moved[i, 0], moved[i, 1], moved[i, 2]
+        rx, ry, rz = px - tgt[j, 0], py - tgt[j, 1], pz - tgt[j, 2]
+        for k in range(3 if point else 1):
+            if point:
+                nx = 1.0 if k == 0 else 0.0
+                ny = 1.0 if k == 1 else 0.0
+                nz = 1.0 if k == 2 else 0.0
+            else:
+                nx, ny, nz = normals[j, 0], normals[j, 1], normals[j, 2]
+            e = (nx * rx + ny * ry) + nz * rz
+            jac[0] = py * nz - pz * ny
+            jac[1] = pz * nx - px * nz
+            jac[2] = px * ny - py * nx
+            jac[3], jac[4], jac[5] = nx, ny, nz
+            for a in range(6):
+                wa = weight * jac[a]
+                g[a] += wa * e
+                for b in range(a, 6):
+                    H[a, b] += wa * jac[b]
+
+
+@functools.cache
+def _jit_kd() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
+    """:func:`_kd_build`, :func:`_kd_track` and :func:`_gn_accumulate` compiled by ``numba.njit(nogil=True, cache=True)``
+    (without the cache where no folder can hold it), once per process."""
+    import numba
+
+    def jit(fn: Callable[..., Any]) -> Callable[..., Any]:
+        try:
+            return numba.njit(nogil=True, cache=True)(fn)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            return numba.njit(nogil=True)(fn)
+
+    return jit(_kd_build), jit(_kd_track), jit(_gn_accumulate)
+
+
+class _KdTracker:
+    """Nearest neighbours within a radius of a fixed (M, 3) cloud for one query cloud that moves
+    between calls (ICP's transformed source): a compiled k-d tree (:func:`_kd_build`) and
+    :func:`_kd_track`. Replaces :class:`_Index` in :func:`icp_decaying`, with the same results.
+
+    Why it is cheaper: Open3D's unbounded kNN (~8 ms a search of 25k KITTI EIPs, on every core,
+    twice per iteration with the ground) searches each query afresh, while a nearest point is used
+    only within the eq. 7 threshold d_k and, after the first iterations, the source moves by
+    millimetres an iteration. The tracker searches within d_k only, and only the queries whose
+    answer the last search does not prove (see :func:`_kd_track`): a few percent once the ICP
+    settles.
+
+    Why it is exact: a proved answer is what a search gives, by the triangle inequality, with a
+    1e-9 m margin over rounding; a search finds the minimum of Open3D's squared distance, bit for
+    bit. So the kept queries and their nearest points are :meth:`_Index.within`'s, save a tie of
+    exactly equal distances (none on the KITTI keyframe pairs, see ``tests/test_registration.py``).
+    """
+
+    def __init__(self, points: np.ndarray, n_queries: int) -> None:
+        build, self._track, _ = _jit_kd()
+        self._tree = build(np.ascontiguousarray(points, dtype=np.float64), _KD_LEAF)
+        self._prev = np.zeros((n_queries, 3))
+        self._nearest = np.full(n_queries, -1, np.int64)
+        self._others = np.full(n_queries, -np.inf)  # no answer proved: search all at first
+
+    def within(self, query: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
+        """(Q,) bool: the query's nearest point is closer than ``d``; (Q,) int64: that point where
+        kept (-1 elsewhere). ``query``: the (Q, 3) query cloud, moved since the last call."""
+        q = np.ascontiguousarray(query, dtype=np.float64)
+        if q.shape != self._prev.shape:
+            raise ValueError(f"_KdTracker: expected {self._prev.shape} queries, got {q.shape}")
+        idx = self._track(*self._tree, _KD_LEAF, q, float(d) * float(d), _TRACK_EPS_M,
+                          self._prev, self._nearest, self._others)
+        return idx >= 0, idx
+
+
+def _nn_index(points: np.ndarray, n_queries: int, use_numba: bool | None) -> _Index | _KdTracker:
+    """:class:`_KdTracker` where the numba kernels run (:func:`caelo_graph.kernels.load`: numba
+    installed and ``CAELO_GRAPH_NUMBA`` not 0; ``use_numba=False``: never), else :class:`_Index`."""
+    if use_numba is not False:
+        from caelo_graph.kernels import load
+
+        if load(use_numba) is not None:
+            return _KdTracker(points, n_queries)
+    return _Index(points)
 
 
 @dataclass(frozen=True)
@@ -311,6 +649,11 @@ def _gn_step(
         wg = np.ones(len(e)) if g_w is None else g_w
         H += Jg.T @ (Jg * wg[:, None])
         g += Jg.T @ (wg * e)
+    return _solve_gn(H, g)
+
+
+def _solve_gn(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """The Gauss-Newton step (6,) ``-H^-1 g`` (least squares where ``H`` is singular)."""
     try:
         return -np.linalg.solve(H, g)
     except np.linalg.LinAlgError:
@@ -326,6 +669,7 @@ def icp_decaying(
     tgt_ground: np.ndarray | None = None,
     min_correspondences: int = 30,
     metric: IcpMetric = "plane",
+    use_numba: bool | None = None,
 ) -> IcpResult:
     """ICP with the eq. 7 decaying rejection threshold (see the module docstring).
 
@@ -339,6 +683,11 @@ def icp_decaying(
             when both are given and ``cfg.use_ground_planes``.
         min_correspondences: stop when fewer EIP pairs than this survive the threshold.
         metric: "plane" (point-to-plane EIP residuals, default) or "point" (point-to-point).
+        use_numba: None (default): the compiled path where numba is available (nearest points by
+            :class:`_KdTracker`, normal equations by :func:`_gn_accumulate`); False: the numpy /
+            Open3D path it replaces and is tested against (Open3D's kNN, :class:`_Index`, and
+            :func:`_gn_step`: the same correspondences and iterations, T equal to rounding);
+            True: the compiled path, ConfigError without numba.
 
     Returns:
         :class:`IcpResult`; ``iterations`` is 0 when even the first threshold leaves too few pairs.
@@ -354,7 +703,7 @@ def icp_decaying(
     if metric not in ("plane", "point"):
         raise GeometryError(f"icp: metric must be 'plane' or 'point', got {metric!r}")
     schedule = threshold_schedule(cfg)
-    index = _Index(tgt)
+    index = _nn_index(tgt, len(src), use_numba)
     t_normals = _normals(tgt, NORMAL_RADIUS_M) if metric == "plane" else None
 
     use_ground = cfg.use_ground_planes and src_ground is not None and tgt_ground is not None
@@ -368,26 +717,43 @@ def icp_decaying(
         gt, g_normals = gt[flat], g_normals[flat]
         use_ground = len(gt) >= 3
     if use_ground:
-        g_index = _Index(gt)
+        g_index = _nn_index(gt, len(gs), use_numba)
 
-    def correspondences(T_: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
+    def correspondences(T_: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         moved_ = se3.transform_points(T_, src)
-        idx, d2 = index.nearest(moved_)
-        keep = d2 < d * d
-        return keep, idx
+        keep_, idx_ = index.within(moved_, float(d))
+        return moved_, keep_, idx_
 
+    # The compiled path: the nearest points of _KdTracker (-1 where not kept) go straight into the
+    # normal equations (_gn_accumulate), without gathering the pairs.
+    fused = isinstance(index, _KdTracker)
     used: list[float] = []
     for d in schedule:
-        keep, idx = correspondences(T, d)
-        if np.count_nonzero(keep) < min_correspondences:
+        moved_all, keep, idx = correspondences(T, d)
+        n_eip = int(np.count_nonzero(keep))
+        if n_eip < min_correspondences:
             break
+        if use_ground:
+            g_moved_all = se3.transform_points(T, gs)
+            gd = max(float(d), float(cfg.ground_voxel_m))
+            gk, gidx = g_index.within(g_moved_all, gd)
+            n_g = int(np.count_nonzero(gk))
+            # The ground's total weight never exceeds the EIPs'.
+            w_g = min(1.0, n_eip / n_g) if n_g else 1.0
         if metric == "point" and not use_ground:
             T_new = se3.kabsch(src[keep], tgt[idx[keep]])
+        elif fused:
+            accumulate = _jit_kd()[2]
+            H, g = np.zeros((6, 6)), np.zeros(6)
+            normals = tgt if t_normals is None else t_normals  # unread for "point"
+            accumulate(moved_all, tgt, normals, idx, 1.0, metric == "point", H, g)
+            if use_ground:
+                accumulate(g_moved_all, gt, g_normals, gidx, w_g, False, H, g)
+            T_new = se3.exp(_solve_gn(H + np.triu(H, 1).T, g)) @ T
         else:
             empty = np.zeros((0, 3))
             moved = se3.transform_points(T, src[keep])
             q = tgt[idx[keep]]
-            n_eip = len(q)
             if metric == "plane":
                 pp = (empty, empty)
                 planes = [(moved, q, t_normals[idx[keep]], np.ones(n_eip))]
@@ -395,13 +761,6 @@ def icp_decaying(
                 pp = (moved, q)
                 planes = []
             if use_ground:
-                g_moved_all = se3.transform_points(T, gs)
-                gidx, gd2 = g_index.nearest(g_moved_all)
-                gd = max(float(d), float(cfg.ground_voxel_m))
-                gk = gd2 < gd * gd
-                n_g = int(np.count_nonzero(gk))
-                # The ground's total weight never exceeds the EIPs'.
-                w_g = min(1.0, n_eip / n_g) if n_g else 1.0
                 planes.append(
                     (g_moved_all[gk], gt[gidx[gk]], g_normals[gidx[gk]], np.full(n_g, w_g))
                 )
@@ -420,7 +779,7 @@ def icp_decaying(
             break
 
     d_last = used[-1] if used else float(schedule[0])
-    keep, idx = correspondences(T, d_last)
+    _, keep, idx = correspondences(T, d_last)
     src_c, tgt_c = src[keep], tgt[idx[keep]]
     r = se3.transform_points(T, src_c) - tgt_c
     rms = float(np.sqrt(np.mean((r**2).sum(axis=1)))) if len(r) else float("nan")

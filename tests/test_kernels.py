@@ -344,3 +344,22 @@ def test_kernels_run_without_any_cache_folder(tmp_path: Path) -> None:
     )
     r = _python(code, {"NUMBA_CACHE_DIR": nowhere, "HOME": nowhere, "XDG_CACHE_HOME": nowhere}, tmp_path)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr
+
+
+def test_ground_extraction_compiled_matches_numpy(sample_scans: list) -> None:
+    """extract_ground (section 4.3): the kernels give numpy's points bit for bit, in the same
+    order, on real scans, a scan with absurd points added, and a ground-free scan; a grid that
+    the kernel's key cannot index falls back to the oracle."""
+    from caelo_graph.registration import extract_ground
+
+    clouds = [s.points for s in sample_scans[:3]] + [_absurd(sample_scans[0])]
+    clouds.append(sample_scans[0].points[sample_scans[0].points[:, 2] > 0])  # no ground at all
+    for pts in clouds:
+        for voxel in (0.5, 0.2):
+            want = extract_ground(pts, voxel, -1.2, use_numba=False)
+            got = extract_ground(pts, voxel, -1.2, use_numba=True)
+            assert got.dtype == want.dtype and got.shape == want.shape
+            np.testing.assert_array_equal(got, want)
+    assert len(extract_ground(clouds[-1], 0.5, -1.2, use_numba=True)) == 0
+    keys, ok = kernels.voxel_grid_keys(np.array([[0.0, 0.0, 0.0], [9e8, 9e8, 9e8]]), np.zeros(3), 1e-3)
+    assert not ok

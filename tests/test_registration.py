@@ -221,3 +221,71 @@ def test_extract_ground_is_open3d_ground_on_a_kitti_scan(sample_scan):
     ref = voxel_downsample(pts[keep], cfg.ground_voxel_m)
     assert len(ground) > 1000
     np.testing.assert_array_equal(_rows(ground), _rows(ref))
+
+
+# ------------------------------------------------------------------------------------------
+# the compiled ICP path (k-d tracker + fused normal equations) against its numpy / Open3D oracle
+# ------------------------------------------------------------------------------------------
+
+
+def _nearest_brute(tree_pts, query, d):
+    """Index of each query's nearest tree point with squared distance < d * d (Open3D's sum
+    ``(dx*dx + dy*dy) + dz*dz``), -1 where none, and that squared distance."""
+    diff = query[:, None, :] - tree_pts[None, :, :]
+    d2 = (diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]) + diff[..., 2] * diff[..., 2]
+    j = np.argmin(d2, axis=1)
+    best = d2[np.arange(len(query)), j]
+    return np.where(best < d * d, j, -1), best
+
+
+def test_kd_tracker_is_the_bounded_nearest_neighbour():
+    """_KdTracker over a query cloud that moves between calls (large jumps, small steps, a
+    standstill) and shrinking or growing radii = brute force, query by query; its proofs skip
+    searches without changing an answer."""
+    pytest.importorskip("numba")
+    from caelo_graph.registration import _KdTracker
+
+    rng = np.random.default_rng(7)
+    tree_pts = _scene(rng, 3000)
+    query = tree_pts[::3] + rng.normal(scale=0.03, size=tree_pts[::3].shape)
+    tracker = _KdTracker(tree_pts, len(query))
+    u = np.r_[np.radians([0.5, -0.5, 3.0]), [0.6, -0.4, 0.1]]
+    # (radius m, pose T = exp(s u)): jumps, small steps, standstills, a jump back out.
+    steps = [(1.0, 1.0), (0.9, 0.3), (0.81, 0.1), (0.5, 0.1), (0.5, 0.0999), (0.1, 0.05),
+             (0.1, 0.05), (0.7, 0.02), (0.05, 0.0), (0.05, 0.0), (2.0, 0.6), (0.3, 0.001)]
+    unkept = 0
+    for d, s in steps:
+        moved = se3.transform_points(se3.exp(s * u), query)
+        keep, idx = tracker.within(moved, d)
+        ref, _ = _nearest_brute(tree_pts, moved, d)
+        assert np.any(ref >= 0), d
+        unkept += int(np.count_nonzero(ref < 0))
+        np.testing.assert_array_equal(keep, ref >= 0)
+        np.testing.assert_array_equal(idx, ref)
+    assert unkept > 100
+    with pytest.raises(ValueError):
+        tracker.within(moved[:10], 0.5)
+
+
+@pytest.mark.parametrize("metric", ["plane", "point"])
+def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, metric):
+    """icp_decaying's compiled path (default) against the numpy / Open3D path it replaces
+    (``use_numba=False``: Open3D's kNN and _gn_step) on KITTI 00 frames 20 -> 21 with ground
+    planes: the same iterations, thresholds and correspondences (bit for bit), T to rounding."""
+    pytest.importorskip("numba")
+    tgt_full, src_full, gt = kitti_pair
+    tgt, src = voxel_downsample(tgt_full, 0.2), voxel_downsample(src_full, 0.2)
+    cfg = RegistrationConfig()
+    g_src, g_tgt = extract_ground(src_full), extract_ground(tgt_full)
+    T_init = gt @ se3.exp(np.r_[np.radians([0.5, 0.5, 2.0]), [0.5, -0.3, 0.2]])
+    for grounds in ((g_src, g_tgt), (None, None)):
+        ref = icp_decaying(src, tgt, T_init, cfg, *grounds, metric=metric, use_numba=False)
+        new = icp_decaying(src, tgt, T_init, cfg, *grounds, metric=metric, use_numba=True)
+        assert ref.iterations > 10
+        assert new.iterations == ref.iterations
+        np.testing.assert_array_equal(new.thresholds, ref.thresholds)
+        np.testing.assert_array_equal(new.src_corr, ref.src_corr)
+        np.testing.assert_array_equal(new.tgt_corr, ref.tgt_corr)
+        np.testing.assert_allclose(new.T, ref.T, rtol=0, atol=1e-9)
+        assert new.rms_m == pytest.approx(ref.rms_m, rel=1e-9)
+        assert _pose_error(gt, new.T)[0] < 0.1
