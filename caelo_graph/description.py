@@ -414,13 +414,20 @@ def _tail2_inference(encoder: Encoder3D, p2: torch.Tensor) -> torch.Tensor:
     most, measured 2e-3). Used by both bfloat16 paths of :func:`encode_patches`.
     """
     relu = encoder.activation == "relu"
-    h = encoder.conv3(p2)
-    h = torch.relu_(h) if relu else torch.tanh_(h)
+
+    def act_(x: torch.Tensor) -> torch.Tensor:
+        if not relu:
+            return torch.tanh_(x)
+        if x.dtype == torch.bfloat16:  # ReLU on the bits: an integer max with 0 (~5x faster)
+            x.view(torch.int16).clamp_min_(0)
+            return x
+        return torch.relu_(x)
+
+    h = act_(encoder.conv3(p2))
     B, C = h.shape[0], h.shape[1]
     flat = h.permute(0, *range(2, h.dim()), 1).reshape(B, -1)  # a view when h is channels-last
     h = torch.nn.functional.linear(flat, _fc1_channels_last(encoder, C, tuple(h.shape[2:])), encoder.fc1.bias)
-    h = torch.relu_(h) if relu else torch.tanh_(h)
-    code = encoder.fc2(h)
+    code = encoder.fc2(act_(h))
     return code if relu else torch.tanh_(code)
 
 
