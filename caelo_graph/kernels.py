@@ -14,12 +14,17 @@ Each kernel replaces a numpy / torch path that stays in its module as the kernel
 | :func:`unique_bitmaps`| ``description._unique_patches``                             | identical |
 | :func:`encode_layer12`| ``description.layer1_pooled`` (Table 2 layers 1-2)          | identical |
 | :func:`pool_relu_bits`| ``relu(MaxPool3d(2))`` (Table 2 layer 4, bfloat16)          | identical |
+| :func:`ground_points` + :func:`voxel_grid_keys` + :func:`centroids_by_key` | ``registration.extract_ground`` | identical |
+
+(The keyframe ICP's k-d tree and Gauss-Newton sums are compiled in ``registration.py``, beside
+the Open3D path they replace.)
 
 "Identical": the same bits on the developer scans (float32 sums in the oracle's order, no fused
 multiply-adds: numba does not contract without ``fastmath``). Measured on KITTI 00 frame 0
 (2 cores, 1 thread, best of 7; machine shared): projection 12.0 -> 3.8 ms, scores 4.4 -> 2.9,
 EIPs 3.1 -> 0.6, voxel patches (3 scales) 40 -> 10, layers 1-2 of 2,358 patches ~85 -> ~25,
-layer 4 pooling 6.3 -> 3.9 per 1,024 patches.
+layer 4 pooling 6.3 -> 3.9 per 1,024 patches (then 12.4 -> 7.3 ms for 2,360 with a compiled
+row width), ground extraction ~2.5x.
 
 Every kernel is compiled with ``nogil=True`` (front-end threads run them at once on all cores)
 and ``cache=True``: the machine code is written beside this file (``__pycache__``) or, where
