@@ -11,8 +11,8 @@ k (0-based) a correspondence is kept only when the nearest target point lies wit
 Each iteration: nearest neighbours within d_k (the target index built once), then the update:
 
 - ``metric="plane"`` (default): one Gauss-Newton step on point-to-plane EIP residuals
-  ``n_q . (T p - q)`` (target normals from Open3D's ``estimate_normals``, <= 20 neighbours within
-  1 m). Measured on KITTI 00 (six pairs of frames 16-37, 0.2 m voxel clouds, start perturbed by
+  ``n_q . (T p - q)`` (target normals as Open3D's ``estimate_normals`` gives them, <= 20 neighbours
+  within 1 m). Measured on KITTI 00 (six pairs of frames 16-37, 0.2 m voxel clouds, start perturbed by
   2 deg / 0.6 m): 1.7 cm / 0.05 deg mean error against GT, against 7.6 cm / 0.11 deg for
   point-to-point, whose forward error comes from the two scans sampling surfaces at different
   points;
@@ -39,17 +39,18 @@ spent most of its ~0.5 s a call in ~80 Open3D kNN searches of ~8 ms): the neares
 from a k-d tree that tracks the moving source between iterations (:class:`_KdTracker`: a query is searched, within
 d_k only, when the triangle inequality cannot prove that its last answer still holds), and the
 normal equations are summed in one compiled pass over the kept pairs (:func:`_gn_accumulate`),
-without gathering them. The numpy / Open3D path it replaces (Open3D's kNN, :class:`_Index`, and
-:func:`_gn_step`) stays as its oracle (``use_numba=False``): on 28 KITTI keyframe pairs (00, 01, 02,
+without gathering them, and the normals are Open3D's, bit for bit, from a compiled copy of its
+hybrid search, covariance and ``FastEigen3x3`` (:func:`_normals`). The numpy / Open3D path it
+replaces (Open3D's kNN, :class:`_Index`, :func:`_gn_step` and ``estimate_normals``) stays as its oracle (``use_numba=False``): on 28 KITTI keyframe pairs (00, 01, 02,
 03, 05, 08, 09) the same correspondences and iterations, T within 1.5e-15, at ~4x less time a call.
 
 Iteration stops at ``max_iterations``, when the update falls below 1e-6 rad and 1e-5 m, or when
 fewer than ``min_correspondences`` EIP pairs survive the threshold (then the last pose is kept).
 
 Open3D objects are created and consumed here only; the public API takes and returns numpy.
-Open3D (~0.6 s to import) is imported on first use, by the ICP (:func:`icp_decaying`) and
-:func:`voxel_downsample`: the ground extraction is numpy (:func:`voxel_centroids`), so that a run
-that never refines a keyframe edge (a one-frame run) never loads it.
+Open3D (~0.6 s to import) is imported on first use, by :func:`voxel_downsample` and by the oracle
+paths (``use_numba=False``, or no numba): with the compiled kernels an odometry run never loads it
+(the ground extraction is :func:`voxel_centroids` or its kernels, the ICP compiled).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ from __future__ import annotations
 import functools
 import logging
 import sys
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -273,8 +275,34 @@ def _ground_kernels(use_numba: bool | None) -> Any:
     return load(use_numba)
 
 
-def _normals(points: np.ndarray, radius_m: float) -> np.ndarray:
-    """(G, 3) unit normals (Open3D PCA on <= 20 neighbours within ``radius_m``), oriented to +z."""
+def _normals(points: np.ndarray, radius_m: float, use_numba: bool | None = None) -> np.ndarray:
+    """(G, 3) unit normals (Open3D PCA on <= 20 neighbours within ``radius_m``), oriented to +z.
+
+    use_numba: None (default): the compiled kernel (:func:`_normals_kernel` over a
+    :func:`_kd_build` tree) where :func:`caelo_graph.kernels.load` says the kernels run; False:
+    Open3D's ``estimate_normals(KDTreeSearchParamHybrid(radius_m, NORMAL_MAX_NN))``, its oracle;
+    True: the kernel, ConfigError without numba.
+
+    The kernel reproduces Open3D's neighbours, covariance and closed-form eigenvector operation by
+    operation (see :func:`_normals_kernel`), so the normals are Open3D's bit for bit: on KITTI 00
+    keyframe EIP clouds (~25k points, 1 m) and ground clouds (~5k, 1.5 m), raw and voxelised
+    bundled scans, repeated points and clouds of fewer than 3 points. The one difference left is
+    the order of exactly equidistant distinct neighbours (nanoflann's visiting order, index order
+    here), which only a lattice of points makes common (~1/3 of the normals of a 0.1 m grid
+    differ). One thread, against Open3D's two: ~42 against ~52 ms on a 25k EIP cloud, ~6 against
+    ~10 ms on a 5k ground cloud (KITTI 00 keyframe 0), and no Open3D import (~0.6 s).
+    """
+    if use_numba is not False:
+        from caelo_graph.kernels import load
+
+        if load(use_numba) is not None:
+            pts = np.require(points, np.float64, ["C"])
+            if len(pts) == 0:
+                return np.zeros((0, 3))
+            n = _jit_normals()(*_jit_kd()[0](pts, _KD_LEAF), _KD_LEAF, float(radius_m),
+                               NORMAL_MAX_NN)
+            n[n[:, 2] < 0] *= -1.0
+            return n
     import open3d as o3d
 
     pc = _pcd(points)
@@ -284,6 +312,280 @@ def _normals(points: np.ndarray, radius_m: float) -> np.ndarray:
     n = np.asarray(pc.normals, dtype=np.float64)
     n[n[:, 2] < 0] *= -1.0
     return n
+
+
+def _eigvec0(a00, a01, a02, a11, a12, a22, ev):  # noqa: ANN001, ANN202
+    """Open3D's ``ComputeEigenvector0`` (EstimateNormals.cpp): the unit eigenvector of the
+    symmetric (scaled) matrix for eigenvalue ``ev``, the widest cross product of two rows of
+    ``A - ev I``. Compiled into :func:`_normals_kernel`."""
+    r0x, r0y, r0z = a00 - ev, a01, a02
+    r1x, r1y, r1z = a01, a11 - ev, a12
+    r2x, r2y, r2z = a02, a12, a22 - ev
+    c01x, c01y, c01z = r0y * r1z - r0z * r1y, r0z * r1x - r0x * r1z, r0x * r1y - r0y * r1x
+    c02x, c02y, c02z = r0y * r2z - r0z * r2y, r0z * r2x - r0x * r2z, r0x * r2y - r0y * r2x
+    c12x, c12y, c12z = r1y * r2z - r1z * r2y, r1z * r2x - r1x * r2z, r1x * r2y - r1y * r2x
+    d0 = (c01x * c01x + c01y * c01y) + c01z * c01z  # Eigen's dot of a Vector3d, left to right
+    d1 = (c02x * c02x + c02y * c02y) + c02z * c02z
+    d2 = (c12x * c12x + c12y * c12y) + c12z * c12z
+    dmax = d0
+    imax = 0
+    if d1 > dmax:
+        dmax = d1
+        imax = 1
+    if d2 > dmax:
+        imax = 2
+    if imax == 0:
+        s = np.sqrt(d0)
+        return c01x / s, c01y / s, c01z / s
+    if imax == 1:
+        s = np.sqrt(d1)
+        return c02x / s, c02y / s, c02z / s
+    s = np.sqrt(d2)
+    return c12x / s, c12y / s, c12z / s
+
+
+def _eigvec1(a00, a01, a02, a11, a12, a22, e0, e1, e2, ev):  # noqa: ANN001, ANN202
+    """Open3D's ``ComputeEigenvector1``: the eigenvector for ``ev`` orthogonal to the unit
+    eigenvector ``(e0, e1, e2)``, from the 2x2 problem in the plane orthogonal to it. Compiled
+    into :func:`_normals_kernel`."""
+    if abs(e0) > abs(e1):
+        inv = 1.0 / np.sqrt(e0 * e0 + e2 * e2)
+        ux, uy, uz = -e2 * inv, 0.0, e0 * inv
+    else:
+        inv = 1.0 / np.sqrt(e1 * e1 + e2 * e2)
+        ux, uy, uz = 0.0, e2 * inv, -e1 * inv
+    vx, vy, vz = e1 * uz - e2 * uy, e2 * ux - e0 * uz, e0 * uy - e1 * ux
+    aux = a00 * ux + a01 * uy + a02 * uz
+    auy = a01 * ux + a11 * uy + a12 * uz
+    auz = a02 * ux + a12 * uy + a22 * uz
+    avx = a00 * vx + a01 * vy + a02 * vz
+    avy = a01 * vx + a11 * vy + a12 * vz
+    avz = a02 * vx + a12 * vy + a22 * vz
+    m00 = ux * aux + uy * auy + uz * auz - ev
+    m01 = ux * avx + uy * avy + uz * avz
+    m11 = vx * avx + vy * avy + vz * avz - ev
+    abs00, abs01, abs11 = abs(m00), abs(m01), abs(m11)
+    if abs00 >= abs11:
+        if max(abs00, abs01) > 0:
+            if abs00 >= abs01:
+                m01 /= m00
+                m00 = 1.0 / np.sqrt(1.0 + m01 * m01)
+                m01 *= m00
+            else:
+                m00 /= m01
+                m01 = 1.0 / np.sqrt(1.0 + m00 * m00)
+                m00 *= m01
+            return m01 * ux - m00 * vx, m01 * uy - m00 * vy, m01 * uz - m00 * vz
+        return ux, uy, uz
+    if max(abs11, abs01) > 0:
+        if abs11 >= abs01:
+            m01 /= m11
+            m11 = 1.0 / np.sqrt(1.0 + m01 * m01)
+            m01 *= m11
+        else:
+            m11 /= m01
+            m01 = 1.0 / np.sqrt(1.0 + m11 * m11)
+            m11 *= m01
+        return m11 * ux - m01 * vx, m11 * uy - m01 * vy, m11 * uz - m01 * vz
+    return ux, uy, uz
+
+
+def _fast_eigen3x3(c00, c01, c02, c11, c12, c22):  # noqa: ANN001, ANN202
+    """Open3D's ``FastEigen3x3`` (EstimateNormals.cpp; Eberly's "robust eigensolver for 3x3
+    symmetric matrices"): the eigenvector of the smallest eigenvalue of the covariance, (0, 0, 0)
+    for a zero matrix. The same operations in the same order. Compiled into :func:`_normals_kernel`."""
+    m = max(c00, c01, c02, c11, c12, c22)  # Eigen's maxCoeff over the 9 (symmetric) entries
+    if m == 0:
+        return 0.0, 0.0, 0.0
+    a00, a01, a02, a11, a12, a22 = c00 / m, c01 / m, c02 / m, c11 / m, c12 / m, c22 / m
+    norm = (a01 * a01 + a02 * a02) + a12 * a12
+    if norm > 0:
+        q = ((a00 + a11) + a22) / 3.0
+        b00, b11, b22 = a00 - q, a11 - q, a22 - q
+        p = np.sqrt((((b00 * b00 + b11 * b11) + b22 * b22) + norm * 2.0) / 6.0)
+        k00 = b11 * b22 - a12 * a12
+        k01 = a01 * b22 - a12 * a02
+        k02 = a01 * a12 - b11 * a02
+        det = ((b00 * k00 - a01 * k01) + a02 * k02) / ((p * p) * p)
+        half_det = min(max(det * 0.5, -1.0), 1.0)
+        angle = np.arccos(half_det) / 3.0
+        beta2 = np.cos(angle) * 2.0
+        beta0 = np.cos(angle + 2.09439510239319549) * 2.0
+        beta1 = -(beta0 + beta2)
+        ev0, ev1, ev2 = q + p * beta0, q + p * beta1, q + p * beta2
+        if half_det >= 0:
+            x0, x1, x2 = _eigvec0(a00, a01, a02, a11, a12, a22, ev2)
+            if ev2 < ev0 and ev2 < ev1:
+                return x0, x1, x2
+            y0, y1, y2 = _eigvec1(a00, a01, a02, a11, a12, a22, x0, x1, x2, ev1)
+            if ev1 < ev0 and ev1 < ev2:
+                return y0, y1, y2
+            return y1 * x2 - y2 * x1, y2 * x0 - y0 * x2, y0 * x1 - y1 * x0  # evec1 x evec2
+        x0, x1, x2 = _eigvec0(a00, a01, a02, a11, a12, a22, ev0)
+        if ev0 < ev1 and ev0 < ev2:
+            return x0, x1, x2
+        y0, y1, y2 = _eigvec1(a00, a01, a02, a11, a12, a22, x0, x1, x2, ev1)
+        if ev1 < ev0 and ev1 < ev2:
+            return y0, y1, y2
+        return x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0  # evec0 x evec1
+    d00, d11, d22 = a00 * m, a11 * m, a22 * m  # Open3D scales back before comparing
+    if d00 < d11 and d00 < d22:
+        return 1.0, 0.0, 0.0
+    if d11 < d00 and d11 < d22:
+        return 0.0, 1.0, 0.0
+    return 0.0, 0.0, 1.0
+
+
+def _normals_kernel(
+    perm: np.ndarray,
+    dims: np.ndarray,
+    splits: np.ndarray,
+    ordered: np.ndarray,
+    leaf: int,
+    radius: float,
+    max_nn: int,
+) -> np.ndarray:
+    """Compiled (see :func:`_jit_normals`): Open3D's ``PointCloud.estimate_normals`` with
+    ``KDTreeSearchParamHybrid(radius, max_nn)`` on a cloud without normals, over the
+    :func:`_kd_build` tree ``(perm, dims, splits, ordered)`` of the cloud: (M, 3) float64 normals,
+    row i for point i of the cloud, not oriented (the eigenvector's sign as ``FastEigen3x3`` leaves
+    it, as Open3D does on a cloud without normals; :func:`_normals` then flips them to +z).
+
+    What it reproduces, operation by operation (Open3D 0.20: cpp/open3d/geometry/KDTreeFlann.cpp,
+    EstimateNormals.cpp, PointCloud.cpp ``EstimatePerPointCovariances``, utility/Eigen.cpp; its
+    x86-64 wheel is plain SSE2 code without fused multiply-adds, as numba's is):
+
+    - the neighbours: ``SearchHybrid`` is nanoflann's exact kNN of ``max_nn`` points (the query
+      itself included), ascending, cut at ``lower_bound(radius * radius)``: the squared
+      distances ``((0 + dx^2) + dy^2) + dz^2`` (``dx`` = query - point) strictly below
+      ``radius * radius``. Here: the ``max_nn`` nearest in the tree with the same sum and cut,
+      ascending; equal distances in index order (nanoflann keeps the first its tree visits), which
+      changes nothing where the equal points coincide (equal terms) and, between distinct points,
+      only the order of summation or the member at the cut;
+    - the covariance (``utility::ComputeCovariance``): the cumulants ``x, y, z, xx, xy, xz, yy,
+      yz, zz`` summed over the neighbours in that order, each divided by their count, then
+      ``E[ab] - E[a] E[b]``. Fewer than 3 neighbours: the identity, whose ``FastEigen3x3`` is
+      (0, 0, 1);
+    - the normal: ``FastEigen3x3`` (:func:`_fast_eigen3x3`); a zero vector (a zero covariance)
+      becomes (0, 0, 1), as in ``EstimateNormals``.
+
+    The search: queries in tree order, near child first, a node pruned when the squared distance
+    to its box (per-axis offsets, summed like the distances, so never above a point's distance)
+    exceeds the ``max_nn``-th best (``radius * radius`` until ``max_nn`` are found).
+    """
+    m = ordered.shape[0]
+    out = np.empty((m, 3), np.float64)
+    r2 = radius * radius
+    depth = 0
+    s = m
+    while s > leaf:
+        s = (s + 1) // 2
+        depth += 1
+    st_i = np.empty((depth + 2, 3), np.int64)
+    st_o = np.empty((depth + 2, 3), np.float64)  # squared offsets of q from the node's box, by axis
+    bd = np.empty(max_nn + 1, np.float64)  # the best squared distances, ascending
+    bi = np.empty(max_nn + 1, np.int64)  # their points (original indices, for ties)
+    bt = np.empty(max_nn + 1, np.int64)  # their positions in ``ordered``
+    for qt in range(m):  # the queries in tree order (neighbours share paths and cache lines)
+        qx, qy, qz = ordered[qt, 0], ordered[qt, 1], ordered[qt, 2]
+        cnt = 0
+        st_i[0, 0], st_i[0, 1], st_i[0, 2] = 0, 0, m
+        st_o[0, 0], st_o[0, 1], st_o[0, 2] = 0.0, 0.0, 0.0
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            worst = bd[cnt - 1] if cnt == max_nn else r2
+            # A lower bound on the sum below, rounded the same way (so never above it).
+            if (st_o[sp, 0] + st_o[sp, 1]) + st_o[sp, 2] > worst:
+                continue
+            node, lo, hi = st_i[sp, 0], st_i[sp, 1], st_i[sp, 2]
+            if hi - lo <= leaf:
+                for t in range(lo, hi):
+                    dx = qx - ordered[t, 0]
+                    dy = qy - ordered[t, 1]
+                    dz = qz - ordered[t, 2]
+                    d2 = (dx * dx + dy * dy) + dz * dz
+                    if not d2 < r2:
+                        continue
+                    j = perm[t]
+                    if cnt == max_nn and (d2 > bd[cnt - 1] or (d2 == bd[cnt - 1] and j > bi[cnt - 1])):
+                        continue
+                    k = cnt if cnt < max_nn else max_nn - 1  # insert, dropping the last if full
+                    while k > 0 and (bd[k - 1] > d2 or (bd[k - 1] == d2 and bi[k - 1] > j)):
+                        bd[k] = bd[k - 1]
+                        bi[k] = bi[k - 1]
+                        bt[k] = bt[k - 1]
+                        k -= 1
+                    bd[k] = d2
+                    bi[k] = j
+                    bt[k] = t
+                    if cnt < max_nn:
+                        cnt += 1
+                continue
+            dim = dims[node]
+            diff = (qx if dim == 0 else qy if dim == 1 else qz) - splits[node]
+            mid = (lo + hi) // 2
+            o0, o1, o2 = st_o[sp, 0], st_o[sp, 1], st_o[sp, 2]
+            if diff < 0.0:  # near: left [lo, mid), pushed last; far: right
+                st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 2, mid, hi
+                st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 1, lo, mid
+            else:
+                st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 1, lo, mid
+                st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 2, mid, hi
+            st_o[sp + 1, 0], st_o[sp + 1, 1], st_o[sp + 1, 2] = o0, o1, o2
+            st_o[sp, dim] = max(st_o[sp, dim], diff * diff)
+            sp += 2
+        i = perm[qt]
+        if cnt < 3:
+            out[i, 0], out[i, 1], out[i, 2] = 0.0, 0.0, 1.0
+            continue
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0
+        for k in range(cnt):
+            t = bt[k]
+            x, y, z = ordered[t, 0], ordered[t, 1], ordered[t, 2]
+            s0 += x
+            s1 += y
+            s2 += z
+            s3 += x * x
+            s4 += x * y
+            s5 += x * z
+            s6 += y * y
+            s7 += y * z
+            s8 += z * z
+        c = float(cnt)
+        s0, s1, s2, s3, s4, s5, s6, s7, s8 = (s0 / c, s1 / c, s2 / c, s3 / c, s4 / c, s5 / c,
+                                              s6 / c, s7 / c, s8 / c)
+        nx, ny, nz = _fast_eigen3x3(s3 - s0 * s0, s4 - s0 * s1, s5 - s0 * s2,
+                                    s6 - s1 * s1, s7 - s1 * s2, s8 - s2 * s2)
+        if nx == 0.0 and ny == 0.0 and nz == 0.0:
+            nx, ny, nz = 0.0, 0.0, 1.0
+        out[i, 0], out[i, 1], out[i, 2] = nx, ny, nz
+    return out
+
+
+@functools.cache
+def _jit_normals() -> Callable[..., Any]:
+    """:func:`_normals_kernel`, with :func:`_fast_eigen3x3`, :func:`_eigvec0` and :func:`_eigvec1`,
+    compiled like :func:`_jit_kd`, once per process."""
+    import numba
+
+    def jit(fn: Callable[..., Any]) -> Callable[..., Any]:
+        try:
+            return numba.njit(nogil=True, cache=True)(fn)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            return numba.njit(nogil=True)(fn)
+
+    # The kernel and the solver call their helpers by name: compile them from copies whose globals
+    # name the compiled helpers (the module keeps the plain Python functions).
+    g = dict(globals())
+    for f in (_eigvec0, _eigvec1, _fast_eigen3x3):
+        g[f.__name__] = jit(_rebind(f, g))
+    return jit(_rebind(_normals_kernel, g))
+
+
+def _rebind(fn: Callable[..., Any], g: dict[str, Any]) -> Callable[..., Any]:
+    """``fn`` resolving its globals in ``g`` (where its helpers are the compiled ones)."""
+    return types.FunctionType(fn.__code__, g, fn.__name__, fn.__defaults__, fn.__closure__)
 
 
 class _Index:
@@ -704,7 +1006,7 @@ def icp_decaying(
         raise GeometryError(f"icp: metric must be 'plane' or 'point', got {metric!r}")
     schedule = threshold_schedule(cfg)
     index = _nn_index(tgt, len(src), use_numba)
-    t_normals = _normals(tgt, NORMAL_RADIUS_M) if metric == "plane" else None
+    t_normals = _normals(tgt, NORMAL_RADIUS_M, use_numba) if metric == "plane" else None
 
     use_ground = cfg.use_ground_planes and src_ground is not None and tgt_ground is not None
     if use_ground:
@@ -712,7 +1014,7 @@ def icp_decaying(
         gt = _drop_far(_check_cloud(tgt_ground, "icp: tgt_ground"), "icp: tgt_ground")
         use_ground = len(gs) >= 3 and len(gt) >= 3
     if use_ground:
-        g_normals = _normals(gt, 3.0 * cfg.ground_voxel_m)
+        g_normals = _normals(gt, 3.0 * cfg.ground_voxel_m, use_numba)
         flat = np.abs(g_normals[:, 2]) >= GROUND_MIN_NORMAL_Z
         gt, g_normals = gt[flat], g_normals[flat]
         use_ground = len(gt) >= 3

@@ -289,3 +289,71 @@ def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, me
         np.testing.assert_allclose(new.T, ref.T, rtol=0, atol=1e-9)
         assert new.rms_m == pytest.approx(ref.rms_m, rel=1e-9)
         assert _pose_error(gt, new.T)[0] < 0.1
+
+
+# ------------------------------------------------------------------------------------------
+# the compiled normals (registration._normals) against Open3D's estimate_normals
+# ------------------------------------------------------------------------------------------
+
+
+def _assert_open3d_normals(pts, radius_m):
+    """The kernel's normals = Open3D's (``use_numba=False``): same shape, within 1e-9 everywhere
+    and bit for bit on all but a few rows (ties of exactly equal distances aside, none expected),
+    the same rows at the default (0, 0, 1) of fewer than 3 neighbours."""
+    from caelo_graph.registration import _normals
+
+    ref = _normals(pts, radius_m, use_numba=False)
+    new = _normals(pts, radius_m, use_numba=True)
+    assert new.shape == ref.shape == (len(pts), 3) and new.dtype == np.float64
+    assert float(np.abs(new - ref).max(initial=0.0)) <= 1e-9
+    assert np.count_nonzero(np.any(new != ref, axis=1)) <= len(pts) // 1000
+    default = np.all(ref == [0.0, 0.0, 1.0], axis=1)
+    np.testing.assert_array_equal(np.all(new == [0.0, 0.0, 1.0], axis=1), default)
+    assert np.all(new[:, 2] >= 0) and np.allclose(np.linalg.norm(new, axis=1), 1.0)
+    return ref, new
+
+
+def test_compiled_normals_are_open3d_normals_on_a_real_kitti_scan(sample_scan):
+    """registration._normals' kernel against Open3D on the clouds icp_decaying gives it (EIP-like
+    0.2 m voxel clouds at NORMAL_RADIUS_M, the ground at 3 ground voxels), raw millimetre points,
+    repeated points (shuffled), and clouds too small to have 3 neighbours."""
+    pytest.importorskip("numba")
+    from caelo_graph.registration import NORMAL_RADIUS_M
+
+    pts = np.asarray(sample_scan.points, dtype=np.float64)
+    cfg = RegistrationConfig()
+    eips = voxel_downsample(pts, 0.2)
+    ground = extract_ground(sample_scan.points, cfg.ground_voxel_m, cfg.ground_z_max_m)
+    assert len(eips) > 20000 and len(ground) > 3000
+    ref, _ = _assert_open3d_normals(eips, NORMAL_RADIUS_M)
+    assert np.count_nonzero(np.all(ref == [0.0, 0.0, 1.0], axis=1)) > 0  # isolated points occur
+    _assert_open3d_normals(ground, 3.0 * cfg.ground_voxel_m)
+    _assert_open3d_normals(pts[::5], NORMAL_RADIUS_M)
+    rng = np.random.default_rng(3)
+    dup = np.concatenate([ground, ground[: len(ground) // 2], ground[::7], ground[::7]])
+    _assert_open3d_normals(dup[rng.permutation(len(dup))], 3.0 * cfg.ground_voxel_m)
+    for tiny in (ground[:1], ground[:2], np.array([[0, 0, 0], [0.1, 0, 0], [5, 5, 5.0], [5, 5.2, 5]]),
+                 np.array([[0, 0, 0], [0.1, 0, 0], [0.3, 0, 0]]), np.ones((25, 3))):
+        _assert_open3d_normals(tiny, NORMAL_RADIUS_M)
+    _assert_open3d_normals(np.c_[rng.uniform(-5, 5, (2000, 2)), np.zeros(2000)], NORMAL_RADIUS_M)
+
+
+def test_icp_with_compiled_normals_equals_icp_with_open3d_normals(kitti_pair, monkeypatch):
+    """icp_decaying (default path, with ground planes) gives the same result, bit for bit, with
+    the kernel's normals as with Open3D's."""
+    pytest.importorskip("numba")
+    from caelo_graph import registration
+
+    tgt_full, src_full, gt = kitti_pair
+    tgt, src = voxel_downsample(tgt_full, 0.2), voxel_downsample(src_full, 0.2)
+    cfg = RegistrationConfig()
+    grounds = extract_ground(src_full), extract_ground(tgt_full)
+    T_init = gt @ se3.exp(np.r_[np.radians([0.5, 0.5, 2.0]), [0.5, -0.3, 0.2]])
+    new = icp_decaying(src, tgt, T_init, cfg, *grounds)
+    plain = registration._normals
+    monkeypatch.setattr(registration, "_normals", lambda p, r, use_numba=None: plain(p, r, use_numba=False))
+    ref = icp_decaying(src, tgt, T_init, cfg, *grounds)
+    assert ref.iterations > 10 and new.iterations == ref.iterations
+    np.testing.assert_array_equal(new.T, ref.T)
+    np.testing.assert_array_equal(new.src_corr, ref.src_corr)
+    np.testing.assert_array_equal(new.tgt_corr, ref.tgt_corr)
