@@ -211,14 +211,25 @@ class LoopConfig:
         verify_candidates: of those, at most this many below ``max_context_distance`` are verified.
     redescribe_above_deg: a yaw hypothesis beyond this gets a second description of the query,
         rotated by it.
+    second_yaw: when RANSAC fails at the context's best yaw, try the best one >= 90 deg from it
+        (a street seen the other way looks much the same: loops.other_shift).
     min_inliers, min_overlap, max_rms_m, overlap_gate_m: acceptance (RANSAC inliers; the ICP's
         fraction of voxelised EIPs within ``overlap_gate_m`` after the fit, and their RMS).
     max_distance_m: a verified loop whose two sensors are farther apart than this is refused.
     sigma_floor_rot_rad, sigma_floor_trans_m: added to the verification's covariance in the loop
-        edge's information (loops.loop_information), so that a true loop stays within the reach
-        of the graph's loop kernel (backend.loop_kernel).
+        edge's information (loops.loop_information): what a scan-to-scan EIP ICP cannot see (the
+        two scans' sampling of the scene); the ICP's own information treats its points as
+        independent and claims sub-millimetre sigmas. See loops.loop_information for the values.
+    reanchor: re-anchor each verified loop on the nearest pair of scans: the frames of the
+        searching keyframe's window against the candidate keyframe and its satellites (loops,
+        step 5).
+    satellites: EIP-only database entries kept per keyframe for the frames between it and the
+        keyframe before it (evenly spread; 0: none), so that loops also reach the frames between
+        keyframes of the earlier pass (loops, step 5).
     database_keypoints, database_voxel_m: what the database keeps per keyframe (the best keypoints
         by score; the EIPs voxelised at this size).
+    database_budget_bytes: the most a keyframe's entry keeps, satellites included (the issue's
+        100 KB); the satellites are thinned to fit (loops.LoopDetector._within_budget).
     """
 
     enabled: bool = False
@@ -234,15 +245,19 @@ class LoopConfig:
     verify_candidates: int = 2
     max_context_distance: float = 0.55
     redescribe_above_deg: float = 30.0
+    second_yaw: bool = True
     min_inliers: int = 30
     min_overlap: float = 0.35
     max_rms_m: float = 0.3
     overlap_gate_m: float = 0.5
     max_distance_m: float = 4.5
-    sigma_floor_rot_rad: float = 0.005
-    sigma_floor_trans_m: float = 0.05
+    sigma_floor_rot_rad: float = 0.001
+    sigma_floor_trans_m: float = 0.01
+    reanchor: bool = True
+    satellites: int = 1
     database_keypoints: int = 448
     database_voxel_m: float = 0.5
+    database_budget_bytes: int = 100_000
 
 
 @dataclass(frozen=True)
@@ -361,8 +376,10 @@ _RULES: dict[str, _Range] = {
     "loops.max_distance_m": _POSITIVE,
     "loops.sigma_floor_rot_rad": _POSITIVE,
     "loops.sigma_floor_trans_m": _POSITIVE,
+    "loops.satellites": _NON_NEGATIVE,
     "loops.database_keypoints": _AT_LEAST_1,
     "loops.database_voxel_m": _POSITIVE,
+    "loops.database_budget_bytes": _AT_LEAST_1,
     "backend.relinearize_threshold": _NON_NEGATIVE,  # 0: relinearise on every update
     "backend.prediction_sigma_rot_rad": _POSITIVE,
     "backend.prediction_sigma_trans_m": _POSITIVE,

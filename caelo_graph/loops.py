@@ -24,7 +24,12 @@ graph (:mod:`caelo_graph.backend.graph`). Per keyframe k (:meth:`LoopDetector.ad
    0 deg, 27 % at 20, 12 % at 45, and fails at 90). The best column shift gives the yaw of k in the
    candidate's axes (``sectors`` = 60: 6 deg steps). When it exceeds ``redescribe_above_deg``, k's
    scan and keypoints are rotated by that yaw and described again, so both descriptor sets share
-   (nearly) the same axes; the relative pose found is then composed with the rotation.
+   (nearly) the same axes; the relative pose found is then composed with the rotation. When
+   RANSAC fails at that yaw, the best shift at least 90 deg from it is tried too (``second_yaw``,
+   :func:`other_shift`): a straight street seen from the other lane the other way looks much the
+   same (facades on both sides), so the context's best shift can be off by ~180 deg. On the
+   900-frame reverse drive the context gave 0-24 deg for opposite-direction revisits whose
+   RANSAC then failed (15-23 inliers). It costs one more description per such failure.
 4. **Verification.** Descriptor matching + RANSAC (:func:`caelo_graph.matching.match_frames`) on
    the candidate's stored keypoints, then EIP ICP with the decaying threshold of eq. 7
    (:func:`caelo_graph.registration.icp_decaying`) on the voxelised EIPs. Accepted when RANSAC keeps
@@ -35,7 +40,27 @@ graph (:mod:`caelo_graph.backend.graph`). Per keyframe k (:meth:`LoopDetector.ad
    ``max_distance_m`` apart (a loop is a revisit of the same place; a wrong fit between two
    places tends to give a large offset). The loop edge's information comes from the final
    ICP correspondences (:func:`caelo_graph.information.information_from_correspondences`), as for
-   the keyframe edges.
+   the keyframe edges, plus a floor (:func:`loop_information`).
+5. **Re-anchoring on the nearest scans** (``reanchor``, ``satellites``). Keyframes are ~15-20 m
+   apart, so a keyframe of the second pass lies anywhere up to half that from the nearest keyframe
+   of the first: a same-place pair 6 m apart fails ``max_distance_m`` though it verifies well, and
+   a loop between two keyframes constrains nothing between them. Yet the residual error after
+   closing sits there: on the 900-frame loop drive the loops cut the keyframes' error from 0.136
+   to 0.049 m, while the frames between keyframes, which follow the frame-to-frame RANSAC steps
+   (whose errors are correlated from frame to frame: 30-70 mm in a row along the road), keep a
+   0.072 m error about the keyframes either way, half the no-loop ATE (0.155 m) on its own. So a
+   verified pair (m, q), including one that failed only the distance gate, gives a pose
+   ``T_m_q``; composed with the odometry on both sides it predicts where every other scan of the
+   query's window (the frames since the keyframe before q) and of m's database entry lies. Each
+   database scan ``a`` (m and its satellites) is paired with the window frame f nearest to it
+   (``min |t(T_a_f)|``, ``T_a_f = T_m_a^-1 T_m_q T_q_f``, frames at least ``skip_recent_s`` later),
+   and that pair is fitted by the same EIP ICP from ``T_a_f`` and must pass the same gates. A
+   database scan gives at most one loop per search, so the direct loop gives way when a nearer
+   window frame verifies. The satellites are EIP-only entries (the voxelised EIPs and the odometry
+   pose in the keyframe's frame, ~21 KB) of ``satellites`` frames spread evenly between a
+   keyframe and the one before it: the earlier pass's frames between keyframes are then reached
+   too. Loops then join the nearest scans (sub-metre apart where the lanes coincide) at one ICP
+   (~50 ms) per pair, with no second description or RANSAC.
 
 Alternatives weighed for the yaw (written down, as the issue asks): (a) rotation-invariant
 descriptors (re-train the 3D CAE on yaw-augmented patches, or align each patch to a local reference
@@ -47,9 +72,20 @@ second description only where the shift is large costs one description per oppos
 candidate.
 
 The database keeps per keyframe what verification needs, compressed (:class:`KeyframeEntry`,
-~92 KB at the defaults): the ``database_keypoints`` best keypoints by score with float16
-descriptors, the EIPs voxelised at ``database_voxel_m``, both in int16 units of 5 mm, and the
-context.
+~81 KB at the defaults on the synthetic drives, ~19-27 KB more for its satellite): the
+``database_keypoints`` best keypoints by score with float16 descriptors, the EIPs voxelised at
+``database_voxel_m``, both in int16 units of 5 mm, the context, and the satellites' voxelised
+EIPs, thinned where the entry would exceed ``database_budget_bytes`` (100 KB, the issue's bound).
+
+Information of the loops against the chain (measured on the 900-frame loop drive against ground
+truth, mean ``e^T Lambda e`` per edge, 6 when calibrated): frame-to-frame RANSAC edges 14 (median 7),
+keyframe ICP edges 1,266 (claimed 0.04 mrad / 0.7 mm, actual 0.7 mrad / 6.7 mm), loops with the
+former 5 mrad / 5 cm floor 0.1 (actual 0.3-1.9 mrad, 4-13 mm): the loops counted ~80x too little.
+Scaling the loops to their true accuracy took the keyframes' error from 0.049 to 0.030 m; the
+result is flat from 10x to 300x (0.083-0.084 m), so the floor is set at the loops' actual
+accuracy, 1 mrad / 1 cm. Re-weighting the chain's edges to their true accuracy as well made
+things worse (no loops 0.155 -> 0.203 m, loops 0.104 m): the RANSAC errors are correlated
+from frame to frame, so each edge's own calibration is not the chain's. The chain is left as it is.
 """
 
 from __future__ import annotations
@@ -57,6 +93,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -104,14 +141,10 @@ def ring_key(context: np.ndarray) -> np.ndarray:
     return context.mean(axis=1).astype(np.float32)
 
 
-def align_contexts(query: np.ndarray, candidate: np.ndarray) -> tuple[float, int]:
-    """Scan Context distance and the best column shift (Kim & Kim 2018, eq. 5-6).
-
-    Returns ``(d, shift)``: ``d`` in [0, 1], the mean over sector columns with content in both of
-    ``1 - cos`` between the query's columns rolled by ``shift`` and the candidate's, minimised over
-    all shifts; ``np.roll(query, shift, axis=1)`` then lines up with ``candidate``. 1.0 when no
-    columns overlap.
-    """
+def context_distances(query: np.ndarray, candidate: np.ndarray) -> np.ndarray:
+    """(sectors,) Scan Context distance at every column shift (Kim & Kim 2018, eq. 5): entry
+    ``s`` is the mean over sector columns with content in both of ``1 - cos`` between the query's
+    columns rolled by ``s`` and the candidate's; 1.0 where no columns overlap."""
     S = query.shape[1]
     q = query / np.maximum(np.linalg.norm(query, axis=0, keepdims=True), 1e-9)
     c = candidate / np.maximum(np.linalg.norm(candidate, axis=0, keepdims=True), 1e-9)
@@ -123,9 +156,30 @@ def align_contexts(query: np.ndarray, candidate: np.ndarray) -> tuple[float, int
     cos = np.einsum("krc,rc->kc", rolled, c)
     both = q_on[idx] & c_on[None, :]
     n = both.sum(axis=1)
-    dist = np.where(n > 0, np.sum(np.where(both, 1.0 - cos, 0.0), axis=1) / np.maximum(n, 1), 1.0)
+    return np.where(n > 0, np.sum(np.where(both, 1.0 - cos, 0.0), axis=1) / np.maximum(n, 1), 1.0)
+
+
+def align_contexts(query: np.ndarray, candidate: np.ndarray) -> tuple[float, int]:
+    """Scan Context distance and the best column shift (Kim & Kim 2018, eq. 5-6).
+
+    Returns ``(d, shift)``: ``d`` in [0, 1], the minimum over all shifts of
+    :func:`context_distances`; ``np.roll(query, shift, axis=1)`` then lines up with
+    ``candidate``. 1.0 when no columns overlap.
+    """
+    dist = context_distances(query, candidate)
     best = int(np.argmin(dist))
     return float(dist[best]), best
+
+
+def other_shift(query: np.ndarray, candidate: np.ndarray, shift: int, min_apart_deg: float = 90.0) -> int:
+    """The best column shift at least ``min_apart_deg`` of yaw away from ``shift``: the second yaw
+    hypothesis (step 3). A straight street seen from the other lane the other way looks much the
+    same, facades on both sides, so the context's best shift can be off by ~180 deg."""
+    S = query.shape[1]
+    dist = context_distances(query, candidate)
+    apart = np.abs(((np.arange(S) - shift + S / 2) % S) - S / 2) * (360.0 / S)
+    dist = np.where(apart >= min_apart_deg, dist, np.inf)
+    return int(np.argmin(dist))
 
 
 def yaw_of_shift(shift: int, sectors: int) -> float:
@@ -148,10 +202,14 @@ def loop_information(information: np.ndarray, floor_rot_rad: float, floor_trans_
     ``inv(inv(information) + diag(floor_rot^2 x 3, floor_trans^2 x 3))`` (GTSAM order).
 
     The ICP's information treats its thousands of EIP pairs as independent, so it claims
-    sub-millimetre sigmas. A loop then sits thousands of sigmas from a drifted odometry, where the
-    graph's robust loop kernel (DCS, :mod:`caelo_graph.backend.graph`) would switch it off. The floor
-    stands for what the verification cannot see (the two scans' different sampling of the scene,
-    the voxelised database EIPs), and keeps a true loop within the kernel's reach.
+    sub-millimetre sigmas (4x too confident on the 0.5 m-voxelised EIPs of the loop drive). The
+    floor stands for what the verification cannot see (the two scans' different sampling of the
+    scene, the voxelised database EIPs); the default, 1 mrad / 1 cm, is the loops' measured error
+    (see the module docstring). It used to be 5 mrad / 5 cm, chosen to keep a loop far inside the
+    DCS kernel's reach, which made the loops count ~80x less than their accuracy. The reach is
+    the kernel's own business (``backend.loop_kernel_k`` = 30 sigmas: a loop counts in full
+    within 0.3 m / 30 mrad of the map and is pulled in from a few metres, see
+    :mod:`caelo_graph.backend.graph`).
     """
     cov = np.linalg.inv(information)
     cov = 0.5 * (cov + cov.T) + np.diag([floor_rot_rad**2] * 3 + [floor_trans_m**2] * 3)
@@ -160,6 +218,41 @@ def loop_information(information: np.ndarray, floor_rot_rad: float, floor_trans_
 
 
 # ------------------------------------------------------------------ the keyframe database
+
+
+@dataclass(frozen=True)
+class Satellite:
+    """An EIP-only database entry for a frame between two keyframes (step 5): what an ICP from a
+    known pose needs, no keypoints or descriptors.
+
+    index, stamp: the frame's index and time (s); T_k_s: (4, 4) float64, its odometry pose in the
+    frame of the keyframe entry that holds it; eips: (M, 3) int16 voxelised EIPs in units of
+    :data:`COORD_UNIT_M`.
+    """
+
+    index: int
+    stamp: float
+    T_k_s: np.ndarray
+    eips: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.T_k_s.nbytes + self.eips.nbytes) + 8
+
+    def eip_xyz(self) -> np.ndarray:
+        return self.eips.astype(np.float64) * COORD_UNIT_M
+
+
+@dataclass(frozen=True)
+class WindowFrame:
+    """A frame of the searching keyframe's window (the frames since the keyframe before it), for
+    re-anchoring (step 5): its index and time (s), ``T_k_f`` (4, 4) its odometry pose in the
+    searching keyframe k's frame, and its EIPs (M, 3) float64, LiDAR frame."""
+
+    index: int
+    stamp: float
+    T_k_f: np.ndarray
+    eips: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -173,6 +266,8 @@ class KeyframeEntry:
     keypoints: (K, 3) int16, LiDAR frame in units of :data:`COORD_UNIT_M`, the best ``K`` by score.
     descriptors: (K, D) float16, rows aligned with ``keypoints``.
     eips: (M, 3) int16, the EIPs voxelised at ``database_voxel_m``, units of :data:`COORD_UNIT_M`.
+    satellites: EIP-only entries of frames between the keyframe before this one and this one
+        (``loops.satellites``, step 5).
     """
 
     index: int
@@ -184,11 +279,12 @@ class KeyframeEntry:
     keypoints: np.ndarray
     descriptors: np.ndarray
     eips: np.ndarray
+    satellites: tuple[Satellite, ...] = ()
 
     @property
     def nbytes(self) -> int:
         arrays = (self.position, self.context, self.key, self.keypoints, self.descriptors, self.eips)
-        return int(sum(a.nbytes for a in arrays)) + 32
+        return int(sum(a.nbytes for a in arrays)) + 32 + sum(x.nbytes for x in self.satellites)
 
     def keypoint_xyz(self) -> np.ndarray:
         return self.keypoints.astype(np.float64) * COORD_UNIT_M
@@ -204,8 +300,12 @@ def _to_units(xyz: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class LoopClosure:
-    """One verified candidate: ``query`` (the later keyframe) against ``match`` (the earlier one).
+    """One verified candidate: ``query`` (the later scan) against ``match`` (the earlier one).
 
+    For a direct verification ``query`` is the searching keyframe and ``match`` a database keyframe;
+    for a re-anchored one (see the module docstring, step 5) they are the nearest pair of scans
+    found from it: ``query`` a frame of the searching keyframe's window, ``match`` the database
+    keyframe or one of its satellites. ``keyframe``: the keyframe whose search found it.
     edge: kind "loop", ``i = match``, ``j = query``, ``T_i_j`` the query in the match's frame.
     accepted: it passed every threshold; ``reason`` names the first that failed otherwise.
     inliers: RANSAC inliers; overlap, rms_m: the ICP's (see the module docstring).
@@ -223,13 +323,15 @@ class LoopClosure:
     context_distance: float
     yaw_deg: float
     redescribed: bool  # the query was described again at the yaw hypothesis
+    keyframe: int = -1  # the searching keyframe (-1: the query itself)
+    anchored: bool = False  # re-anchored on the nearest pair of scans (step 5)
 
 
 @dataclass
 class LoopStats:
     """Running counts of a :class:`LoopDetector`: keyframes queried, candidates verified, second
     descriptions, wall time in :meth:`LoopDetector.add_keyframe` (s), database bytes, and the
-    total ms per stage (context, search, describe, ransac, icp)."""
+    total ms per stage (context, search, describe, ransac, icp, anchor: step 5)."""
 
     queries: int = 0
     candidates: int = 0
@@ -238,7 +340,7 @@ class LoopStats:
     database_bytes: int = 0
     times_ms: dict[str, float] = field(default_factory=lambda: {"context": 0.0, "search": 0.0,
                                                                 "describe": 0.0, "ransac": 0.0,
-                                                                "icp": 0.0})
+                                                                "icp": 0.0, "anchor": 0.0})
 
 
 class LoopDetector:
@@ -274,6 +376,8 @@ class LoopDetector:
         self.closures: list[LoopClosure] = []
         self.stats = LoopStats()
         self.rng = np.random.default_rng([matching.seed, 0x100F])
+        self._pairs: set[tuple[int, int]] = set()  # (match, query) pairs re-anchored so far
+        self._query_context = np.zeros((cfg.rings, cfg.sectors), np.float32)  # the current query's
 
     def summary(self, frames: int) -> dict[str, object]:
         """Counts and costs for metrics.json: accepted / rejected closures (by reason), queries,
@@ -315,12 +419,16 @@ class LoopDetector:
         eips: np.ndarray,
         position: np.ndarray,
         travelled_m: float,
+        window: Sequence[WindowFrame] = (),
     ) -> list[LoopClosure]:
         """Query with keyframe ``index``, verify its candidates, then store it.
 
         ``position`` (3,) and ``travelled_m`` come from the odometry (world frame, metres); the
-        scan is needed only for a second description at the yaw hypothesis. Returns the
-        closures verified for this keyframe (accepted or not).
+        scan is needed only for a second description at the yaw hypothesis. ``window``: the frames
+        since the keyframe before this one (this one included or not), with their odometry poses
+        in this keyframe's frame; with it, verified loops are re-anchored on the nearest pair of
+        scans and the keyframe's entry keeps ``loops.satellites`` of them (step 5); without it,
+        neither. Returns the closures verified for this keyframe (accepted or not).
         """
         t0 = time.perf_counter()
         times = self.stats.times_ms
@@ -329,16 +437,30 @@ class LoopDetector:
         t1 = time.perf_counter()
         times["context"] += (t1 - t0) * 1e3
         candidates = self._candidates(scan.stamp, np.asarray(position, dtype=np.float64), travelled_m, ctx, key)
+        self._query_context = ctx
         times["search"] += (time.perf_counter() - t1) * 1e3
         self.stats.queries += 1
         self.stats.candidates += len(candidates)
         voxel_eips = self._voxelised(eips)
-        found = [
-            self._verify(index, scan, keypoints, descriptors, voxel_eips, entry, dist, shift)
-            for entry, dist, shift in candidates
-        ]
+        frames = [f for f in window if f.index != index]
+        frames.append(WindowFrame(index, float(scan.stamp), np.eye(4), np.zeros((0, 3))))
+        voxelised: dict[int, np.ndarray] = {index: voxel_eips}
+        found: list[LoopClosure] = []
+        for entry, dist, shift in candidates:
+            direct, T_m_q = self._verify(index, scan, keypoints, descriptors, voxel_eips, entry, dist, shift)
+            anchored: list[LoopClosure] = []
+            if T_m_q is not None and window and self.cfg.reanchor:
+                t = time.perf_counter()
+                direct, anchored = self._anchor(index, entry, T_m_q, direct, frames, voxelised)
+                times["anchor"] += (time.perf_counter() - t) * 1e3
+            if direct.accepted:
+                self._pairs.add((entry.index, index))
+            found.append(direct)
+            found.extend(anchored)
         self.closures.extend(found)
-        self._store(index, scan.stamp, position, travelled_m, ctx, key, keypoints, descriptors, voxel_eips)
+        satellites = self._satellites(index, frames, voxelised) if window else ()
+        self._store(index, scan.stamp, position, travelled_m, ctx, key, keypoints, descriptors, voxel_eips,
+                    satellites)
         self.stats.time_s += time.perf_counter() - t0
         return found
 
@@ -375,40 +497,53 @@ class LoopDetector:
         entry: KeyframeEntry,
         dist: float,
         shift: int,
-    ) -> LoopClosure:
+    ) -> tuple[LoopClosure, np.ndarray | None]:
+        """Steps 3-4 for one candidate: the closure, and the verified pose of the query in the
+        candidate's frame when every gate but the sensors' distance passed (else None): a pair
+        of the same place seen a few metres apart, which step 5 re-anchors."""
         from caelo_graph.matching import match_frames
 
         c = self.cfg
         times = self.stats.times_ms
-        yaw = yaw_of_shift(shift, c.sectors)
-        yaw_deg = float(np.degrees(yaw))
-        redescribe = abs(yaw_deg) > c.redescribe_above_deg
+        shifts = [shift]
+        inliers = 0
+        if c.second_yaw:
+            shifts.append(other_shift(self._query_context, entry.context, shift))
+        for n_hyp, hyp in enumerate(shifts):
+            yaw = yaw_of_shift(hyp, c.sectors)
+            yaw_deg = float(np.degrees(yaw))
+            redescribe = abs(yaw_deg) > c.redescribe_above_deg
 
-        def closure(edge: Edge | None, ok: bool, reason: str, inliers: int = 0, overlap: float = 0.0,
-                    rms: float = float("nan")) -> LoopClosure:
-            return LoopClosure(index, entry.index, edge, ok, reason, inliers, overlap, rms, dist, yaw_deg, redescribe)
+            def closure(edge: Edge | None, ok: bool, reason: str, inliers: int = 0, overlap: float = 0.0,
+                        rms: float = float("nan")) -> LoopClosure:
+                return LoopClosure(index, entry.index, edge, ok, reason, inliers, overlap, rms, dist, yaw_deg,
+                                   redescribe, keyframe=index)
 
-        R = yaw_pose(yaw) if redescribe else np.eye(4)
-        kp_q, desc_q = keypoints, descriptors
-        if redescribe:
-            if self.describer is None:
-                return closure(None, False, "yaw beyond redescribe_above_deg and no describer")
+            R = yaw_pose(yaw) if redescribe else np.eye(4)
+            kp_q, desc_q = keypoints, descriptors
+            if redescribe:
+                if self.describer is None:
+                    if n_hyp > 0:  # the first hypothesis's failure stands
+                        return closure(None, False, "inliers", inliers), None
+                    return closure(None, False, "yaw beyond redescribe_above_deg and no describer"), None
+                t = time.perf_counter()
+                rot = R[:3, :3]
+                rotated = dataclasses.replace(scan, points=scan.points @ rot.T)
+                kp_q = Keypoints(keypoints.xyz @ rot.T, keypoints.pixel, keypoints.score)
+                desc_q = self.describer.describe(rotated, kp_q)  # type: ignore[attr-defined]
+                self.stats.redescribed += 1
+                times["describe"] += (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
-            rot = R[:3, :3]
-            rotated = dataclasses.replace(scan, points=scan.points @ rot.T)
-            kp_q = Keypoints(keypoints.xyz @ rot.T, keypoints.pixel, keypoints.score)
-            desc_q = self.describer.describe(rotated, kp_q)  # type: ignore[attr-defined]
-            self.stats.redescribed += 1
-            times["describe"] += (time.perf_counter() - t) * 1e3
-        t = time.perf_counter()
-        kp_db = Keypoints(entry.keypoint_xyz(), np.zeros((len(entry.keypoints), 2), np.int64),
-                          np.zeros(len(entry.keypoints), np.float32))
-        desc_db = Descriptors(entry.descriptors.astype(np.float32))
-        ransac = match_frames(entry.index, index, kp_db, desc_db, kp_q, desc_q, self.matching, self.rng)
-        times["ransac"] += (time.perf_counter() - t) * 1e3
-        inliers = len(ransac.inlier_pairs)
-        if not ransac.success or inliers < c.min_inliers:
-            return closure(None, False, "inliers", inliers)
+            kp_db = Keypoints(entry.keypoint_xyz(), np.zeros((len(entry.keypoints), 2), np.int64),
+                              np.zeros(len(entry.keypoints), np.float32))
+            desc_db = Descriptors(entry.descriptors.astype(np.float32))
+            ransac = match_frames(entry.index, index, kp_db, desc_db, kp_q, desc_q, self.matching, self.rng)
+            times["ransac"] += (time.perf_counter() - t) * 1e3
+            inliers = len(ransac.inlier_pairs)
+            if ransac.success and inliers >= c.min_inliers:
+                break
+            if n_hyp == len(shifts) - 1:
+                return closure(None, False, "inliers", inliers), None
         T0 = ransac.T_i_j @ R  # the query's own axes: p_rotated = R p
         t = time.perf_counter()
         try:
@@ -416,30 +551,155 @@ class LoopDetector:
         finally:
             times["icp"] += (time.perf_counter() - t) * 1e3
         if result is None:
-            return closure(None, False, "icp", inliers)
+            return closure(None, False, "icp", inliers), None
         T, src_corr, tgt_corr, overlap, rms = result
+        reason = self._gates(T0, T, overlap, rms)
+        if reason != "accepted":
+            geometric = T if reason == "distance" else None
+            return closure(None, False, reason, inliers, overlap, rms), geometric
+        edge = self._edge(entry.index, index, T, src_corr, tgt_corr, overlap, inliers)
+        log.info("loop %d -> %d: %d inliers, overlap %.2f, rms %.3f m, yaw %.0f deg",
+                 index, entry.index, inliers, overlap, rms, yaw_deg)
+        return closure(edge, True, "accepted", inliers, overlap, rms), T
+
+    def _gates(self, T0: np.ndarray, T: np.ndarray, overlap: float, rms: float) -> str:
+        """The first acceptance gate that a fit ``T`` (from ``T0``) fails, or "accepted"."""
+        c = self.cfg
         corr = se3.relative(T0, T)
         if (np.degrees(se3.rotation_angle(corr[:3, :3])) > self.registration.max_correction_deg
                 or np.linalg.norm(corr[:3, 3]) > self.registration.max_correction_m):
-            return closure(None, False, "icp_correction", inliers, overlap, rms)
-        if np.linalg.norm(T[:3, 3]) > c.max_distance_m:
-            return closure(None, False, "distance", inliers, overlap, rms)
+            return "icp_correction"
         if overlap < c.min_overlap:
-            return closure(None, False, "overlap", inliers, overlap, rms)
+            return "overlap"
         if rms > c.max_rms_m:
-            return closure(None, False, "rms", inliers, overlap, rms)
+            return "rms"
+        if np.linalg.norm(T[:3, 3]) > c.max_distance_m:
+            return "distance"
+        return "accepted"
+
+    def _edge(self, i: int, j: int, T: np.ndarray, src_corr: np.ndarray, tgt_corr: np.ndarray, overlap: float,
+              inliers: int) -> Edge:
+        """The loop edge (i, j): the ICP's information from its final correspondences plus the
+        floor (:func:`loop_information`)."""
         from caelo_graph.information import information_from_correspondences
 
+        c = self.cfg
         info = loop_information(
             information_from_correspondences(
-                src_corr, tgt_corr, T, self.registration.point_sigma_floor_m, f"loop ({entry.index}, {index})"
+                src_corr, tgt_corr, T, self.registration.point_sigma_floor_m, f"loop ({i}, {j})"
             ),
             c.sigma_floor_rot_rad, c.sigma_floor_trans_m,
         )
-        edge = Edge(entry.index, index, T, info, inlier_ratio=overlap, iterations=inliers, kind="loop")
-        log.info("loop %d -> %d: %d inliers, overlap %.2f, rms %.3f m, yaw %.0f deg",
-                 index, entry.index, inliers, overlap, rms, yaw_deg)
-        return closure(edge, True, "accepted", inliers, overlap, rms)
+        return Edge(i, j, T, info, inlier_ratio=overlap, iterations=inliers, kind="loop")
+
+    def _anchor(
+        self,
+        keyframe: int,
+        entry: KeyframeEntry,
+        T_m_q: np.ndarray,
+        direct: LoopClosure,
+        frames: list[WindowFrame],
+        voxelised: dict[int, np.ndarray],
+    ) -> tuple[LoopClosure, list[LoopClosure]]:
+        """Step 5: re-anchor a verified pair on the nearest scans.
+
+        For each database scan ``a`` of the entry (the keyframe m, then its satellites, poses
+        ``T_m_a``), the window frame f nearest to it is the one minimising ``|t(T_a_f)|`` with
+        ``T_a_f = T_m_a^-1 T_m_q T_q_f`` (the verified pose composed with the odometry on both
+        sides). That pair is fitted by the same EIP ICP from ``T_a_f`` and passes the same gates
+        (ICP correction from ``T_a_f`` within the registration's bounds, overlap, RMS, distance).
+        Each database scan gives at most one loop per search: when its nearest window frame is
+        not the keyframe, the direct loop (m, q) gives way to (m, f) (reason "re-anchored"), as
+        both would count the same database scan's sampling twice. Returns the direct closure (as
+        it stands now) and the re-anchored ones.
+        """
+        c = self.cfg
+        anchors = [(entry.index, entry.stamp, np.eye(4), entry.eip_xyz)]
+        anchors += [(sat.index, sat.stamp, sat.T_k_s, sat.eip_xyz) for sat in entry.satellites]
+        out: list[LoopClosure] = []
+        for a_index, a_stamp, T_m_a, eips_of in anchors:
+            # A loop joins scans at least skip_recent_s apart, as the candidates (step 2).
+            later = [f for f in frames if f.stamp >= a_stamp + c.skip_recent_s and f.index > a_index]
+            if not later:
+                continue
+            T_a_q = se3.relative(T_m_a, T_m_q)
+            guesses = [T_a_q @ f.T_k_f for f in later]
+            n = int(np.argmin([np.linalg.norm(T[:3, 3]) for T in guesses]))
+            f, T0 = later[n], guesses[n]
+            if f.index == keyframe and a_index == entry.index:
+                continue  # the direct pair itself
+            if np.linalg.norm(T0[:3, 3]) > c.max_distance_m or (a_index, f.index) in self._pairs:
+                continue
+            self._pairs.add((a_index, f.index))
+            if f.index not in voxelised:
+                voxelised[f.index] = self._voxelised(f.eips)
+            result = self._icp(voxelised[f.index], eips_of(), T0)
+            base = dict(context_distance=direct.context_distance, yaw_deg=direct.yaw_deg,
+                        redescribed=direct.redescribed, keyframe=keyframe, anchored=True)
+            if result is None:
+                out.append(LoopClosure(f.index, a_index, None, False, "anchored icp", direct.inliers, 0.0,
+                                       float("nan"), **base))
+                continue
+            T, src_corr, tgt_corr, overlap, rms = result
+            reason = self._gates(T0, T, overlap, rms)
+            if reason != "accepted":
+                out.append(LoopClosure(f.index, a_index, None, False, f"anchored {reason}", direct.inliers, overlap,
+                                       rms, **base))
+                continue
+            edge = self._edge(a_index, f.index, T, src_corr, tgt_corr, overlap, direct.inliers)
+            out.append(LoopClosure(f.index, a_index, edge, True, "accepted", direct.inliers, overlap, rms, **base))
+            log.info("loop %d -> %d re-anchored from %d -> %d: overlap %.2f, rms %.3f m",
+                     f.index, a_index, keyframe, entry.index, overlap, rms)
+            if a_index == entry.index and direct.accepted:
+                direct = dataclasses.replace(direct, accepted=False, edge=None, reason="re-anchored")
+        return direct, out
+
+    def _satellites(self, index: int, frames: list[WindowFrame], voxelised: dict[int, np.ndarray]
+                    ) -> tuple[Satellite, ...]:
+        """``loops.satellites`` frames spread evenly (by index) over the window frames before
+        keyframe ``index``, as EIP-only entries (step 5)."""
+        before = sorted((f for f in frames if f.index < index), key=lambda f: f.index)
+        n = self.cfg.satellites
+        if n <= 0 or len(before) < 2:
+            return ()
+        lo = before[0].index
+        picks: list[WindowFrame] = []
+        for m in range(1, n + 1):
+            target = lo + m * (index - lo) / (n + 1)
+            f = min(before[1:], key=lambda w: abs(w.index - target))
+            if f not in picks:
+                picks.append(f)
+        out = []
+        for f in picks:
+            if f.index not in voxelised:
+                voxelised[f.index] = self._voxelised(f.eips)
+            if len(voxelised[f.index]) >= self.registration.min_correspondences:
+                out.append(Satellite(f.index, f.stamp, np.array(f.T_k_f, dtype=np.float64),
+                                     _to_units(voxelised[f.index])))
+        return tuple(out)
+
+    def _within_budget(self, entry: KeyframeEntry) -> KeyframeEntry:
+        """``entry`` with its satellites thinned so that it keeps to ``database_budget_bytes``:
+        the keyframe's own part is kept as it is, and each satellite gets an equal share of what
+        it leaves, its EIPs voxelised again at 1.25x the voxel size until they fit (a satellite
+        left with fewer than the registration's ``min_correspondences`` points is dropped)."""
+        from caelo_graph.registration import voxel_downsample
+
+        if not entry.satellites or entry.nbytes <= self.cfg.database_budget_bytes:
+            return entry
+        own = dataclasses.replace(entry, satellites=())
+        share = (self.cfg.database_budget_bytes - own.nbytes) / len(entry.satellites)
+        kept = []
+        for sat in entry.satellites:
+            fixed = sat.nbytes - sat.eips.nbytes
+            cap = int((share - fixed) // 6)
+            xyz, voxel = sat.eip_xyz(), self.cfg.database_voxel_m
+            while len(xyz) > cap and len(xyz) >= self.registration.min_correspondences:
+                voxel *= 1.25
+                xyz = voxel_downsample(xyz, voxel)
+            if self.registration.min_correspondences <= len(xyz) <= cap:
+                kept.append(dataclasses.replace(sat, eips=_to_units(xyz)))
+        return dataclasses.replace(entry, satellites=tuple(kept))
 
     def _icp(
         self, src: np.ndarray, tgt: np.ndarray, T0: np.ndarray
@@ -477,6 +737,7 @@ class LoopDetector:
     def _store(
         self, index: int, stamp: float, position: np.ndarray, travelled_m: float, ctx: np.ndarray,
         key: np.ndarray, keypoints: Keypoints, descriptors: Descriptors, voxel_eips: np.ndarray,
+        satellites: tuple[Satellite, ...] = (),
     ) -> None:
         k = min(self.cfg.database_keypoints, len(keypoints))
         best = np.argsort(-keypoints.score, kind="stable")[:k]
@@ -486,6 +747,21 @@ class LoopDetector:
             keypoints=_to_units(keypoints.xyz[best]),
             descriptors=descriptors.values[best].astype(np.float16),
             eips=_to_units(voxel_eips),
+            satellites=satellites,
         )
+        entry = self._within_budget(entry)
         self.database.append(entry)
         self.stats.database_bytes += entry.nbytes
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a pose in GTSAM's tangent order ``[rx, ry, rz, tx, ty, tz]``:
+    ``T exp(xi) = exp(Ad_T xi) T``, ``Ad_T = [[R, 0], [[t]x R, R]]``. Moving a right perturbation
+    of ``A`` through ``B`` (``A exp(xi) B = A B exp(Ad_{B^-1} xi)``) is how a loop's covariance is
+    carried to another frame's axes."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = R
+    out[3:, 3:] = R
+    out[3:, :3] = se3.skew(t) @ R
+    return out

@@ -452,14 +452,23 @@ class Odometry:
         self._forget_before(k)
 
     def _search_loops(self, k: int) -> None:
-        """Query the keyframe database with keyframe k, verify, store k (caelo_graph.loops)."""
+        """Query the keyframe database with keyframe k, verify, store k (caelo_graph.loops).
+
+        The frames of the window (those since the keyframe before k, with their odometry poses in
+        k's frame) go with it: verified loops are re-anchored on the nearest pair of scans and k's
+        entry keeps satellites of the frames before it (loops, step 5)."""
+        from caelo_graph.loops import WindowFrame
+
         assert self.loops is not None
         t = time.perf_counter()
         fe = self.window[k]
         found = []
         if len(fe.keypoints):
+            inv_k = se3.inverse(self.poses[k])
+            window = [WindowFrame(f, float(self.scans[f].stamp), inv_k @ self.poses[f], self.window[f].eips)
+                      for f in sorted(self.window) if f < len(self.poses) and f != k and f in self.scans]
             found = self.loops.add_keyframe(k, self.scans[k], fe.keypoints, fe.descriptors, fe.eips,
-                                            self.poses[k][:3, 3], self.travelled_m[k])
+                                            self.poses[k][:3, 3], self.travelled_m[k], window=window)
         self._update_online(k, [c.edge for c in found if c.accepted and c.edge is not None])
         self.timer.add("loops", t)
 
@@ -467,11 +476,28 @@ class Odometry:
         """The online keyframe graph (iSAM2, with loops): keyframe k joins with its chain factor
         from the keyframe before it (the refined ICP edge, or the composed frame-to-frame edges with
         their covariances summed) and its accepted loops, then one iSAM2 update. Its estimate is
-        :meth:`online_pose`; the whole-trajectory graph is still solved at :meth:`finish`."""
+        :meth:`online_pose`; the whole-trajectory graph is still solved at :meth:`finish`.
+
+        A loop (a, f) whose scans are not both keyframes of this graph (a re-anchored loop,
+        caelo_graph.loops step 5) joins between the keyframes m, q nearest to a and f:
+        ``T_m_q = T_m_a T_a_f T_f_q`` with the odometry's ``T_m_a`` and ``T_f_q``. Its covariance
+        is the loop's carried into q's axes, ``Ad(T_f_q^-1) Sigma Ad(T_f_q^-1)^T`` (right
+        perturbations, GTSAM order: ``A exp(xi) B = A B exp(Ad(B^-1) xi)``), plus the covariances
+        of the frame-to-frame edges between a and m and between f and q, summed as for the chain
+        factor (the adjoints between their axes left out: over the few metres between a loop's scan
+        and its keyframe the axes turn by a few degrees)."""
         from caelo_graph.backend.graph import PoseGraph
         from caelo_graph.backend.noise import prediction_information
+        from caelo_graph.loops import adjoint
 
         b = self.cfg.backend
+        weak = np.linalg.inv(prediction_information(b))
+
+        def chain_cov(a: int, c: int) -> np.ndarray:
+            lo, hi = min(a, c), max(a, c)
+            return sum((np.linalg.inv(e.information) if e.success and np.any(e.information) else weak)
+                       for e in self.edges[lo:hi]) + np.zeros((6, 6))
+
         if self.online is None:
             self.online = PoseGraph(solver="isam2", relinearize_threshold=b.relinearize_threshold,
                                     loop_kernel=b.loop_kernel, loop_kernel_k=b.loop_kernel_k)
@@ -483,15 +509,26 @@ class Odometry:
             if edge is not None and edge.i == k0:
                 T, info = edge.T_i_j, edge.information
             else:
-                weak = np.linalg.inv(prediction_information(b))
-                cov = sum((np.linalg.inv(e.information) if e.success and np.any(e.information) else weak)
-                          for e in self.edges[k0:k])
-                T, info = se3.relative(self.poses[k0], self.poses[k]), np.linalg.inv(cov)
+                T, info = se3.relative(self.poses[k0], self.poses[k]), np.linalg.inv(chain_cov(k0, k))
             self.online.add_pose(k, self.online.estimate(k0) @ T)
             self.online.add_edge(k0, k, T, 0.5 * (info + info.T), robust=False)
+        keys = self.online.keys
         for e in loops:
-            if e.i in self.online.keys:
-                self.online.add_loop(e.i, e.j, e.T_i_j, e.information)
+            if e.j > len(self.poses) - 1 or not any(key <= e.i for key in keys):
+                continue
+            m = min(keys, key=lambda key: (abs(key - e.i), key))
+            q = min(keys, key=lambda key: (abs(key - e.j), -key))
+            if m == q:
+                continue
+            if (m, q) == (e.i, e.j):
+                self.online.add_loop(m, q, e.T_i_j, e.information)
+                continue
+            T_m_a = se3.relative(self.poses[m], self.poses[e.i])
+            T_f_q = se3.relative(self.poses[e.j], self.poses[q])
+            Ad = adjoint(se3.inverse(T_f_q))
+            cov = Ad @ np.linalg.inv(e.information) @ Ad.T + chain_cov(m, e.i) + chain_cov(e.j, q)
+            info = np.linalg.inv(0.5 * (cov + cov.T))
+            self.online.add_loop(m, q, T_m_a @ e.T_i_j @ T_f_q, 0.5 * (info + info.T))
         self.online.push()
 
     def online_pose(self, k: int) -> np.ndarray:

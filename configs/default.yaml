@@ -95,12 +95,16 @@ loops:
   verify_candidates: 2
   max_context_distance: 0.55
   redescribe_above_deg: 30.0
+  second_yaw: true
   min_inliers: 30
   min_overlap: 0.35
   max_rms_m: 0.3
   overlap_gate_m: 0.5
   max_distance_m: 4.5
-  sigma_floor_rot_rad: 0.005
-  sigma_floor_trans_m: 0.05
+  sigma_floor_rot_rad: 0.001
+  sigma_floor_trans_m: 0.01
+  reanchor: true
+  satellites: 1
   database_keypoints: 448
   database_voxel_m: 0.5
+  database_budget_bytes: 100000

@@ -20,8 +20,10 @@ the same run's graph solved again without the loop factors (same front end, same
 
 Ground truth of a loop (the issue's definitions): a *revisit* is a keyframe within 3 m of a
 keyframe passed >= 30 s earlier, *same-direction* when their headings differ by < 90 deg, else
-*opposite*. Recall: revisits with an accepted loop that links two scans within 5 m. Precision:
-accepted loops within 5 m / accepted loops.
+*opposite*. Recall: revisits whose keyframe's search accepted a loop that links two scans within
+5 m. Precision: accepted loops within 5 m / accepted loops, the distance taken between the loop
+edge's own two scans (a re-anchored loop joins a frame of the searching keyframe's window and a
+database keyframe or satellite, caelo_graph.loops step 5).
 
 KISS-SLAM (PyPI ``kiss-slam``, default config) pins numpy < 2.3, so it lives in an environment of
 its own (``pip install 'caelo-graph[peers]'`` there): pass its ``kiss_slam_pipeline`` with
@@ -74,8 +76,11 @@ def revisits(keyframes: list[int], gt: np.ndarray, stamps: np.ndarray) -> dict[i
 
 def loop_scores(result: RunResult, gt: np.ndarray, stamps: np.ndarray) -> dict[str, Any]:
     accepted = [c for c in result.loops if c.accepted]
+    # A loop's two scans are its edge's (a re-anchored loop joins frames of the searching
+    # keyframe's window and of the database, loops step 5); a revisit is found when the search of
+    # its keyframe accepted a loop whose two scans lie within CORRECT_M.
     gaps = [float(np.linalg.norm(gt[c.query, :3, 3] - gt[c.match, :3, 3])) for c in accepted]
-    correct = {c.query for c, g in zip(accepted, gaps) if g <= CORRECT_M}
+    correct = {(c.keyframe if c.keyframe >= 0 else c.query) for c, g in zip(accepted, gaps) if g <= CORRECT_M}
     rev = revisits(result.keyframes, gt, stamps)
     recall = {}
     for kind in ("same", "opposite"):
@@ -84,6 +89,7 @@ def loop_scores(result: RunResult, gt: np.ndarray, stamps: np.ndarray) -> dict[s
                         "recall": sum(k in correct for k in ks) / len(ks) if ks else None}
     return {
         "accepted": len(accepted),
+        "re_anchored": sum(c.anchored for c in accepted),
         "precision": sum(g <= CORRECT_M for g in gaps) / len(gaps) if gaps else None,
         "max_gt_distance_m": max(gaps) if gaps else None,
         "recall": recall,

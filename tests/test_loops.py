@@ -17,8 +17,11 @@ from caelo_graph.config import load_config
 from caelo_graph.loops import (
     KeyframeEntry,
     LoopDetector,
+    WindowFrame,
+    adjoint,
     align_contexts,
     loop_information,
+    other_shift,
     polar_context,
     ring_key,
     yaw_of_shift,
@@ -44,6 +47,21 @@ def test_context_column_shift_gives_the_yaw(sample_scan, deg: float) -> None:
     assert abs(np.degrees(err)) <= SECTOR_DEG
     assert dist < 0.1  # the same scan: only the binning of the rotated points differs
     assert np.allclose(ring_key(query), ring_key(ref), atol=0.05)
+
+
+def test_the_second_yaw_hypothesis_is_the_best_shift_90_deg_away() -> None:
+    """A context symmetric under a half turn (a straight street seen either way): the second
+    hypothesis from the best shift is the half turn; it is never within 90 deg of the first."""
+    rng = np.random.default_rng(2)
+    half = rng.uniform(0.0, 3.0, size=(20, 30)).astype(np.float32)
+    ctx = np.concatenate([half, half], axis=1)
+    query = np.roll(ctx, -7, axis=1) + rng.uniform(0, 0.01, size=ctx.shape).astype(np.float32)
+    _, best = align_contexts(query, ctx)
+    second = other_shift(query, ctx, best)
+    assert abs(((second - best) % 60) - 30) <= 1  # the half turn, 180 +- 6 deg
+    for shift in range(60):
+        apart = abs(((other_shift(query, ctx, shift) - shift + 30) % 60) - 30) * 6.0
+        assert apart >= 90.0
 
 
 def test_context_of_nothing_is_empty() -> None:
@@ -114,6 +132,101 @@ def test_a_different_place_is_refused(front_ends, sample_scans) -> None:
         det.add_keyframe(k, scan, f.keypoints, f.descriptors, f.eips, np.zeros(3), 0.0)
     tried = [c for c in det.closures if c.match == 0]
     assert len(tried) == 2 and not any(c.accepted for c in tried)
+
+
+
+def _pass(odo, det, scans, gt, frames: list[int], offset: int, stamp0: float) -> list:
+    """Feed sample scans ``frames`` as one keyframe (the last) with the others as its window,
+    frame indices ``offset + n``, poses from ground truth; returns the keyframe's closures."""
+    *window, k = frames
+    wf = [WindowFrame(offset + i, stamp0 + 0.1 * i, se3.relative(gt[k], gt[i]), odo.front_end(scans[i]).eips)
+          for i in window]
+    fk = odo.front_end(dataclasses.replace(scans[k], index=offset + k, stamp=stamp0 + 0.1 * k))
+    return det.add_keyframe(offset + k, dataclasses.replace(scans[k], index=offset + k, stamp=stamp0 + 0.1 * k),
+                            fk.keypoints, fk.descriptors, fk.eips, gt[k][:3, 3], 0.0, window=wf)
+
+
+def test_a_pair_a_few_metres_apart_is_re_anchored_on_the_nearest_scans(front_ends, sample_scans, sample_seq) -> None:
+    """The database holds scan 0; the second pass's keyframe is scan 6 (~5 m on, beyond a 3 m
+    distance gate) with scans 1, 3, 5 in its window. The verified pair is re-anchored on the
+    window scan nearest scan 0 (scan 1), with the right pose; without a window it is refused."""
+    odo, fe = front_ends
+    gt = sample_seq.gt_poses
+    assert np.linalg.norm(gt[6, :3, 3] - gt[0, :3, 3]) > 3.0
+    det = detector(odo, max_distance_m=3.0)
+    det.add_keyframe(0, sample_scans[0], fe[0].keypoints, fe[0].descriptors, fe[0].eips, gt[0][:3, 3], 0.0)
+    found = _pass(odo, det, sample_scans, gt, [1, 3, 5, 6], 100, 100.0)
+    direct = [c for c in found if not c.anchored]
+    assert len(direct) == 1 and direct[0].reason == "distance" and direct[0].edge is None
+    anchored = [c for c in found if c.accepted]
+    assert len(anchored) == 1 and anchored[0].anchored, [(c.query, c.match, c.reason) for c in found]
+    c = anchored[0]
+    assert (c.match, c.query, c.keyframe) == (0, 101, 106) and (c.edge.i, c.edge.j) == (0, 101)
+    err = se3.relative(se3.relative(gt[0], gt[1]), c.edge.T_i_j)
+    assert np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5 and np.linalg.norm(err[:3, 3]) < 0.1
+    # Without a window there is nothing nearer to anchor on: the pair stays refused.
+    det = detector(odo, max_distance_m=3.0)
+    det.add_keyframe(0, sample_scans[0], fe[0].keypoints, fe[0].descriptors, fe[0].eips, gt[0][:3, 3], 0.0)
+    f6 = odo.front_end(sample_scans[6])
+    found = det.add_keyframe(106, dataclasses.replace(sample_scans[6], index=106, stamp=100.6), f6.keypoints,
+                             f6.descriptors, f6.eips, gt[6][:3, 3], 0.0)
+    assert len(found) == 1 and not found[0].accepted and found[0].reason == "distance"
+
+
+def test_satellites_reach_the_frames_between_keyframes(front_ends, sample_scans, sample_seq) -> None:
+    """First pass: keyframes 0 and 8, frames 1-7 between them; keyframe 8's entry keeps one
+    satellite (frame 4, its EIPs and pose) and stays within the size bound. Second pass: keyframe
+    scan 5 with scan 3 in its window: a loop joins the satellite, frame 4, to its nearest scan.
+    (KITTI's scans hold more EIPs than the synthetic drives': at the 100 KB budget this satellite
+    would be thinned to 1 m voxels, too coarse for the RMS gate, so the budget is raised here.)"""
+    odo, fe = front_ends
+    gt = sample_seq.gt_poses
+    det = detector(odo, database_budget_bytes=150_000)
+    det.add_keyframe(0, sample_scans[0], fe[0].keypoints, fe[0].descriptors, fe[0].eips, gt[0][:3, 3], 0.0)
+    _pass(odo, det, sample_scans, gt, list(range(1, 9)), 0, 0.0)
+    entry = det.database[-1]
+    assert entry.index == 8 and [s.index for s in entry.satellites] == [4]
+    assert np.allclose(entry.satellites[0].T_k_s, se3.relative(gt[8], gt[4]), atol=1e-6)
+    assert det.database[0].nbytes < entry.nbytes <= det.cfg.database_budget_bytes
+    found = _pass(odo, det, sample_scans, gt, [3, 5], 100, 100.0)
+    to_satellite = [c for c in found if c.accepted and c.match == 4]
+    assert len(to_satellite) == 1 and to_satellite[0].query in (103, 105), [(c.query, c.match, c.reason) for c in found]
+    c = to_satellite[0]
+    err = se3.relative(se3.relative(gt[4], gt[c.query - 100]), c.edge.T_i_j)
+    assert np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5 and np.linalg.norm(err[:3, 3]) < 0.1
+    # Each database scan gives one loop per search, none twice.
+    pairs = [(c.match, c.query) for c in det.closures if c.accepted]
+    assert len(pairs) == len(set(pairs)) and len({m for m, _ in pairs}) == len(pairs)
+
+
+def test_satellites_are_thinned_to_the_budget(front_ends, sample_scans, sample_seq) -> None:
+    """A tight budget: the keyframe's own part stays whole, the satellite is voxelised coarser
+    until the entry fits; a budget with no room left drops it."""
+    odo, _ = front_ends
+    gt = sample_seq.gt_poses
+    full = detector(odo)
+    _pass(odo, full, sample_scans, gt, list(range(0, 9)), 0, 0.0)
+    own = dataclasses.replace(full.database[-1], satellites=())
+    sat = full.database[-1].satellites[0]
+    budget = own.nbytes + sat.nbytes // 2
+    tight = detector(odo, database_budget_bytes=budget)
+    _pass(odo, tight, sample_scans, gt, list(range(0, 9)), 0, 0.0)
+    entry = tight.database[-1]
+    assert entry.nbytes <= budget and len(entry.satellites) == 1
+    assert 30 <= len(entry.satellites[0].eips) < len(sat.eips) and np.array_equal(entry.eips, own.eips)
+    none = detector(odo, database_budget_bytes=own.nbytes)
+    _pass(odo, none, sample_scans, gt, list(range(0, 9)), 0, 0.0)
+    assert none.database[-1].satellites == ()
+
+
+def test_adjoint_moves_a_right_perturbation_through_a_pose() -> None:
+    """A exp(xi) B = A B exp(Ad(B^-1) xi), GTSAM's tangent order (rotation first)."""
+    rng = np.random.default_rng(4)
+    A, B = se3.random_pose(rng), se3.random_pose(rng)
+    xi = 1e-3 * rng.normal(size=6)
+    lhs = A @ se3.exp(xi) @ B
+    rhs = A @ B @ se3.exp(adjoint(se3.inverse(B)) @ xi)
+    assert np.allclose(lhs, rhs, atol=1e-9)
 
 
 def _entry(index: int, stamp: float, xy: tuple[float, float], travelled: float) -> KeyframeEntry:

@@ -76,6 +76,12 @@ ICP information from thousands of points claims sub-millimetre sigmas: floor the
 side: the DCS loss is capped at ``1.5 k^2``, so a lone false loop is followed when bending the
 chain to it costs less than that (in the chain's own sigmas); true loops around it hold the map.
 iSAM2 evaluates the kernel at its linearisation point, which it moves as a loop pulls the map in.
+
+On the 900-frame synthetic loop drive (27 loops at the loops' 1 mrad / 1 cm floor,
+:func:`caelo_graph.loops.loop_information`) the loops sit 23-47 sigmas from the no-loop estimate,
+partly beyond the flat top at k = 30, and every one ends at weight 1 (:meth:`PoseGraph.loop_weights`)
+with residuals of 0.6-4.5 sigmas: the threshold is not what limits the closure there. With the
+former 5 mrad / 5 cm floor they sat 5-7 sigmas off, and the kernel was nowhere near them either.
 """
 
 from __future__ import annotations
