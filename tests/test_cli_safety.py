@@ -184,9 +184,12 @@ def test_a_killed_runs_leftovers_do_not_block_the_folder(tmp_path: Path) -> None
 # -- row 7: signals keep the work done -------------------------------------------------------------
 @pytest.mark.parametrize("signals", [[signal.SIGTERM], [signal.SIGINT, signal.SIGINT]])
 def test_signals_write_the_frames_done_so_far(tmp_path: Path, signals: list[int]) -> None:
+    # A drive far longer than the 3 s before the signal (the 20-frame sample can finish by then).
+    frames = 300
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        [*CLI, "odom", "--no-progress", "--out", str(out), "--backend", "none"],
+        [*CLI, "odom", "--no-progress", "--out", str(out), "--backend", "none", "--seq", "synthetic",
+         "--set", f"synthetic.frames={frames}"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     assert proc.stderr is not None
@@ -200,7 +203,7 @@ def test_signals_write_the_frames_done_so_far(tmp_path: Path, signals: list[int]
     assert proc.returncode == 128 + signals[0], stderr
     assert "wrote the" in stderr and "frames done so far" in stderr
     n = len((out / "poses.txt").read_text().splitlines())
-    assert 1 <= n < 20
+    assert 1 <= n < frames
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"] == n and metrics["frame_to_frame"]["interrupted"] is True
     assert json.loads((out / MARKER).read_text())["state"] == "interrupted"
