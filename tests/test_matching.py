@@ -137,6 +137,23 @@ def test_match_descriptors_agrees_with_brute_force():
     np.testing.assert_array_equal(match_descriptors(a, b)[:, 1], np.argmin(d, axis=1))
 
 
+def test_nearest_is_the_argmin_form_bit_for_bit_across_blocks_and_ties():
+    """``_nearest`` (argmax of ``q.d - |d|^2/2`` in reused blocks) picks what the former
+    ``argmin(|d|^2 - 2 q.d)`` picked, for query counts around the block size, with exact ties
+    (repeated data rows) going to the lowest index."""
+    from caelo_graph.matching import _CHUNK, _nearest
+
+    rng = np.random.default_rng(11)
+    for n in (1, _CHUNK - 1, _CHUNK, _CHUNK + 1, 3 * _CHUNK + 5):
+        data = rng.normal(size=(200, 60)).astype(np.float32).astype(np.float64)
+        data[150:] = data[:50]  # rows 150.. tie exactly with rows 0..49
+        query = (data[rng.integers(0, 200, n)] + 0.05 * rng.normal(size=(n, 60))).astype(np.float64)
+        former = np.argmin(np.einsum("ij,ij->i", data, data)[None, :] - 2.0 * (query @ data.T), axis=1)
+        got = _nearest(query, data)
+        np.testing.assert_array_equal(got, former)
+        assert (got < 150).all()  # a tie never goes to the later copy
+
+
 def _synthetic_frames(rng, T_i_j, k=400, outlier_frac=0.4):
     """Keypoints/descriptors of frames i, j with known correspondences, shuffled order in j."""
     xyz_j = rng.uniform([-40, -40, -2], [40, 40, 4], size=(k, 3))
