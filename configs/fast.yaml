@@ -1,6 +1,8 @@
-# Faster, slightly less accurate: 512 interest points instead of 1024 (issue 11's speed/accuracy curve,
+# Faster, less accurate: 256 interest points instead of 1024 (issue 11's speed/accuracy curve,
 # `python scripts/speed_accuracy.py --kitti-root /tmp/kitti`). Measured on this project's 2 cores:
-# 1.6x the default's frames/s; Table 3 gap 1 RTE 0.036 m (default 0.031), inliers 56.2 % (63.5 %);
-# gap 5 RTE 0.077 m (0.059); pooled clean ATE 0.025 m (0.022). Use: caelo-graph odom --config configs/fast.yaml
+# 2.0x the default's frames/s (1.97-2.11x over three interleaved rounds); Table 3 gap 1 RTE 0.054 m
+# (default 0.031), inliers 47.4 % (63.5 %); gap 5 RTE 0.115 m (0.059), success 96 % (100 %); pooled
+# clean ATE 0.043 m (0.022). The milder point, 1.5x for +0.005 m RTE at gap 1 and +0.003 m ATE:
+# --set detection.max_keypoints=512. Use: caelo-graph odom --config configs/fast.yaml
 detection:
-  max_keypoints: 512
+  max_keypoints: 256

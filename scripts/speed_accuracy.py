@@ -6,7 +6,10 @@ gaps 1 and 5, ATE; a table and a plot.
     python scripts/speed_accuracy.py --kitti-root /tmp/kitti --keypoints 256 1024 --plot out.png
 
 Frames/s: ``odom`` (default config otherwise, refinement on) on ``--speed-seq`` (default 00,
-frames 0-39), scans preloaded, the first frame left out (kernel compilation). Table 3 and ATE:
+frames 0-39), scans preloaded, the first frame left out; after one untimed warm-up run (so that
+no row pays the process's one-off kernel loads), the rows are timed in ``--repeats`` interleaved
+rounds and each row's median is reported (the machine's drift then falls on every row alike).
+Table 3 and ATE:
 the clean developer sequences (01 02 03 05 09, ``--seqs``), pooled as ``caelo-graph match --seqs``
 pools them.
 """
@@ -45,12 +48,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seqs", nargs="+", default=["01", "02", "03", "05", "09"])
     ap.add_argument("--speed-seq", default="00")
     ap.add_argument("--speed-frames", default="0:40")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved timing rounds (median per row)")
     ap.add_argument("--plot", type=Path, default=None, help="write the plot here (PNG)")
     a = ap.parse_args(argv)
+    cfgs = {k: load_config(None, [f"detection.max_keypoints={k}"]) for k in a.keypoints}
+    speed_seq = open_sequence(a.speed_seq, load_config(), a.kitti_root, parse_frames(a.speed_frames))
+    frames_per_second(speed_seq, load_config())  # warm-up: numba kernels and oneDNN shapes loaded
+    timed: dict[int, list[float]] = {k: [] for k in a.keypoints}
+    for r in range(max(1, a.repeats)):
+        for k in a.keypoints:
+            timed[k].append(frames_per_second(speed_seq, cfgs[k]))
+        print(f"[timing round {r + 1}] " + " ".join(f"{k}: {timed[k][-1]:.2f}" for k in a.keypoints),
+              file=sys.stderr, flush=True)
     rows = []
     for k in a.keypoints:
-        cfg = load_config(None, [f"detection.max_keypoints={k}"])
-        fps = frames_per_second(open_sequence(a.speed_seq, cfg, a.kitti_root, parse_frames(a.speed_frames)), cfg)
+        cfg = cfgs[k]
+        fps = float(np.median(timed[k]))
         seqs = [open_sequence(s, cfg, a.kitti_root) for s in a.seqs]
         pooled = pool_summaries([match_pairs(s, cfg, 5) for s in seqs], 5)
         gts, ests = [], []

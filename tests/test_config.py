@@ -533,6 +533,6 @@ def test_messages_are_one_line(items: list[str]) -> None:
 
 def test_fast_config_changes_only_the_keypoint_count() -> None:
     fast = load_config(DEFAULT_YAML.parent / "fast.yaml")
-    assert fast.detection.max_keypoints == 512
+    assert fast.detection.max_keypoints == 256
     assert config_to_dict(fast) | {"detection": {}} == config_to_dict(PipelineConfig()) | {"detection": {}}
-    assert fast.detection == PipelineConfig().detection.__class__(max_keypoints=512)
+    assert fast.detection == PipelineConfig().detection.__class__(max_keypoints=256)

@@ -135,7 +135,7 @@ def test_speed_accuracy_script_runs_on_two_frames(tmp_path: Path, sample_root: P
     out = tmp_path / "curve.png"
     res = subprocess.run(
         [sys.executable, str(SCRIPTS / "speed_accuracy.py"), "--kitti-root", str(sample_root), "--keypoints", "128",
-         "--seqs", "00", "--speed-seq", "00", "--speed-frames", "0:3", "--plot", str(out)],
+         "--seqs", "00", "--speed-seq", "00", "--speed-frames", "0:3", "--repeats", "1", "--plot", str(out)],
         capture_output=True, text=True, timeout=600,
     )
     assert res.returncode == 0, res.stderr
