@@ -223,6 +223,12 @@ class LoopConfig:
     reanchor: re-anchor each verified loop on the nearest pair of scans: the frames of the
         searching keyframe's window against the candidate keyframe and its satellites (loops,
         step 5).
+    reanchor_neighbours: re-anchoring also reaches the scans of this many database entries on
+        either side of the verified one (the earlier pass's neighbouring keyframes and their
+        satellites, placed by the odometry between them; 0: the verified entry only).
+    track: follow a verified revisit to the next keyframe: the pose verified at the previous
+        keyframe, carried on by the odometry, is re-anchored as a verified pair would be (loops,
+        step 6), and the revisit goes on while its loops verify.
     satellites: EIP-only database entries kept per keyframe for the frames between it and the
         keyframe before it (evenly spread; 0: none), so that loops also reach the frames between
         keyframes of the earlier pass (loops, step 5).
@@ -254,6 +260,8 @@ class LoopConfig:
     sigma_floor_rot_rad: float = 0.001
     sigma_floor_trans_m: float = 0.01
     reanchor: bool = True
+    reanchor_neighbours: int = 1
+    track: bool = True
     satellites: int = 1
     database_keypoints: int = 448
     database_voxel_m: float = 0.5
@@ -377,6 +385,7 @@ _RULES: dict[str, _Range] = {
     "loops.sigma_floor_rot_rad": _POSITIVE,
     "loops.sigma_floor_trans_m": _POSITIVE,
     "loops.satellites": _NON_NEGATIVE,
+    "loops.reanchor_neighbours": _NON_NEGATIVE,
     "loops.database_keypoints": _AT_LEAST_1,
     "loops.database_voxel_m": _POSITIVE,
     "loops.database_budget_bytes": _AT_LEAST_1,

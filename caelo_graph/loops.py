@@ -60,7 +60,31 @@ graph (:mod:`caelo_graph.backend.graph`). Per keyframe k (:meth:`LoopDetector.ad
    pose in the keyframe's frame, ~21 KB) of ``satellites`` frames spread evenly between a
    keyframe and the one before it: the earlier pass's frames between keyframes are then reached
    too. Loops then join the nearest scans (sub-metre apart where the lanes coincide) at one ICP
-   (~50 ms) per pair, with no second description or RANSAC.
+   (~50 ms) per pair, with no second description or RANSAC. The scans of the
+   ``reanchor_neighbours`` database entries on either side of the verified one (the earlier
+   pass's neighbouring keyframes and their satellites) are re-anchored too, placed in the verified
+   entry's frame by the odometry between them (each entry keeps its odometry pose): the window of
+   a keyframe ~15-20 m on from the verified keyframe lies nearer those than the verified entry's
+   own scans, which it then reaches.
+6. **Following a revisit** (``track``). Retrieval misses some keyframes of a revisit (on the
+   900-frame reverse drive 4 of the return leg's 15 keyframes have no candidate below the
+   context gate, and two consecutive keyframes can leave the nearest database scan already
+   joined). The revisit is known, though: the pose verified at the previous keyframe (or that of
+   the accepted loop nearest its end, re-centred on the entry holding the loop's database scan),
+   carried on by the odometry between the two keyframes, predicts this keyframe's pose in that
+   entry's frame, and is re-anchored as a verified pair is in step 5, through the same ICP and
+   gates. The revisit is followed while its loops verify; one keyframe without an accepted loop
+   ends it. The loops found so are marked ``tracked``.
+
+   Measured on the cached front ends of the 900-frame drives (the same odometry, the detector
+   replayed): steps 5-6 as before (the verified entry only, no following) 13 loops, reverse ATE
+   0.209 -> 0.111 m (0.53x), loop 0.155 -> 0.069 m (0.44x); with the neighbours 24 loops, 0.105
+   m (0.50x) and 0.066 m (0.42x); with the following as well 31 loops, 0.101 m (0.48x) and 48
+   loops, 0.064 m (0.41x); every accepted loop within 4.3 m in ground truth. Against ground
+   truth, loops at the exact relative pose from every database scan (keyframe or satellite, one
+   per 10 frames) to its nearest later frame within 3 m give 0.486x on the reverse drive, and from
+   every frame 0.464x: the rest is out of the loops' reach (the drive beyond its start, frames
+   750-900, never revisited: 0.149 m RMS with any loops; the turnaround, revisited within 30 s).
 
 Alternatives weighed for the yaw (written down, as the issue asks): (a) rotation-invariant
 descriptors (re-train the 3D CAE on yaw-augmented patches, or align each patch to a local reference
@@ -268,6 +292,9 @@ class KeyframeEntry:
     eips: (M, 3) int16, the EIPs voxelised at ``database_voxel_m``, units of :data:`COORD_UNIT_M`.
     satellites: EIP-only entries of frames between the keyframe before this one and this one
         (``loops.satellites``, step 5).
+    pose: (4, 4) float64 odometry pose T_w_k, world frame, or None where the caller gave only the
+        position: between neighbouring entries it places one's scans in the other's frame
+        (``loops.reanchor_neighbours``, step 5).
     """
 
     index: int
@@ -280,11 +307,13 @@ class KeyframeEntry:
     descriptors: np.ndarray
     eips: np.ndarray
     satellites: tuple[Satellite, ...] = ()
+    pose: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:
         arrays = (self.position, self.context, self.key, self.keypoints, self.descriptors, self.eips)
-        return int(sum(a.nbytes for a in arrays)) + 32 + sum(x.nbytes for x in self.satellites)
+        own = int(sum(a.nbytes for a in arrays)) + 32 + (0 if self.pose is None else int(self.pose.nbytes))
+        return own + sum(x.nbytes for x in self.satellites)
 
     def keypoint_xyz(self) -> np.ndarray:
         return self.keypoints.astype(np.float64) * COORD_UNIT_M
@@ -325,6 +354,7 @@ class LoopClosure:
     redescribed: bool  # the query was described again at the yaw hypothesis
     keyframe: int = -1  # the searching keyframe (-1: the query itself)
     anchored: bool = False  # re-anchored on the nearest pair of scans (step 5)
+    tracked: bool = False  # found by following the previous keyframe's revisit (step 6)
 
 
 @dataclass
@@ -377,6 +407,9 @@ class LoopDetector:
         self.stats = LoopStats()
         self.rng = np.random.default_rng([matching.seed, 0x100F])
         self._pairs: set[tuple[int, int]] = set()  # (match, query) pairs re-anchored so far
+        self._slot: dict[int, int] = {}  # keyframe index -> its position in the database
+        # The previous search's verified revisits (step 6): (database entry, T_m_q, T_w_q).
+        self._tracks: list[tuple[KeyframeEntry, np.ndarray, np.ndarray]] = []
         self._query_context = np.zeros((cfg.rings, cfg.sectors), np.float32)  # the current query's
 
     def summary(self, frames: int) -> dict[str, object]:
@@ -420,6 +453,7 @@ class LoopDetector:
         position: np.ndarray,
         travelled_m: float,
         window: Sequence[WindowFrame] = (),
+        pose: np.ndarray | None = None,
     ) -> list[LoopClosure]:
         """Query with keyframe ``index``, verify its candidates, then store it.
 
@@ -428,7 +462,10 @@ class LoopDetector:
         since the keyframe before this one (this one included or not), with their odometry poses
         in this keyframe's frame; with it, verified loops are re-anchored on the nearest pair of
         scans and the keyframe's entry keeps ``loops.satellites`` of them (step 5); without it,
-        neither. Returns the closures verified for this keyframe (accepted or not).
+        neither. ``pose``: the keyframe's (4, 4) odometry pose T_w_k (its translation is
+        ``position``); kept in the entry so that a later re-anchoring reaches the scans of the
+        entries next to the verified one (``loops.reanchor_neighbours``). Returns the closures
+        verified for this keyframe (accepted or not).
         """
         t0 = time.perf_counter()
         times = self.stats.times_ms
@@ -446,21 +483,46 @@ class LoopDetector:
         frames.append(WindowFrame(index, float(scan.stamp), np.eye(4), np.zeros((0, 3))))
         voxelised: dict[int, np.ndarray] = {index: voxel_eips}
         found: list[LoopClosure] = []
+        used: set[int] = set()  # database scans that gave a loop in this search
+        tracks: list[tuple[KeyframeEntry, np.ndarray, np.ndarray]] = []
         for entry, dist, shift in candidates:
             direct, T_m_q = self._verify(index, scan, keypoints, descriptors, voxel_eips, entry, dist, shift)
+            if direct.accepted and (entry.index in used or (entry.index, index) in self._pairs):
+                # An earlier candidate's re-anchoring already joined this database scan.
+                direct = dataclasses.replace(direct, accepted=False, edge=None, reason="re-anchored")
             anchored: list[LoopClosure] = []
             if T_m_q is not None and window and self.cfg.reanchor:
                 t = time.perf_counter()
-                direct, anchored = self._anchor(index, entry, T_m_q, direct, frames, voxelised)
+                direct, anchored, _ = self._anchor(index, entry, T_m_q, direct, frames, voxelised, used)
                 times["anchor"] += (time.perf_counter() - t) * 1e3
             if direct.accepted:
                 self._pairs.add((entry.index, index))
+                used.add(entry.index)
+            if T_m_q is not None and pose is not None:
+                tracks.append((entry, T_m_q, np.asarray(pose, dtype=np.float64)))
             found.append(direct)
             found.extend(anchored)
+        if self.cfg.track and window and self.cfg.reanchor and pose is not None:
+            t = time.perf_counter()
+            seen = {e.index for e, _, _ in tracks}
+            for entry, T_m_p, T_w_p in self._tracks:
+                if entry.index in seen:
+                    continue  # this search verified the same entry itself
+                # The previous keyframe's verified pose, carried to this one by the odometry.
+                T_m_q = T_m_p @ se3.relative(T_w_p, np.asarray(pose, dtype=np.float64))
+                placeholder = LoopClosure(index, entry.index, None, False, "tracked", 0, 0.0, float("nan"),
+                                          float("nan"), 0.0, False, keyframe=index, tracked=True)
+                _, anchored, track = self._anchor(index, entry, T_m_q, placeholder, frames, voxelised, used)
+                found.extend(dataclasses.replace(c, tracked=True) for c in anchored)
+                if track is not None and track[0].index not in seen:
+                    seen.add(track[0].index)
+                    tracks.append((*track, np.asarray(pose, dtype=np.float64)))
+            times["anchor"] += (time.perf_counter() - t) * 1e3
+        self._tracks = tracks[: max(self.cfg.verify_candidates, 1)]
         self.closures.extend(found)
         satellites = self._satellites(index, frames, voxelised) if window else ()
         self._store(index, scan.stamp, position, travelled_m, ctx, key, keypoints, descriptors, voxel_eips,
-                    satellites)
+                    satellites, pose)
         self.stats.time_s += time.perf_counter() - t0
         return found
 
@@ -600,7 +662,8 @@ class LoopDetector:
         direct: LoopClosure,
         frames: list[WindowFrame],
         voxelised: dict[int, np.ndarray],
-    ) -> tuple[LoopClosure, list[LoopClosure]]:
+        used: set[int] | None = None,
+    ) -> tuple[LoopClosure, list[LoopClosure], tuple[KeyframeEntry, np.ndarray] | None]:
         """Step 5: re-anchor a verified pair on the nearest scans.
 
         For each database scan ``a`` of the entry (the keyframe m, then its satellites, poses
@@ -611,13 +674,18 @@ class LoopDetector:
         Each database scan gives at most one loop per search: when its nearest window frame is
         not the keyframe, the direct loop (m, q) gives way to (m, f) (reason "re-anchored"), as
         both would count the same database scan's sampling twice. Returns the direct closure (as
-        it stands now) and the re-anchored ones.
+        it stands now), the re-anchored ones, and the revisit re-centred on the accepted loop
+        nearest the keyframe (its query frame latest), for step 6: ``(entry n, T_n_q)``, the entry
+        holding the loop's database scan ``a`` and ``T_n_q = T_n_a T_a_f T_f_q`` (None when no
+        loop was accepted).
         """
         c = self.cfg
-        anchors = [(entry.index, entry.stamp, np.eye(4), entry.eip_xyz)]
-        anchors += [(sat.index, sat.stamp, sat.T_k_s, sat.eip_xyz) for sat in entry.satellites]
+        used = set() if used is None else used
         out: list[LoopClosure] = []
-        for a_index, a_stamp, T_m_a, eips_of in anchors:
+        track: tuple[int, KeyframeEntry, np.ndarray] | None = None
+        for a_index, a_stamp, T_m_a, eips_of, owner, T_n_a in self._anchors(entry):
+            if a_index in used:
+                continue
             # A loop joins scans at least skip_recent_s apart, as the candidates (step 2).
             later = [f for f in frames if f.stamp >= a_stamp + c.skip_recent_s and f.index > a_index]
             if not later:
@@ -648,11 +716,34 @@ class LoopDetector:
                 continue
             edge = self._edge(a_index, f.index, T, src_corr, tgt_corr, overlap, direct.inliers)
             out.append(LoopClosure(f.index, a_index, edge, True, "accepted", direct.inliers, overlap, rms, **base))
+            used.add(a_index)
+            if track is None or f.index > track[0]:
+                track = (f.index, owner, T_n_a @ T @ se3.inverse(f.T_k_f))
             log.info("loop %d -> %d re-anchored from %d -> %d: overlap %.2f, rms %.3f m",
                      f.index, a_index, keyframe, entry.index, overlap, rms)
             if a_index == entry.index and direct.accepted:
                 direct = dataclasses.replace(direct, accepted=False, edge=None, reason="re-anchored")
-        return direct, out
+        return direct, out, None if track is None else (track[1], track[2])
+
+    def _anchors(self, entry: KeyframeEntry) -> list[tuple[int, float, np.ndarray, object, KeyframeEntry, np.ndarray]]:
+        """The database scans a verified pair with ``entry`` re-anchors on (step 5): the entry's
+        keyframe and satellites, then those of the ``reanchor_neighbours`` entries before and
+        after it in the database (the first pass's neighbouring keyframes), placed in the entry's
+        frame by the odometry between them (``T_m_n = T_w_m^-1 T_w_n``; 15-20 m of odometry,
+        whose drift is centimetres). Each as ``(index, stamp, T_m_a, eips_of, n, T_n_a)``: ``n``
+        the entry that holds the scan, ``T_n_a`` the scan's pose in n's frame."""
+        out: list[tuple[int, float, np.ndarray, object, KeyframeEntry, np.ndarray]] = []
+        slot = self._slot.get(entry.index)
+        near = [entry]
+        if slot is not None and entry.pose is not None:
+            n = self.cfg.reanchor_neighbours
+            near += [self.database[s] for s in range(max(slot - n, 0), min(slot + n + 1, len(self.database)))
+                     if s != slot and self.database[s].pose is not None]
+        for e in near:
+            T_m_n = np.eye(4) if e is entry else se3.relative(entry.pose, e.pose)
+            out.append((e.index, e.stamp, T_m_n, e.eip_xyz, e, np.eye(4)))
+            out += [(sat.index, sat.stamp, T_m_n @ sat.T_k_s, sat.eip_xyz, e, sat.T_k_s) for sat in e.satellites]
+        return out
 
     def _satellites(self, index: int, frames: list[WindowFrame], voxelised: dict[int, np.ndarray]
                     ) -> tuple[Satellite, ...]:
@@ -738,6 +829,7 @@ class LoopDetector:
         self, index: int, stamp: float, position: np.ndarray, travelled_m: float, ctx: np.ndarray,
         key: np.ndarray, keypoints: Keypoints, descriptors: Descriptors, voxel_eips: np.ndarray,
         satellites: tuple[Satellite, ...] = (),
+        pose: np.ndarray | None = None,
     ) -> None:
         k = min(self.cfg.database_keypoints, len(keypoints))
         best = np.argsort(-keypoints.score, kind="stable")[:k]
@@ -748,8 +840,10 @@ class LoopDetector:
             descriptors=descriptors.values[best].astype(np.float16),
             eips=_to_units(voxel_eips),
             satellites=satellites,
+            pose=None if pose is None else np.array(pose, dtype=np.float64).reshape(4, 4),
         )
         entry = self._within_budget(entry)
+        self._slot[entry.index] = len(self.database)
         self.database.append(entry)
         self.stats.database_bytes += entry.nbytes
 

@@ -456,7 +456,8 @@ class Odometry:
 
         The frames of the window (those since the keyframe before k, with their odometry poses in
         k's frame) go with it: verified loops are re-anchored on the nearest pair of scans and k's
-        entry keeps satellites of the frames before it (loops, step 5)."""
+        entry keeps satellites of the frames before it (loops, step 5); k's odometry pose places
+        its entry among its neighbours' and carries a revisit on to the next keyframe (step 6)."""
         from caelo_graph.loops import WindowFrame
 
         assert self.loops is not None
@@ -468,7 +469,8 @@ class Odometry:
             window = [WindowFrame(f, float(self.scans[f].stamp), inv_k @ self.poses[f], self.window[f].eips)
                       for f in sorted(self.window) if f < len(self.poses) and f != k and f in self.scans]
             found = self.loops.add_keyframe(k, self.scans[k], fe.keypoints, fe.descriptors, fe.eips,
-                                            self.poses[k][:3, 3], self.travelled_m[k], window=window)
+                                            self.poses[k][:3, 3], self.travelled_m[k], window=window,
+                                            pose=self.poses[k])
         self._update_online(k, [c.edge for c in found if c.accepted and c.edge is not None])
         self.timer.add("loops", t)
 

@@ -104,6 +104,8 @@ loops:
   sigma_floor_rot_rad: 0.001
   sigma_floor_trans_m: 0.01
   reanchor: true
+  reanchor_neighbours: 1
+  track: true
   satellites: 1
   database_keypoints: 448
   database_voxel_m: 0.5

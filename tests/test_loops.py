@@ -199,6 +199,77 @@ def test_satellites_reach_the_frames_between_keyframes(front_ends, sample_scans,
     assert len(pairs) == len(set(pairs)) and len({m for m, _ in pairs}) == len(pairs)
 
 
+def _keyframe(odo, det, scans, gt, k: int, index: int, stamp: float, window: list[tuple[int, int, float]] = (),
+              offset_m: float = 0.0) -> list:
+    """Sample scan ``k`` as keyframe ``index`` with its odometry pose from ground truth and the
+    window frames ``(scan, index, stamp)``; ``offset_m`` moves only the position that the
+    retrieval's prior sees (so that retrieval finds nothing)."""
+    wf = [WindowFrame(i, t, se3.relative(gt[k], gt[s]), odo.front_end(scans[s]).eips) for s, i, t in window]
+    scan = dataclasses.replace(scans[k], index=index, stamp=stamp)
+    f = odo.front_end(scan)
+    return det.add_keyframe(index, scan, f.keypoints, f.descriptors, f.eips, gt[k][:3, 3] + [offset_m, 0.0, 0.0],
+                            0.0, window=wf, pose=gt[k])
+
+
+def _first_pass(odo, scans, gt, **loops) -> LoopDetector:
+    """Keyframes 0 and 8 (7.2 m apart) of a first pass, no satellites; a 3 m distance gate."""
+    cfg = load_config(None, [])
+    lc = dataclasses.replace(cfg.loops, max_distance_m=3.0, satellites=0, verify_candidates=1, **loops)
+    det = LoopDetector(lc, cfg.matching, cfg.registration, odo.describer)
+    _keyframe(odo, det, scans, gt, 0, 0, 0.0)
+    _keyframe(odo, det, scans, gt, 8, 8, 0.8)
+    assert [e.index for e in det.database] == [0, 8] and all(e.pose is not None for e in det.database)
+    return det
+
+
+def _check_pose(c, gt, offset: int = 200) -> None:
+    err = se3.relative(se3.relative(gt[c.match], gt[c.query - offset]), c.edge.T_i_j)
+    assert np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5 and np.linalg.norm(err[:3, 3]) < 0.1
+
+
+def test_re_anchoring_reaches_the_neighbouring_entries(front_ends, sample_scans, sample_seq) -> None:
+    """Second pass: keyframe scan 1 with scan 7 in its window; one candidate is verified. Its
+    pair joins scan 1 to keyframe 0; scan 7 lies 0.9 m from the database's keyframe 8, placed by the
+    first pass's odometry: re-anchoring reaches it there too. With ``reanchor_neighbours=0`` only
+    the verified entry's scans are reached."""
+    odo, _ = front_ends
+    gt = sample_seq.gt_poses
+    for neighbours, expected in ((1, {(0, 201), (8, 207)}), (0, None)):
+        det = _first_pass(odo, sample_scans, gt, reanchor_neighbours=neighbours)
+        found = _keyframe(odo, det, sample_scans, gt, 1, 201, 100.6, window=[(7, 207, 100.0)])
+        accepted = [c for c in found if c.accepted]
+        pairs = {(c.match, c.query) for c in accepted}
+        if expected is None:
+            assert len(pairs) == 1 and pairs < {(0, 201), (8, 207)}, [(c.match, c.query, c.reason) for c in found]
+            continue
+        assert pairs == expected, [(c.match, c.query, c.reason) for c in found]
+        for c in accepted:
+            _check_pose(c, gt)
+
+
+def test_a_revisit_is_followed_to_the_next_keyframe(front_ends, sample_scans, sample_seq) -> None:
+    """Second pass, same direction: keyframe scan 2 (window: scan 1) verifies against keyframe 0;
+    the next keyframe, scan 7 (window: scan 6), gets no candidate from retrieval (its prior is
+    moved away). Following the revisit, the pose verified at scan 2 carried on by the odometry
+    reaches keyframe 8 from scan 7, with the right pose; with ``track=False`` scan 7 finds nothing."""
+    odo, _ = front_ends
+    gt = sample_seq.gt_poses
+    for track in (True, False):
+        det = _first_pass(odo, sample_scans, gt, track=track)
+        first = _keyframe(odo, det, sample_scans, gt, 2, 202, 100.2, window=[(1, 201, 100.1)])
+        assert any(c.accepted and c.match == 0 for c in first), [(c.match, c.query, c.reason) for c in first]
+        assert det.stats.candidates == 1
+        found = _keyframe(odo, det, sample_scans, gt, 7, 207, 100.7, window=[(6, 206, 100.6)], offset_m=1e4)
+        assert det.stats.candidates == 1  # retrieval found nothing for scan 7
+        accepted = [c for c in found if c.accepted]
+        if not track:
+            assert found == []
+            continue
+        assert [(c.match, c.query) for c in accepted] == [(8, 207)], [(c.match, c.query, c.reason) for c in found]
+        assert accepted[0].tracked and accepted[0].anchored and accepted[0].keyframe == 207
+        _check_pose(accepted[0], gt)
+
+
 def test_satellites_are_thinned_to_the_budget(front_ends, sample_scans, sample_seq) -> None:
     """A tight budget: the keyframe's own part stays whole, the satellite is voxelised coarser
     until the entry fits; a budget with no room left drops it."""
