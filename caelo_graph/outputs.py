@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,26 +80,52 @@ class StampRecorder:
             yield scan
 
 
+#: Threads reducing scans for :func:`build_map` while the calling thread reads and adds them.
+MAP_WORKERS = 2
+#: Scans read and reducing ahead of the one :func:`build_map` adds next (memory: a few scans).
+MAP_SCANS_AHEAD = 3
+
+
 def build_map(
     seq: Sequence, poses_lidar: np.ndarray, voxel_m: float, max_range_m: float,
-    should_stop: Callable[[], bool] = lambda: False,
+    should_stop: Callable[[], bool] = lambda: False, use_numba: bool | None = None,
 ) -> Any:
     """Fuse the first ``len(poses_lidar)`` scans with their poses (T_w_lidar, world = the first
     scan's LiDAR frame) into a :class:`caelo_graph.io.maps.VoxelMap`; reads the scans again, one
-    at a time. Returns None when ``should_stop()`` turns true on the way."""
-    from caelo_graph.io.maps import VoxelMap
-    from caelo_graph.projection import in_range
+    at a time. Returns None when ``should_stop()`` turns true on the way (asked before each scan).
 
-    vmap = VoxelMap(voxel_m)
-    for k, scan in enumerate(seq):
-        if k >= len(poses_lidar):
-            break
-        if should_stop():
-            return None
-        pts = scan.points
-        keep = in_range(pts, max_range_m) if len(pts) else np.zeros(0, bool)
-        T = poses_lidar[k]
-        vmap.add(pts[keep] @ T[:3, :3].T + T[:3, 3], scan.intensity[keep])
+    This thread reads the scans and adds them to the map in scan order
+    (:meth:`~caelo_graph.io.maps.VoxelMap.add_reduced`); :data:`MAP_WORKERS` threads reduce them to
+    their voxels meanwhile (:meth:`~caelo_graph.io.maps.VoxelMap.reduce_scan`, GIL-free on the
+    compiled path), at most :data:`MAP_SCANS_AHEAD` scans ahead: the map does not depend on the
+    threads' timing. use_numba: the map's path (:class:`~caelo_graph.io.maps.VoxelMap`); None
+    takes the compiled path only where the front end has loaded the kernels already, so that a
+    one-frame run does not import numba for its map (start-up, issue 11).
+    """
+    from collections import deque
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    from caelo_graph.io.maps import ReducedScan, VoxelMap
+
+    if use_numba is None and "caelo_graph.kernels" not in sys.modules:
+        use_numba = False
+    vmap = VoxelMap(voxel_m, use_numba=use_numba)
+    pending: deque[Future[ReducedScan]] = deque()
+    with ThreadPoolExecutor(MAP_WORKERS, thread_name_prefix="map") as pool:
+        try:
+            for k, scan in enumerate(seq):
+                if k >= len(poses_lidar):
+                    break
+                if should_stop():
+                    return None
+                pending.append(pool.submit(vmap.reduce_scan, scan.points, scan.intensity, poses_lidar[k], max_range_m))
+                while pending and (len(pending) > MAP_SCANS_AHEAD or pending[0].done()):
+                    vmap.add_reduced(pending.popleft().result())  # a worker's error is raised here
+            while pending:
+                vmap.add_reduced(pending.popleft().result())
+        finally:
+            for fut in pending:
+                fut.cancel()
     return vmap
 
 

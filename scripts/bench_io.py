@@ -14,13 +14,19 @@ ms per frame of
   ``caelo-graph odom`` gets (reader, non-finite check, float64 points).
 
 The map: a ``--map-frames``-frame synthetic drive (:class:`caelo_graph.synthetic.SyntheticSequence`)
-fused at ``--map-voxel`` m with its true poses into :class:`caelo_graph.io.maps.VoxelMap`, as
-``caelo-graph odom`` writes ``map.ply``; it reports the voxels, the map's own bytes at the end
+fused at ``--map-voxel`` m with its true poses into :class:`caelo_graph.io.maps.VoxelMap`
+(``VoxelMap.add_scan``, as ``caelo-graph odom`` writes ``map.ply``; the compiled path, or the numpy
+one with ``--map-numpy``); it reports the voxels, the map's own bytes at the end
 (``VoxelMap.nbytes``), the most the map held while adding a scan or merging its buffer
 (its arrays before, plus the most ``tracemalloc`` saw allocated on top while transforming,
 reducing and merging: numpy reports its buffers to it), and the process RSS
 before and after (``/proc/self/statm``) and its peak (``ru_maxrss``), which also holds the ray
 caster generating the drive. It runs first, so that the reading part does not raise the peak.
+
+The map build on real scans: :func:`caelo_graph.outputs.build_map` (reading included, as after a
+run) over the ``--scans`` KITTI scans at their true poses (the identity where the sequence has no
+poses), ms per scan for the numpy path and the compiled one (the best of ``--repeats``), and
+whether both wrote the same bytes.
 
     python scripts/bench_io.py                          # 10 sample scans, a 200-frame map
     python scripts/bench_io.py --map-frames 1000        # the issue's 1,000-frame drive (~1.5 min)
@@ -117,14 +123,18 @@ def bench_reading(scans: list, repeats: int) -> dict[str, dict[str, float]]:
     return out
 
 
-def bench_map(frames: int, voxel_m: float) -> dict[str, float]:
+def bench_map(frames: int, voxel_m: float, use_numba: bool | None = None) -> dict[str, Any]:
+    from caelo_graph.config import ProjectionConfig
     from caelo_graph.io.maps import VoxelMap
     from caelo_graph.synthetic import SyntheticSequence
 
     seq = SyntheticSequence(frames)
-    poses = seq.gt_poses
+    poses, max_range = seq.gt_poses, ProjectionConfig().max_range_m
+    first = seq[0]  # the kernels' first call (loading them) is not timed
+    VoxelMap(voxel_m, use_numba=use_numba).add_scan(first.points[:100], first.intensity[:100], poses[0], max_range)
+    del first
     rss0, peak0 = rss_mb(), peak_rss_mb()
-    vmap = VoxelMap(voxel_m)
+    vmap = VoxelMap(voxel_m, use_numba=use_numba)
     t_add, map_peak = 0.0, 0
     tracemalloc.start()  # numpy reports its buffers: the map's arrays, its merges and the scan in hand
     for k in range(frames + 1):
@@ -135,16 +145,44 @@ def bench_map(frames: int, voxel_m: float) -> dict[str, float]:
         if s is None:
             vmap.flush()  # the last merge
         else:
-            T = poses[k]
-            vmap.add(s.points @ T[:3, :3].T + T[:3, 3], s.intensity)
+            vmap.add_scan(s.points, s.intensity, poses[k], max_range)
         t_add += time.perf_counter() - t0
         # the map's arrays before, plus what adding (transform, reduce, merge) allocated at most
         map_peak = max(map_peak, held + tracemalloc.get_traced_memory()[1] - before)
     tracemalloc.stop()
-    return {"frames": frames, "voxel_m": voxel_m, "voxels": len(vmap), "map_mb": vmap.nbytes / 2**20,
+    return {"frames": frames, "voxel_m": voxel_m, "path": "compiled" if vmap.compiled else "numpy",
+            "voxels": len(vmap), "map_mb": vmap.nbytes / 2**20,
             "map_peak_mb": map_peak / 2**20, "add_ms_per_frame": t_add * 1e3 / frames,
             "rss_before_mb": rss0, "rss_after_mb": rss_mb(), "peak_rss_before_mb": peak0,
             "peak_rss_mb": peak_rss_mb()}
+
+
+def bench_build_map(seq: KittiSequence, scans: int, voxel_m: float, repeats: int) -> dict[str, Any]:
+    """ms per scan of ``outputs.build_map`` over the first ``scans`` scans of ``seq`` (reading
+    included), numpy path and compiled path, best of ``repeats``; and whether the PLYs are equal."""
+    from caelo_graph.config import ProjectionConfig
+    from caelo_graph.outputs import build_map
+
+    n = min(scans, len(seq))
+    poses = seq.gt_poses[:n] if seq.gt_poses is not None else np.repeat(np.eye(4)[None], n, axis=0)
+    max_range = ProjectionConfig().max_range_m
+    out: dict[str, Any] = {"scans": n}
+    plys = []
+    with tempfile.TemporaryDirectory(prefix="bench_map_") as tmp:
+        for label, use in (("numpy", False), ("compiled", True)):
+            build_map(seq, poses[:1], voxel_m, max_range, use_numba=use)  # warm up (kernel cache, files)
+            best = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                vmap = build_map(seq, poses, voxel_m, max_range, use_numba=use)
+                best = min(best, time.perf_counter() - t0)
+            out[f"{label}_ms_per_scan"] = best * 1e3 / n
+            path = Path(tmp) / f"{label}.ply"
+            vmap.write_ply(path)
+            plys.append(path.read_bytes())
+    out["voxels"] = len(vmap)
+    out["same_ply"] = plys[0] == plys[1]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="passes over the files; the median is reported (default 3)")
     ap.add_argument("--map-frames", type=int, default=200, help="synthetic drive length for the map, 0 = skip (default 200)")
     ap.add_argument("--map-voxel", type=float, default=0.2, help="map voxel edge, metres (default 0.2)")
+    ap.add_argument("--map-numpy", action="store_true", help="the synthetic drive's map on the numpy path (the oracle)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     a = ap.parse_args(argv)
     if a.scans < 1 or a.repeats < 1 or a.map_frames < 0:
@@ -163,9 +202,9 @@ def main(argv: list[str] | None = None) -> int:
 
     report: dict[str, Any] = {}
     if a.map_frames:
-        m = bench_map(a.map_frames, a.map_voxel)
+        m = bench_map(a.map_frames, a.map_voxel, use_numba=False if a.map_numpy else None)
         report["map"] = m
-        print(f"map of a {m['frames']}-frame synthetic drive at {m['voxel_m']:g} m: {m['voxels']:,} voxels, "
+        print(f"map of a {m['frames']}-frame synthetic drive at {m['voxel_m']:g} m ({m['path']}): {m['voxels']:,} voxels, "
               f"{m['map_mb']:.0f} MB of map arrays, {m['map_peak_mb']:.0f} MB at most while adding or merging; "
               f"process RSS {m['rss_before_mb']:.0f} -> {m['rss_after_mb']:.0f} MB, peak {m['peak_rss_mb']:.0f} MB "
               f"(the ray-cast drive beside the map); {m['add_ms_per_frame']:.1f} ms a frame to add a scan")
@@ -183,6 +222,11 @@ def main(argv: list[str] | None = None) -> int:
         fast = f"{row['fast_ms']:.1f}" if "fast_ms" in row else "-"
         o3d = f"{row['open3d_ms']:.1f}" if "open3d_ms" in row else "-"
         print(f"{label:<16}{row['MB_per_file']:>8.1f}{fast:>9}{o3d:>9}{row['scan_ms']:>9.1f}")
+    b = bench_build_map(seq, a.scans, a.map_voxel, a.repeats)
+    report["build_map"] = b
+    print(f"\nmap.ply of those {b['scans']} scans at their poses (outputs.build_map, reading included): "
+          f"numpy {b['numpy_ms_per_scan']:.1f} ms a scan, compiled {b['compiled_ms_per_scan']:.1f}; "
+          f"{b['voxels']:,} voxels, {'the same' if b['same_ply'] else 'DIFFERENT'} bytes")
     if a.json:
         Path(a.json).write_text(json.dumps(report, indent=2) + "\n")
     return 0

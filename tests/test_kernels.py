@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from caelo_graph.config import DetectionConfig, ProjectionConfig
+from caelo_graph.errors import GeometryError
 from caelo_graph.models.cae3d import Encoder3D
 from caelo_graph.types import Scan
 
@@ -363,3 +364,128 @@ def test_ground_extraction_compiled_matches_numpy(sample_scans: list) -> None:
     assert len(extract_ground(clouds[-1], 0.5, -1.2, use_numba=True)) == 0
     keys, ok = kernels.voxel_grid_keys(np.array([[0.0, 0.0, 0.0], [9e8, 9e8, 9e8]]), np.zeros(3), 1e-3)
     assert not ok
+
+
+# -- the map (io.maps.VoxelMap) --------------------------------------------------------------------
+def _ply_bytes(vmap, path: Path) -> bytes:  # noqa: ANN001
+    vmap.write_ply(path)
+    return path.read_bytes()
+
+
+def test_scan_voxels_matches_reduce(sample_seq, sample_scans: list) -> None:  # noqa: ANN001
+    """Real scans at their true poses: VoxelMap.reduce_scan through kernels.scan_voxels gives the
+    voxels and sums of the numpy path (in_range, transform, the checks, maps._reduce) bit for bit,
+    in order of first occurrence (the numpy path's sorted)."""
+    from caelo_graph.io.maps import VoxelMap
+
+    numpy_map, compiled_map = VoxelMap(0.2, use_numba=False), VoxelMap(0.2, use_numba=True)
+    for k in (0, 7, 19):
+        args = (sample_scans[k].points, sample_scans[k].intensity, sample_seq.gt_poses[k], 80.0)
+        want, got = numpy_map.reduce_scan(*args), compiled_map.reduce_scan(*args)
+        order = np.argsort(got.keys)
+        np.testing.assert_array_equal(got.keys[order], want.keys)
+        np.testing.assert_array_equal(got.sums[order], want.sums)
+        assert got.kept == want.kept < len(sample_scans[k].points) and got.far == want.far == 0  # 80 m: some are out
+        assert len(np.unique(got.keys)) == len(got.keys) and not (np.diff(got.keys) > 0).all()  # first seen, not sorted
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 60_000, 500_000])
+def test_map_compiled_writes_the_numpy_ply(sample_seq, sample_scans: list, tmp_path: Path, chunk_rows: int) -> None:  # noqa: ANN001
+    """The 20 sample scans at their true poses: the compiled map (hash tables, chunks folded in the
+    oracle's order) writes numpy's map.ply byte for byte, with chunks of one scan, of a few, of all."""
+    from caelo_graph.io.maps import VoxelMap
+
+    maps = [VoxelMap(0.2, chunk_rows=chunk_rows, use_numba=use) for use in (False, True)]
+    assert [m.compiled for m in maps] == [False, True]
+    for k, scan in enumerate(sample_scans):
+        for vmap in maps:
+            vmap.add_scan(scan.points, scan.intensity, sample_seq.gt_poses[k], 1000.0)
+    a, b = (_ply_bytes(m, tmp_path / f"{m.compiled}.ply") for m in maps)
+    assert a == b and len(maps[0]) == len(maps[1]) > 100_000
+    assert maps[0].points_added == maps[1].points_added and maps[1].scans_added == 20
+    for got, want in zip(maps[1].centroids(), maps[0].centroids(), strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_map_compiled_drops_what_numpy_drops(sample_seq, sample_scans: list, tmp_path: Path,  # noqa: ANN001
+                                             caplog: pytest.LogCaptureFixture) -> None:
+    """Non-finite and out-of-range points, a pose near the key limit (+-2^20 voxels: 209.7 km at
+    0.2 m) that leaves part of a real scan beyond it, world-frame points of 1e300 m, -0.0
+    intensities: both paths keep and warn about the same points, and write the same bytes."""
+    from caelo_graph.io.maps import VoxelMap
+
+    near_edge = sample_seq.gt_poses[3].copy()
+    near_edge[0, 3] += 209_700.0  # the scan's points beyond +15 m in x are past the limit
+    pts = _absurd(sample_scans[0])
+    inten = np.zeros(len(pts), np.float32)
+    inten[: len(pts) // 2] = -0.0
+    inten[len(pts) // 2:] = np.resize(sample_scans[0].intensity, len(pts) - len(pts) // 2)
+    out = {}
+    for use in (False, True):
+        caplog.clear()
+        vmap = VoxelMap(0.2, chunk_rows=50_000, use_numba=use)
+        added = []
+        vmap.add_scan(pts, inten, sample_seq.gt_poses[0], 1000.0)  # NaN, inf, 1e300, 2 km: out of range
+        added.append(vmap.points_added)
+        vmap.add_scan(sample_scans[3].points, sample_scans[3].intensity, near_edge, 1000.0)
+        added.append(vmap.points_added - added[-1])
+        vmap.add_scan(sample_scans[4].points, sample_scans[4].intensity, near_edge, 1000.0)
+        vmap.add(pts, inten)  # world frame, no range limit: 1e300 is too far, NaN / inf skipped
+        vmap.add(np.zeros((0, 3)))
+        warnings = [r for r in caplog.records if "left out" in r.getMessage()]
+        assert len(warnings) == 1, use
+        out[use] = (_ply_bytes(vmap, tmp_path / f"{use}.ply"), vmap.points_added, vmap.scans_added, added)
+    assert out[False] == out[True]
+    assert out[True][2] == 5 and out[True][3][0] == len(pts) - 4  # the four absurd ones out of range
+    assert 0.2 * len(sample_scans[3].points) < out[True][3][1] < 0.8 * len(sample_scans[3].points)
+    for use in (False, True):  # 1e300 m in the world frame alone: the warning too
+        caplog.clear()
+        VoxelMap(0.2, use_numba=use).add(pts, inten)
+        assert sum("left out" in r.getMessage() for r in caplog.records) == 1
+    inten_out = np.frombuffer(out[True][0][out[True][0].index(b"end_header\n") + 11:], "<f4").reshape(-1, 5)[:, 3]
+    assert not np.signbit(inten_out).any()  # sums start at +0.0: a voxel of -0.0 intensities reads +0.0
+
+
+def test_map_numpy_path_without_numba(monkeypatch: pytest.MonkeyPatch, sample_scan) -> None:  # noqa: ANN001
+    """``CAELO_GRAPH_NUMBA=0``: the map takes the numpy path (and still works); explicit choices win."""
+    from caelo_graph.io.maps import VoxelMap
+
+    monkeypatch.setenv(kernels.ENV_SWITCH, "0")
+    vmap = VoxelMap(0.2)
+    assert not vmap.compiled and VoxelMap(0.2, use_numba=True).compiled
+    vmap.add_scan(sample_scan.points, sample_scan.intensity, np.eye(4), 1000.0)
+    assert len(vmap) > 10_000 and vmap.points_added == len(sample_scan.points)
+    with pytest.raises(GeometryError, match="intensity"):
+        VoxelMap(0.2, use_numba=True).add_scan(sample_scan.points, sample_scan.intensity[:-1], np.eye(4), 1000.0)
+    with pytest.raises(GeometryError, match=r"\(N, 3\)"):
+        VoxelMap(0.2, use_numba=True).add(sample_scan.points[:, :2])
+
+
+def test_vertical_correction_is_the_numpy_path_bit_for_bit(sample_scans: list) -> None:
+    """KITTI's 0.22 deg fix (``io.kitti.correct_vertical_angle``): the kernel gives the numpy path's
+    bits on the sample's raw scans, signs of zero included, and on points on the z axis (left as
+    they are), at the origin and with signed zeros."""
+    from caelo_graph.io.kitti import correct_vertical_angle
+
+    edge = np.array([[0.0, 0.0, 5.0], [0.0, 0.0, -3.0], [0.0, 0.0, 0.0], [-0.0, 2.0, 1.0], [3.0, -0.0, -1.0],
+                     [-4.0, -0.0, 0.0], [1e-13, 0.0, 2.0], [1e-11, -1e-11, 7.0]])
+    for pts in [s.points for s in sample_scans[::4]] + [edge]:
+        for angle in (0.22, -1.5):
+            ref = correct_vertical_angle(pts, angle, use_numba=False)
+            got = correct_vertical_angle(pts, angle, use_numba=True)
+            assert got.dtype == np.float64 and got.shape == pts.shape and got is not pts
+            np.testing.assert_array_equal(got, ref)
+            np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))
+    np.testing.assert_array_equal(correct_vertical_angle(edge, 0.22, use_numba=True)[:3], edge[:3])
+
+
+def test_reading_uses_the_vertical_kernel_only_once_the_kernels_are_loaded() -> None:
+    """``correct_vertical_angle(use_numba=None)`` never imports numba itself: in a fresh process
+    reading a KITTI scan leaves ``caelo_graph.kernels`` unimported."""
+    code = ("import sys\nfrom caelo_graph.io.kitti import KittiSequence, SAMPLE_ROOT\n"
+            "s = KittiSequence(SAMPLE_ROOT, '00')[0]\n"
+            "assert len(s.points) > 1000\n"
+            "print('caelo_graph.kernels' in sys.modules, 'numba' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "False"]

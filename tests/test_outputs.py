@@ -162,6 +162,81 @@ def test_voxel_map_memory_grows_with_voxels_not_points() -> None:
         VoxelMap(0.0)
 
 
+class _CountingSequence:
+    """A sequence that counts the scans taken from it (to see where build_map stops reading)."""
+
+    def __init__(self, seq) -> None:  # noqa: ANN001
+        self.seq, self.read = seq, 0
+
+    def __iter__(self):  # noqa: ANN204
+        for scan in self.seq:
+            self.read += 1
+            yield scan
+
+
+@pytest.mark.parametrize("use_numba", [False, True])
+def test_build_map_is_the_map_of_the_scans(sample_seq, sample_scans: list, tmp_path: Path, use_numba: bool) -> None:  # noqa: ANN001
+    """build_map (scans read here, fused in a worker thread) gives the map of fusing the 20 sample
+    scans one by one: the same PLY bytes on both paths, and the keys, counts and float32 centroids
+    of the map made with a BLAS ``@`` transform (the way it was made before; float64 within 1e-12 m)."""
+    if use_numba:
+        pytest.importorskip("numba")
+    from caelo_graph.outputs import build_map
+    from caelo_graph.projection import in_range
+
+    poses = sample_seq.gt_poses
+    vmap = build_map(sample_seq, poses, 0.2, 1000.0, use_numba=use_numba)
+    assert vmap.compiled == use_numba and vmap.scans_added == 20
+    ref = VoxelMap(0.2, use_numba=False)
+    for k, scan in enumerate(sample_scans):
+        ref.add_scan(scan.points, scan.intensity, poses[k], 1000.0)
+    vmap.write_ply(tmp_path / "a.ply")
+    ref.write_ply(tmp_path / "b.ply")
+    assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+    blas = VoxelMap(0.2, use_numba=False)
+    for k, scan in enumerate(sample_scans):
+        keep = in_range(scan.points, 1000.0)
+        blas.add(scan.points[keep] @ poses[k][:3, :3].T + poses[k][:3, 3], scan.intensity[keep])
+    (xyz, inten, count), (xyz0, inten0, count0) = vmap.centroids(), blas.centroids()
+    np.testing.assert_array_equal(count, count0)
+    np.testing.assert_array_equal(inten, inten0)
+    np.testing.assert_allclose(xyz, xyz0, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(xyz.astype(np.float32), xyz0.astype(np.float32))
+    part = build_map(sample_seq, poses[:5], 0.2, 1000.0, use_numba=use_numba)
+    assert part.scans_added == 5
+
+
+@pytest.mark.parametrize("use_numba", [False, True])
+def test_build_map_stops_between_scans(sample_seq, use_numba: bool) -> None:  # noqa: ANN001
+    """should_stop() is asked before each scan: once true, build_map reads no further and returns None."""
+    if use_numba:
+        pytest.importorskip("numba")
+    from caelo_graph.outputs import build_map
+
+    counting = _CountingSequence(sample_seq)
+    asked = []
+
+    def stop() -> bool:
+        asked.append(counting.read)
+        return len(asked) > 4
+
+    assert build_map(counting, sample_seq.gt_poses, 0.2, 1000.0, should_stop=stop, use_numba=use_numba) is None
+    assert counting.read == 5 and asked == [1, 2, 3, 4, 5]
+
+
+def test_build_map_raises_the_workers_error(sample_scans: list) -> None:
+    """An error while fusing a scan (in the worker thread) is raised by build_map."""
+    import dataclasses
+
+    from caelo_graph.errors import GeometryError
+    from caelo_graph.outputs import build_map
+
+    scans = list(sample_scans[:4])
+    scans[2] = dataclasses.replace(scans[2], intensity=scans[2].intensity[:-1])
+    with pytest.raises(GeometryError, match="intensity"):
+        build_map(scans, np.repeat(np.eye(4)[None], 4, axis=0), 0.2, 1000.0)
+
+
 # -- dump-config, explicit vertical correction, sensors ---------------------------------------------
 def test_dump_config_prints_the_resolved_config(capsys: pytest.CaptureFixture) -> None:
     assert cli.main(["dump-config", "--set", "matching.seed=3", "--sensor", "VLP-16"]) == 0

@@ -34,6 +34,7 @@ import logging
 import lzma
 import os
 import re
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -121,15 +122,26 @@ def lidar_to_camera_poses(poses_lidar: np.ndarray, Tr: np.ndarray) -> np.ndarray
     return Tr @ poses_lidar @ inverse(Tr)
 
 
-def correct_vertical_angle(points: np.ndarray, angle_deg: float) -> np.ndarray:
+def correct_vertical_angle(points: np.ndarray, angle_deg: float, use_numba: bool | None = None) -> np.ndarray:
     """KITTI's intrinsic-calibration fix (CAE-LO section 4; also KISS-ICP): rotate every point by
     ``angle_deg`` about the axis ``p x z``, i.e. tilt it upwards in its own vertical plane.
 
-    points: (N, 3) float64, LiDAR frame. Returns a new array.
+    points: (N, 3) float64, LiDAR frame. Returns a new array. use_numba: None (default) runs
+    :func:`caelo_graph.kernels.vertical_correction` (the same bits, ~1 ms instead of ~12-18 for a
+    120k-point scan) where the kernels are already loaded by the front end, and this numpy path
+    otherwise, so that reading never imports numba itself (a one-frame run stays light); True /
+    False: the kernel where numba runs / numpy.
     """
     if angle_deg == 0.0 or len(points) == 0:
         return points
     theta = np.deg2rad(angle_deg)
+    if use_numba is not False and (use_numba or "caelo_graph.kernels" in sys.modules):
+        from caelo_graph.kernels import load
+
+        kernels = load(use_numba)
+        if kernels is not None:
+            return kernels.vertical_correction(np.ascontiguousarray(points, dtype=np.float64),
+                                               float(np.cos(theta)), float(np.sin(theta)))
     k = np.cross(points, np.array([0.0, 0.0, 1.0]))
     norm = np.linalg.norm(k, axis=1, keepdims=True)
     ok = norm[:, 0] > 1e-12
