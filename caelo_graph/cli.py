@@ -244,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "synth", help="write the simulated HDL-64E drive as a KITTI odometry tree (scans, calib, times, poses)",
-        description="Simulate a drive (synthetic.route: open, loop or reverse; see caelo_graph.synthetic) and\n"
+        description="Simulate a drive (synthetic.route: open, loop or reverse; see caelo_graph.sim.synthetic) and\n"
         "write it in the KITTI odometry layout: ROOT/sequences/SS/velodyne/NNNNNN.bin (float32 x, y, z,\n"
         "reflectance; about 2 MB a scan), calib.txt (KITTI 00's P0-P3 and Tr), times.txt, a marker\n"
         "caelo-synthetic.json (the settings; it makes our reader skip KITTI's vertical correction), and\n"

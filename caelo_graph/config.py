@@ -195,7 +195,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Loop closure over keyframes (``odom --loops``; caelo_graph.loops, whose docstring gives the
+    """Loop closure over keyframes (``odom --loops``; caelo_graph.loops.detector, whose docstring gives the
     method and the reasons for these defaults).
 
     enabled: search for loops (``--loops`` sets it; needs ``backend.kind: graph``).
@@ -272,7 +272,7 @@ class LoopConfig:
 class SyntheticConfig:
     """The simulated HDL-64E drive (``--seq synthetic``, ``caelo-graph synth``).
 
-    route: the drive's shape (see :mod:`caelo_graph.synthetic`): ``open`` (a street network that
+    route: the drive's shape (see :mod:`caelo_graph.sim.synthetic`): ``open`` (a street network that
         never comes back), ``loop`` (a closed circuit of >= 300 m, driven round and round) or
         ``reverse`` (out along a street, a turnaround, back on the opposite lane, and so on).
     """

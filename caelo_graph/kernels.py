@@ -108,7 +108,7 @@ def load(use: bool | None = None) -> ModuleType | None:
 # --------------------------------------------------------------------------------------------------
 @_kernel
 def ring_index(points, rho, elev, azim, up, dv, dh, rows, cols, max_r2, clamp):  # noqa: ANN001
-    """Pixel assignment of :func:`caelo_graph.projection.project_scan`, last point wins.
+    """Pixel assignment of :func:`caelo_graph.frontend.projection.project_scan`, last point wins.
 
     points: (N, 3) float64; rho = hypot(x, y), elev = atan2(z, rho), azim = atan2(y, x): (N,)
     float64 (computed by numpy, so that the angles are numpy's, bit for bit). up, dv, dh: radians.

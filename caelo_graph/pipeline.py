@@ -244,14 +244,14 @@ class Odometry:
     """
 
     def __init__(self, cfg: PipelineConfig, detector: Any = None, describer: Any = None) -> None:
-        from caelo_graph.keyframes import KeyframeSelector
-        from caelo_graph.stages import build_describer, build_detector
+        from caelo_graph.frontend.keyframes import KeyframeSelector
+        from caelo_graph.frontend.stages import build_describer, build_detector
 
         # Imported here, not in the first frame's worker threads. Open3D (~0.6 s) is not: the
         # registration imports it at the first keyframe ICP, which a one-frame run never reaches
         # (its ground extraction is numpy).
-        import caelo_graph.matching  # noqa: F401
-        import caelo_graph.registration  # noqa: F401
+        import caelo_graph.frontend.matching  # noqa: F401
+        import caelo_graph.frontend.icp  # noqa: F401
 
         self.cfg = cfg
         self.detector = detector if detector is not None else build_detector(cfg)
@@ -276,7 +276,7 @@ class Odometry:
         self.scans: dict[int, Scan] = {}  # with loops: the window's scans (a second description)
         self.online: Any = None  # with loops: backend.graph.PoseGraph over the keyframes (iSAM2)
         if cfg.loops.enabled:
-            from caelo_graph.loops import LoopDetector
+            from caelo_graph.loops.detector import LoopDetector
 
             self.loops = LoopDetector(cfg.loops, cfg.matching, cfg.registration, self.describer,
                                       cfg.loops.sensor_height_m)
@@ -298,15 +298,15 @@ class Odometry:
         """Steps 1-2 (and the ground points for ICP) of one scan; depends on nothing but the scan.
 
         Every stage drops the points that are not finite or lie beyond
-        :data:`~caelo_graph.projection.MAX_RANGE_M` (1 km). The front end flags a scan with points
+        :data:`~caelo_graph.frontend.projection.MAX_RANGE_M` (1 km). The front end flags a scan with points
         beyond that range (inf included) ``"out_of_range"``, and a scan with points but none
         usable (all far, NaN or at the origin) ``"empty"``: it yields what an empty scan does
         (no keypoints, no EIPs, no ground).
 
         Thread-safe: :meth:`register_frames` runs it for several frames at once.
         """
-        from caelo_graph.projection import in_range
-        from caelo_graph.registration import extract_ground
+        from caelo_graph.frontend.projection import in_range
+        from caelo_graph.frontend.icp import extract_ground
 
         flags: list[str] = []
         if len(scan.points):
@@ -392,7 +392,7 @@ class Odometry:
 
     def _match_previous(self, j: int, scan: Scan, fe: FrontEnd) -> Edge:
         """Step 3: the edge (j-1, j) by descriptor matching + RANSAC, or a marked prediction."""
-        from caelo_graph.matching import match_frames
+        from caelo_graph.frontend.matching import match_frames
 
         assert self.prev is not None
         if fe.points_digest == self.prev.points_digest and len(scan.points):
@@ -452,13 +452,13 @@ class Odometry:
         self._forget_before(k)
 
     def _search_loops(self, k: int) -> None:
-        """Query the keyframe database with keyframe k, verify, store k (caelo_graph.loops).
+        """Query the keyframe database with keyframe k, verify, store k (caelo_graph.loops.detector).
 
         The frames of the window (those since the keyframe before k, with their odometry poses in
         k's frame) go with it: verified loops are re-anchored on the nearest pair of scans and k's
         entry keeps satellites of the frames before it (loops, step 5); k's odometry pose places
         its entry among its neighbours' and carries a revisit on to the next keyframe (step 6)."""
-        from caelo_graph.loops import WindowFrame
+        from caelo_graph.loops.detector import WindowFrame
 
         assert self.loops is not None
         t = time.perf_counter()
@@ -481,7 +481,7 @@ class Odometry:
         :meth:`online_pose`; the whole-trajectory graph is still solved at :meth:`finish`.
 
         A loop (a, f) whose scans are not both keyframes of this graph (a re-anchored loop,
-        caelo_graph.loops step 5) joins between the keyframes m, q nearest to a and f:
+        caelo_graph.loops.detector step 5) joins between the keyframes m, q nearest to a and f:
         ``T_m_q = T_m_a T_a_f T_f_q`` with the odometry's ``T_m_a`` and ``T_f_q``. Its covariance
         is the loop's carried into q's axes, ``Ad(T_f_q^-1) Sigma Ad(T_f_q^-1)^T`` (right
         perturbations, GTSAM order: ``A exp(xi) B = A B exp(Ad(B^-1) xi)``), plus the covariances
@@ -490,7 +490,7 @@ class Odometry:
         and its keyframe the axes turn by a few degrees)."""
         from caelo_graph.backend.graph import PoseGraph
         from caelo_graph.backend.noise import prediction_information
-        from caelo_graph.loops import adjoint
+        from caelo_graph.loops.detector import adjoint
 
         b = self.cfg.backend
         weak = np.linalg.inv(prediction_information(b))
@@ -541,7 +541,7 @@ class Odometry:
 
     def _refine_keyframe_edge(self, k0: int, k: int) -> None:
         """EIP ICP with the decaying threshold of eq. 7 from the frame-to-frame estimate."""
-        from caelo_graph.registration import refine_keyframe_edge
+        from caelo_graph.frontend.icp import refine_keyframe_edge
 
         t = time.perf_counter()
         a, b = self.window[k0], self.window[k]
@@ -652,7 +652,7 @@ def apply_backend(
 ) -> np.ndarray:
     """The back end of section 3.4 (``backward``), a factor graph (``graph``) or the snap (``none``).
 
-    ``loop_edges`` (kind "loop", from :mod:`caelo_graph.loops`) join the graph only: the other back
+    ``loop_edges`` (kind "loop", from :mod:`caelo_graph.loops.detector`) join the graph only: the other back
     ends have no place for them (a :class:`ConfigError` when given)."""
     if loop_edges and kind != "graph":
         from caelo_graph.errors import ConfigError

@@ -179,7 +179,7 @@ def kabsch(src: np.ndarray, tgt: np.ndarray, weights: np.ndarray | None = None) 
         (4, 4) ``T_tgt_src``, or (B, 4, 4) for stacks. No input checks: degenerate input (fewer
         than 3 non-collinear weighted pairs) gives an arbitrary rotation about the unobserved
         axes (e.g. the identity for one pair); callers that need more check first
-        (:func:`caelo_graph.matching.estimate_rigid`).
+        (:func:`caelo_graph.frontend.matching.estimate_rigid`).
     """
     src = np.asarray(src, dtype=np.float64)
     tgt = np.asarray(tgt, dtype=np.float64)

@@ -1,6 +1,6 @@
 """Beam models of common spinning LiDARs, as spherical-ring geometries (``ProjectionConfig``).
 
-The ring of :mod:`caelo_graph.projection` is built for KITTI's Velodyne HDL-64E (69 x 1800: 64
+The ring of :mod:`caelo_graph.frontend.projection` is built for KITTI's Velodyne HDL-64E (69 x 1800: 64
 beams over +2.0..-24.8 deg, 5 safety rows below, 0.2 deg azimuth). :func:`sensor_projection`
 returns the ring of another sensor through ``dataclasses.replace`` of the projection section:
 ``beams``, the vertical field of view, ``cols``, and from them ``rows`` (beams plus the

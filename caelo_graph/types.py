@@ -23,7 +23,7 @@ class Scan:
     flags: notes set by the reader, e.g. ``"empty"``.
     ring: (N,) int32 beam id of each point from the sensor driver (a PointCloud2, PCD or PLY
         ``ring`` field), or None where the data has none; an id, not a ring row
-        (:func:`caelo_graph.projection.pixel_of` maps ids to rows by elevation).
+        (:func:`caelo_graph.frontend.projection.pixel_of` maps ids to rows by elevation).
     """
 
     index: int

@@ -44,7 +44,7 @@ The peers' torch runs with ``--threads`` (default: the machine's cores); ours wi
 ``model.frame_workers`` front ends at once x ``model.threads`` torch threads each (default on 2
 cores: 2 x 1; ``--set model.frame_workers=1`` gives the serial loop). The stage times of
 concurrent front ends overlap, so they sum to more than the wall time. KITTI metrics are in the
-camera frame, as the devkit's. See ``caelo_graph/baselines.py`` for the peers' settings.
+camera frame, as the devkit's. See ``caelo_graph/runs/baselines.py`` for the peers' settings.
 """
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ class _RecordingDescriber:
 
 def split_describe(describer: Any, frames: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
     """ms per frame of ``Describer.distinct_patches`` and ``encode_patches`` on the recorded frames."""
-    from caelo_graph.description import SparsePatches, encode_patches
+    from caelo_graph.frontend.description import SparsePatches, encode_patches
 
     t_p = t_e = 0.0
     if frames:  # warm-up: compile the kernels for this thread count first
@@ -131,7 +131,7 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
     """Our odometry on ``seq``, streamed: stage ms/frame, frames/s, peak memory, metrics."""
     import tracemalloc
 
-    from caelo_graph.baselines import trajectory_metrics
+    from caelo_graph.runs.baselines import trajectory_metrics
 
     from caelo_graph.pipeline import Odometry, frame_workers, torch_threads
 
@@ -192,7 +192,7 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
 
 
 def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any]:
-    from caelo_graph.baselines import (
+    from caelo_graph.runs.baselines import (
         FpfhParams,
         consecutive_pairs,
         kiss_icp_odometry,
@@ -200,7 +200,7 @@ def bench_dataset(seq: Any, cfg: Any, args: argparse.Namespace) -> dict[str, Any
         trajectory_metrics,
     )
 
-    from caelo_graph.pairs import match_pairs
+    from caelo_graph.runs.pairs import match_pairs
 
     t0 = time.perf_counter()
     res: dict[str, Any] = {"sequence": seq.name, "frames": len(seq)}

@@ -32,7 +32,7 @@ from caelo_graph import se3
 from caelo_graph.backend.backward import apply_backward_updates
 from caelo_graph.backend.graph import PoseGraph, feed_isam2
 from caelo_graph.config import BackendConfig
-from caelo_graph.information import information_from_sigmas
+from caelo_graph.frontend.information import information_from_sigmas
 from caelo_graph.types import Edge
 
 

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from caelo_graph.config import DescriptionConfig
-from caelo_graph.description import (
+from caelo_graph.frontend.description import (
     Describer,
     SparsePatches,
     _unique_patches,
@@ -39,7 +39,7 @@ from caelo_graph.description import (
     encode_patches,
     voxel_patches,
 )
-from caelo_graph.detection import Detector
+from caelo_graph.frontend.detection import Detector
 from caelo_graph.models.cae3d import Encoder3D
 from caelo_graph.models.loading import load_cae2d, load_cae3d
 from caelo_graph.types import Scan

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from caelo_graph import registration
+from caelo_graph.frontend import icp as registration
 from caelo_graph.config import load_config
 from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
 from caelo_graph.pipeline import Odometry

@@ -13,7 +13,7 @@ ms per frame of
 - ``scan``: ``FolderSequence(folder)[i]``, the whole :class:`~caelo_graph.types.Scan` that
   ``caelo-graph odom`` gets (reader, non-finite check, float64 points).
 
-The map: a ``--map-frames``-frame synthetic drive (:class:`caelo_graph.synthetic.SyntheticSequence`)
+The map: a ``--map-frames``-frame synthetic drive (:class:`caelo_graph.sim.synthetic.SyntheticSequence`)
 fused at ``--map-voxel`` m with its true poses into :class:`caelo_graph.io.maps.VoxelMap`
 (``VoxelMap.add_scan``, as ``caelo-graph odom`` writes ``map.ply``; the compiled path, or the numpy
 one with ``--map-numpy``); it reports the voxels, the map's own bytes at the end
@@ -23,7 +23,7 @@ reducing and merging: numpy reports its buffers to it), and the process RSS
 before and after (``/proc/self/statm``) and its peak (``ru_maxrss``), which also holds the ray
 caster generating the drive. It runs first, so that the reading part does not raise the peak.
 
-The map build on real scans: :func:`caelo_graph.outputs.build_map` (reading included, as after a
+The map build on real scans: :func:`caelo_graph.runs.outputs.build_map` (reading included, as after a
 run) over the ``--scans`` KITTI scans at their true poses (the identity where the sequence has no
 poses), ms per scan for the numpy path and the compiled one (the best of ``--repeats``), and
 whether both wrote the same bytes.
@@ -126,7 +126,7 @@ def bench_reading(scans: list, repeats: int) -> dict[str, dict[str, float]]:
 def bench_map(frames: int, voxel_m: float, use_numba: bool | None = None) -> dict[str, Any]:
     from caelo_graph.config import ProjectionConfig
     from caelo_graph.io.maps import VoxelMap
-    from caelo_graph.synthetic import SyntheticSequence
+    from caelo_graph.sim.synthetic import SyntheticSequence
 
     seq = SyntheticSequence(frames)
     poses, max_range = seq.gt_poses, ProjectionConfig().max_range_m
@@ -161,7 +161,7 @@ def bench_build_map(seq: KittiSequence, scans: int, voxel_m: float, repeats: int
     """ms per scan of ``outputs.build_map`` over the first ``scans`` scans of ``seq`` (reading
     included), numpy path and compiled path, best of ``repeats``; and whether the PLYs are equal."""
     from caelo_graph.config import ProjectionConfig
-    from caelo_graph.outputs import build_map
+    from caelo_graph.runs.outputs import build_map
 
     n = min(scans, len(seq))
     poses = seq.gt_poses[:n] if seq.gt_poses is not None else np.repeat(np.eye(4)[None], n, axis=0)

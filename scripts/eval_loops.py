@@ -23,7 +23,7 @@ keyframe passed >= 30 s earlier, *same-direction* when their headings differ by 
 *opposite*. Recall: revisits whose keyframe's search accepted a loop that links two scans within
 5 m. Precision: accepted loops within 5 m / accepted loops, the distance taken between the loop
 edge's own two scans (a re-anchored loop joins a frame of the searching keyframe's window and a
-database keyframe or satellite, caelo_graph.loops step 5).
+database keyframe or satellite, caelo_graph.loops.detector step 5).
 
 KISS-SLAM (PyPI ``kiss-slam``, default config) pins numpy < 2.3, so it lives in an environment of
 its own (``pip install 'caelo-graph[peers]'`` there): pass its ``kiss_slam_pipeline`` with
@@ -143,7 +143,7 @@ def cross_sequence(seqs: list, cfg: PipelineConfig, per_seq: int = 3) -> dict[st
     threshold, ``without_inlier_gate`` those that pass all but the inlier count."""
     import dataclasses as dc
 
-    from caelo_graph.loops import LoopDetector
+    from caelo_graph.loops.detector import LoopDetector
     from caelo_graph.pipeline import Odometry
 
     odo = Odometry(cfg)
@@ -174,7 +174,7 @@ def cross_sequence(seqs: list, cfg: PipelineConfig, per_seq: int = 3) -> dict[st
 
 
 def plot(path: Path, panels: list[dict[str, Any]]) -> None:
-    from caelo_graph.viz import _figure, save_figure
+    from caelo_graph.viz.plots import _figure, save_figure
 
     fig = _figure((6.0 * len(panels), 5.6))
     for n, p in enumerate(panels):
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
     from caelo_graph.io.kitti_export import write_kitti_sequence
-    from caelo_graph.synthetic import SyntheticSequence
+    from caelo_graph.sim.synthetic import SyntheticSequence
 
     cfg = load_config(None, ["backend.kind=graph", "loops.enabled=true", *a.set])
     exe = a.kiss_slam or shutil.which("kiss_slam_pipeline")

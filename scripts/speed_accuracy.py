@@ -26,8 +26,8 @@ import numpy as np
 from caelo_graph.config import load_config
 from caelo_graph.evaluation import evaluate
 from caelo_graph.io.datasets import open_sequence, parse_frames
-from caelo_graph.outputs import gt_output_frame, to_output_frame
-from caelo_graph.pairs import match_pairs, pool_summaries
+from caelo_graph.runs.outputs import gt_output_frame, to_output_frame
+from caelo_graph.runs.pairs import match_pairs, pool_summaries
 from caelo_graph.pipeline import Odometry
 
 
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r[0]:>9} {r[1]:>9.2f} {r[2]:>8.1f} {r[3]:>7.3f} {r[4]:>8.1f} {r[5]:>7.3f} {r[6]:>8.1f} {r[7]:>6.3f}")
     if a.plot:
-        from caelo_graph.viz import _figure, save_figure
+        from caelo_graph.viz.plots import _figure, save_figure
 
         fig = _figure((7.0, 4.0))
         ax = fig.add_subplot(1, 2, 1)

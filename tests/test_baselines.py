@@ -1,4 +1,4 @@
-"""The peers (``caelo_graph.baselines``): KISS-ICP and Open3D FPFH + RANSAC on a few frames of the
+"""The peers (``caelo_graph.runs.baselines``): KISS-ICP and Open3D FPFH + RANSAC on a few frames of the
 bundled sample; the pairs protocol they share with ``caelo-graph match``; the missing-extra error."""
 
 from __future__ import annotations
@@ -8,7 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from caelo_graph import baselines, se3
+from caelo_graph import se3
+from caelo_graph.runs import baselines
 from caelo_graph.config import load_config
 from caelo_graph.errors import CaeloError, ConfigError, DatasetError
 from caelo_graph.io.datasets import open_sequence
@@ -86,7 +87,7 @@ def test_fpfh_ransac_on_three_frames(sample3) -> None:
 
 def test_fpfh_summary_is_the_match_summary() -> None:
     """The FPFH figures are ``pairs.summarize_pairs``'s: the same success rule and the same means."""
-    from caelo_graph.pairs import summarize_pairs
+    from caelo_graph.runs.pairs import summarize_pairs
 
     rows = [
         dict(i=0, j=1, gap=1, rte=0.1, rre=0.2, geo=0.1, inlier_ratio=0.5, ms=10.0, ransac_ok=True,

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from caelo_graph.batch import SequenceTask, pooled_summary, run_batch, written_trajectories
+from caelo_graph.runs.batch import SequenceTask, pooled_summary, run_batch, written_trajectories
 from caelo_graph.evaluation import evaluate_files
 from caelo_graph.io.kitti import SAMPLE_ROOT
 
@@ -73,7 +73,7 @@ def test_batch_with_a_broken_sequence_completes_the_others(two_plus_broken: Path
 
 def test_pooled_summary_matches_evaluate_on_known_trajectories() -> None:
     """Known answer: two sequences whose estimates are the GT shifted by 1 m and 2 m in x."""
-    from caelo_graph.batch import TaskResult
+    from caelo_graph.runs.batch import TaskResult
 
     n = 5
     gt = np.tile(np.eye(4), (n, 1, 1))

@@ -13,10 +13,10 @@ import pytest
 
 from caelo_graph.commands.match import weights_overrides
 from caelo_graph.io.kitti import has_gt_artifacts
-from caelo_graph.pairs import pool_summaries
-from caelo_graph.comparison import BACKENDS
+from caelo_graph.runs.pairs import pool_summaries
+from caelo_graph.runs.comparison import BACKENDS
 from caelo_graph.errors import ConfigError
-from caelo_graph.pairs import summarize_pairs
+from caelo_graph.runs.pairs import summarize_pairs
 
 CLI = [sys.executable, "-m", "caelo_graph.cli"]
 METHODS = [*BACKENDS, "kiss_icp"]
@@ -138,7 +138,7 @@ def test_match_seqs_on_the_developer_set(shared_kitti_root: Path, tmp_path: Path
     assert "pooled, sequences with ground-truth artifacts (08)" in res.stdout
     # The artifact marking follows the original frame numbers (00 frames 0-15, 08 frames 0-9).
     from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
-    from caelo_graph.synthetic import SyntheticSequence
+    from caelo_graph.sim.synthetic import SyntheticSequence
 
     assert has_gt_artifacts(KittiSequence(shared_kitti_root, "00"))
     assert has_gt_artifacts(KittiSequence(shared_kitti_root, "00", frames=slice(10, 20)))

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from caelo_graph.config import DescriptionConfig
-from caelo_graph.description import (
+from caelo_graph.frontend.description import (
     Describer,
     SparsePatches,
     _unique_patches,
@@ -280,7 +280,7 @@ def test_sparse_patches_select_and_concatenate() -> None:
 
 # ------------------------------------------------------------------------------------- precision
 def test_resolve_dtype() -> None:
-    from caelo_graph.description import native_bf16, resolve_dtype
+    from caelo_graph.frontend.description import native_bf16, resolve_dtype
 
     assert resolve_dtype("float32") == "float32" and resolve_dtype("bfloat16") == "bfloat16"
     assert resolve_dtype("auto") == ("bfloat16" if native_bf16("cpu") else "float32")
@@ -305,7 +305,7 @@ def test_bf16_copy_follows_weight_updates(sample_scan: Scan) -> None:
 def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
     """Shipped weights, two consecutive real scans: bf16 codes stay close to float32 and pick the
     same nearest-neighbour matches (what the odometry uses) for almost every keypoint."""
-    from caelo_graph.detection import Detector, default_model
+    from caelo_graph.frontend.detection import Detector, default_model
     from caelo_graph.io.kitti import KittiSequence
 
     seq = KittiSequence(sample_root, "00")
@@ -327,7 +327,7 @@ def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
 def test_encoder_batches_take_few_shapes(sample_scan: Scan) -> None:
     """Batches are padded to multiples of SHAPE_STEP (oneDNN caches a kernel per shape: ever-new
     shapes grew the process ~2 MB a frame); the padding does not change the codes."""
-    from caelo_graph.description import SHAPE_STEP
+    from caelo_graph.frontend.description import SHAPE_STEP
 
     enc = _encoder("relu", seed=12)
     seen: list[int] = []

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from caelo_graph import detection
+from caelo_graph.frontend import detection
 from caelo_graph.config import DetectionConfig, ProjectionConfig
-from caelo_graph.detection import (
+from caelo_graph.frontend.detection import (
     SKIPPED,
     Detector,
     compute_response,
@@ -23,7 +23,7 @@ from caelo_graph.detection import (
 )
 from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.models.loading import load_cae2d, save_weights
-from caelo_graph.projection import cae_inputs, pixel_of, project_scan
+from caelo_graph.frontend.projection import cae_inputs, pixel_of, project_scan
 from caelo_graph.types import Keypoints, Scan, SphericalRing
 
 CFG = DetectionConfig()
@@ -167,7 +167,7 @@ def test_select_keypoints_warns_with_few_candidates(caplog):
     ring = synthetic_ring()
     score = np.full((40, 60), SKIPPED, np.float32)
     score[15, 15], score[16, 17] = 1.0, 2.0
-    with caplog.at_level(logging.WARNING, logger="caelo_graph.detection"):
+    with caplog.at_level(logging.WARNING, logger="caelo_graph.frontend.detection"):
         kps = select_keypoints(score, ring, CFG)
     assert len(kps) == 2 and kps.pixel.tolist() == [[16, 17], [15, 15]]
     assert any("fewer than 1024" in r.getMessage() for r in caplog.records)
@@ -301,7 +301,7 @@ def test_few_valid_pixels_give_fewer_keypoints_and_a_warning(model, dev_scans, c
     az = np.degrees(np.arctan2(scan.points[:, 1], scan.points[:, 0]))
     keep = np.abs(az - 30.0) < 6.0  # a 12 degree wedge: ~60 columns of the ring
     small = Scan(0, 0.0, scan.points[keep], scan.intensity[keep])
-    with caplog.at_level(logging.WARNING, logger="caelo_graph.detection"):
+    with caplog.at_level(logging.WARNING, logger="caelo_graph.frontend.detection"):
         kps, eips = Detector(model).detect(small)
     assert 0 < len(kps) < 1024
     assert any("fewer than 1024" in r.getMessage() for r in caplog.records)

@@ -1,7 +1,7 @@
 """Faults in the input: absurd points (however far, at the origin, a scan of nothing else) reach
 no stage, and every flag a reader sets on a scan shows in the run's marked frames.
 
-A LiDAR returns nothing beyond ~1 km (:data:`caelo_graph.projection.MAX_RANGE_M`): each stage drops
+A LiDAR returns nothing beyond ~1 km (:data:`caelo_graph.frontend.projection.MAX_RANGE_M`): each stage drops
 such points, so a real scan with a few of them injected gives the same front end and pose as the
 clean scan, and a scan of nothing else behaves like an empty scan.
 """
@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from caelo_graph.config import PipelineConfig, load_config
-from caelo_graph.description import voxel_patches
+from caelo_graph.frontend.description import voxel_patches
 from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
-from caelo_graph.matching import match_frames
+from caelo_graph.frontend.matching import match_frames
 from caelo_graph.pipeline import FrontEnd, Odometry, RunResult
-from caelo_graph.projection import MAX_RANGE_M, in_range, project_scan
-from caelo_graph.registration import extract_ground, refine_keyframe_edge
+from caelo_graph.frontend.projection import MAX_RANGE_M, in_range, project_scan
+from caelo_graph.frontend.icp import extract_ground, refine_keyframe_edge
 from caelo_graph.types import Descriptors, Keypoints, Scan
 
 F32_MAX = float(np.finfo(np.float32).max)
@@ -285,7 +285,7 @@ def test_scan_flags_copied_once(odometry: Odometry, cfg: PipelineConfig) -> None
 
 def test_registration_takes_read_only_points(sample_scan) -> None:
     """Open3D's Vector3dVector refuses read-only arrays: memory-mapped or frozen scans must work."""
-    from caelo_graph.registration import voxel_downsample
+    from caelo_graph.frontend.icp import voxel_downsample
 
     pts = np.array(sample_scan.points[:5000], dtype=np.float64)
     frozen = pts.copy()

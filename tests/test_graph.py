@@ -11,7 +11,7 @@ from caelo_graph import se3
 from caelo_graph.backend import graph as graph_module
 from caelo_graph.backend.graph import PoseGraph, check_information, smooth_trajectory
 from caelo_graph.errors import GeometryError
-from caelo_graph.information import information_from_point_pairs, information_from_sigmas
+from caelo_graph.frontend.information import information_from_point_pairs, information_from_sigmas
 from caelo_graph.types import Edge
 
 

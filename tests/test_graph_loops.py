@@ -22,7 +22,7 @@ from caelo_graph.backend.graph import LoopFactor, PoseGraph, feed_isam2, smooth_
 from caelo_graph.config import BackendConfig, load_config
 from caelo_graph.errors import ConfigError, GeometryError, OutputError
 from caelo_graph.evaluation import ate
-from caelo_graph.information import information_from_sigmas
+from caelo_graph.frontend.information import information_from_sigmas
 from caelo_graph.types import Edge
 
 LAP, EXTRA, RADIUS = 80, 20, 25.0

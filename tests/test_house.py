@@ -101,7 +101,7 @@ def old_point_pair_jacobians(src: np.ndarray) -> np.ndarray:
 
 def old_information_from_correspondences(src, tgt, T_tgt_src, sigma_floor_m):
     """backend.noise.information_from_correspondences before issue 15 (the success path)."""
-    from caelo_graph.information import information_from_point_pairs
+    from caelo_graph.frontend.information import information_from_point_pairs
 
     r = se3.transform_points(T_tgt_src, src) - tgt
     sigma = max(float(np.sqrt(np.mean(r**2))), float(sigma_floor_m))
@@ -137,7 +137,7 @@ def test_kabsch_is_the_old_estimate_rigid_bit_for_bit(n: int) -> None:
 
 
 def test_estimate_rigid_is_kabsch() -> None:
-    from caelo_graph.matching import estimate_rigid
+    from caelo_graph.frontend.matching import estimate_rigid
 
     for _ in range(20):
         src, tgt = pairs(50)
@@ -250,7 +250,7 @@ def test_point_jacobians_are_the_derivative_of_exp() -> None:
 
 def test_icp_gauss_newton_step_unchanged() -> None:
     """registration._gn_step's point-to-point block now comes from se3.point_jacobians."""
-    from caelo_graph.registration import _gn_step
+    from caelo_graph.frontend.icp import _gn_step
 
     moved, q = pairs(200, noise=0.1)
     J = old_point_pair_jacobians(moved)
@@ -261,7 +261,7 @@ def test_icp_gauss_newton_step_unchanged() -> None:
 
 
 def test_information_from_correspondences_unchanged() -> None:
-    from caelo_graph.information import information_from_correspondences
+    from caelo_graph.frontend.information import information_from_correspondences
 
     for floor in (0.02, 0.05, 1.0):
         src, tgt = pairs(100, noise=0.1)
@@ -293,7 +293,7 @@ def test_front_end_imports_no_back_end(module: str) -> None:
 
 def test_top_level_names_still_resolve() -> None:
     from caelo_graph import PoseGraph, information_from_point_pairs, information_from_sigmas
-    from caelo_graph.information import information_from_sigmas as direct
+    from caelo_graph.frontend.information import information_from_sigmas as direct
 
     assert information_from_sigmas is direct
     assert callable(PoseGraph) and callable(information_from_point_pairs)
@@ -313,14 +313,14 @@ def test_tunables_have_their_old_values() -> None:
 
 def test_prediction_information_is_the_old_weak_factor() -> None:
     from caelo_graph.backend.noise import prediction_information
-    from caelo_graph.information import information_from_sigmas
+    from caelo_graph.frontend.information import information_from_sigmas
 
     old = information_from_sigmas(np.full(3, 0.05), np.full(3, 1.0))
     assert np.array_equal(prediction_information(BackendConfig()), old)
 
 
 def test_ground_height_comes_from_the_config() -> None:
-    from caelo_graph.registration import extract_ground
+    from caelo_graph.frontend.icp import extract_ground
 
     pts = np.stack(np.meshgrid(np.arange(-5.0, 5.0, 0.5), np.arange(-5.0, 5.0, 0.5)), -1)
     pts = pts.reshape(-1, 2)
@@ -336,7 +336,7 @@ def test_ground_height_comes_from_the_config() -> None:
 def test_match_frames_takes_its_sigma_floor_from_its_section() -> None:
     import dataclasses
 
-    from caelo_graph.matching import match_frames
+    from caelo_graph.frontend.matching import match_frames
     from caelo_graph.types import Descriptors, Keypoints
 
     src, tgt = pairs(200, noise=0.001)
@@ -395,7 +395,7 @@ def test_bench_backend_runs(tmp_path: Path) -> None:
 
 def test_feed_isam2_is_smooth_trajectorys_loop() -> None:
     from caelo_graph.backend.graph import PoseGraph, feed_isam2, smooth_trajectory
-    from caelo_graph.information import information_from_sigmas
+    from caelo_graph.frontend.information import information_from_sigmas
     from caelo_graph.types import Edge
 
     truth = np.stack([se3.exp([0, 0, 0.01 * k, k, 0, 0]) for k in range(12)])

@@ -105,7 +105,7 @@ def _scan_points() -> np.ndarray:
 def _ring_crop(points: np.ndarray) -> np.ndarray:
     """(64, 1792, 3) float32 xyz crop of the spherical ring (eq. 1-2), as the pipeline feeds the CAE."""
     from caelo_graph.config import ProjectionConfig
-    from caelo_graph.projection import cae_input, project_scan
+    from caelo_graph.frontend.projection import cae_input, project_scan
 
     cfg = ProjectionConfig()
     chw = cae_input(project_scan(points, cfg), cfg)

@@ -21,7 +21,7 @@ from caelo_graph.types import Scan
 pytest.importorskip("numba")
 
 from caelo_graph import kernels  # noqa: E402
-from caelo_graph.description import (  # noqa: E402
+from caelo_graph.frontend.description import (  # noqa: E402
     Describer,
     SparsePatches,
     _tap_tables,
@@ -31,7 +31,7 @@ from caelo_graph.description import (  # noqa: E402
     layer1_pooled,
     voxel_patches,
 )
-from caelo_graph.detection import (  # noqa: E402
+from caelo_graph.frontend.detection import (  # noqa: E402
     Detector,
     compute_response,
     default_model,
@@ -39,7 +39,7 @@ from caelo_graph.detection import (  # noqa: E402
     score_map,
     select_keypoints,
 )
-from caelo_graph.projection import cae_inputs, project_scan  # noqa: E402
+from caelo_graph.frontend.projection import cae_inputs, project_scan  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -150,7 +150,7 @@ def test_detector_first_scan_numpy_then_kernels(sample_scans: list, monkeypatch)
     """use_numba=None: the first scan runs the numpy paths (no numba start-up for one scan), the
     next ones the kernels; the keypoints and EIPs are the same either way."""
     calls: list[bool | None] = []
-    import caelo_graph.detection as det
+    import caelo_graph.frontend.detection as det
 
     real = det.score_map
     monkeypatch.setattr(det, "score_map", lambda *a, **k: (calls.append(k["use_numba"]), real(*a, **k))[1])
@@ -319,8 +319,8 @@ def test_one_scan_does_not_import_numba(sample_root: Path) -> None:
     code = (
         "import sys\n"
         "from caelo_graph.io.kitti import KittiSequence\n"
-        "from caelo_graph.detection import Detector, default_model\n"
-        "from caelo_graph.description import Describer\n"
+        "from caelo_graph.frontend.detection import Detector, default_model\n"
+        "from caelo_graph.frontend.description import Describer\n"
         f"scan = KittiSequence({str(sample_root)!r}, '00')[0]\n"
         "kps, _, _ = Detector(default_model()).detect_timed(scan)\n"
         "Describer().describe(scan, kps)\n"
@@ -351,7 +351,7 @@ def test_ground_extraction_compiled_matches_numpy(sample_scans: list) -> None:
     """extract_ground (section 4.3): the kernels give numpy's points bit for bit, in the same
     order, on real scans, a scan with absurd points added, and a ground-free scan; a grid that
     the kernel's key cannot index falls back to the oracle."""
-    from caelo_graph.registration import extract_ground
+    from caelo_graph.frontend.icp import extract_ground
 
     clouds = [s.points for s in sample_scans[:3]] + [_absurd(sample_scans[0])]
     clouds.append(sample_scans[0].points[sample_scans[0].points[:, 2] > 0])  # no ground at all

@@ -1,4 +1,4 @@
-"""Keyframes by matching-pair transfer (eq. 6), caelo_graph.keyframes."""
+"""Keyframes by matching-pair transfer (eq. 6), caelo_graph.frontend.keyframes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from caelo_graph.config import KeyframeConfig
 from caelo_graph.errors import ConfigError, GeometryError
-from caelo_graph.keyframes import KeyframeSelector, select_keyframes
+from caelo_graph.frontend.keyframes import KeyframeSelector, select_keyframes
 from caelo_graph.types import Edge
 
 

@@ -1,4 +1,4 @@
-"""Loop closure (caelo_graph.loops, odom --loops): the place context and its yaw, verification of
+"""Loop closure (caelo_graph.loops.detector, odom --loops): the place context and its yaw, verification of
 real revisits at any heading, refusal of wrong candidates, the database's size, the CLI outputs."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 
 from caelo_graph import se3
 from caelo_graph.config import load_config
-from caelo_graph.loops import (
+from caelo_graph.loops.detector import (
     KeyframeEntry,
     LoopDetector,
     WindowFrame,
@@ -120,7 +120,7 @@ def test_a_crossing_heading_needs_the_second_description(front_ends, sample_scan
 
 def test_a_different_place_is_refused(front_ends, sample_scans) -> None:
     """A synthetic street against a KITTI scan, forced through retrieval: verification refuses."""
-    from caelo_graph.synthetic import SyntheticSequence
+    from caelo_graph.sim.synthetic import SyntheticSequence
 
     odo, fe = front_ends
     det = detector(odo, max_context_distance=1.0, prior_radius_m=1e6)
@@ -321,7 +321,7 @@ def test_candidates_skip_recent_keyframes_and_respect_the_growing_position_prior
 
 
 def test_loop_information_has_the_floor() -> None:
-    from caelo_graph.information import information_from_sigmas
+    from caelo_graph.frontend.information import information_from_sigmas
 
     info = loop_information(information_from_sigmas(1e-5, 1e-4), 0.005, 0.05)
     sigmas = np.sqrt(np.diag(np.linalg.inv(info)))

@@ -1,4 +1,4 @@
-"""Descriptor matching, RANSAC and frame-to-frame edges (caelo_graph.matching)."""
+"""Descriptor matching, RANSAC and frame-to-frame edges (caelo_graph.frontend.matching)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from caelo_graph import se3
 from caelo_graph.config import MatchingConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.matching import (
+from caelo_graph.frontend.matching import (
     estimate_rigid,
     match_descriptors,
     match_frames,
@@ -141,7 +141,7 @@ def test_nearest_is_the_argmin_form_bit_for_bit_across_blocks_and_ties():
     """``_nearest`` (argmax of ``q.d - |d|^2/2`` in reused blocks) picks what the former
     ``argmin(|d|^2 - 2 q.d)`` picked, for query counts around the block size, with exact ties
     (repeated data rows) going to the lowest index."""
-    from caelo_graph.matching import _CHUNK, _nearest
+    from caelo_graph.frontend.matching import _CHUNK, _nearest
 
     rng = np.random.default_rng(11)
     for n in (1, _CHUNK - 1, _CHUNK, _CHUNK + 1, 3 * _CHUNK + 5):

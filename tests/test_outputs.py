@@ -181,8 +181,8 @@ def test_build_map_is_the_map_of_the_scans(sample_seq, sample_scans: list, tmp_p
     of the map made with a BLAS ``@`` transform (the way it was made before; float64 within 1e-12 m)."""
     if use_numba:
         pytest.importorskip("numba")
-    from caelo_graph.outputs import build_map
-    from caelo_graph.projection import in_range
+    from caelo_graph.runs.outputs import build_map
+    from caelo_graph.frontend.projection import in_range
 
     poses = sample_seq.gt_poses
     vmap = build_map(sample_seq, poses, 0.2, 1000.0, use_numba=use_numba)
@@ -211,7 +211,7 @@ def test_build_map_stops_between_scans(sample_seq, use_numba: bool) -> None:  # 
     """should_stop() is asked before each scan: once true, build_map reads no further and returns None."""
     if use_numba:
         pytest.importorskip("numba")
-    from caelo_graph.outputs import build_map
+    from caelo_graph.runs.outputs import build_map
 
     counting = _CountingSequence(sample_seq)
     asked = []
@@ -229,7 +229,7 @@ def test_build_map_raises_the_workers_error(sample_scans: list) -> None:
     import dataclasses
 
     from caelo_graph.errors import GeometryError
-    from caelo_graph.outputs import build_map
+    from caelo_graph.runs.outputs import build_map
 
     scans = list(sample_scans[:4])
     scans[2] = dataclasses.replace(scans[2], intensity=scans[2].intensity[:-1])

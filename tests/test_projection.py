@@ -7,7 +7,7 @@ import pytest
 
 from caelo_graph.config import ProjectionConfig
 from caelo_graph.errors import ConfigError, GeometryError
-from caelo_graph.projection import (
+from caelo_graph.frontend.projection import (
     cae_input,
     cae_inputs,
     horizontal_step_deg,
@@ -187,7 +187,7 @@ def _beams(elev_deg: np.ndarray, cols: int = 1800, noise_deg: float = 0.0, seed:
 
 @pytest.fixture()
 def fresh_ring_warnings(monkeypatch: pytest.MonkeyPatch) -> None:
-    import caelo_graph.projection as projection
+    import caelo_graph.frontend.projection as projection
 
     monkeypatch.setattr(projection, "_RING_WARNED", set())
 
@@ -246,7 +246,7 @@ def test_ring_ids_that_do_not_fit_fall_back_to_elevation(fresh_ring_warnings, ca
     dv = vertical_step_deg(CFG)
     pts, beam = _beams(CFG.fov_up_deg - np.arange(64) * dv, cols=90)
     plain = project_scan(pts, use_numba=False)
-    with caplog.at_level("WARNING", logger="caelo_graph.projection"):
+    with caplog.at_level("WARNING", logger="caelo_graph.frontend.projection"):
         for use in (False, True):  # ids of a 128-beam sensor in a 64-beam ring
             assert _rings_equal(project_scan(pts, use_numba=use, ring=beam * 2), plain)
         assert _rings_equal(project_scan(pts, ring=beam[:10]), plain)  # wrong length

@@ -19,13 +19,13 @@ ray = pytest.importorskip("ray")  # the dev extra installs it; the runtime does 
 pytest.importorskip("ray.train.torch")
 pytest.importorskip("ray.data")
 
-from caelo_graph import training  # noqa: E402
+from caelo_graph.train import local as training  # noqa: E402
 from caelo_graph.cli import main  # noqa: E402
 from caelo_graph.config import load_config  # noqa: E402
 from caelo_graph.io.datasets import open_sequence  # noqa: E402
 from caelo_graph.io.kitti import SAMPLE_ROOT  # noqa: E402
 from caelo_graph.models.loading import load_cae2d, weights_meta  # noqa: E402
-from caelo_graph.pairs import pool_summaries  # noqa: E402
+from caelo_graph.runs.pairs import pool_summaries  # noqa: E402
 
 SCANS = 6  # per sequence of the tree
 # Ray Data copies its context with deprecated fields; not ours to fix.
@@ -108,7 +108,7 @@ def test_a_broken_sequence_in_a_match_batch_is_reported_and_the_others_complete(
 def test_ray_data_patches_are_the_single_process_patches(tree: Path, local_ray) -> None:
     import ray.data
 
-    from caelo_graph.ray_training import _columns, patches_dataset, scan_items
+    from caelo_graph.train.ray import _columns, patches_dataset, scan_items
 
     cfg = load_config()
     seq = open_sequence("00", cfg, tree, slice(0, 2))
@@ -148,7 +148,7 @@ def test_two_workers_learn_and_a_resumed_run_continues(tree: Path, local_ray, tm
 def test_one_worker_gives_the_single_process_result(tree: Path, local_ray, tmp_path: Path) -> None:
     """Bit for bit: the same crops in the same order, and DDP over one process all-reduces each
     gradient with itself (and divides it by 1). Both with 1 torch thread."""
-    from caelo_graph.ray_training import train_on_ray
+    from caelo_graph.train.ray import train_on_ray
 
     seq = open_sequence("00", load_config(), tree, slice(0, 4))
     kw = dict(epochs=2, batch_size=2, lr=3e-3, seed=3)

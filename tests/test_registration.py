@@ -1,4 +1,4 @@
-"""EIP ICP with the eq. 7 decaying threshold (caelo_graph.registration)."""
+"""EIP ICP with the eq. 7 decaying threshold (caelo_graph.frontend.icp)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from caelo_graph import se3
 from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.registration import (
+from caelo_graph.frontend.icp import (
     extract_ground,
     icp_decaying,
     refine_keyframe_edge,
@@ -109,7 +109,7 @@ def test_large_correction_is_rejected(caplog):
     ok = refine_keyframe_edge(src, tgt, T_init, RegistrationConfig(), i=0, j=1)
     assert ok is not None  # a 2 deg / 0.4 m correction passes the default 10 deg / 5 m gate
     strict = RegistrationConfig(max_correction_deg=1.0, max_correction_m=5.0)
-    with caplog.at_level(logging.WARNING, logger="caelo_graph.registration"):
+    with caplog.at_level(logging.WARNING, logger="caelo_graph.frontend.icp"):
         assert refine_keyframe_edge(src, tgt, T_init, strict, i=0, j=1) is None
     assert any("rejected" in r.message for r in caplog.records)
     strict_m = RegistrationConfig(max_correction_deg=10.0, max_correction_m=0.1)
@@ -212,7 +212,7 @@ def test_voxel_centroids_edge_cases():
 
 def test_extract_ground_is_open3d_ground_on_a_kitti_scan(sample_scan):
     """extract_ground (numpy) = Open3D's voxel grid of the same ground points, as a set."""
-    from caelo_graph.projection import in_range
+    from caelo_graph.frontend.projection import in_range
 
     pts = np.asarray(sample_scan.points, dtype=np.float64)
     cfg = RegistrationConfig()
@@ -243,7 +243,7 @@ def test_kd_tracker_is_the_bounded_nearest_neighbour():
     standstill) and shrinking or growing radii = brute force, query by query; its proofs skip
     searches without changing an answer."""
     pytest.importorskip("numba")
-    from caelo_graph.registration import _KdTracker
+    from caelo_graph.frontend.icp import _KdTracker
 
     rng = np.random.default_rng(7)
     tree_pts = _scene(rng, 3000)
@@ -300,7 +300,7 @@ def _assert_open3d_normals(pts, radius_m):
     """The kernel's normals = Open3D's (``use_numba=False``): same shape, within 1e-9 everywhere
     and bit for bit on all but a few rows (ties of exactly equal distances aside, none expected),
     the same rows at the default (0, 0, 1) of fewer than 3 neighbours."""
-    from caelo_graph.registration import _normals
+    from caelo_graph.frontend.icp import _normals
 
     ref = _normals(pts, radius_m, use_numba=False)
     new = _normals(pts, radius_m, use_numba=True)
@@ -318,7 +318,7 @@ def test_compiled_normals_are_open3d_normals_on_a_real_kitti_scan(sample_scan):
     0.2 m voxel clouds at NORMAL_RADIUS_M, the ground at 3 ground voxels), raw millimetre points,
     repeated points (shuffled), and clouds too small to have 3 neighbours."""
     pytest.importorskip("numba")
-    from caelo_graph.registration import NORMAL_RADIUS_M
+    from caelo_graph.frontend.icp import NORMAL_RADIUS_M
 
     pts = np.asarray(sample_scan.points, dtype=np.float64)
     cfg = RegistrationConfig()
@@ -342,7 +342,7 @@ def test_icp_with_compiled_normals_equals_icp_with_open3d_normals(kitti_pair, mo
     """icp_decaying (default path, with ground planes) gives the same result, bit for bit, with
     the kernel's normals as with Open3D's."""
     pytest.importorskip("numba")
-    from caelo_graph import registration
+    from caelo_graph.frontend import icp as registration
 
     tgt_full, src_full, gt = kitti_pair
     tgt, src = voxel_downsample(tgt_full, 0.2), voxel_downsample(src_full, 0.2)

@@ -2,7 +2,7 @@
 and each runs to the end on 2-3 frames (or a tiny chain) and writes what it says it writes.
 
 Light on purpose; the figures themselves are benchmark output. The peers moved into the package
-(``caelo_graph.baselines``, tested in ``test_baselines.py``); ``import_keras_weights.py`` is run by
+(``caelo_graph.runs.baselines``, tested in ``test_baselines.py``); ``import_keras_weights.py`` is run by
 ``test_keras_port.py``.
 """
 

@@ -1,4 +1,4 @@
-"""The simulated HDL-64E and its procedural street drive (caelo_graph/synthetic.py)."""
+"""The simulated HDL-64E and its procedural street drive (caelo_graph/sim/synthetic.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from caelo_graph.errors import ConfigError
 from caelo_graph.se3 import check_se3, exp, relative, transform_points
-from caelo_graph.synthetic import (
+from caelo_graph.sim.synthetic import (
     AZIMUTH_STEP_DEG,
     KIND_INDEX,
     MAX_RANGE_M,
@@ -329,7 +329,7 @@ class _BruteLaidRoad:
 
 
 def test_laid_road_grid_matches_brute_force() -> None:
-    from caelo_graph.synthetic import _LaidRoad
+    from caelo_graph.sim.synthetic import _LaidRoad
 
     rng = np.random.default_rng(5)
     fast, slow = _LaidRoad(), _BruteLaidRoad()
@@ -346,7 +346,7 @@ def test_laid_road_grid_matches_brute_force() -> None:
 
 def test_build_path_and_sequence_unchanged_by_the_grid(monkeypatch: pytest.MonkeyPatch) -> None:
     """The grid gives the same drive as the old quadratic scan, to the bit (frames=100, seed=0)."""
-    import caelo_graph.synthetic as synthetic
+    import caelo_graph.sim.synthetic as synthetic
 
     fast = SyntheticSequence(frames=100, seed=0)
     long_fast = synthetic.build_path(np.random.default_rng(2), 4000.0)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from caelo_graph import training as T
+from caelo_graph.train import local as T
 from caelo_graph.errors import DatasetError
 from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.models.loading import load_cae2d, load_cae3d, weights_meta
@@ -149,7 +149,7 @@ def patch_set(scans):
 
 
 def test_training_patches_are_detected_multiscale_and_sparse(scans, patch_set):
-    from caelo_graph.description import voxel_patches
+    from caelo_graph.frontend.description import voxel_patches
 
     k = len(patch_set) // 3
     assert len(patch_set) == 3 * k and k > 0

@@ -10,7 +10,7 @@ Model
   is ``noiseModel.Gaussian.Information(Lambda)`` with the edge's (6, 6) information ``Lambda`` in
   GTSAM tangent order ``[rx, ry, rz, tx, ty, tz]``, perturbation on the right (frame j's
   coordinates). Frame-to-frame RANSAC edges carry the Gauss-Newton information of their inlier
-  pairs (:func:`caelo_graph.information.information_from_point_pairs`: ``sum J^T J / sigma^2`` of
+  pairs (:func:`caelo_graph.frontend.information.information_from_point_pairs`: ``sum J^T J / sigma^2`` of
   the point-to-point residuals); keyframe ICP edges carry ICP's information, which is built the same
   way from many more correspondences and is therefore much stronger.
 - Optionally a robust kernel (Huber or Cauchy, threshold ``robust_k`` on the whitened error) wraps
@@ -78,7 +78,7 @@ chain to it costs less than that (in the chain's own sigmas); true loops around 
 iSAM2 evaluates the kernel at its linearisation point, which it moves as a loop pulls the map in.
 
 On the 900-frame synthetic loop drive (27 loops at the loops' 1 mrad / 1 cm floor,
-:func:`caelo_graph.loops.loop_information`) the loops sit 23-47 sigmas from the no-loop estimate,
+:func:`caelo_graph.loops.detector.loop_information`) the loops sit 23-47 sigmas from the no-loop estimate,
 partly beyond the flat top at k = 30, and every one ends at weight 1 (:meth:`PoseGraph.loop_weights`)
 with residuals of 0.6-4.5 sigmas: the threshold is not what limits the closure there. With the
 former 5 mrad / 5 cm floor they sat 5-7 sigmas off, and the kernel was nowhere near them either.
@@ -98,7 +98,7 @@ import numpy as np
 from caelo_graph import se3
 from caelo_graph.config import BackendConfig
 from caelo_graph.errors import GeometryError, OutputError
-from caelo_graph.information import information_from_sigmas
+from caelo_graph.frontend.information import information_from_sigmas
 from caelo_graph.io.files import atomic_path
 from caelo_graph.types import Edge
 
@@ -227,7 +227,7 @@ class PoseGraph:
     >>> import numpy as np
     >>> from caelo_graph import se3
     >>> from caelo_graph.backend.graph import PoseGraph
-    >>> from caelo_graph.information import information_from_sigmas
+    >>> from caelo_graph.frontend.information import information_from_sigmas
     >>> info = information_from_sigmas(0.01, 0.1)   # rad, m; rotation first
     >>> step = se3.make_pose(np.eye(3), [1.0, 0.0, 0.0])
     >>> graph = PoseGraph(robust_kernel="huber")

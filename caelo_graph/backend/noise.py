@@ -1,7 +1,7 @@
 """The back end's own noise models, from its config section (GTSAM tangent order, rotation first).
 
 The information of measured edges (RANSAC inliers, ICP correspondences) is the front end's, built
-in :mod:`caelo_graph.information`; what the back end adds to the graph by itself is here.
+in :mod:`caelo_graph.frontend.information`; what the back end adds to the graph by itself is here.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from caelo_graph.config import BackendConfig
-from caelo_graph.information import information_from_sigmas
+from caelo_graph.frontend.information import information_from_sigmas
 
 
 def prediction_information(cfg: BackendConfig) -> np.ndarray:

@@ -2,10 +2,10 @@
 scans; ATE, end-point drift and devkit drift per sequence and pooled.
 
 For each sequence the front end runs once (:func:`caelo_graph.pipeline.run`), then
-:func:`caelo_graph.comparison.run_backends` applies every back end to that output (``f2f``: the
+:func:`caelo_graph.runs.comparison.run_backends` applies every back end to that output (``f2f``: the
 frame-to-frame chain, no keyframe refinement; ``none``: refined keyframes, frames between moved
 rigidly; ``backward``: eq. 9-14; ``graph_batch``, ``graph_isam2``: the factor graph), and KISS-ICP
-(default config, :func:`caelo_graph.baselines.kiss_icp_odometry`) runs on the same scans.
+(default config, :func:`caelo_graph.runs.baselines.kiss_icp_odometry`) runs on the same scans.
 
 KITTI figures are in the camera frame, as the devkit's; the synthetic drive in its LiDAR frame.
 KITTI sequences are pooled (devkit segments and ATE frames of all of them) in two groups: the clean
@@ -40,8 +40,8 @@ def compare_sequence(
     Figures: ``methods`` maps each method to :meth:`Metrics.to_dict` (empty without ground truth)
     plus ``seconds`` (the back end's, or KISS-ICP's ``register_frame`` total).
     """
-    from caelo_graph.outputs import gt_output_frame, to_output_frame
-    from caelo_graph.comparison import BACKENDS, run_backends
+    from caelo_graph.runs.outputs import gt_output_frame, to_output_frame
+    from caelo_graph.runs.comparison import BACKENDS, run_backends
     from caelo_graph.evaluation import evaluate
     from caelo_graph.pipeline import run
 
@@ -54,7 +54,7 @@ def compare_sequence(
     est = {name: to_output_frame(seq, r.poses) for name, r in runs.items()}
     secs = {name: r.seconds for name, r in runs.items()}
     if kiss:
-        from caelo_graph.baselines import kiss_icp_odometry
+        from caelo_graph.runs.baselines import kiss_icp_odometry
 
         k = kiss_icp_odometry(seq)
         est[KISS] = to_output_frame(seq, k.poses)
@@ -131,7 +131,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     seqs = [open_sequence(name, cfg, args.kitti_root, frames) for name in _sequence_names(args, cfg)]
     t_all = time.perf_counter()
     if not args.no_kiss:
-        from caelo_graph.baselines import require_kiss_icp
+        from caelo_graph.runs.baselines import require_kiss_icp
 
         require_kiss_icp()  # before the first front end, not after it
     report: dict[str, Any] = {"command": command_line(), "with_kiss_icp": not args.no_kiss, "sequences": {}}

@@ -17,7 +17,7 @@ from caelo_graph.commands.common import command_line
 from caelo_graph.config import PipelineConfig, load_config
 from caelo_graph.errors import ConfigError, OutputError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
-from caelo_graph.pairs import keypoint_repeatability, pool_summaries
+from caelo_graph.runs.pairs import keypoint_repeatability, pool_summaries
 
 # ``--weights authors``: the authors' Keras weights as scripts/import_keras_weights.py ports them
 # (into anchors_ported/ of the working folder), with the patch layout their 3D CAE was trained on.
@@ -55,7 +55,7 @@ def weights_overrides(spec: str | None) -> list[str]:
 
 def checked_weights(cfg: PipelineConfig, spec: str | None) -> dict[str, Any]:
     """The weights files the run loads (path, size, SHA-256), each checked to exist before any scan."""
-    from caelo_graph.outputs import resolved_weights
+    from caelo_graph.runs.outputs import resolved_weights
 
     resolved, record = resolved_weights(cfg)
     for net in ("cae2d", "cae3d"):
@@ -100,7 +100,7 @@ def _sequence_names(args: argparse.Namespace, cfg: PipelineConfig) -> list[str]:
 
 
 def _match_one(seq: Sequence, cfg: PipelineConfig, max_gap: int, bar_cls: Any, progress: bool) -> dict[str, Any]:
-    from caelo_graph.pairs import match_pairs
+    from caelo_graph.runs.pairs import match_pairs
 
     bar = bar_cls(len(seq), f"{seq.name} features", "frame", progress)
     try:
@@ -147,11 +147,11 @@ def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | Non
     """``--seqs``: each sequence one task (one after another, or one Ray task each with ``--ray``),
     the same figures either way (the runs are deterministic); a sequence that fails is reported
     and the others complete. Exit code 1 when any failed."""
-    from caelo_graph import batch
+    from caelo_graph.runs import batch
     from caelo_graph.io.files import write_text_atomic
     from caelo_graph.io.kitti import resolve_root
-    from caelo_graph.outputs import resolved_weights
-    from caelo_graph.pairs import MatchResult, MatchTask, match_sequence_task
+    from caelo_graph.runs.outputs import resolved_weights
+    from caelo_graph.runs.pairs import MatchResult, MatchTask, match_sequence_task
 
     names = _sequence_names(args, cfg)
     ray_address = getattr(args, "ray", None)
@@ -224,7 +224,7 @@ def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | Non
 def pooled_matches(results: list[Any], max_gap: int, repeatability: bool = False) -> dict[str, Any]:
     """``sequences`` (each summary, with ``gt_artifact``), ``pooled`` (:func:`pool_summaries` of the
     clean sequences and, apart, of those with ground-truth artifacts), ``failed`` (sequence, error),
-    and with ``repeatability`` its mean over the sequences; from :class:`caelo_graph.pairs.MatchResult`
+    and with ``repeatability`` its mean over the sequences; from :class:`caelo_graph.runs.pairs.MatchResult`
     in the order given."""
     per_seq: dict[str, dict[str, Any]] = {}
     for r in results:

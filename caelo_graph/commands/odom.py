@@ -1,5 +1,5 @@
-"""``caelo-graph odom``: open the data, then :func:`caelo_graph.outputs.run_to_folder` (one
-sequence) or :mod:`caelo_graph.batch` (several); report.
+"""``caelo-graph odom``: open the data, then :func:`caelo_graph.runs.outputs.run_to_folder` (one
+sequence) or :mod:`caelo_graph.runs.batch` (several); report.
 
 The data is a KITTI sequence (``--kitti-root``/``--seq``), the synthetic drive, or a PATH (a KITTI
 tree, a ROS 1/2 bag, a folder of scans) whose dataloader :func:`caelo_graph.io.datasets.guess_dataloader`
@@ -68,7 +68,7 @@ def backend_sets(args: argparse.Namespace) -> list[str]:
 
 
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
-    from caelo_graph.outputs import run_to_folder
+    from caelo_graph.runs.outputs import run_to_folder
     from caelo_graph.sensors import ring_warning
 
     seqs = args.seq if isinstance(args.seq, list) else ([args.seq] if args.seq else [])
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     viewer: Any = None
     last: dict[str, Any] = {}
     if getattr(args, "viz", None):
-        from caelo_graph.live import RerunViewer
+        from caelo_graph.viz.live import RerunViewer
 
         viewer = RerunViewer(args.viz, f"caelo-graph {seq.name}")
 
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
 def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -> int:
     """Several sequences: one results folder each under ``--out``, then ``--out/summary.json``.
     Exit code 1 when any sequence failed (each failure is in the summary with its error)."""
-    from caelo_graph import batch
+    from caelo_graph.runs import batch
     from caelo_graph.errors import ConfigError
     from caelo_graph.io.results import ResultsFolder
 

@@ -2,7 +2,7 @@
 
 Config (``--config``, then ``--set synthetic.*``, then ``--frames``) -> the target checked
 (:func:`caelo_graph.io.kitti_export.check_target`, before any work) -> the drive
-(:class:`caelo_graph.synthetic.SyntheticSequence`) -> :func:`caelo_graph.io.kitti_export.write_kitti_sequence`.
+(:class:`caelo_graph.sim.synthetic.SyntheticSequence`) -> :func:`caelo_graph.io.kitti_export.write_kitti_sequence`.
 The tree is then read like any KITTI one, e.g. ``caelo-graph odom --kitti-root ROOT --seq 91``
 or ``caelo-graph odom ROOT/sequences/91``, and by KISS-ICP / KISS-SLAM.
 """
@@ -35,7 +35,7 @@ class _Stop(StopSignals):
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph import __version__
     from caelo_graph.io.kitti_export import DEFAULT_NAMES, check_target, write_kitti_sequence
-    from caelo_graph.synthetic import SyntheticSequence
+    from caelo_graph.sim.synthetic import SyntheticSequence
 
     for item in args.set or []:
         key = item.split("=", 1)[0].strip()

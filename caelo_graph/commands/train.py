@@ -1,6 +1,6 @@
 """``caelo-graph train cae2d|cae3d``: unsupervised training with progress, checkpoints and resume;
-in one process (:mod:`caelo_graph.training`) or, with ``--ray``, data-parallel on Ray workers
-(:mod:`caelo_graph.ray_training`), writing the same files."""
+in one process (:mod:`caelo_graph.train.local`) or, with ``--ray``, data-parallel on Ray workers
+(:mod:`caelo_graph.train.ray`), writing the same files."""
 
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ class _TrainBar:
 
 
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
-    from caelo_graph import training
+    from caelo_graph.train import local as training
     from caelo_graph.config import check_device
     from caelo_graph.models.loading import load_cae2d
 
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         kw["batch_size"] = args.batch_size
     try:
         if ray_address is not None:
-            from caelo_graph.ray_training import train_on_ray
+            from caelo_graph.train.ray import train_on_ray
 
             print(f"caelo-graph train {args.net}: Ray ({ray_address}), {args.workers} worker(s) x "
                   f"{args.cpus_per_worker} CPU, device {device}, {data} -> {out}", file=sys.stderr)

@@ -111,7 +111,7 @@ def open_sequence(
     if topic is not None:
         raise ConfigError("--topic needs a bag PATH")
     if seq == SYNTHETIC:
-        from caelo_graph.synthetic import SyntheticSequence
+        from caelo_graph.sim.synthetic import SyntheticSequence
 
         syn = SyntheticSequence(
             frames=cfg.synthetic.frames, seed=cfg.synthetic.seed, range_noise_m=cfg.synthetic.range_noise_m,

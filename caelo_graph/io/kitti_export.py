@@ -19,7 +19,7 @@ to 0 for this folder (simulated scans need no KITTI fix); a value the user sets 
 KISS-ICP and KISS-SLAM read these trees with their own KITTI loaders, which apply their own
 vertical fix (0.205 deg, ``kiss_icp_pybind._correct_kitti_scan``) to every KITTI scan: on these
 simulated scans, which need none, that tilts their points by 0.205 deg (the same for both tools).
-``caelo_graph.baselines.kiss_icp_odometry`` (``correction="ours"``) feeds KISS-ICP our scans,
+``caelo_graph.runs.baselines.kiss_icp_odometry`` (``correction="ours"``) feeds KISS-ICP our scans,
 uncorrected here.
 
 Safety: the sequence is written into a staging folder beside it (``ROOT/sequences/.SS.synth-*``,

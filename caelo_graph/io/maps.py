@@ -230,7 +230,7 @@ class VoxelMap:
         pose = np.asarray(pose, np.float64)
         if self.compiled:
             return self._reduce_compiled(p, inten, pose, float(max_range_m) ** 2)
-        from caelo_graph.projection import in_range
+        from caelo_graph.frontend.projection import in_range
 
         keep = in_range(p, max_range_m) if len(p) else np.zeros(0, bool)
         return self._reduce_numpy(transform(p[keep], pose), inten[keep])

@@ -26,7 +26,7 @@ Columns, in either path:
 - intensity: the first of :data:`INTENSITY_FIELDS` present, first element, **as recorded** (an
   integer field is not rescaled: a ``uint8`` 255 reads 255.0); 0 where there is none;
 - ring: the first of :data:`RING_FIELDS` present, as int32 (the driver's beam id, not a ring
-  row: :func:`caelo_graph.projection.pixel_of` maps it), or None.
+  row: :func:`caelo_graph.frontend.projection.pixel_of` maps it), or None.
 """
 
 from __future__ import annotations

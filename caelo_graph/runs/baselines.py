@@ -27,7 +27,7 @@ Open3D FPFH + RANSAC (the Open3D "Global registration" tutorial, scaled to LiDAR
     ``RANSACConvergenceCriteria(100000, 0.999)``. Features are computed once per frame (cached, as
     ``caelo-graph match`` does) and every pair (i, i+k), k = 1..K is registered with source = frame
     i+k and target = frame i, so the result is ``T_i_j``. The figures are those of
-    :func:`caelo_graph.pairs.summarize_pairs` (the paper's Table 3: success = RANSAC found a model and
+    :func:`caelo_graph.runs.pairs.summarize_pairs` (the paper's Table 3: success = RANSAC found a model and
     RTE < 0.5 m and RRE < 1 deg; RTE/RRE means over successes; inlier ratio over all pairs). Inlier
     ratio = inliers / matches: matches are the mutual nearest neighbours in FPFH space (the set
     Open3D's mutual filter forms), inliers those whose points lie within the correspondence distance
@@ -176,7 +176,7 @@ def _feature_matches(src_f: np.ndarray, tgt_f: np.ndarray, mutual: bool) -> np.n
     """(P, 2) int64 (src, tgt) nearest neighbours in FPFH space ((M, 33) float64 rows each).
 
     Exact distances through a k-d tree, as Open3D's mutual filter finds them (not
-    :func:`caelo_graph.matching.match_descriptors`, whose expanded ``|q|^2 - 2 q.d + |d|^2`` breaks
+    :func:`caelo_graph.frontend.matching.match_descriptors`, whose expanded ``|q|^2 - 2 q.d + |d|^2`` breaks
     near-ties differently on FPFH's many near-equal histograms).
     """
     from scipy.spatial import cKDTree
@@ -232,9 +232,9 @@ def consecutive_pairs(n: int, max_gap: int = 1) -> list[tuple[int, int]]:
 
 
 def _fpfh_summary(rows: list[dict[str, Any]], name: str) -> dict[str, Any]:
-    """:func:`caelo_graph.pairs.summarize_pairs` of the FPFH rows, with Open3D's fitness and the
+    """:func:`caelo_graph.runs.pairs.summarize_pairs` of the FPFH rows, with Open3D's fitness and the
     number of feature matches beside it; Open3D reports no RANSAC iterations (None)."""
-    from caelo_graph.pairs import summarize_pairs
+    from caelo_graph.runs.pairs import summarize_pairs
 
     max_gap = max((r["gap"] for r in rows), default=1)
     out = summarize_pairs(rows, name, max_gap)
@@ -252,7 +252,7 @@ def run_fpfh_ransac(
 ) -> dict[str, Any]:
     """Open3D FPFH + RANSAC on ``pairs`` of ``seq`` (needs ground truth), the paper's Table 3 figures.
 
-    Returns a JSON-ready dict: the keys of :func:`caelo_graph.pairs.summarize_pairs` (overall and
+    Returns a JSON-ready dict: the keys of :func:`caelo_graph.runs.pairs.summarize_pairs` (overall and
     ``per_gap`` success %, inlier ratio %, RTE/RRE means over successes, RANSAC ms per pair,
     ``failed_pairs``) plus ``fitness_pct``, ``matches_mean``; ``feature_ms_per_frame`` (load
     excluded), ``load_ms_per_frame``, ``pairs_per_second`` (features + RANSAC of all pairs),
@@ -310,7 +310,7 @@ def trajectory_metrics(seq: Sequence, poses: np.ndarray) -> dict[str, Any]:
     """``evaluate`` of (N, 4, 4) LiDAR-frame poses in the frame the results are written in (KITTI:
     the camera frame, as the devkit does; else the LiDAR frame); {} without ground truth."""
     from caelo_graph.evaluation import evaluate
-    from caelo_graph.outputs import gt_output_frame, to_output_frame
+    from caelo_graph.runs.outputs import gt_output_frame, to_output_frame
 
     gt = gt_output_frame(seq)
     return {} if gt is None else evaluate(gt, to_output_frame(seq, poses)).to_dict()

@@ -16,7 +16,7 @@ Ray (``pip install caelo-graph[ray]``) is imported only when ``ray_address`` is 
 Ray sized to the machine (``"local"``) or a cluster (``"auto"`` or ``"ray://host:port"``). Each task
 asks for ``cpus_per_task`` CPUs, so on a 2-core machine the tasks run one at a time, as serially.
 :func:`start_ray` and :func:`ray_map` are shared with ``match --seqs --ray``
-(:mod:`caelo_graph.commands.match`) and ``train --ray`` (:mod:`caelo_graph.ray_training`).
+(:mod:`caelo_graph.commands.match`) and ``train --ray`` (:mod:`caelo_graph.train.ray`).
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def run_sequence_task(
     request an interrupted one (its frames so far are written, as a single run does)."""
     from caelo_graph.config import load_config
     from caelo_graph.io.datasets import open_sequence, parse_frames
-    from caelo_graph.outputs import run_to_folder
+    from caelo_graph.runs.outputs import run_to_folder
 
     try:
         cfg = load_config(task.config, list(task.sets))
@@ -219,7 +219,7 @@ def written_trajectories(tasks: list[SequenceTask], results: list[TaskResult]) -
     from caelo_graph.config import load_config
     from caelo_graph.io.datasets import open_sequence, parse_frames
     from caelo_graph.io.poses import read_kitti_poses
-    from caelo_graph.outputs import gt_output_frame
+    from caelo_graph.runs.outputs import gt_output_frame
 
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for t, r in zip(tasks, results, strict=True):

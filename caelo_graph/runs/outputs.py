@@ -1,7 +1,7 @@
 """A run's results folder from a sequence: run the odometry, write every output, mark the folder.
 
 :func:`run_to_folder` is what ``caelo-graph odom`` does for one sequence, and what
-:mod:`caelo_graph.batch` does for each of several. Outputs: ``poses.txt``/``poses_f2f.txt`` (KITTI
+:mod:`caelo_graph.runs.batch` does for each of several. Outputs: ``poses.txt``/``poses_f2f.txt`` (KITTI
 format) and ``poses_tum.txt`` (TUM, with the scans' stamps) in the camera frame when a KITTI
 calibration is known, else the sensor's frame (``metrics.json`` -> ``pose_frame``); ``map.ply``
 (the scans fused with the final poses in a streamed voxel map, :mod:`caelo_graph.io.maps`);
@@ -143,7 +143,7 @@ def loops_text(closures: list[Any]) -> str:
     """``loops.txt``: one accepted loop a line, ``i j inliers overlap rms_m yaw_deg`` with ``i > j``
     (scan indices: ``i`` the later keyframe, ``j`` the earlier one it revisits); ``#`` header lines."""
     lines = [
-        "# caelo-graph loop closures (caelo_graph.loops): one accepted loop per line",
+        "# caelo-graph loop closures (caelo_graph.loops.detector): one accepted loop per line",
         "# i j inliers fitness rms_m yaw_deg",
         "#   i > j: scan indices (i the later keyframe, j the earlier one it revisits)",
         "#   inliers: RANSAC inliers; fitness: ICP overlap (fraction of i's voxelised EIPs within the",
@@ -191,7 +191,7 @@ def write_run_outputs(
     folder). ``stamps``: (N,) s of the scans run (None: ``seq[i].stamp``). Returns the metrics."""
     from caelo_graph.evaluation import evaluate
     from caelo_graph.io.poses import write_kitti_poses, write_tum_poses
-    from caelo_graph.viz import plot_trajectory
+    from caelo_graph.viz.plots import plot_trajectory
 
     est = to_output_frame(seq, result.poses)
     est_f2f = to_output_frame(seq, result.poses_f2f)

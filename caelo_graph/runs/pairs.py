@@ -2,7 +2,7 @@
 RANSAC iterations, per gap and overall (section 4.2).
 
 :func:`match_sequence_task` is one sequence of ``match --seqs`` (one after another, or one Ray task
-each: :func:`caelo_graph.batch.ray_map`); :func:`pool_summaries` pools their summaries.
+each: :func:`caelo_graph.runs.batch.ray_map`); :func:`pool_summaries` pools their summaries.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ def match_pairs(
 ) -> dict[str, Any]:
     """The paper's Table 3 protocol on frame pairs (i, i+k), k = 1..K: RTE, RRE, success, inliers."""
     from caelo_graph.evaluation import pair_errors
-    from caelo_graph.matching import match_frames
-    from caelo_graph.stages import build_describer, build_detector
+    from caelo_graph.frontend.matching import match_frames
+    from caelo_graph.frontend.stages import build_describer, build_detector
 
     if seq.gt_poses is None:
         raise DatasetError(f"sequence {seq.name} has no ground truth: match needs it")
@@ -93,7 +93,7 @@ def keypoint_repeatability(seq: Sequence, cfg: PipelineConfig, radius_m: float =
     from scipy.spatial import cKDTree
 
     from caelo_graph import se3
-    from caelo_graph.stages import build_detector
+    from caelo_graph.frontend.stages import build_detector
 
     if seq.gt_poses is None or len(seq) < 2:
         return None
@@ -112,7 +112,7 @@ def keypoint_repeatability(seq: Sequence, cfg: PipelineConfig, radius_m: float =
 
 
 def pool_summaries(results: list[dict[str, Any]], max_gap: int) -> dict[str, Any]:
-    """:func:`caelo_graph.pairs.match_pairs` summaries of several sequences pooled as one set of pairs.
+    """:func:`caelo_graph.runs.pairs.match_pairs` summaries of several sequences pooled as one set of pairs.
 
     Success % over all pairs; RTE/RRE means over the successful pairs of all sequences (each
     sequence's mean weighted by its number of successes); inlier ratio, iterations and RANSAC ms

@@ -6,18 +6,18 @@ Two steps, both on Ray:
 1. **Data**, a Ray Data pipeline over the scan files: ``ray.data.from_items`` (one item per scan:
    its file and its index in the training set) then ``map_batches`` extracting each scan's samples:
 
-   - cae2d: its ring crop and valid-pixel mask (:func:`caelo_graph.training.ring_crops`);
-   - cae3d: its interest points (:func:`caelo_graph.training.scan_keypoints`, the 2D CAE sent with
+   - cae2d: its ring crop and valid-pixel mask (:func:`caelo_graph.train.local.ring_crops`);
+   - cae3d: its interest points (:func:`caelo_graph.train.local.scan_keypoints`, the 2D CAE sent with
      the tasks); then the subset drawn in scan order on the driver, the same draws as a single
-     process (:func:`caelo_graph.training.pick_centers`); then a second pass cutting the voxel
-     patches (:func:`caelo_graph.training.scan_patches`), one row per patch.
+     process (:func:`caelo_graph.train.local.pick_centers`); then a second pass cutting the voxel
+     patches (:func:`caelo_graph.train.local.scan_patches`), one row per patch.
 
    Every row carries its index in the single-process training set. The materialised set is split
    into ``N`` equal contiguous parts (``Dataset.split(equal=True)``: at most ``N - 1`` samples are
    left out), and each worker's dataset shard is its part, sorted by that index.
 2. **Training**, Ray Train's ``TorchTrainer``: one DDP replica per worker (CPU workers; GPU workers,
    ``use_gpu``, when the device is cuda) running the single-process loop
-   (:func:`caelo_graph.training.fit_cae2d` / ``fit_cae3d`` with a :class:`caelo_graph.training.Replica`):
+   (:func:`caelo_graph.train.local.fit_cae2d` / ``fit_cae3d`` with a :class:`caelo_graph.train.local.Replica`):
    ``batch_size`` samples per worker and step (a step sees ``N * batch_size``), each worker shuffles
    its part (rank 0 with the single-process seed), DDP averages the gradients, the logged loss is
    the mean over the workers. Rank 0 writes ``checkpoint.pt``, the weights and the loss curve into
@@ -48,7 +48,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from caelo_graph import training
+from caelo_graph.train import local as training
 from caelo_graph.config import DescriptionConfig, DetectionConfig, ProjectionConfig
 from caelo_graph.errors import CaeloError, ConfigError, DatasetError
 
@@ -139,7 +139,7 @@ def patches_dataset(ray_data: Any, items: list[dict[str, Any]], cae2d: Any, patc
                     detection: DetectionConfig, description: DescriptionConfig,
                     projection: ProjectionConfig) -> tuple[Any, int]:
     """The cae3d training set as a Ray Dataset (rows of :func:`_patches_batch`) and its number of
-    keypoints; the same patches, in the same order, as :func:`caelo_graph.training.training_patches`."""
+    keypoints; the same patches, in the same order, as :func:`caelo_graph.train.local.training_patches`."""
     cae2d = cae2d.to("cpu").eval()
     kp = ray_data.from_items(items).map_batches(
         _keypoints_batch, fn_kwargs={"cae2d": cae2d, "detection": detection, "projection": projection},
@@ -297,7 +297,7 @@ def train_on_ray(
     progress: bool = True,
 ) -> training.TrainResult:
     """Train ``kind`` on the scans of ``sequences`` (KITTI sequences) with ``workers`` Ray Train
-    workers; the arguments and the files written are those of :func:`caelo_graph.training.train_cae2d`
+    workers; the arguments and the files written are those of :func:`caelo_graph.train.local.train_cae2d`
     / ``train_cae3d`` (``batch_size``: per worker). ``cae2d``: the trained 2D CAE (cae3d only).
     ``device``: ``cpu``, ``cuda`` (one GPU per worker) or ``auto`` (cuda where the cluster has a GPU
     for every worker). See the module docstring."""
@@ -314,7 +314,7 @@ def train_on_ray(
     checkpoint_every = checkpoint_every or _default(fit, "checkpoint_every")
     out_dir = Path(out_dir).expanduser().resolve()  # a worker runs in another folder
 
-    from caelo_graph.batch import start_ray
+    from caelo_graph.runs.batch import start_ray
 
     ray = start_ray(address)
     try:

@@ -15,9 +15,9 @@ Stages, each a plain function:
 :class:`Detector` chains them (batched through the CNN); :func:`detect` / :func:`detect_batch`
 are the library entry points and load the shipped ``cae2d.pt`` weights when no model is given.
 
-Absurd points never reach these stages: :func:`~caelo_graph.projection.project_scan` drops the
+Absurd points never reach these stages: :func:`~caelo_graph.frontend.projection.project_scan` drops the
 points that are not finite, at the origin or beyond
-:data:`~caelo_graph.projection.MAX_RANGE_M` (1 km), so every ring pixel, keypoint and EIP (taken
+:data:`~caelo_graph.frontend.projection.MAX_RANGE_M` (1 km), so every ring pixel, keypoint and EIP (taken
 from ring pixels, or the scan points those pixels index) is a point within range.
 """
 
@@ -35,7 +35,7 @@ import torch
 from caelo_graph.config import DetectionConfig, ProjectionConfig
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae2d import CAE2D
-from caelo_graph.projection import cae_inputs, project_scan
+from caelo_graph.frontend.projection import cae_inputs, project_scan
 from caelo_graph.types import ExtendedInterestPoints, Keypoints, Scan, SphericalRing
 
 logger = logging.getLogger(__name__)
@@ -64,7 +64,7 @@ def compute_response(
     """Response vectors of the 2D CAE (eq. 3, Table 1 layers 1-2) for a batch of ring crops.
 
     model: a :class:`CAE2D` (only ``model.response`` runs, not the decoder).
-    inputs: (B, 3, H, W) float32, the (x, y, z) crops of :func:`caelo_graph.projection.cae_inputs`,
+    inputs: (B, 3, H, W) float32, the (x, y, z) crops of :func:`caelo_graph.frontend.projection.cae_inputs`,
         LiDAR frame metres; (64, 1792) by default.
     device: torch device to run on; the result always comes back to the CPU.
     batch_size: scans per forward pass.

@@ -28,7 +28,7 @@ Each iteration: nearest neighbours within d_k (the target index built once), the
   forward direction: 29 cm on the synthetic test scene).
 
 Absurd points: the clouds are LiDAR-frame clouds, so points farther than
-:data:`caelo_graph.projection.MAX_RANGE_M` (1 km) from their sensor are dropped on entry
+:data:`caelo_graph.frontend.projection.MAX_RANGE_M` (1 km) from their sensor are dropped on entry
 (:func:`extract_ground`, :func:`icp_decaying`, :func:`refine_keyframe_edge`); the front end's EIPs,
 taken from the spherical ring, never contain any, so this changes nothing on real scans but keeps
 one garbage point out of Open3D's voxel grid (whose index overflows beyond ~1e9 voxels), the k-d
@@ -68,8 +68,8 @@ import numpy as np
 from caelo_graph import se3
 from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.information import information_from_correspondences
-from caelo_graph.projection import MAX_RANGE_M, in_range
+from caelo_graph.frontend.information import information_from_correspondences
+from caelo_graph.frontend.projection import MAX_RANGE_M, in_range
 from caelo_graph.types import Edge
 
 if TYPE_CHECKING:
@@ -230,7 +230,7 @@ def extract_ground(
 
     The points with ``z < z_max_m`` (``RegistrationConfig.ground_z_max_m``, default -1.2 m: the
     KITTI sensor is 1.73 m high) within
-    :data:`~caelo_graph.projection.MAX_RANGE_M` (1 km) of the sensor, voxel-grid downsampled at
+    :data:`~caelo_graph.frontend.projection.MAX_RANGE_M` (1 km) of the sensor, voxel-grid downsampled at
     ``voxel_m`` (``RegistrationConfig.ground_voxel_m``) by :func:`voxel_centroids` (Open3D's
     centroids, in numpy: the front end does not load Open3D). Points that are not finite or lie
     beyond that range are dropped (a corrupt scan may hold them): they are no ground, and one of
@@ -1119,7 +1119,7 @@ def refine_keyframe_edge(
     Returns:
         An :class:`Edge` of kind "icp" with the refined ``T_i_j`` and an information matrix from
         the final EIP correspondences
-        (:func:`~caelo_graph.information.information_from_correspondences`, point sigma = their
+        (:func:`~caelo_graph.frontend.information.information_from_correspondences`, point sigma = their
         RMS residual per coordinate floored at ``cfg.point_sigma_floor_m``; ground terms are not
         counted, so the information is, if anything, conservative in z, roll and pitch; pairs are
         taken as independent, so it is optimistic in absolute scale), ``inlier_ratio`` = final

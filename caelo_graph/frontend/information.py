@@ -3,8 +3,8 @@
 The tangent is GTSAM's ``xi = [rx, ry, rz, tx, ty, tz]`` (rotation first) and the perturbation is on
 the right, ``T exp(xi)``, which is how ``gtsam.BetweenFactorPose3`` and ``gtsam.Pose3.retract``
 read a (6, 6) information matrix. This is the one place where point correspondences (RANSAC
-inliers, ICP correspondences) become a noise model: the front end (:mod:`caelo_graph.matching`,
-:mod:`caelo_graph.registration`) builds its edges' information here, and the back end
+inliers, ICP correspondences) become a noise model: the front end (:mod:`caelo_graph.frontend.matching`,
+:mod:`caelo_graph.frontend.icp`) builds its edges' information here, and the back end
 (:mod:`caelo_graph.backend`) consumes it; neither imports the other. Pure numpy.
 """
 

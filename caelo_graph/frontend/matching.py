@@ -7,7 +7,7 @@ Pipeline of one frame-to-frame edge (:func:`match_frames`):
 2. RANSAC on 3-point minimal samples with the paper's parameters: inlier threshold 1.0 m, at least
    100 and at most 10,000 hypotheses, early stop on the standard confidence criterion;
 3. a least-squares (Kabsch) refit on the inliers, re-scored and refitted once more;
-4. an information matrix from the inlier pairs (Gauss-Newton, :mod:`caelo_graph.information`).
+4. an information matrix from the inlier pairs (Gauss-Newton, :mod:`caelo_graph.frontend.information`).
 
 Frames: ``T_i_j`` maps points of frame j into frame i (``p_i = T_i_j p_j``); in the rigid fits the
 *source* cloud is frame j and the *target* cloud is frame i, so ``T_tgt_src = T_i_j``. Every rigid
@@ -25,8 +25,8 @@ import numpy as np
 from caelo_graph import se3
 from caelo_graph.config import MatchingConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.information import information_from_correspondences
-from caelo_graph.projection import MAX_RANGE_M, in_range
+from caelo_graph.frontend.information import information_from_correspondences
+from caelo_graph.frontend.projection import MAX_RANGE_M, in_range
 from caelo_graph.types import Descriptors, Edge, Keypoints
 
 log = logging.getLogger(__name__)
@@ -370,11 +370,11 @@ def match_frames(
     """Frame-to-frame edge by descriptor matching and RANSAC (CAE-LO sections 3.4, 4.2).
 
     Matches are nearest neighbours from frame i's descriptors to frame j's (one-way unless
-    ``cfg.mutual``), among the keypoints within :data:`~caelo_graph.projection.MAX_RANGE_M` of
+    ``cfg.mutual``), among the keypoints within :data:`~caelo_graph.frontend.projection.MAX_RANGE_M` of
     their sensor (the others, absurd points, are dropped); RANSAC (:func:`ransac_rigid` with ``cfg``'s threshold / iteration bounds /
     confidence) fits ``T_i_j`` with src = keypoints of j, tgt = keypoints of i.
 
-    Information: :func:`caelo_graph.information.information_from_correspondences` on the inlier
+    Information: :func:`caelo_graph.frontend.information.information_from_correspondences` on the inlier
     pairs at the refit ``T_i_j``, with a per-coordinate point sigma equal to the RMS of the inlier
     residual coordinates, floored at ``cfg.point_sigma_floor_m`` (5 cm). The RMS measures what
     actually limits a keypoint match - the two frames sample a surface at different points, so

@@ -30,16 +30,16 @@ graph (:mod:`caelo_graph.backend.graph`). Per keyframe k (:meth:`LoopDetector.ad
    same (facades on both sides), so the context's best shift can be off by ~180 deg. On the
    900-frame reverse drive the context gave 0-24 deg for opposite-direction revisits whose
    RANSAC then failed (15-23 inliers). It costs one more description per such failure.
-4. **Verification.** Descriptor matching + RANSAC (:func:`caelo_graph.matching.match_frames`) on
+4. **Verification.** Descriptor matching + RANSAC (:func:`caelo_graph.frontend.matching.match_frames`) on
    the candidate's stored keypoints, then EIP ICP with the decaying threshold of eq. 7
-   (:func:`caelo_graph.registration.icp_decaying`) on the voxelised EIPs. Accepted when RANSAC keeps
+   (:func:`caelo_graph.frontend.icp.icp_decaying`) on the voxelised EIPs. Accepted when RANSAC keeps
    ``min_inliers`` inliers, the ICP's overlap (the fraction of k's voxelised EIPs within
    ``overlap_gate_m`` of the candidate's after the fit) reaches ``min_overlap``, their RMS residual is
    at most ``max_rms_m``, ICP moved the RANSAC estimate by less than the registration's
    ``max_correction_deg`` / ``max_correction_m``, and the two sensors are at most
    ``max_distance_m`` apart (a loop is a revisit of the same place; a wrong fit between two
    places tends to give a large offset). The loop edge's information comes from the final
-   ICP correspondences (:func:`caelo_graph.information.information_from_correspondences`), as for
+   ICP correspondences (:func:`caelo_graph.frontend.information.information_from_correspondences`), as for
    the keyframe edges, plus a floor (:func:`loop_information`).
 5. **Re-anchoring on the nearest scans** (``reanchor``, ``satellites``). Keyframes are ~15-20 m
    apart, so a keyframe of the second pass lies anywhere up to half that from the nearest keyframe
@@ -383,7 +383,7 @@ class LoopDetector:
     Args:
         cfg: the ``loops`` section.
         matching, registration: the odometry's sections (RANSAC, ICP schedule, correction bounds).
-        describer: the odometry's :class:`caelo_graph.description.Describer` (for a second
+        describer: the odometry's :class:`caelo_graph.frontend.description.Describer` (for a second
             description at the yaw hypothesis); None disables it (candidates beyond
             ``redescribe_above_deg`` are then rejected).
         sensor_height_m: the sensor's height above the road (the context's zero).
@@ -563,7 +563,7 @@ class LoopDetector:
         """Steps 3-4 for one candidate: the closure, and the verified pose of the query in the
         candidate's frame when every gate but the sensors' distance passed (else None): a pair
         of the same place seen a few metres apart, which step 5 re-anchors."""
-        from caelo_graph.matching import match_frames
+        from caelo_graph.frontend.matching import match_frames
 
         c = self.cfg
         times = self.stats.times_ms
@@ -643,7 +643,7 @@ class LoopDetector:
               inliers: int) -> Edge:
         """The loop edge (i, j): the ICP's information from its final correspondences plus the
         floor (:func:`loop_information`)."""
-        from caelo_graph.information import information_from_correspondences
+        from caelo_graph.frontend.information import information_from_correspondences
 
         c = self.cfg
         info = loop_information(
@@ -774,7 +774,7 @@ class LoopDetector:
         the keyframe's own part is kept as it is, and each satellite gets an equal share of what
         it leaves, its EIPs voxelised again at 1.25x the voxel size until they fit (a satellite
         left with fewer than the registration's ``min_correspondences`` points is dropped)."""
-        from caelo_graph.registration import voxel_downsample
+        from caelo_graph.frontend.icp import voxel_downsample
 
         if not entry.satellites or entry.nbytes <= self.cfg.database_budget_bytes:
             return entry
@@ -799,7 +799,7 @@ class LoopDetector:
         RMS at ``overlap_gate_m``."""
         from scipy.spatial import cKDTree
 
-        from caelo_graph.registration import icp_decaying
+        from caelo_graph.frontend.icp import icp_decaying
 
         rc = self.registration
         if len(src) < rc.min_correspondences or len(tgt) < rc.min_correspondences:
@@ -819,7 +819,7 @@ class LoopDetector:
 
     # -- storage -----------------------------------------------------------------------------
     def _voxelised(self, eips: np.ndarray) -> np.ndarray:
-        from caelo_graph.registration import voxel_downsample
+        from caelo_graph.frontend.icp import voxel_downsample
 
         if len(eips) == 0:
             return np.zeros((0, 3))

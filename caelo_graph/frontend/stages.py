@@ -1,6 +1,6 @@
 """The front-end stages built from the config: the one place that turns ``cfg.model`` and the
-stage sections into a :class:`~caelo_graph.detection.Detector` and a
-:class:`~caelo_graph.description.Describer` (used by the odometry, ``match`` and the scripts)."""
+stage sections into a :class:`~caelo_graph.frontend.detection.Detector` and a
+:class:`~caelo_graph.frontend.description.Describer` (used by the odometry, ``match`` and the scripts)."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ from typing import TYPE_CHECKING
 from caelo_graph.config import PipelineConfig
 
 if TYPE_CHECKING:
-    from caelo_graph.description import Describer
-    from caelo_graph.detection import Detector
+    from caelo_graph.frontend.description import Describer
+    from caelo_graph.frontend.detection import Detector
 
 
 def build_detector(cfg: PipelineConfig) -> Detector:
     """The 2D CAE interest-point detector (eq. 3-5) with ``cfg.model.cae2d``'s weights."""
-    from caelo_graph.detection import Detector, default_model
+    from caelo_graph.frontend.detection import Detector, default_model
     from caelo_graph.models.loading import load_cae2d
 
     dev = cfg.model.device
@@ -25,7 +25,7 @@ def build_detector(cfg: PipelineConfig) -> Detector:
 
 def build_describer(cfg: PipelineConfig) -> Describer:
     """The 3D CAE describer (section 3.3) with ``cfg.model.cae3d``'s weights (None: the shipped, cached)."""
-    from caelo_graph.description import Describer
+    from caelo_graph.frontend.description import Describer
     from caelo_graph.models.loading import load_cae3d
 
     dev = cfg.model.device

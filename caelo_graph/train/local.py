@@ -120,7 +120,7 @@ def ring_crops(
     Returns crops (N, 3, 64, 1792) float32 (x, y, z, LiDAR frame metres, zero where empty) and
     masks (N, 64, 1792) bool (valid pixels). Raises DatasetError for an empty scan list.
     """
-    from caelo_graph.projection import cae_input, crop_mask, project_scan
+    from caelo_graph.frontend.projection import cae_input, crop_mask, project_scan
 
     n = len(scans)
     if n == 0:
@@ -237,8 +237,8 @@ def scan_keypoints(
 ) -> list[np.ndarray]:
     """Every scan's interest points (eq. 3-5) as (K, 3) xyz (``Keypoints.xyz``), K <= 1024, in scan order.
     A scan's points do not depend on the scans it is batched with."""
-    from caelo_graph.detection import Detector
-    from caelo_graph.projection import project_scan
+    from caelo_graph.frontend.detection import Detector
+    from caelo_graph.frontend.projection import project_scan
 
     det = Detector(cae2d, detection, projection, device=device, batch_size=batch_size)
     out: list[np.ndarray] = []
@@ -266,7 +266,7 @@ def pick_centers(keypoints: Sequence[np.ndarray], patches_per_scan: int, seed: i
 def scan_patches(points: np.ndarray, centers: np.ndarray, voxel_sizes: Sequence[float] = _DESCRIPTION.voxel_sizes_m,
                  patch_size: int = _DESCRIPTION.patch_size) -> list[Any]:
     """One ``description.SparsePatches`` per voxel size: a centred occupancy patch around each centre."""
-    from caelo_graph.description import voxel_patches
+    from caelo_graph.frontend.description import voxel_patches
 
     return [voxel_patches(points, centers, vs, patch_size, layout="centred") for vs in voxel_sizes]
 
@@ -324,7 +324,7 @@ def save_loss_curve(step_losses: Sequence[float], epoch_losses: Sequence[float],
     ax.legend()
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    from caelo_graph.viz import save_figure
+    from caelo_graph.viz.plots import save_figure
 
     save_figure(fig, path, dpi="figure")
     return path
@@ -332,7 +332,7 @@ def save_loss_curve(step_losses: Sequence[float], epoch_losses: Sequence[float],
 
 @dataclass
 class Replica:
-    """This process's place in a data-parallel run (:mod:`caelo_graph.ray_training`).
+    """This process's place in a data-parallel run (:mod:`caelo_graph.train.ray`).
 
     rank, world_size: of this worker; samples: the training samples of all workers (this one holds
     its share); wrap: the model -> its DDP wrapper; mean: a scalar tensor -> its mean over the workers
@@ -414,7 +414,7 @@ def _fit(
 ) -> TrainResult:
     """Adam on ``loss_fn(model, *batch_fn(index))``, with checkpoints, resume and a loss curve.
 
-    With ``replica`` (a data-parallel run, :mod:`caelo_graph.ray_training`): ``n_samples`` are this
+    With ``replica`` (a data-parallel run, :mod:`caelo_graph.train.ray`): ``n_samples`` are this
     worker's, the model is ``replica.wrap(model)`` (DDP), the losses are the mean over the workers,
     the checkpoint to resume comes from ``replica.checkpoint``, and only rank 0 writes and calls
     ``hooks``; the files are those of a single-process run."""

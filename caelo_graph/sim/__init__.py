@@ -1,0 +1,1 @@
+"""The simulated spinning LiDAR and its procedural drives, with exact ground truth."""

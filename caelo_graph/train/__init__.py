@@ -1,0 +1,1 @@
+"""Unsupervised training of both CAEs: one process (local) or Ray Train (ray)."""
