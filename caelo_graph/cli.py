@@ -9,7 +9,7 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from caelo_graph import __version__
 from caelo_graph.errors import CaeloError
@@ -35,20 +35,45 @@ config; with none of them the bundled sample is used.
 """
 
 
+#: The configs that ship inside the package; ``--config NAME`` finds ``NAME.yaml`` here.
+CONFIGS_DIR = Path(__file__).resolve().parent / "configs"
+CONFIG_HELP = "YAML config overriding the defaults: a file, or a bundled one by name (default, fast)"
+
+
+def bundled_configs() -> list[str]:
+    """The names of the configs shipped in :data:`CONFIGS_DIR` (``fast`` for ``fast.yaml``)."""
+    return sorted(p.stem for p in CONFIGS_DIR.glob("*.yaml"))
+
+
+def config_argument(text: str) -> str:
+    """``--config``: an existing file as given, else a bundled config by name (``fast`` or
+    ``fast.yaml``: ``caelo_graph/configs/fast.yaml``). A bare name that is neither is refused with
+    the bundled names; anything with a folder in it goes to the config reader unchanged (which
+    names a missing file)."""
+    if not text or Path(text).expanduser().exists() or "/" in text or "\\" in text:
+        return text
+    stem = text.removesuffix(".yaml").removesuffix(".yml")
+    if (CONFIGS_DIR / f"{stem}.yaml").is_file():
+        return str(CONFIGS_DIR / f"{stem}.yaml")
+    raise argparse.ArgumentTypeError(
+        f"no file '{text}' and no bundled config of that name (bundled: {', '.join(bundled_configs())})")
+
+
 def add_data_args(
     p: argparse.ArgumentParser, seq_default: str | None = None, seq: bool = True, seqs: str = "",
     many: bool = False,
 ) -> None:
     """The data options: ``--kitti-root``, ``--seq`` (unless ``seq`` is false), ``--seqs`` (when
     ``seqs`` is given: the end of its help text), ``--frames``, ``--config``, ``--set``. ``--seq``
-    and ``--seqs`` exclude each other; ``many``: ``--seq`` takes one or more sequences. The scripts
-    in ``scripts/`` take the same options."""
+    and ``--seqs`` exclude each other; ``many``: ``--seq`` (alias ``-s``/``--sequence``, as
+    KISS-ICP's) takes one or more sequences. The scripts in ``scripts/`` take the same options."""
     g = p.add_argument_group("data")
     g.add_argument("--kitti-root", metavar="PATH", help="KITTI odometry root (sequences/, poses/)")
     which = g.add_mutually_exclusive_group() if seq and seqs else g
     if seq:
         which.add_argument(
-            "--seq", default=seq_default, metavar="SS", nargs="+" if many else None,
+            "--seq", *(("-s", "--sequence") if many else ()), default=seq_default, metavar="SS",
+            nargs="+" if many else None,
             help="sequence: 00-21, or 'synthetic' for the simulated HDL-64E drive (default: the bundled sample)"
             + ("; several: one results folder each under --out, and --out/summary.json" if many else ""),
         )
@@ -58,7 +83,7 @@ def add_data_args(
             help=f"several sequences (00-21, 'synthetic'; 'all': every one under the root){seqs}",
         )
     g.add_argument("--frames", metavar="A:B", help="scans by position, as a Python slice (e.g. 0:100); every sequence")
-    g.add_argument("--config", metavar="FILE", help="YAML config overriding configs/default.yaml's values")
+    g.add_argument("--config", type=config_argument, metavar="FILE|NAME", help=CONFIG_HELP)
     g.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="override one config value, e.g. --set matching.seed=3 (repeatable)",
@@ -73,7 +98,8 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
         "or .db3/.mcap file, or a folder of .bin/.pcd/.ply/.npy scans (default: --kitti-root/--seq)",
     )
     g = p.add_argument_group("input and output")
-    g.add_argument("--dataloader", choices=["kitti", "folder", "rosbag"], help="how to read PATH (default: guessed)")
+    g.add_argument("--dataloader", choices=["kitti", "folder", "rosbag", "generic", "mcap"],
+                   help="how to read PATH (default: guessed); KISS-ICP's names: generic = folder, mcap = rosbag")
     g.add_argument("--topic", metavar="TOPIC",
                    help="the bag's sensor_msgs/PointCloud2 topic (default: the only one)")
     g.add_argument("--sensor", metavar="NAME",
@@ -83,6 +109,13 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--viz", nargs="?", const="spawn", metavar="FILE.rrd",
                    help="live viewer (Rerun, pip install 'caelo-graph[viz]'): scan, keypoints, matches, trajectory, "
                    "keyframes; with FILE.rrd, saved as a recording instead (no display needed)")
+    g.add_argument("-v", "--visualize", dest="viz", action="store_const", const="spawn",
+                   help="the live viewer, as --viz with no FILE (KISS-ICP's flag)")
+    g = p.add_argument_group("KISS-ICP's scan selection (instead of --frames)")
+    g.add_argument("-n", "--n-scans", type=_positive_int, metavar="N",
+                   help="run N scans (from --jump on): --frames J:J+N")
+    g.add_argument("-j", "--jump", type=_non_negative_int, metavar="J",
+                   help="start at scan position J: --frames J:")
 
 
 def _non_negative_float(text: str) -> float:
@@ -94,6 +127,16 @@ def _non_negative_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
     if not math.isfinite(v) or v < 0:
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got '{text}'")
+    return v
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
     return v
 
 
@@ -129,7 +172,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"caelo-graph {__version__}")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    _add_odom(sub)
+    _add_dump_config(sub)
+    _add_eval(sub)
+    _add_match(sub)
+    _add_compare(sub)
+    _add_synth(sub)
+    _add_train(sub)
+    return ap
 
+
+def _add_odom(sub: Any) -> None:
     p = sub.add_parser(
         "odom", help="run the odometry on a sequence and write poses, metrics and plots",
         description="Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair "
@@ -168,16 +221,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_odom)
 
+
+def _add_dump_config(sub: Any) -> None:
     p = sub.add_parser(
         "dump-config", help="print the resolved config (defaults, --config, --sensor, --set) as YAML",
         description="Print the config a run would use, validated: the defaults, then --config, then the "
         "--sensor preset, then each --set.",
     )
-    p.add_argument("--config", metavar="FILE", help="YAML config overriding configs/default.yaml's values")
+    p.add_argument("--config", type=config_argument, metavar="FILE|NAME", help=CONFIG_HELP)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
     p.add_argument("--sensor", metavar="NAME", help="ring preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128")
     p.set_defaults(func=cmd_dump_config)
 
+
+def _add_eval(sub: Any) -> None:
     p = sub.add_parser(
         "eval", help="KITTI devkit drift, ATE, RTE/RRE of estimated poses against ground truth",
         description="Evaluate estimated poses against ground truth. GT and EST may be repeated in pairs "
@@ -190,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.set_defaults(func=cmd_eval)
 
+
+def _add_match(sub: Any) -> None:
     p = sub.add_parser(
         "match", help="the paper's Table 3 protocol: frame pairs (i, i+k), k = 1..K, one or several sequences",
         description="Match frame pairs (i, i+k) for k = 1..K with descriptors + RANSAC and report RTE,\n"
@@ -222,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_match)
 
+
+def _add_compare(sub: Any) -> None:
     p = sub.add_parser(
         "compare", help="every back end and KISS-ICP on the same scans: ATE and drift, per sequence and pooled",
         description="For each sequence: the front end once, every back end on its output (f2f: the\n"
@@ -242,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_compare)
 
+
+def _add_synth(sub: Any) -> None:
     p = sub.add_parser(
         "synth", help="write the simulated HDL-64E drive as a KITTI odometry tree (scans, calib, times, poses)",
         description="Simulate a drive (synthetic.route: open, loop or reverse; see caelo_graph.sim.synthetic) and\n"
@@ -262,7 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", metavar="SS",
                    help="sequence name (default by route: open 90, loop 91, reverse 92, outside KITTI's 00-21)")
     p.add_argument("--frames", metavar="N", help="number of scans, 10 Hz (default: the config's synthetic.frames, 100)")
-    p.add_argument("--config", metavar="FILE", help="YAML config; only its synthetic section is used")
+    p.add_argument("--config", type=config_argument, metavar="FILE|NAME",
+                   help="YAML config (a file or a bundled name); only its synthetic section is used")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a synthetic.* value: route (open|loop|reverse), seed, frames, range_noise_m "
                    "(repeatable)")
@@ -271,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)
 
+
+def _add_train(sub: Any) -> None:
     p = sub.add_parser(
         "train", help="train the 2D or 3D CAE without labels",
         description="Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE "
@@ -283,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("net", choices=["cae2d", "cae3d"])
     p.add_argument("--kitti-root", metavar="PATH")
     p.add_argument("--seqs", nargs="+", metavar="SS", help="sequences (default: all under the root)")
-    p.add_argument("--config", metavar="FILE", help="YAML config (projection, detection, description sections)")
+    p.add_argument("--config", type=config_argument, metavar="FILE|NAME",
+                   help="YAML config, a file or a bundled name (projection, detection, description sections)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
     p.add_argument("--epochs", type=_positive_int, default=10)
     p.add_argument("--batch-size", type=_positive_int, help="patches or crops per step (default: the net's)")
@@ -306,7 +373,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cpus-per-worker", type=_positive_int, metavar="C", help="CPUs (torch threads) per worker (default 1)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
-    return ap
 
 
 class _Bar:

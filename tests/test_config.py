@@ -30,7 +30,7 @@ from caelo_graph.config import (
 )
 from caelo_graph.errors import ConfigError
 
-DEFAULT_YAML = Path(__file__).resolve().parents[1] / "configs" / "default.yaml"
+DEFAULT_YAML = Path(__file__).resolve().parents[1] / "caelo_graph" / "configs" / "default.yaml"
 
 
 def test_default_yaml_mirrors_code() -> None:

@@ -41,7 +41,7 @@ def odom_config(args: argparse.Namespace, extra: list[str] = ()) -> PipelineConf
 def explicit_vertical_correction(args: argparse.Namespace, cfg: PipelineConfig) -> float | None:
     """``data.vertical_correction_deg`` when the user set it, else None (KITTI's default then
     applies to KITTI trees only). Set means: named by ``--set`` (any value, 0.22 too), or given by
-    the ``--config`` file with a value other than the default (a copy of configs/default.yaml,
+    the ``--config`` file with a value other than the default (a copy of the bundled default.yaml,
     which names every key, does not turn KITTI's fix on for a bag)."""
     from caelo_graph.config import DataConfig
 
@@ -67,14 +67,74 @@ def backend_sets(args: argparse.Namespace) -> list[str]:
     return [f"backend.kind={backend}"] if backend else []
 
 
+#: KISS-ICP's ``--dataloader`` names and the dataloaders that read the same inputs here.
+DATALOADER_ALIASES = {"generic": "folder", "mcap": "rosbag"}
+
+
+def resolve_kiss_flags(args: argparse.Namespace) -> None:
+    """KISS-ICP's flags in place, as this command's own: ``--dataloader generic``/``mcap`` ->
+    ``folder``/``rosbag``; ``-j J`` / ``-n N`` -> ``--frames J:J+N`` (``J:`` without ``-n``, ``:N``
+    without ``-j``), refused beside ``--frames``; and a PATH typed after ``-s SS`` (which takes
+    several sequences) taken back as the PATH."""
+    from caelo_graph.errors import ConfigError
+
+    dl = getattr(args, "dataloader", None)
+    if dl in DATALOADER_ALIASES:
+        args.dataloader = DATALOADER_ALIASES[dl]
+    jump, count = getattr(args, "jump", None), getattr(args, "n_scans", None)
+    if jump is not None or count is not None:
+        if args.frames:
+            raise ConfigError("give --frames or -j/--jump and -n/--n-scans, not both")
+        start = jump or 0
+        args.frames = f"{start}:{start + count}" if count is not None else f"{start}:"
+    seqs = args.seq if isinstance(args.seq, list) else None
+    if seqs and len(seqs) > 1 and getattr(args, "path", None) is None and _looks_like_path(seqs[-1]):
+        args.path = seqs.pop()
+
+
+def _looks_like_path(text: str) -> bool:
+    return "/" in text or text.startswith((".", "~")) or (not text.isdigit() and Path(text).exists())
+
+
+def refuse_ambiguous_root(args: argparse.Namespace, cfg: PipelineConfig) -> None:
+    """A KITTI root holding several sequences and no ``--seq``: a :class:`ConfigError` that lists
+    them (as KISS-ICP does), instead of running one of them unasked. The bundled sample, a
+    sequence folder, or a root of one sequence pass."""
+    from caelo_graph.errors import ConfigError
+    from caelo_graph.io.datasets import guess_dataloader, kitti_location
+    from caelo_graph.io.kitti import SAMPLE_ROOT, available_sequences, resolve_root
+
+    if args.seq:
+        return
+    path = getattr(args, "path", None)
+    if path is not None:
+        p = Path(path).expanduser()
+        if (args.dataloader or guess_dataloader(p)) != "kitti" or kitti_location(p) is None:
+            return
+        root, named = kitti_location(p)  # type: ignore[misc]
+        if named is not None:
+            return
+    else:
+        root = resolve_root(args.kitti_root, cfg.data.kitti_root)
+    if Path(root).resolve() == SAMPLE_ROOT:
+        return
+    have = available_sequences(Path(root))
+    if len(have) > 1:
+        shown = " ".join(have[:30]) + (" ..." if len(have) > 30 else "")
+        raise ConfigError(f"{root} holds {len(have)} sequences ({shown}): pick one with --seq SS "
+                          "(or -s SS), or several with --seq SS SS ...")
+
+
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.runs.outputs import run_to_folder
     from caelo_graph.sensors import ring_warning
 
+    resolve_kiss_flags(args)
     seqs = args.seq if isinstance(args.seq, list) else ([args.seq] if args.seq else [])
     if len(seqs) > 1 or getattr(args, "ray", None) or getattr(args, "resume", False):
         return run_batch_command(args, bar_cls, seqs)
     cfg = odom_config(args, backend_sets(args))
+    refuse_ambiguous_root(args, cfg)
     path = getattr(args, "path", None)
     seq = open_sequence(
         seqs[0] if seqs else None, cfg, args.kitti_root, parse_frames(args.frames), path=path,
