@@ -1,4 +1,4 @@
-"""The README's PoseGraph example runs as written, and the README's two commands are the CI's."""
+"""The README's examples run as written, and the README's two commands are the CI's."""
 
 from __future__ import annotations
 
@@ -15,14 +15,35 @@ def python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", README, flags=re.S)
 
 
-def test_posegraph_example_runs_and_closes_the_hexagon() -> None:
-    block = next(b for b in python_blocks() if "PoseGraph(" in b)
+def run_block(marker: str) -> dict:
+    """Execute the one README python block that contains ``marker``; return its names."""
+    blocks = [b for b in python_blocks() if marker in b]
+    assert len(blocks) == 1, f"{len(blocks)} README python blocks contain {marker!r}"
     scope: dict = {}
-    exec(compile(block, "README.md", "exec"), scope)  # noqa: S102 - the README's own example
-    poses, cov = scope["poses"], scope["cov"]
+    exec(compile(blocks[0], "README.md", "exec"), scope)  # noqa: S102 - the README's own example
+    return scope
+
+
+def test_library_example_runs_on_the_bundled_sample() -> None:
+    s = run_block("cg.open_sequence(")
+    kp, desc, result, seq = s["kp"], s["desc"], s["result"], s["seq"]
+    assert 0 < len(kp) <= 1024 and len(s["eips"].xyz) > 0
+    assert desc.values.shape == (len(kp), 60) and desc.values.dtype == np.float32
+    assert result.poses.shape == (len(seq), 4, 4) == result.poses_f2f.shape
+    # The run tracks the sample's motion: its ATE is a small part of that of standing still.
+    still = s["cg"].evaluate(seq.gt_poses, np.repeat(np.eye(4)[None], len(seq), axis=0)).ate_m
+    assert s["metrics"].ate_m < 0.1 * still
+    # The backward update keeps the first pose and ends on the refined one (eq. 9-14).
+    np.testing.assert_allclose(s["updated"][0], result.poses_f2f[0], atol=1e-12)
+    np.testing.assert_allclose(s["updated"][-1], result.poses[3], atol=1e-9)
+
+
+def test_posegraph_example_runs_and_closes_the_hexagon() -> None:
+    s = run_block("solver=\"isam2\"")
+    poses, cov = s["poses"], s["cov"]
     assert poses.shape == (6, 4, 4) and cov.shape == (6, 6)
     # Six 60-degree steps of 2 m close a hexagon: the loop edge agrees with the chain.
-    np.testing.assert_allclose(np.linalg.inv(poses[5]) @ poses[0], scope["step"], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.inv(poses[5]) @ poses[0], s["step"], atol=1e-6)
     assert np.all(np.diag(cov) > 0)
 
 
@@ -30,3 +51,16 @@ def test_ci_runs_the_readme_test_command() -> None:
     commands = re.findall(r"```bash\n(.*?)```", README, flags=re.S)[0].strip().splitlines()
     assert len(commands) == 2
     assert commands[1].strip() in (ROOT / ".ci" / "run").read_text()
+
+
+def test_readme_is_a_front_page() -> None:
+    assert len(README.splitlines()) <= 200
+    hashes = re.findall(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b", README)
+    assert not hashes, f"commit hashes in the README: {hashes}"
+    assert not re.search(r"\b(this|previous|last) session\b|\btoday\b", README, flags=re.I)
+
+
+def test_readme_links_resolve() -> None:
+    for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", README):
+        if not target.startswith("http"):
+            assert (ROOT / target).exists(), f"README links to a missing {target}"
