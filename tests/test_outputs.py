@@ -115,9 +115,17 @@ def test_map_ply(kitti_run: Path, runs: dict[str, Path]) -> None:
         assert m["points"] < m["points_fused"] / 3  # voxel-downsampled
         # at most one point per 0.2 m voxel
         assert len(np.unique(np.floor(pts / 0.2 + 1e-6).astype(np.int64), axis=0)) >= 0.99 * len(pts)
+    from scipy.spatial import cKDTree
+
+    # The same scans and poses; the KITTI map is in the frame of its poses.txt (camera 0), the
+    # bag's in its LiDAR frame: moved back by Tr^-1, the KITTI map's voxel centroids lie within a
+    # voxel of the bag's (the two grids are rotated to each other), and unmoved they do not.
     a, b = read_ply_points(kitti_run / "map.ply"), read_ply_points(runs["mcap"] / "map.ply")
-    assert len(a) == len(b)  # same scans, same poses, same map frame (the first scan's LiDAR frame)
-    np.testing.assert_allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=0.005)
+    assert "camera" in json.loads((kitti_run / "metrics.json").read_text())["map"]["frame"]
+    back = a @ np.linalg.inv(TR)[:3, :3].T + np.linalg.inv(TR)[:3, 3]
+    near, _ = cKDTree(b).query(back)
+    assert np.quantile(near, 0.99) < 0.2 * np.sqrt(3) and abs(len(a) - len(b)) < 0.05 * len(b)
+    assert np.median(cKDTree(b).query(a)[0]) > 1.0
 
 
 def test_map_voxel_zero_writes_no_map(tmp_path: Path) -> None:
@@ -281,3 +289,19 @@ def test_sensor_presets() -> None:
     assert sensor_projection("vlp16").beams == 16
     with pytest.raises(ConfigError, match="unknown sensor 'HDL-16'"):
         sensor_projection("HDL-16")
+
+
+def test_overwrite_removes_the_earlier_results_files_this_run_does_not_write(tmp_path: Path) -> None:
+    from caelo_graph.io.results import MARKER
+    from caelo_graph.runs.outputs import RUN_FILES
+
+    out = tmp_path / "run"
+    odom("--frames", "0:2", "--loops", "--out", str(out))
+    first = json.loads((out / MARKER).read_text())["files"]
+    assert {"loops.txt", "graph.g2o", "map.ply"} <= set(first) <= RUN_FILES  # every output is declared
+    (out / "my_notes.md").write_text("mine")
+    odom("--frames", "0:2", "--map-voxel", "0", "--out", str(out), "--overwrite")
+    names = {p.name for p in out.iterdir()}
+    assert not names & {"loops.txt", "graph.g2o", "map.ply"}, names
+    assert "my_notes.md" in names and "poses.txt" in names
+    assert set(json.loads((out / MARKER).read_text())["files"]) == set(first) - {"loops.txt", "graph.g2o", "map.ply"}

@@ -201,12 +201,16 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     result, metrics = run.result, run.metrics
     if viewer is not None and viewer.target != "spawn":
         print(f"viewer recording: {viewer.target} (open it with: rerun {viewer.target})", file=sys.stderr)
-    if run.interrupted:
+    if result.error:  # an unexpected error ended the run: the frames before it are written
+        print(f"caelo-graph odom: error: {result.error}; wrote the {len(result.poses)} frames before it "
+              f"to {run.folder}", file=sys.stderr)
+    elif run.interrupted:
         why = stop.name() or "interrupted"
         print(f"{why}: wrote the {len(result.poses)} frames done so far to {run.folder}", file=sys.stderr)
     stats = metrics["frame_to_frame"]
     print(f"sequence {seq.name}: {len(result.poses)} frames, {len(result.keyframes)} keyframes, "
           f"{len(result.failed_frames)} failed pairs, {result.frames_per_second:.2f} frames/s")
+    print(keypoints_line(metrics.get("keypoints_per_frame")))
     if "ate_m" in metrics:
         print(format_metrics(metrics))
     if result.loop_stats is not None:
@@ -216,7 +220,19 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if stats["flags"]:
         print(f"  marked frames: {stats['flags']}")
     print(f"outputs: {run.folder}")
+    if result.error and not stop.requested:
+        return 1
     return stop.exit_code if run.interrupted else 0
+
+
+def keypoints_line(kp: dict[str, Any] | None) -> str:
+    """The printed summary's keypoints per frame (min / median / max, and the frames without)."""
+    if not kp or kp.get("min") is None:
+        return "  keypoints per frame: none recorded"
+    line = f"  keypoints per frame: min {kp['min']}, median {kp['median']:g}, max {kp['max']}"
+    if kp.get("frames_without"):
+        line += f" ({kp['frames_without']} frames without any: nothing to match there)"
+    return line
 
 
 def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -> int:

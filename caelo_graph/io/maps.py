@@ -362,13 +362,19 @@ class VoxelMap:
         xyz = unpack_keys(keys) * self.voxel_m + acc[:, :3] / n[:, None]
         return xyz, (acc[:, 3] / n).astype(np.float32), acc[:, 4].astype(np.uint32)
 
-    def write_ply(self, path: str | os.PathLike, chunk: int = 500_000) -> int:
+    def write_ply(self, path: str | os.PathLike, chunk: int = 500_000, frame: str = "") -> int:
         """Write the voxel centroids as a binary little-endian PLY (float x, y, z, intensity;
-        uint count), atomically, ``chunk`` rows at a time. Returns the number of points."""
+        uint count), atomically, ``chunk`` rows at a time. ``frame``: the words for the points'
+        frame, written as a header line ``comment frame: ...`` (none when empty; one line of
+        printable ASCII). Returns the number of points."""
         m = len(self)
+        frame = " ".join(frame.split())
+        if not frame.isascii() or not frame.isprintable():
+            raise GeometryError(f"write_ply: the frame must be printable ASCII, got {frame!r}")
         header = (
             "ply\nformat binary_little_endian 1.0\ncomment caelo-graph map: voxel centroids, "
-            f"voxel {self.voxel_m:g} m\nelement vertex {m}\nproperty float x\nproperty float y\n"
+            f"voxel {self.voxel_m:g} m\n" + (f"comment frame: {frame}\n" if frame else "")
+            + f"element vertex {m}\nproperty float x\nproperty float y\n"
             "property float z\nproperty float intensity\nproperty uint count\nend_header\n"
         )
         rec = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("count", "<u4")])

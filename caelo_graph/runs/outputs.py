@@ -50,6 +50,64 @@ def gt_output_frame(seq: Sequence) -> np.ndarray | None:
     return cam if cam is not None else seq.gt_poses
 
 
+def map_poses(seq: Sequence, poses_lidar: np.ndarray) -> np.ndarray:
+    """The scans' poses for ``map.ply``, in the frame of ``poses.txt``: with a KITTI calibration
+    ``T_w0_lidar_i = Tr @ T_lidar0_lidar_i`` (a LiDAR point ``p`` of scan i lands at
+    ``Tr T_i p = (Tr T_i Tr^-1)(Tr p)``, camera 0 of the first scan as the world, as the camera
+    poses of ``poses.txt``), else the LiDAR poses themselves."""
+    Tr = getattr(seq, "Tr", None)
+    if pose_frame(seq) == "camera" and Tr is not None:
+        return np.asarray(Tr, dtype=np.float64) @ poses_lidar
+    return poses_lidar
+
+
+def map_frame(seq: Sequence) -> str:
+    """The words for the frame of ``map.ply`` (metrics.json, the PLY header): that of ``poses.txt``."""
+    if pose_frame(seq) == "camera" and getattr(seq, "Tr", None) is not None:
+        return "KITTI camera 0 of the first scan run, as poses.txt"
+    return "LiDAR frame of the first scan run, as poses.txt"
+
+
+def write_ground_truth(folder: Path, seq: Sequence, est: np.ndarray, stamps: np.ndarray) -> dict[str, Any] | None:
+    """``gt_kitti.txt`` and ``gt_tum.txt``: the ground truth of exactly the frames run, in the frame
+    of ``poses.txt`` (``G'_k = E_0 G_0^-1 G_k``: the first GT pose moved onto the first estimate,
+    so ``evo_ape`` or ``caelo-graph eval`` compare them as they are), with the stamps of
+    ``poses_tum.txt``. None (nothing written) when the sequence has no ground truth."""
+    from caelo_graph.io.poses import write_kitti_poses, write_tum_poses
+
+    gt = gt_output_frame(seq)
+    if gt is None or len(est) == 0:
+        return None
+    gt = np.asarray(gt[: len(est)], dtype=np.float64)
+    anchored = (est[0] @ se3.inverse(gt[0])) @ gt
+    write_kitti_poses(folder / "gt_kitti.txt", anchored)
+    write_tum_poses(folder / "gt_tum.txt", stamps[: len(anchored)], anchored)
+    return {"kitti": "gt_kitti.txt", "tum": "gt_tum.txt", "frames": len(anchored),
+            "frame": "that of poses.txt: the first ground-truth pose moved onto the first estimate"}
+
+
+class KeypointCounts:
+    """The number of keypoints the front end found in each frame, read from the odometry after
+    each frame (its latest front end), summarised for metrics.json."""
+
+    def __init__(self) -> None:
+        self.counts: list[int] = []
+
+    def record(self, state: dict[str, Any]) -> None:
+        latest = getattr(state.get("odometry"), "prev", None)
+        if latest is not None:
+            self.counts.append(len(latest.keypoints))
+
+    def summary(self) -> dict[str, Any]:
+        """``{"min", "median", "max", "mean", "frames_without"}`` over the frames recorded (None
+        values when there are none)."""
+        c = np.asarray(self.counts, dtype=np.int64)
+        if c.size == 0:
+            return {"min": None, "median": None, "max": None, "mean": None, "frames_without": 0}
+        return {"min": int(c.min()), "median": float(np.median(c)), "max": int(c.max()),
+                "mean": float(c.mean()), "frames_without": int(np.count_nonzero(c == 0))}
+
+
 def sequence_inputs(seq: Sequence) -> list[Path]:
     """The files and folders a sequence reads (``--out`` may not be one of them or above one)."""
     declared = getattr(seq, "inputs", None)
@@ -159,7 +217,7 @@ def write_graph_g2o(path: Path, result: Any, cfg: PipelineConfig) -> None:
     """``graph.g2o``: the graph back end's factors (RANSAC, ICP, predictions, loops) over every frame,
     at the final poses (LiDAR frame), through :meth:`caelo_graph.backend.graph.PoseGraph.write_g2o`."""
     from caelo_graph.backend.graph import PoseGraph
-    from caelo_graph.pipeline import graph_edges
+    from caelo_graph.backend.trajectory import graph_edges
 
     graph = PoseGraph(loop_kernel=cfg.backend.loop_kernel, loop_kernel_k=cfg.backend.loop_kernel_k)
     for k, T in enumerate(result.poses):
@@ -201,6 +259,7 @@ def write_run_outputs(
         stamps = np.array([seq[i].stamp for i in range(len(est))])
     stamps = np.asarray(stamps, dtype=np.float64)[: len(est)]
     write_tum_poses(folder / "poses_tum.txt", stamps, est)
+    gt_files = write_ground_truth(folder, seq, est, stamps)
     write_text_atomic(folder / "keyframes.txt", "\n".join(str(k) for k in result.keyframes) + "\n")
     if result.loop_stats is not None:
         write_text_atomic(folder / "loops.txt", loops_text(result.loops))
@@ -218,11 +277,11 @@ def write_run_outputs(
     }
     metrics.update(info or {})
     if vmap is not None:
-        points = vmap.write_ply(folder / "map.ply")
+        points = vmap.write_ply(folder / "map.ply", frame=map_frame(seq))
         metrics["map"] = {
             "file": "map.ply", "voxel_m": vmap.voxel_m, "points": points, "scans": vmap.scans_added,
             "points_fused": vmap.points_added, "bytes": vmap.nbytes,
-            "frame": "LiDAR frame of the first scan (the world of the LiDAR poses)",
+            "frame": map_frame(seq),
         }
     if weights:
         metrics["weights"] = weights
@@ -231,6 +290,7 @@ def write_run_outputs(
         gt = gt[: len(est)]
         metrics.update(evaluate(gt, est).to_dict())
         metrics["f2f_trajectory"] = evaluate(gt, est_f2f).to_dict()
+        metrics["ground_truth"] = gt_files
     else:
         metrics["note"] = "no ground truth for this sequence"
     metrics["frame_to_frame"] = result.f2f_stats()
@@ -297,7 +357,10 @@ def run_to_folder(
         if should_stop():
             raise CaeloError("stopped before the first frame: nothing written")
 
+        keypoints = KeypointCounts()
+
         def frame_done(index: int, state: dict[str, Any]) -> None:
+            keypoints.record(state)
             if on_frame is not None:
                 on_frame(index, {**state, "scan": recorder.recent.get(index)})
             if should_stop():
@@ -311,10 +374,11 @@ def run_to_folder(
         vmap = None
         if map_voxel and len(result.poses):
             asked = should_stop()
-            vmap = build_map(seq, result.poses, map_voxel, cfg.projection.max_range_m,
+            vmap = build_map(seq, map_poses(seq, result.poses), map_voxel, cfg.projection.max_range_m,
                              should_stop=lambda: should_stop() and not asked)
             if vmap is None:
                 info["map"] = "left out: stopped while fusing the map"
+        info["keypoints_per_frame"] = keypoints.summary()
         metrics = write_run_outputs(folder.staging(), seq, out_cfg, result, command, weights,
                                     stamps=np.array(recorder.stamps), vmap=vmap, info=info)
         interrupted = interrupted or should_stop()
