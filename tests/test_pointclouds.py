@@ -181,7 +181,7 @@ def test_lzf_decoder_known_stream() -> None:
 def test_variants_left_to_open3d(tmp_path: Path, cloud: dict, monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(pointclouds._Unsupported):  # a list property in the vertices
         read_ply_fast(tmp_path / "x.ply", ply_bytes("ascii", [("float", "x"), ("list uchar int", "idx")], 0, b""))
-    with pytest.raises(pointclouds._Unsupported):  # a truncated binary PCD
+    with pytest.raises(DatasetError, match="header claims 9 points"):  # a truncated binary PCD: refused
         read_pcd_fast(tmp_path / "x.pcd", pcd_bytes("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 9\nPOINTS 9\n"
                                                     "DATA binary\n", b"\0" * 20))
     # without numba a compressed PCD goes to Open3D, with the same numbers
@@ -196,7 +196,7 @@ def test_variants_left_to_open3d(tmp_path: Path, cloud: dict, monkeypatch: pytes
 def test_bad_files_are_one_line_errors(tmp_path: Path) -> None:
     bad = tmp_path / "bad.pcd"
     bad.write_bytes(b"garbage, not a PCD")
-    with pytest.raises(DatasetError, match="Open3D cannot read it"):
+    with pytest.raises(DatasetError, match=r"bad.pcd: not a PCD file \(no end of header\)"):
         read_point_cloud(bad)
     empty = tmp_path / "empty.ply"
     empty.write_bytes(b"")

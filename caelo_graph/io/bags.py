@@ -72,8 +72,12 @@ def field_dtype(fields: list[Any], is_bigendian: bool, point_step: int) -> np.dt
     """The numpy structured dtype of one point: every field at its offset, ``point_step`` bytes.
 
     fields: ``sensor_msgs/PointField``-like objects (``name``, ``offset``, ``datatype``, ``count``).
-    Fields of an unknown datatype, or that do not fit in ``point_step``, raise :class:`DatasetError`.
+    Fields of an unknown datatype, or that do not fit in ``point_step`` (checked before the dtype
+    is built, so that a field claiming 2^31 values allocates nothing), and a ``point_step`` outside
+    1 .. 2^31 - 1 bytes raise :class:`DatasetError`.
     """
+    if not 0 < point_step < 2**31:
+        raise DatasetError(f"PointCloud2 point_step {point_step} is not a point size (1 .. 2^31 - 1 bytes)")
     order = ">" if is_bigendian else "<"
     names, formats, offsets = [], [], []
     for f in fields:
@@ -81,12 +85,13 @@ def field_dtype(fields: list[Any], is_bigendian: bool, point_step: int) -> np.dt
         if kind is None:
             raise DatasetError(f"PointCloud2 field '{f.name}' has unknown datatype {f.datatype}")
         count = max(int(getattr(f, "count", 1) or 1), 1)
-        fmt = np.dtype(order + kind) if count == 1 else np.dtype((order + kind, (count,)))
-        if int(f.offset) < 0 or int(f.offset) + fmt.itemsize > point_step:
+        size = count * np.dtype(kind).itemsize
+        if int(f.offset) < 0 or int(f.offset) + size > point_step:
             raise DatasetError(
-                f"PointCloud2 field '{f.name}' (offset {f.offset}, {fmt.itemsize} bytes) "
+                f"PointCloud2 field '{f.name}' (offset {f.offset}, {count} x {np.dtype(kind).itemsize} bytes) "
                 f"does not fit in point_step {point_step}"
             )
+        fmt = np.dtype(order + kind) if count == 1 else np.dtype((order + kind, (count,)))
         if not f.name or f.name in names:
             continue  # unnamed padding fields, duplicates: the first one wins
         names.append(f.name)
@@ -112,6 +117,15 @@ def _xyz(pts: np.ndarray, dtype: np.dtype, n: int) -> np.ndarray:
     return xyz
 
 
+def check_xyz_fields(msg: Any) -> None:
+    """A one-line :class:`DatasetError` for a PointCloud2 without an x, y or z field."""
+    names = [f.name for f in msg.fields]
+    missing = [c for c in ("x", "y", "z") if c not in names]
+    if missing:
+        have = ", ".join(names) or "none"
+        raise DatasetError(f"PointCloud2 has no {'/'.join(missing)} field (fields: {have})")
+
+
 def decode_pointcloud2(msg: Any) -> DecodedCloud:
     """A ``sensor_msgs/PointCloud2`` (any object with its attributes) -> :class:`DecodedCloud`.
 
@@ -122,10 +136,7 @@ def decode_pointcloud2(msg: Any) -> DecodedCloud:
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     names = {f.name: f for f in msg.fields}
-    missing = [c for c in ("x", "y", "z") if c not in names]
-    if missing:
-        have = ", ".join(names) or "none"
-        raise DatasetError(f"PointCloud2 has no {'/'.join(missing)} field (fields: {have})")
+    check_xyz_fields(msg)
     dtype = field_dtype(list(msg.fields), bool(msg.is_bigendian), point_step)
     n = height * width
     if n == 0:
@@ -248,8 +259,13 @@ class BagSequence:
         if len(self.positions) == 0:
             raise DatasetError(f"{self.path}: --frames {format_frames(sel)} selects no scans of {count}")
         self.frame_id = str(getattr(getattr(first, "header", None), "frame_id", ""))
-        cloud = decode_pointcloud2(first)  # no x/y/z fields: a one-line error before the first frame
-        self.ring_count = None if cloud.ring is None or len(cloud.ring) == 0 else int(len(np.unique(cloud.ring)))
+        check_xyz_fields(first)  # no x/y/z fields: a one-line error before the first frame
+        try:
+            ring = decode_pointcloud2(first).ring
+        except DatasetError as err:  # a bad first cloud is an unreadable scan, as any other
+            log.warning("%s: the first message of %s cannot be decoded (%s)", self.path, self.topic, err)
+            ring = None
+        self.ring_count = None if ring is None or len(ring) == 0 else int(len(np.unique(ring)))
 
     # -- opening ---------------------------------------------------------------------------------
     def _open(self) -> Any:

@@ -57,11 +57,22 @@ def scan_files(folder: Path) -> list[Path]:
     return sorted(found, key=lambda p: natural_key(p.name))
 
 
-def _npy_scan(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+def _npy_array(path: Path) -> np.ndarray:
+    """The array of a ``.npy`` file, memory-mapped (``np.load(mmap_mode="r")``): a header claiming
+    more data than the file holds is refused before anything is allocated. A one-line
+    :class:`DatasetError` for anything else (an empty file, an ``.npz`` archive, pickled objects)."""
     try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
         raise DatasetError(f"{path}: not a numpy .npy array ({err})") from None
+    if not isinstance(arr, np.ndarray):  # np.load opens a zip (.npz) whatever its name
+        arr.close()
+        raise DatasetError(f"{path}: an .npz archive, not a numpy .npy array")
+    return arr
+
+
+def _npy_scan(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    arr = _npy_array(path)
     if arr.dtype.names:
         if not {"x", "y", "z"} <= set(arr.dtype.names):
             raise DatasetError(f"{path}: structured array without x, y, z fields ({', '.join(arr.dtype.names)})")

@@ -55,6 +55,8 @@ KITTI_VERTICAL_CORRECTION_DEG = 0.22
 #: In a sequence folder: written by ``caelo-graph synth``; JSON with what was simulated.
 SYNTHETIC_MARKER = "caelo-synthetic.json"
 _PACK_MAGIC = b"CGS1"
+#: The most points a packed scan may claim (an HDL-64E scan holds ~130k; the largest sensors ~3M).
+MAX_PACKED_POINTS = 1 << 25
 _DIGITS = re.compile(r"([0-9]+)")
 
 
@@ -93,8 +95,15 @@ def available_sequences(root: Path) -> list[str]:
     return sorted((p.name for p in seq_dir.iterdir() if (p / "velodyne").is_dir()), key=natural_key)
 
 
+#: The most ``Tr``'s rotation block may deviate from orthonormal (max |R^T R - I|, and |det R - 1|):
+#: KITTI's calibrations, printed to 10 digits, deviate by < 1e-7; one written to 6 digits by ~1e-6.
+TR_ROTATION_TOL = 1e-4
+
+
 def read_calib_tr(path: Path) -> np.ndarray:
-    """``Tr`` of ``calib.txt`` as a (4, 4) float64 pose T_cam0_velo."""
+    """``Tr`` of ``calib.txt`` as a (4, 4) float64 pose T_cam0_velo; a one-line
+    :class:`DatasetError` when it is missing, not 12 finite numbers, or not a rigid transform (its
+    rotation block off orthonormal by more than :data:`TR_ROTATION_TOL`, e.g. a scaled ``Tr``)."""
     if not path.is_file():
         raise DatasetError(f"{path}: calib.txt not found")
     for line in path.read_text(errors="replace").splitlines():
@@ -108,6 +117,13 @@ def read_calib_tr(path: Path) -> np.ndarray:
                 raise DatasetError(f"{path}: Tr must have 12 finite numbers, got {vals.size}")
             T = np.eye(4)
             T[:3, :] = vals.reshape(3, 4)
+            R = T[:3, :3]
+            off = max(float(np.max(np.abs(R.T @ R - np.eye(3)))), abs(float(np.linalg.det(R)) - 1.0))
+            if off > TR_ROTATION_TOL:
+                raise DatasetError(
+                    f"{path}: Tr is not a rigid transform (its rotation block is off a rotation by {off:.3g};"
+                    f" max |R^T R - I| and |det R - 1| must be <= {TR_ROTATION_TOL:g})"
+                )
             return T
     raise DatasetError(f"{path}: no 'Tr' line (velodyne to camera 0 calibration)")
 
@@ -162,13 +178,19 @@ def pack_scan(xyzr: np.ndarray) -> bytes:
 
 
 def unpack_scan(blob: bytes, path: Path) -> np.ndarray:
+    """:func:`pack_scan`'s bytes -> (N, 4) float32; decompressed no further than the point count
+    in its header says (at most :data:`MAX_PACKED_POINTS`), so a small file never inflates to more."""
+    dec = lzma.LZMADecompressor()
     try:
-        raw = lzma.decompress(blob)
+        raw = dec.decompress(blob, max_length=8)
+        n = int(np.frombuffer(raw[4:8], np.uint32)[0]) if len(raw) == 8 else 0
+        if raw[:4] != _PACK_MAGIC or len(raw) < 8 or n > MAX_PACKED_POINTS:
+            raise DatasetError(f"{path}: not a packed scan (bad header)")
+        raw += dec.decompress(b"", max_length=13 * n + 1)
     except lzma.LZMAError as err:
         raise DatasetError(f"{path}: not a packed scan (lzma: {err})") from err
-    if raw[:4] != _PACK_MAGIC or len(raw) < 8:
-        raise DatasetError(f"{path}: not a packed scan (bad header)")
-    n = int(np.frombuffer(raw[4:8], np.uint32)[0])
+    if not dec.eof and len(raw) < 8 + 13 * n:
+        raise DatasetError(f"{path}: not a packed scan (the lzma stream ends early)")
     if len(raw) != 8 + 13 * n:
         raise DatasetError(f"{path}: packed scan is truncated")
     d = np.frombuffer(raw[8 : 8 + 12 * n], np.int32).reshape(3, n).T
@@ -209,14 +231,19 @@ def read_synthetic_marker(seq_dir: Path) -> dict | None:
 
 
 def read_times(path: Path, n: int) -> np.ndarray:
+    """The first ``n`` stamps (s) of ``times.txt`` (``index / 10`` without the file); a one-line
+    :class:`DatasetError` for a non-numeric or non-finite stamp (line named) or too few."""
     if not path.is_file():
         return np.arange(n) * 0.1
     try:
-        stamps = np.array([float(v) for v in path.read_text().split()], dtype=np.float64)
+        stamps = np.array([float(v) for v in path.read_text(errors="replace").split()], dtype=np.float64)
     except ValueError as err:
         raise DatasetError(f"{path}: non-numeric timestamp") from err
     if len(stamps) < n:
         raise DatasetError(f"{path}: {len(stamps)} timestamps for {n} scans")
+    bad = np.flatnonzero(~np.isfinite(stamps[:n]))
+    if len(bad):
+        raise DatasetError(f"{path}: value {bad[0] + 1} (the stamp of scan {bad[0]}) is {stamps[bad[0]]}, not a finite time")
     return stamps[:n]
 
 

@@ -11,13 +11,14 @@ intensity and ring. The numpy fast path (:func:`read_pcd_fast`, :func:`read_ply_
   properties of any PLY type (``char`` .. ``double`` and ``int8`` .. ``float64``); elements after
   the vertices are ignored, fixed-size elements before them are skipped.
 
-Anything else (a vertex element with a list property, a truncated or malformed file, an unknown
-type) goes to Open3D (``open3d.t.io.read_point_cloud``), which reads it or raises the one-line
-:class:`DatasetError` of :func:`read_open3d`. Both paths give the same numbers on the files
-Open3D writes (tests/test_pointclouds.py). On a KITTI-size scan (~124k points; 2 shared cores)
-the fast path reads a binary PCD in 1.5 ms and a binary PLY in 1.7 ms where Open3D takes 24 and
-12 ms; binary_compressed 7 ms (Open3D 30), ascii 40-60 ms (Open3D 85-120: text parsing is slow
-either way; ``python scripts/bench_io.py``).
+On either path the header is checked first: a malformed one, or one claiming more points than
+the file's size holds (binary: the records; ascii: two bytes a value; LZF: 1/88 of the records),
+is a one-line :class:`DatasetError` before anything is allocated. What the fast path leaves (a
+vertex list property, odd ascii text) goes to Open3D (``open3d.t.io.read_point_cloud``), which
+reads it or raises :func:`read_open3d`'s one-line :class:`DatasetError`. Both paths give the same
+numbers on Open3D's files (tests/test_pointclouds.py). On a KITTI-size scan (~124k points) the
+fast path reads a binary PCD in 1.5 ms, a binary PLY in 1.7 ms (Open3D 24, 12 ms); binary_compressed
+7 ms (30), ascii 40-60 ms (85-120; ``python scripts/bench_io.py``).
 
 Columns, in either path:
 
@@ -111,6 +112,14 @@ def _columns(get: Callable[[str], np.ndarray], names: Any, n: int, reader: str) 
     return PointColumns(out, ring, inten is not None, reader)
 
 
+def _nonempty_bytes(path: str | os.PathLike, blob: bytes | None) -> bytes:
+    """``blob``, or the file's bytes when None; an empty file is left to Open3D (0 points)."""
+    blob = Path(path).read_bytes() if blob is None else blob
+    if not blob:
+        raise _Unsupported("empty file")
+    return blob
+
+
 def _header_lines(blob: bytes, last: Callable[[str], bool]) -> tuple[list[str], int]:
     """The header lines of ``blob`` up to and including the first for which ``last(line)`` holds,
     and the byte offset just after it."""
@@ -177,33 +186,84 @@ def _pcd_header(blob: bytes) -> tuple[dict[str, list[str]], int]:
     return head, data_at
 
 
-def read_pcd_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
-    """A ``.pcd`` file through numpy (see the module docstring); raises ``_Unsupported`` for what
-    it leaves to Open3D. ``blob``: the file's bytes, if already read."""
-    blob = Path(path).read_bytes() if blob is None else blob
-    if not blob:
-        raise _Unsupported("empty file")
-    head, data_at = _pcd_header(blob)
+@dataclass(frozen=True)
+class _PcdLayout:
+    """A PCD header, checked: field names, numpy kinds (little-endian), COUNTs, points, DATA mode."""
+
+    names: list[str]
+    kinds: list[np.dtype]
+    counts: list[int]
+    n: int
+    mode: str
+    data_at: int
+
+    def claimed_bytes(self) -> int:
+        """The fewest data bytes the header's points need: ``n`` records for ``binary``; for
+        ``ascii`` two bytes a value (a digit and a separator); for ``binary_compressed`` 8 bytes
+        of sizes and 1/88 of the records (LZF's best: a 3-byte back reference gives 264 bytes)."""
+        record = sum(k.itemsize * c for k, c in zip(self.kinds, self.counts))
+        if self.mode == "ascii":
+            return max(2 * self.n * sum(self.counts) - 1, 0)
+        if self.mode == "binary_compressed":
+            return 8 + -(-self.n * record // 88)
+        return self.n * record
+
+
+def _pcd_layout(path: str | os.PathLike, blob: bytes, size: int | None = None) -> _PcdLayout:
+    """The checked header of a PCD file's bytes (``blob``: the file, or its first bytes and
+    ``size`` its length); a one-line :class:`DatasetError` for a header that is malformed or claims
+    more data than the file holds (before anything is allocated)."""
+    try:
+        head, data_at = _pcd_header(blob)
+    except _Unsupported as why:
+        raise DatasetError(f"{path}: not a PCD file ({why})") from None
     names = head.get("FIELDS", [])
     sizes, types = head.get("SIZE", []), head.get("TYPE", [])
     counts = head.get("COUNT", ["1"] * len(names))
     if not names or not (len(sizes) == len(types) == len(counts) == len(names)):
-        raise _Unsupported("FIELDS, SIZE, TYPE, COUNT disagree")
+        raise DatasetError(f"{path}: PCD header's FIELDS, SIZE, TYPE and COUNT disagree")
     try:
         width, height = int(head["WIDTH"][0]), int(head.get("HEIGHT", ["1"])[0])
         n = int(head["POINTS"][0]) if "POINTS" in head else width * height
-        kinds = [np.dtype("<" + _PCD_TYPES[(t.upper(), int(s))]) for t, s in zip(types, sizes)]
         counts_i = [int(c) for c in counts]
+        sizes_i = [int(s) for s in sizes]
     except (KeyError, ValueError, IndexError):
-        raise _Unsupported("bad WIDTH, HEIGHT, POINTS, SIZE or TYPE") from None
+        raise DatasetError(f"{path}: PCD header has a bad WIDTH, HEIGHT, POINTS, SIZE or COUNT") from None
     if n < 0 or min(counts_i) < 1:
-        raise _Unsupported("negative point or field count")
+        raise DatasetError(f"{path}: PCD header claims a negative point count or a COUNT < 1")
+    bad = next(((t, s) for t, s in zip(types, sizes_i) if (t.upper(), s) not in _PCD_TYPES), None)
+    if bad is not None:
+        raise DatasetError(f"{path}: PCD field of TYPE {bad[0]} SIZE {bad[1]} is not a PCD type")
     mode = head["DATA"][0].lower() if head.get("DATA") else ""
+    if mode not in ("binary", "ascii", "binary_compressed"):
+        raise DatasetError(f"{path}: PCD DATA '{mode}' is not binary, ascii or binary_compressed")
+    kinds = [np.dtype("<" + _PCD_TYPES[(t.upper(), s)]) for t, s in zip(types, sizes_i)]
+    layout = _PcdLayout(names, kinds, counts_i, n, mode, data_at)
+    _check_claim(path, n, layout.claimed_bytes(), (len(blob) if size is None else size) - data_at)
+    return layout
+
+
+def _check_claim(path: str | os.PathLike, n: int, needed: int, available: int) -> None:
+    """A header claiming ``n`` points that need ``needed`` bytes when the file holds ``available``
+    after its header: a one-line :class:`DatasetError` (nothing of that size is allocated)."""
+    if needed > available:
+        raise DatasetError(f"{path}: header claims {n} points (at least {needed} bytes) "
+                           f"but the file holds {max(available, 0)} bytes of data")
+
+
+def read_pcd_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
+    """A ``.pcd`` file through numpy (see the module docstring); raises ``_Unsupported`` for what
+    it leaves to Open3D and :class:`DatasetError` for a malformed header or one that claims more
+    points than the file holds. ``blob``: the file's bytes, if already read."""
+    blob = _nonempty_bytes(path, blob)
+    layout = _pcd_layout(path, blob)
+    n, mode, data_at = layout.n, layout.mode, layout.data_at
+    names = layout.names
     fields: dict[str, np.dtype] = {}
     offsets: dict[str, int] = {}
     start: dict[str, int] = {}
     offset = column = 0
-    for name, kind, count in zip(names, kinds, counts_i):
+    for name, kind, count in zip(names, layout.kinds, layout.counts):
         fmt = kind if count == 1 else np.dtype((kind, (count,)))
         if name != "_" and name not in fields:  # "_": padding; a repeated name: the first wins
             fields[name], offsets[name], start[name] = fmt, offset, column
@@ -212,25 +272,21 @@ def read_pcd_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointCo
     if mode == "binary":
         rec = np.dtype({"names": list(fields), "formats": list(fields.values()),
                         "offsets": list(offsets.values()), "itemsize": offset})
-        if len(blob) - data_at < n * offset:
-            raise _Unsupported("data shorter than POINTS records")
         pts = np.frombuffer(blob, rec, count=n, offset=data_at)
         return _columns(lambda c: pts[c], fields, n, "numpy")
     if mode == "ascii":
         values = _ascii_values(blob[data_at:], n, column)
         return _columns(_ascii_get(values, start, fields), fields, n, "numpy")
-    if mode == "binary_compressed":
-        if "_" in names or len(fields) != len(names):
-            raise _Unsupported("padding fields in a compressed PCD")
-        raw = _lzf_payload(blob, data_at, n * offset)
-        parts: dict[str, np.ndarray] = {}
-        at = 0
-        for name, fmt in fields.items():  # the fields one after the other, n records each
-            base, count = (fmt.base, fmt.shape[0]) if fmt.shape else (fmt, 1)
-            parts[name] = np.frombuffer(raw, base, count=n * count, offset=at).reshape((n, count) if fmt.shape else n)
-            at += n * fmt.itemsize
-        return _columns(lambda c: parts[c], fields, n, "numpy")
-    raise _Unsupported(f"DATA {mode}")
+    if "_" in names or len(fields) != len(names):
+        raise _Unsupported("padding fields in a compressed PCD")
+    raw = _lzf_payload(blob, data_at, n * offset)
+    parts: dict[str, np.ndarray] = {}
+    at = 0
+    for name, fmt in fields.items():  # the fields one after the other, n records each
+        base, count = (fmt.base, fmt.shape[0]) if fmt.shape else (fmt, 1)
+        parts[name] = np.frombuffer(raw, base, count=n * count, offset=at).reshape((n, count) if fmt.shape else n)
+        at += n * fmt.itemsize
+    return _columns(lambda c: parts[c], fields, n, "numpy")
 
 
 def _lzf_decompress(src: np.ndarray, out: np.ndarray) -> int:
@@ -308,15 +364,22 @@ def _lzf_payload(blob: bytes, at: int, expected: int) -> np.ndarray:
 
 
 # -- PLY ---------------------------------------------------------------------------------------
-def read_ply_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
-    """A ``.ply`` file through numpy (see the module docstring); raises ``_Unsupported`` for what
-    it leaves to Open3D. ``blob``: the file's bytes, if already read."""
-    blob = Path(path).read_bytes() if blob is None else blob
+_Element = tuple[str, int, list[tuple[str, str]]]  # name, count, [(type, name)]; a list: ("list <count type> ...", name)
+
+
+def _ply_layout(path: str | os.PathLike, blob: bytes, size: int | None = None) -> tuple[str, list[_Element], int]:
+    """``(format, elements, data offset)`` of a PLY file's bytes (``blob`` and ``size`` as for
+    :func:`_pcd_layout`); a one-line :class:`DatasetError`
+    for a malformed header or one whose elements need more bytes than the file holds (one byte a
+    property, and a list's count, in binary; two in ascii: a digit and a separator)."""
     if not blob.startswith(b"ply"):
-        raise _Unsupported("not a PLY")
-    lines, data_at = _header_lines(blob, lambda ln: ln == "end_header")
+        raise DatasetError(f"{path}: not a PLY file (no 'ply' magic)")
+    try:
+        lines, data_at = _header_lines(blob, lambda ln: ln == "end_header")
+    except _Unsupported as why:
+        raise DatasetError(f"{path}: not a PLY file ({why})") from None
     fmt = ""
-    elements: list[tuple[str, int, list[tuple[str, str]]]] = []  # name, count, [(type, name)]
+    elements: list[_Element] = []
     for line in lines[1:-1]:
         words = line.split()
         if not words or words[0] in ("comment", "obj_info"):
@@ -324,29 +387,44 @@ def read_ply_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointCo
         if words[0] == "format" and len(words) >= 2:
             fmt = words[1]
         elif words[0] == "element" and len(words) == 3:
-            try:
-                elements.append((words[1], int(words[2]), []))
-            except ValueError:
-                raise _Unsupported("bad element count") from None
-        elif words[0] == "property" and elements:
-            if words[1] == "list":
-                elements[-1][2].append(("list", words[-1]))
-            elif len(words) == 3:
-                elements[-1][2].append((words[1], words[2]))
-            else:
-                raise _Unsupported(f"bad property line '{line}'")
+            if not words[2].isdigit():
+                raise DatasetError(f"{path}: PLY element '{words[1]}' has a bad count '{words[2][:20]}'")
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements and len(words) >= 3:
+            kind = " ".join(words[1:-1])
+            types = words[2:-1] if words[1] == "list" else [kind]
+            if (words[1] == "list" and len(types) != 2) or any(t not in _PLY_TYPES for t in types):
+                raise DatasetError(f"{path}: PLY property line '{line[:80]}' has an unknown type")
+            elements[-1][2].append((kind, words[-1]))
         else:
-            raise _Unsupported(f"unknown header line '{line}'")
-    order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "="}.get(fmt)
-    if order is None:
-        raise _Unsupported(f"format {fmt}")
+            raise DatasetError(f"{path}: PLY header line '{line[:80]}' is not a PLY header line")
+    if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
+        raise DatasetError(f"{path}: PLY format '{fmt}' is not ascii or binary")
+
+    def fewest_bytes(prop_type: str) -> int:
+        if fmt == "ascii":
+            return 2
+        return np.dtype(_PLY_TYPES[prop_type.split()[1] if prop_type.startswith("list") else prop_type]).itemsize
+
+    needed = sum(count * sum(fewest_bytes(t) for t, _ in props) for _, count, props in elements)
+    points = next((count for name, count, _ in elements if name == "vertex"), 0)
+    available = (len(blob) if size is None else size) - data_at
+    _check_claim(path, points, needed - (fmt == "ascii" and needed > 0), available)
+    return fmt, elements, data_at
+
+
+def read_ply_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
+    """A ``.ply`` file through numpy, as :func:`read_pcd_fast` reads a ``.pcd`` one."""
+    blob = _nonempty_bytes(path, blob)
+    fmt, elements, data_at = _ply_layout(path, blob)
+    order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "="}[fmt]
     vertex = next((k for k, e in enumerate(elements) if e[0] == "vertex"), None)
     if vertex is None:
-        raise _Unsupported("no vertex element")
+        raise DatasetError(f"{path}: PLY file without a vertex element")
 
     def record(props: list[tuple[str, str]]) -> np.dtype:
-        if any(t == "list" or t not in _PLY_TYPES for t, _ in props):
-            raise _Unsupported("list or unknown property type")
+        if any(t.startswith("list") for t, _ in props):
+            raise _Unsupported("list property")
         names = [p for _, p in props]
         if len(set(names)) != len(names):
             raise _Unsupported("repeated property name")
@@ -371,13 +449,22 @@ def read_ply_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointCo
 def read_open3d(path: str | os.PathLike) -> PointColumns:
     """A ``.pcd`` / ``.ply`` file through ``open3d.t.io.read_point_cloud`` (the fallback).
 
-    An empty (0-byte) file is 0 points; a file Open3D gives no positions for is a one-line
-    :class:`DatasetError`.
+    An empty (0-byte) file is 0 points; a header that is malformed or claims more points than the
+    file holds (checked before Open3D allocates them), or a file Open3D cannot read or gives no
+    positions for, is a one-line :class:`DatasetError`.
     """
     import open3d as o3d
 
     path = Path(path)
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    size = path.stat().st_size
+    if size:
+        with path.open("rb") as f:
+            head = f.read(_MAX_HEADER)
+        (_pcd_layout if path.suffix.lower() == ".pcd" else _ply_layout)(path, head, size)
+    try:
+        cloud = o3d.t.io.read_point_cloud(str(path))
+    except RuntimeError:  # Open3D's own one-paragraph errors
+        raise DatasetError(f"{path}: Open3D cannot read it") from None
     if "positions" not in cloud.point:
         if path.stat().st_size == 0:
             return PointColumns(np.zeros((0, 4), np.float64), None, False, "open3d")
