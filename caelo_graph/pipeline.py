@@ -306,7 +306,7 @@ class Odometry:
         Thread-safe: :meth:`register_frames` runs it for several frames at once.
         """
         from caelo_graph.frontend.projection import in_range
-        from caelo_graph.frontend.icp import extract_ground
+        from caelo_graph.frontend.voxels import extract_ground
 
         flags: list[str] = []
         if len(scan.points):

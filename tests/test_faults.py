@@ -17,7 +17,8 @@ from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
 from caelo_graph.frontend.matching import match_frames
 from caelo_graph.pipeline import FrontEnd, Odometry, RunResult
 from caelo_graph.frontend.projection import MAX_RANGE_M, in_range, project_scan
-from caelo_graph.frontend.icp import extract_ground, refine_keyframe_edge
+from caelo_graph.frontend.icp import refine_keyframe_edge
+from caelo_graph.frontend.voxels import extract_ground
 from caelo_graph.types import Descriptors, Keypoints, Scan
 
 F32_MAX = float(np.finfo(np.float32).max)
@@ -285,7 +286,7 @@ def test_scan_flags_copied_once(odometry: Odometry, cfg: PipelineConfig) -> None
 
 def test_registration_takes_read_only_points(sample_scan) -> None:
     """Open3D's Vector3dVector refuses read-only arrays: memory-mapped or frozen scans must work."""
-    from caelo_graph.frontend.icp import voxel_downsample
+    from caelo_graph.frontend.voxels import voxel_downsample
 
     pts = np.array(sample_scan.points[:5000], dtype=np.float64)
     frozen = pts.copy()

@@ -320,7 +320,7 @@ def test_prediction_information_is_the_old_weak_factor() -> None:
 
 
 def test_ground_height_comes_from_the_config() -> None:
-    from caelo_graph.frontend.icp import extract_ground
+    from caelo_graph.frontend.voxels import extract_ground
 
     pts = np.stack(np.meshgrid(np.arange(-5.0, 5.0, 0.5), np.arange(-5.0, 5.0, 0.5)), -1)
     pts = pts.reshape(-1, 2)

@@ -1,4 +1,4 @@
-"""The numba kernels (caelo_graph/kernels.py) against the numpy / torch paths they replace, on real
+"""The numba kernels (caelo_graph/kernels/) against the numpy / torch paths they replace, on real
 scans of the bundled sample: the same results bit for bit where the old path was exact."""
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def test_load_switches(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv(kernels.ENV_SWITCH, "0")
     assert kernels.load() is None and not kernels.enabled()
     assert kernels.load(True) is kernels  # explicit beats the environment
-    monkeypatch.setattr(kernels, "nb", None)
+    monkeypatch.setattr(kernels.jit, "nb", None)
     monkeypatch.delenv(kernels.ENV_SWITCH)
     assert kernels.load() is None
     with pytest.raises(ConfigError, match="numba"):
@@ -122,10 +122,11 @@ def test_score_map_matches_numpy(detected: list) -> None:
     for _, ring, resp, _ in detected:
         mask = ring.mask[:64, :1792]
         for cfg in cfgs:
-            a = score_map(resp, mask, cfg, use_numba=False)
-            b = score_map(resp, mask, cfg, use_numba=True)
-            assert a.dtype == b.dtype == np.float32
-            np.testing.assert_array_equal(a, b)
+            for beams in (64, 16, 128):  # the window and border rows scale with the beams
+                a = score_map(resp, mask, cfg, beams=beams, use_numba=False)
+                b = score_map(resp, mask, cfg, beams=beams, use_numba=True)
+                assert a.dtype == b.dtype == np.float32
+                np.testing.assert_array_equal(a, b)
     rng = np.random.default_rng(0)
     r = rng.standard_normal((20, 30, 8)).astype(np.float32)
     m = rng.random((20, 30)) < 0.6
@@ -137,11 +138,11 @@ def test_score_map_matches_numpy(detected: list) -> None:
 
 def test_eips_match_numpy(detected: list) -> None:
     for scan, ring, _, kps in detected:
-        for he in (0, 3, 7):
+        for he, beams in ((0, 64), (3, 64), (7, 64), (7, 16), (7, 32), (3, 128)):
             cfg = DetectionConfig(eip_half=he)
             for pts in (None, scan.points):
-                a = extended_interest_points(kps, ring, cfg, pts, use_numba=False)
-                b = extended_interest_points(kps, ring, cfg, pts, use_numba=True)
+                a = extended_interest_points(kps, ring, cfg, pts, beams=beams, use_numba=False)
+                b = extended_interest_points(kps, ring, cfg, pts, beams=beams, use_numba=True)
                 np.testing.assert_array_equal(a.keypoint, b.keypoint)
                 np.testing.assert_array_equal(a.xyz, b.xyz)
 
@@ -335,8 +336,9 @@ def test_one_scan_does_not_import_numba(sample_root: Path) -> None:
 def test_kernels_run_without_any_cache_folder(tmp_path: Path) -> None:
     """Package folder and user cache not writable (here: paths that cannot be folders): the
     kernels compile per process instead of failing at import."""
-    shutil.copy(REPO / "caelo_graph" / "kernels.py", tmp_path / "kernels_copy.py")
-    (tmp_path / "__pycache__").write_text("")  # a file where the in-tree cache folder would go
+    shutil.copytree(REPO / "caelo_graph" / "kernels", tmp_path / "kernels_copy",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    (tmp_path / "kernels_copy" / "__pycache__").write_text("")  # a file where the in-tree cache goes
     nowhere = str(tmp_path / "__pycache__" / "x")
     code = (
         "import numpy as np, kernels_copy as k\n"
@@ -351,7 +353,7 @@ def test_ground_extraction_compiled_matches_numpy(sample_scans: list) -> None:
     """extract_ground (section 4.3): the kernels give numpy's points bit for bit, in the same
     order, on real scans, a scan with absurd points added, and a ground-free scan; a grid that
     the kernel's key cannot index falls back to the oracle."""
-    from caelo_graph.frontend.icp import extract_ground
+    from caelo_graph.frontend.voxels import extract_ground
 
     clouds = [s.points for s in sample_scans[:3]] + [_absurd(sample_scans[0])]
     clouds.append(sample_scans[0].points[sample_scans[0].points[:, 2] > 0])  # no ground at all

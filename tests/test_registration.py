@@ -1,4 +1,5 @@
-"""EIP ICP with the eq. 7 decaying threshold (caelo_graph.frontend.icp)."""
+"""EIP ICP with the eq. 7 decaying threshold (caelo_graph.frontend.icp), its voxel grids, k-d tree
+and normals (frontend.voxels, frontend.kdtree, frontend.normals)."""
 
 from __future__ import annotations
 
@@ -10,14 +11,8 @@ import pytest
 from caelo_graph import se3
 from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.frontend.icp import (
-    extract_ground,
-    icp_decaying,
-    refine_keyframe_edge,
-    threshold_schedule,
-    voxel_centroids,
-    voxel_downsample,
-)
+from caelo_graph.frontend.icp import icp_decaying, refine_keyframe_edge, threshold_schedule
+from caelo_graph.frontend.voxels import extract_ground, voxel_centroids, voxel_downsample
 
 
 def _pose_error(A, B):
@@ -239,16 +234,17 @@ def _nearest_brute(tree_pts, query, d):
 
 
 def test_kd_tracker_is_the_bounded_nearest_neighbour():
-    """_KdTracker over a query cloud that moves between calls (large jumps, small steps, a
+    """KdTracker over a query cloud that moves between calls (large jumps, small steps, a
     standstill) and shrinking or growing radii = brute force, query by query; its proofs skip
     searches without changing an answer."""
     pytest.importorskip("numba")
-    from caelo_graph.frontend.icp import _KdTracker
+    from caelo_graph import kernels
+    from caelo_graph.frontend.kdtree import KdTracker
 
     rng = np.random.default_rng(7)
     tree_pts = _scene(rng, 3000)
     query = tree_pts[::3] + rng.normal(scale=0.03, size=tree_pts[::3].shape)
-    tracker = _KdTracker(tree_pts, len(query))
+    tracker = KdTracker(tree_pts, len(query), kernels)
     u = np.r_[np.radians([0.5, -0.5, 3.0]), [0.6, -0.4, 0.1]]
     # (radius m, pose T = exp(s u)): jumps, small steps, standstills, a jump back out.
     steps = [(1.0, 1.0), (0.9, 0.3), (0.81, 0.1), (0.5, 0.1), (0.5, 0.0999), (0.1, 0.05),
@@ -292,7 +288,7 @@ def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, me
 
 
 # ------------------------------------------------------------------------------------------
-# the compiled normals (registration._normals) against Open3D's estimate_normals
+# the compiled normals (frontend.normals.estimate_normals) against Open3D's estimate_normals
 # ------------------------------------------------------------------------------------------
 
 
@@ -300,10 +296,10 @@ def _assert_open3d_normals(pts, radius_m):
     """The kernel's normals = Open3D's (``use_numba=False``): same shape, within 1e-9 everywhere
     and bit for bit on all but a few rows (ties of exactly equal distances aside, none expected),
     the same rows at the default (0, 0, 1) of fewer than 3 neighbours."""
-    from caelo_graph.frontend.icp import _normals
+    from caelo_graph.frontend.normals import estimate_normals
 
-    ref = _normals(pts, radius_m, use_numba=False)
-    new = _normals(pts, radius_m, use_numba=True)
+    ref = estimate_normals(pts, radius_m, use_numba=False)
+    new = estimate_normals(pts, radius_m, use_numba=True)
     assert new.shape == ref.shape == (len(pts), 3) and new.dtype == np.float64
     assert float(np.abs(new - ref).max(initial=0.0)) <= 1e-9
     assert np.count_nonzero(np.any(new != ref, axis=1)) <= len(pts) // 1000
@@ -314,11 +310,11 @@ def _assert_open3d_normals(pts, radius_m):
 
 
 def test_compiled_normals_are_open3d_normals_on_a_real_kitti_scan(sample_scan):
-    """registration._normals' kernel against Open3D on the clouds icp_decaying gives it (EIP-like
+    """estimate_normals' kernel against Open3D on the clouds icp_decaying gives it (EIP-like
     0.2 m voxel clouds at NORMAL_RADIUS_M, the ground at 3 ground voxels), raw millimetre points,
     repeated points (shuffled), and clouds too small to have 3 neighbours."""
     pytest.importorskip("numba")
-    from caelo_graph.frontend.icp import NORMAL_RADIUS_M
+    from caelo_graph.frontend.normals import NORMAL_RADIUS_M
 
     pts = np.asarray(sample_scan.points, dtype=np.float64)
     cfg = RegistrationConfig()
@@ -350,8 +346,9 @@ def test_icp_with_compiled_normals_equals_icp_with_open3d_normals(kitti_pair, mo
     grounds = extract_ground(src_full), extract_ground(tgt_full)
     T_init = gt @ se3.exp(np.r_[np.radians([0.5, 0.5, 2.0]), [0.5, -0.3, 0.2]])
     new = icp_decaying(src, tgt, T_init, cfg, *grounds)
-    plain = registration._normals
-    monkeypatch.setattr(registration, "_normals", lambda p, r, use_numba=None: plain(p, r, use_numba=False))
+    plain = registration.estimate_normals
+    monkeypatch.setattr(registration, "estimate_normals",
+                        lambda p, r, use_numba=None: plain(p, r, use_numba=False))
     ref = icp_decaying(src, tgt, T_init, cfg, *grounds)
     assert ref.iterations > 10 and new.iterations == ref.iterations
     np.testing.assert_array_equal(new.T, ref.T)

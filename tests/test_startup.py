@@ -56,7 +56,7 @@ def test_one_frame_odom_loads_no_open3d_numba_or_gtsam(tmp_path: Path) -> None:
 def test_ground_extraction_and_registration_import_no_open3d() -> None:
     code = (
         "import sys, numpy as np\n"
-        "from caelo_graph.frontend.icp import extract_ground, voxel_centroids\n"
+        "from caelo_graph.frontend.voxels import extract_ground, voxel_centroids\n"
         "pts = np.random.default_rng(0).normal(size=(5000, 3)) * [20, 20, 1] - [0, 0, 1.7]\n"
         "assert len(extract_ground(pts)) > 100 and len(voxel_centroids(pts, 0.3)) > 100\n"
         "print(sorted(m for m in ('open3d', 'numba', 'torch') if m in sys.modules))\n"

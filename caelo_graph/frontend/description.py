@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from caelo_graph.config import DescriptionConfig
+from caelo_graph.frontend.compiled import kernels_for
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
 from caelo_graph.types import Descriptors, Keypoints, Scan
@@ -48,14 +49,6 @@ PatchLayout = Literal["centred", "wrapped"]
 CODE_DIM = 20
 SHAPE_STEP = 128  # encoder batches are padded to a multiple of this many patches (see encode_patches)
 
-
-def _kernels(use_numba: bool | None) -> Any:
-    """:func:`caelo_graph.kernels.load`, without importing numba when ``use_numba`` is False."""
-    if use_numba is False:
-        return None
-    from caelo_graph.kernels import load
-
-    return load(use_numba)
 
 
 @dataclass(frozen=True)
@@ -220,7 +213,7 @@ def voxel_patches(
     span = hi - lo + 1
     if int(span[0]) * int(span[1]) * int(span[2]) >= 2**62:
         raise GeometryError("centers spread too far apart for one voxel key space")
-    kernels = _kernels(use_numba) if layout == "centred" and max_voxels is None else None
+    kernels = kernels_for(use_numba) if layout == "centred" and max_voxels is None else None
     if kernels is not None:
         keys = kernels.voxel_keys(np.ascontiguousarray(points), float(voxel_size), lo, span)
         patch, slot = kernels.window_cells(keys, np.ascontiguousarray(vc - lo), span, S)
@@ -579,7 +572,7 @@ def encode_patches(
     K = patches.count
     if K == 0:
         return np.zeros((0, CODE_DIM), dtype=np.float32)
-    kernels = _kernels(use_numba)
+    kernels = kernels_for(use_numba)
     if kernels is not None and dev.type == "cpu":
         return _encode_compiled(kernels, encoder, patches, batch_size, dtype, deduplicate)
     if deduplicate:

@@ -12,6 +12,9 @@ Stages, each a plain function:
 4. :func:`extended_interest_points`: the valid ring pixels within h_E = 7 of each interest point
    (section 4.3), for the EIP ICP.
 
+The border, the window and h_E are the HDL-64E's; on a ring of B beams their extents along the
+rows scale by B / 64 (:func:`ring_extents`), so that a 16-beam ring keeps rows to detect on.
+
 :class:`Detector` chains them (batched through the CNN); :func:`detect` / :func:`detect_batch`
 are the library entry points and load the shipped ``cae2d.pt`` weights when no model is given.
 
@@ -33,6 +36,7 @@ import numpy as np
 import torch
 
 from caelo_graph.config import DetectionConfig, ProjectionConfig
+from caelo_graph.frontend.compiled import kernels_for
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.frontend.projection import cae_inputs, project_scan
@@ -45,14 +49,42 @@ SKIPPED = -np.inf
 
 _MODEL_CACHE: dict[str, CAE2D] = {}
 
+#: The ring the detection defaults are tuned on (KITTI's HDL-64E): on a ring of other beams the
+#: border, window and EIP extents along the rows scale by beams / 64 (a row of a 16-beam ring
+#: spans four of its rows); along the columns (azimuth) they stay.
+REFERENCE_BEAMS = 64
 
-def _kernels(use_numba: bool | None) -> Any:
-    """:func:`caelo_graph.kernels.load`, without importing numba when ``use_numba`` is False."""
-    if use_numba is False:
-        return None
-    from caelo_graph.kernels import load
 
-    return load(use_numba)
+@dataclass(frozen=True)
+class RingExtents:
+    """Half-extents in ring pixels (rows, columns) of eq. 4's border and window and of the EIP
+    windows of section 4.3, for one ring; :func:`ring_extents` makes them."""
+
+    border_rows: int
+    border_cols: int
+    window_rows: int
+    window_cols: int
+    eip_rows: int
+    eip_cols: int
+
+
+def _scaled(value: int, beams: int, least: int) -> int:
+    """``value`` rows of the 64-beam ring on a ring of ``beams`` rows, rounded half up, >= ``least``."""
+    return max(least, int(value * beams / REFERENCE_BEAMS + 0.5)) if value > 0 else value
+
+
+def ring_extents(cfg: DetectionConfig, beams: int = REFERENCE_BEAMS) -> RingExtents:
+    """``cfg``'s border, window and EIP half-sizes on a ring of ``beams`` rows: the rows scaled
+    by ``beams / 64`` (the window keeps >= 1 row), the columns as given; at 64 beams exactly ``cfg``'s.
+    A 16-beam ring gets a 2-row border (8 would leave none of its 16 rows) and 2-row EIP windows."""
+    if beams < 1:
+        raise ConfigError(f"detection: the ring needs >= 1 beam, got {beams}")
+    return RingExtents(
+        border_rows=_scaled(cfg.border, beams, 0), border_cols=cfg.border,
+        window_rows=_scaled(cfg.window_half, beams, 1), window_cols=cfg.window_half,
+        eip_rows=_scaled(cfg.eip_half, beams, 0), eip_cols=cfg.eip_half,
+    )
+
 
 
 # --------------------------------------------------------------------------------------------------
@@ -88,9 +120,10 @@ def compute_response(
 # --------------------------------------------------------------------------------------------------
 # eq. 4: score map
 # --------------------------------------------------------------------------------------------------
-def _half_offsets(h: int) -> list[tuple[int, int]]:
-    """Offsets (dy, dx) of the (2h+1)^2 window without the centre, one of each +-pair."""
-    return [(dy, dx) for dy in range(h + 1) for dx in range(-h, h + 1) if dy > 0 or dx > 0]
+def _half_offsets(hy: int, hx: int) -> list[tuple[int, int]]:
+    """Offsets (dy, dx) of the (2 hy + 1) x (2 hx + 1) window without the centre, one of each
+    +-pair."""
+    return [(dy, dx) for dy in range(hy + 1) for dx in range(-hx, hx + 1) if dy > 0 or dx > 0]
 
 
 def _distance(diff: np.ndarray) -> np.ndarray:
@@ -114,6 +147,7 @@ def score_map(
     mask: np.ndarray,
     cfg: DetectionConfig = DetectionConfig(),
     *,
+    beams: int = REFERENCE_BEAMS,
     use_numba: bool | None = None,
 ) -> np.ndarray:
     """Interest score of every pixel (eq. 4).
@@ -121,9 +155,10 @@ def score_map(
     response: (H, W, C) float32 response vectors (C = 8), channels last.
     mask: (H, W) bool, valid pixels of the crop (``ring.mask[:64, :1792]``).
     Returns (H, W) float32: for a valid pixel p with at least ``cfg.min_valid_neighbours`` valid
-    neighbours q in its (2h+1)^2 window (h = ``cfg.window_half``), outside a ``cfg.border``-pixel
+    neighbours q in its window (half-size ``cfg.window_half``), outside a ``cfg.border``-pixel
     frame, ``min_q ||R(p) - R(q)||_2``; every other pixel holds :data:`SKIPPED` (-inf). Neighbours
     outside the image count as invalid (no azimuth wrap: the crop is not the full circle).
+    beams: the ring's beam rows; window and border rows scale with them (:func:`ring_extents`).
 
     use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.score_map8`, same scores
         bit for bit, GIL-free) for 8-D responses where numba is available; False: the numpy path
@@ -139,30 +174,40 @@ def score_map(
     h, bd = cfg.window_half, cfg.border
     if h < 1 or bd < 0:
         raise ConfigError(f"detection: window_half must be >= 1 and border >= 0, got {h} and {bd}")
-    kernels = _kernels(use_numba) if r.shape[2] == 8 else None
+    ext = ring_extents(cfg, beams)
+    hy, hx, by, bx = ext.window_rows, ext.window_cols, ext.border_rows, ext.border_cols
+    kernels = kernels_for(use_numba) if r.shape[2] == 8 else None
     if kernels is not None:
         return kernels.score_map8(
-            np.ascontiguousarray(r, dtype=np.float32), np.ascontiguousarray(m), int(h), int(bd),
+            np.ascontiguousarray(r, dtype=np.float32), np.ascontiguousarray(m), hy, hx, by, bx,
             int(cfg.min_valid_neighbours),
         )
+    return _score_map_numpy(r, m, hy, hx, by, bx, cfg.min_valid_neighbours)
+
+
+def _score_map_numpy(
+    r: np.ndarray, m: np.ndarray, hy: int, hx: int, by: int, bx: int, min_valid: int
+) -> np.ndarray:
+    """:func:`score_map` in numpy: vectorised over shifted arrays, each +-offset pair once (the
+    distance is symmetric)."""
     H, W = m.shape
     score = np.full((H, W), SKIPPED, dtype=np.float32)
-    if H - 2 * bd <= 0 or W - 2 * bd <= 0 or not m.any():
+    if H - 2 * by <= 0 or W - 2 * bx <= 0 or not m.any():
         return score
-    # Work on the interior plus an h-pixel margin (the neighbours of interior pixels), padded by h
-    # more with invalid pixels so that every shift stays in bounds.
-    y0, y1 = max(bd - h, 0), min(H - bd + h, H)
-    x0, x1 = max(bd - h, 0), min(W - bd + h, W)
+    # Work on the interior plus a window margin (the neighbours of interior pixels), padded by a
+    # window more with invalid pixels so that every shift stays in bounds.
+    y0, y1 = max(by - hy, 0), min(H - by + hy, H)
+    x0, x1 = max(bx - hx, 0), min(W - bx + hx, W)
     sh, sw = y1 - y0, x1 - x0
-    rp = np.zeros((sh + 2 * h, sw + 2 * h, r.shape[2]), dtype=np.float32)
-    mp = np.zeros((sh + 2 * h, sw + 2 * h), dtype=bool)
-    rp[h : h + sh, h : h + sw] = r[y0:y1, x0:x1]
-    mp[h : h + sh, h : h + sw] = m[y0:y1, x0:x1]
+    rp = np.zeros((sh + 2 * hy, sw + 2 * hx, r.shape[2]), dtype=np.float32)
+    mp = np.zeros((sh + 2 * hy, sw + 2 * hx), dtype=bool)
+    rp[hy : hy + sh, hx : hx + sw] = r[y0:y1, x0:x1]
+    mp[hy : hy + sh, hx : hx + sw] = m[y0:y1, x0:x1]
     best = np.full(mp.shape, np.inf, dtype=np.float32)
     count = np.zeros(mp.shape, dtype=np.int16)
     # Every pair (p, p + o) with both ends inside the padded frame, once per +-offset pair.
     P0, P1 = mp.shape
-    for dy, dx in _half_offsets(h):
+    for dy, dx in _half_offsets(hy, hx):
         # p ranges over the padded array where p + (dy, dx) is also inside it.
         ya, yb = 0, P0 - dy
         xa, xb = max(0, -dx), P1 - max(0, dx)
@@ -179,14 +224,14 @@ def score_map(
         )
         count[ya:yb, xa:xb] += both
         count[ya + dy : yb + dy, xa + dx : xb + dx] += both
-    ok = mp & (count >= cfg.min_valid_neighbours)
-    inner = np.where(ok, best, np.float32(SKIPPED))[h : h + sh, h : h + sw]
+    ok = mp & (count >= min_valid)
+    inner = np.where(ok, best, np.float32(SKIPPED))[hy : hy + sh, hx : hx + sw]
     score[y0:y1, x0:x1] = inner
     # The border frame itself is excluded.
-    score[:bd] = SKIPPED
-    score[H - bd :] = SKIPPED
-    score[:, :bd] = SKIPPED
-    score[:, W - bd :] = SKIPPED
+    score[:by] = SKIPPED
+    score[H - by :] = SKIPPED
+    score[:, :bx] = SKIPPED
+    score[:, W - bx :] = SKIPPED
     return score
 
 
@@ -265,6 +310,7 @@ def extended_interest_points(
     cfg: DetectionConfig = DetectionConfig(),
     points: np.ndarray | None = None,
     *,
+    beams: int = REFERENCE_BEAMS,
     use_numba: bool | None = None,
 ) -> ExtendedInterestPoints:
     """Extended interest points (section 4.3): valid ring pixels within h_E of each keypoint.
@@ -272,29 +318,29 @@ def extended_interest_points(
     keypoints: from :func:`select_keypoints` (sorted by descending score).
     ring: the scan's :class:`SphericalRing`; windows are clipped to the ring (no azimuth wrap).
     points: optional (N, 3) float64 ``Scan.points`` for exact xyz (else the ring's float32 xyz).
-    Window: the (2 h_E + 1)^2 pixels with |drow|, |dcol| <= h_E (``cfg.eip_half``), the
-    keypoint's own pixel included. A pixel in several windows appears **once**, assigned to the
+    Window: the pixels with |drow| <= h_E rows and |dcol| <= h_E (``cfg.eip_half``; the rows
+    scaled by ``beams / 64``, :func:`ring_extents`), the keypoint's own pixel included. A pixel in several windows appears **once**, assigned to the
     first (highest-scoring) keypoint. Order: by keypoint, then raster order within the window.
     use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.eip_pixels`, same EIPs)
         where numba is available; False: the numpy path below (its oracle); True: the kernel.
     Returns :class:`ExtendedInterestPoints` (xyz (M, 3) float64 LiDAR frame, keypoint (M,) int64).
     """
-    he = cfg.eip_half
-    if he < 0:
-        raise ConfigError(f"detection: eip_half must be >= 0, got {he}")
+    if cfg.eip_half < 0:
+        raise ConfigError(f"detection: eip_half must be >= 0, got {cfg.eip_half}")
+    ext = ring_extents(cfg, beams)
+    hr, hc = ext.eip_rows, ext.eip_cols
     H, W = ring.mask.shape
     K = len(keypoints)
     if K == 0:
         return ExtendedInterestPoints(xyz=np.zeros((0, 3)), keypoint=np.zeros(0, dtype=np.int64))
-    kernels = _kernels(use_numba)
+    kernels = kernels_for(use_numba)
     if kernels is not None:
         flat, kp = kernels.eip_pixels(
-            np.ascontiguousarray(keypoints.pixel, dtype=np.int64), np.ascontiguousarray(ring.mask), he
+            np.ascontiguousarray(keypoints.pixel, dtype=np.int64), np.ascontiguousarray(ring.mask), hr, hc
         )
         return ExtendedInterestPoints(xyz=_pixel_xyz(ring, flat, points).reshape(-1, 3), keypoint=kp)
-    off = np.arange(-he, he + 1)
-    rr = keypoints.pixel[:, 0, None, None] + off[None, :, None]  # (K, S, 1)
-    cc = keypoints.pixel[:, 1, None, None] + off[None, None, :]  # (K, 1, S)
+    rr = keypoints.pixel[:, 0, None, None] + np.arange(-hr, hr + 1)[None, :, None]  # (K, Sr, 1)
+    cc = keypoints.pixel[:, 1, None, None] + np.arange(-hc, hc + 1)[None, None, :]  # (K, 1, Sc)
     rr, cc = np.broadcast_arrays(rr, cc)
     kp = np.broadcast_to(np.arange(K, dtype=np.int64)[:, None, None], rr.shape)
     inside = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
@@ -429,12 +475,13 @@ class Detector:
             pts = None if points is None else points[b]
             t0 = time.perf_counter()
             score = score_map(
-                resp[b], ring.mask[: pc.crop_rows, : pc.crop_cols], self.cfg, use_numba=use_numba
+                resp[b], ring.mask[: pc.crop_rows, : pc.crop_cols], self.cfg, beams=pc.beams,
+                use_numba=use_numba,
             )
             t1 = time.perf_counter()
             kps = select_keypoints(score, ring, self.cfg, pts)
             t2 = time.perf_counter()
-            eips = extended_interest_points(kps, ring, self.cfg, pts, use_numba=use_numba)
+            eips = extended_interest_points(kps, ring, self.cfg, pts, beams=pc.beams, use_numba=use_numba)
             t3 = time.perf_counter()
             times.scoring += (t1 - t0) * 1e3
             times.selection += (t2 - t1) * 1e3

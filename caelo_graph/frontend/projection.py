@@ -52,6 +52,7 @@ from typing import Any, Literal
 import numpy as np
 
 from caelo_graph.config import ProjectionConfig
+from caelo_graph.frontend.compiled import kernels_for
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.types import SphericalRing
 
@@ -79,14 +80,6 @@ def in_range(points: np.ndarray, max_range_m: float = MAX_RANGE_M) -> np.ndarray
         r2 = np.einsum("ij,ij->i", p, p)
         return r2 <= float(max_range_m) ** 2
 
-
-def _kernels(use_numba: bool | None) -> Any:
-    """:func:`caelo_graph.kernels.load`, without importing numba when ``use_numba`` is False."""
-    if use_numba is False:
-        return None
-    from caelo_graph.kernels import load
-
-    return load(use_numba)
 
 
 def _check_config(cfg: ProjectionConfig) -> None:
@@ -239,7 +232,7 @@ def project_scan(
     Returns a :class:`SphericalRing` with xyz (rows, cols, 3) float32 (zero where empty), mask
     (rows, cols) bool and point_index (rows, cols) int64 (-1 where empty), (69, 1800) by default.
     """
-    kernels = _kernels(use_numba)
+    kernels = kernels_for(use_numba)
     if kernels is not None:
         return _project_compiled(kernels, points, cfg, above_fov, max_range_m, ring)
     row, col, keep = pixel_of(points, cfg, above_fov, max_range_m, ring=ring)

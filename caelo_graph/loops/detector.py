@@ -774,7 +774,7 @@ class LoopDetector:
         the keyframe's own part is kept as it is, and each satellite gets an equal share of what
         it leaves, its EIPs voxelised again at 1.25x the voxel size until they fit (a satellite
         left with fewer than the registration's ``min_correspondences`` points is dropped)."""
-        from caelo_graph.frontend.icp import voxel_downsample
+        from caelo_graph.frontend.voxels import voxel_downsample
 
         if not entry.satellites or entry.nbytes <= self.cfg.database_budget_bytes:
             return entry
@@ -819,7 +819,7 @@ class LoopDetector:
 
     # -- storage -----------------------------------------------------------------------------
     def _voxelised(self, eips: np.ndarray) -> np.ndarray:
-        from caelo_graph.frontend.icp import voxel_downsample
+        from caelo_graph.frontend.voxels import voxel_downsample
 
         if len(eips) == 0:
             return np.zeros((0, 3))
