@@ -239,11 +239,22 @@ def _add_eval(sub: Any) -> None:
         "eval", help="KITTI devkit drift, ATE, RTE/RRE of estimated poses against ground truth",
         description="Evaluate estimated poses against ground truth. GT and EST may be repeated in pairs "
         "(--pair GT EST) to pool the devkit metric over several sequences. Files are KITTI (12 numbers "
-        "a line) or TUM (8 columns).",
+        "a line) or TUM (8 columns). Two TUM files are paired by stamp (within --max-diff, as evo "
+        "does: EST may have fewer poses or other stamps); any other two line by line. Rotations off "
+        "orthonormal by up to 1e-4 (files written with 6-7 digits) are re-orthonormalised with a warning.",
     )
     p.add_argument("gt", type=Path, help="ground-truth pose file")
     p.add_argument("est", type=Path, help="estimated pose file")
     p.add_argument("--pair", nargs=2, action="append", default=[], type=Path, metavar=("GT", "EST"), help="another sequence to pool")
+    p.add_argument("--align", choices=["se3", "sim3", "none"], default="se3",
+                   help="the ATE's alignment of EST onto GT: se3 (rigid, default; evo_ape -a), sim3 (with "
+                   "scale; evo_ape -as) or none (as written; evo_ape without -a)")
+    p.add_argument("--max-diff", type=_non_negative_float, default=0.01, metavar="S",
+                   help="two TUM files: pair poses whose stamps differ by at most S seconds (default 0.01, "
+                   "as evo's --t_max_diff); KITTI files pair line by line")
+    p.add_argument("--plot", type=Path, metavar="FILE.png",
+                   help="draw both trajectories (EST aligned) and the position error along them (first pair)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.set_defaults(func=cmd_eval)
 
@@ -360,8 +371,10 @@ def _add_train(sub: Any) -> None:
     p.add_argument("--cae2d", default="cae2d.pt",
                    help="cae2d weights for cae3d's interest points: the shipped 'cae2d.pt' or a path")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="run folder (default runs/<net>); one holding a checkpoint needs --resume")
+                   help="run folder (default runs/<net>): a new or empty one, or an earlier run's with --resume or --overwrite")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in an earlier training run's folder (only the files training writes are replaced)")
     g = p.add_argument_group("data-parallel on Ray (pip install 'caelo-graph[ray]')")
     g.add_argument(
         "--ray", nargs="?", const="local", metavar="ADDRESS",

@@ -35,8 +35,14 @@ and ``RRE < 1 deg``. As in the paper's Table 3 (and 3DFeat-Net/USIP),
 pairs; the ``*_all`` keys average over all pairs.
 
 ATE: per sequence, the estimated positions are aligned to the ground-truth positions by a
-least-squares rigid SE(3) transform (Umeyama without scale, :func:`caelo_graph.se3.kabsch`); the
-RMSE of the position residuals is taken over all frames of all sequences pooled.
+least-squares rigid SE(3) transform (Umeyama without scale, :func:`caelo_graph.se3.kabsch`), a
+similarity (``sim3``: Umeyama 1991 eq. 42, ``c = tr(D S) / sigma_x^2``) or not at all (``none``);
+the RMSE of the position residuals is taken over all frames of all sequences pooled (evo's APE
+of the translation part, with ``-a`` / ``-as`` / no flag).
+
+Pose files (:func:`evaluate_files`) are paired by stamp when both are TUM files (as evo's
+``associate_trajectories``: each stamp of the file with fewer poses takes the nearest stamp of
+the other within ``max_diff`` seconds), else line by line (then their lengths must agree).
 
 End-point drift: per sequence ``|t(relative(est[0], est[-1])) - t(relative(gt[0], gt[-1]))|``
 (first poses aligned); pooled as the sum of the end-point errors over the sum of the ground-truth
@@ -63,14 +69,21 @@ __all__ = [
     "DEVKIT_STEP_SIZE",
     "RRE_SUCCESS_DEG",
     "RTE_SUCCESS_M",
+    "ALIGNMENTS",
+    "MAX_DIFF_S",
     "Metrics",
+    "PosePair",
+    "align_sim3",
     "align_umeyama",
+    "aligned_positions",
+    "associate",
     "ate",
     "devkit_errors",
     "endpoint_drift",
     "evaluate",
     "evaluate_files",
     "pair_errors",
+    "read_pose_pair",
     "trajectory_distances",
 ]
 
@@ -102,6 +115,8 @@ class Metrics:
         rte_mean_all_m, rre_mean_all_deg, rre_geodesic_mean_all_deg: the same means over all pairs.
         pairs: number of consecutive-frame pairs pooled.
         sequences: number of sequences.
+        alignment: the ATE's alignment: ``se3``, ``sim3`` or ``none``.
+        scale: the sim3 scale of est onto gt (one sequence with ``sim3``; else None).
     """
 
     t_err_pct: float | None
@@ -121,6 +136,8 @@ class Metrics:
     rre_geodesic_mean_all_deg: float | None = None
     pairs: int = 0
     sequences: int = 0
+    alignment: str = "se3"
+    scale: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict with one key per field (same names); undefined values are ``None``."""
@@ -279,16 +296,55 @@ def align_umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return se3.kabsch(A, B)
 
 
-def _ate_sq(G: np.ndarray, P: np.ndarray) -> np.ndarray:
-    T = align_umeyama(P[:, :3, 3], G[:, :3, 3])
-    res = se3.transform_points(T, P[:, :3, 3]) - G[:, :3, 3]
+ALIGNMENTS: tuple[str, ...] = ("se3", "sim3", "none")
+
+
+def align_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares similarity ``dst ~ c R src + t`` (Umeyama 1991, eq. 40-42).
+
+    ``R`` is the rigid fit's (:func:`align_umeyama`: the same SVD, eq. 39-40); the scale is
+    ``c = tr(D S) / sigma_src^2 = sum_k (dst_k - mu_dst) . R (src_k - mu_src) / sum_k |src_k - mu_src|^2``
+    and ``t = mu_dst - c R mu_src``. Returns ``(T, c)`` with ``T`` the (4, 4) ``[c R | t]``.
+    Raises :class:`GeometryError` when the source positions are all one point (no scale)."""
+    A = np.asarray(src, dtype=np.float64)
+    B = np.asarray(dst, dtype=np.float64)
+    R = align_umeyama(A, B)[:3, :3]
+    mu_a, mu_b = A.mean(axis=0), B.mean(axis=0)
+    a, b = A - mu_a, B - mu_b
+    var = float(np.sum(a * a))
+    if not var > 0:
+        raise GeometryError("sim3 alignment: the estimated positions are all one point (no scale to fit)")
+    c = float(np.sum((b @ R) * a)) / var
+    T = np.eye(4)
+    T[:3, :3] = c * R
+    T[:3, 3] = mu_b - c * (R @ mu_a)
+    return T, c
+
+
+def aligned_positions(gt: np.ndarray, est: np.ndarray, align: str = "se3") -> tuple[np.ndarray, float]:
+    """The estimated positions (N, 3) moved onto the ground truth's by ``align`` (``se3``: rigid,
+    ``sim3``: with scale, ``none``: as they are), and the scale applied (1 but for ``sim3``)."""
+    if align not in ALIGNMENTS:
+        raise GeometryError(f"alignment must be one of {', '.join(ALIGNMENTS)}, got '{align}'")
+    G, P = _pair(gt, est)
+    if align == "none":
+        return P[:, :3, 3].copy(), 1.0
+    if align == "sim3":
+        T, c = align_sim3(P[:, :3, 3], G[:, :3, 3])
+        return P[:, :3, 3] @ T[:3, :3].T + T[:3, 3], c
+    return se3.transform_points(align_umeyama(P[:, :3, 3], G[:, :3, 3]), P[:, :3, 3]), 1.0
+
+
+def _ate_sq(G: np.ndarray, P: np.ndarray, align: str = "se3") -> np.ndarray:
+    res = aligned_positions(G, P, align)[0] - G[:, :3, 3]
     return np.sum(res * res, axis=1)
 
 
-def ate(gt: np.ndarray, est: np.ndarray) -> float:
-    """ATE (m) of one sequence: position RMSE after the rigid alignment of est to gt positions."""
+def ate(gt: np.ndarray, est: np.ndarray, align: str = "se3") -> float:
+    """ATE (m) of one sequence: position RMSE after aligning est to gt positions (``align``:
+    ``se3`` rigid, ``sim3`` with scale, ``none``)."""
     G, P = _pair(gt, est)
-    return float(np.sqrt(np.mean(_ate_sq(G, P))))
+    return float(np.sqrt(np.mean(_ate_sq(G, P, align))))
 
 
 def path_length(gt: np.ndarray) -> float:
@@ -314,6 +370,7 @@ def _mean(x: np.ndarray) -> float | None:
 def evaluate(
     gt_list: np.ndarray | Sequence[np.ndarray],
     est_list: np.ndarray | Sequence[np.ndarray],
+    align: str = "se3",
 ) -> Metrics:
     """All metrics of one or several sequences (see the module docstring for the definitions).
 
@@ -321,6 +378,7 @@ def evaluate(
         gt_list: one (N_k, 4, 4) ground-truth array per sequence (or one array), camera frame for
             the KITTI benchmark, metres.
         est_list: the estimates, same count and lengths, same frame.
+        align: the ATE's alignment of each sequence: ``se3``, ``sim3`` or ``none``.
 
     Returns:
         :class:`Metrics`. The devkit drift is the mean over the segments of all sequences pooled;
@@ -344,7 +402,7 @@ def evaluate(
         except GeometryError as err:
             raise GeometryError(f"sequence {k}: {err}") from None
         segs.append(devkit_errors(G, P))
-        sq.append(_ate_sq(G, P))
+        sq.append(_ate_sq(G, P, align))
         if G.shape[0] > 1:
             r = pair_errors(se3.relative(G[:-1], G[1:]), se3.relative(P[:-1], P[1:]))
             rte.append(r[0])
@@ -385,16 +443,101 @@ def evaluate(
         rre_geodesic_mean_all_deg=_mean(geo_a),
         pairs=int(rte_a.size),
         sequences=len(gts),
+        alignment=align,
+        scale=aligned_positions(gts[0], ests[0], "sim3")[1] if align == "sim3" and len(gts) == 1 else None,
     )
     log.debug("evaluated %d sequences: %s", len(gts), m)
     return m
 
 
+#: evo's default ``--t_max_diff`` (s): the largest stamp difference of two associated poses.
+MAX_DIFF_S = 0.01
+
+
+@dataclass(frozen=True)
+class PosePair:
+    """A ground-truth and an estimate file read and paired pose by pose.
+
+    gt, est: (M, 4, 4) the paired poses; stamps: (M,) the estimate's stamps (None: KITTI files,
+    paired by line); gt_poses, est_poses: how many poses each file holds.
+    """
+
+    gt: np.ndarray
+    est: np.ndarray
+    stamps: np.ndarray | None
+    gt_poses: int
+    est_poses: int
+
+    @property
+    def by_stamp(self) -> bool:
+        return self.stamps is not None
+
+
+def associate(stamps_1: np.ndarray, stamps_2: np.ndarray, max_diff: float = MAX_DIFF_S) -> tuple[np.ndarray, np.ndarray]:
+    """evo's ``matching_time_indices``: for each stamp of ``stamps_1`` the index of the nearest
+    stamp of ``stamps_2`` (ties: the earlier one), kept when ``|diff| <= max_diff``. Returns the
+    indices into both, in the order of ``stamps_1``; an index of ``stamps_2`` may repeat."""
+    s1 = np.asarray(stamps_1, dtype=np.float64)
+    s2 = np.asarray(stamps_2, dtype=np.float64)
+    if np.all(np.diff(s2) >= 0):
+        j = np.minimum(np.searchsorted(s2, s1, side="right"), len(s2) - 1)
+        ub = s2[j] - s1
+        lb = np.where(j > 0, s1 - s2[np.maximum(j - 1, 0)], np.inf)
+        take_ub = (ub <= max_diff) & (ub < lb)
+        take_lb = ~take_ub & (lb <= max_diff) & (lb <= ub)
+        inside = (s1 >= s2[0] - max_diff) & (s1 <= s2[-1] + max_diff)
+        keep = inside & (take_ub | take_lb)
+        return np.flatnonzero(keep), np.where(take_ub, j, j - 1)[keep]
+    idx_1, idx_2 = [], []
+    for i, t in enumerate(s1):  # unsorted stamps: evo's linear search
+        d = np.abs(s2 - t)
+        k = int(np.argmin(d))
+        if d[k] <= max_diff:
+            idx_1.append(i)
+            idx_2.append(k)
+    return np.asarray(idx_1, dtype=np.int64), np.asarray(idx_2, dtype=np.int64)
+
+
+def read_pose_pair(gt_path: str | os.PathLike[str], est_path: str | os.PathLike[str],
+                   max_diff: float = MAX_DIFF_S) -> PosePair:
+    """Read a ground-truth and an estimate file and pair their poses: two TUM files by stamp (as
+    ``evo_ape``: the stamps of the file with fewer poses, the estimate's when equal, each take
+    the nearest of the other's within ``max_diff`` s), any other two line by line.
+
+    Raises :class:`PoseFileError` for a bad file, no stamp in common, or (line by line) two lengths."""
+    from caelo_graph.io.poses import detect_pose_format, read_poses, read_tum_poses
+
+    if not (math.isfinite(max_diff) and max_diff >= 0):
+        raise PoseFileError(f"--max-diff must be a finite number >= 0, got {max_diff}")
+    gp, ep = Path(gt_path), Path(est_path)
+    if detect_pose_format(gp) == "tum" and detect_pose_format(ep) == "tum":
+        (tg, g), (te, e) = read_tum_poses(gp), read_tum_poses(ep)
+        if len(e) > len(g):
+            ig, ie = associate(tg, te, max_diff)
+        else:
+            ie, ig = associate(te, tg, max_diff)
+        if ig.size == 0:
+            raise PoseFileError(f"{gp} and {ep}: no stamps within {max_diff:g} s of each other "
+                                f"({tg[0]:.3f}-{tg[-1]:.3f} s and {te[0]:.3f}-{te[-1]:.3f} s); "
+                                "a different clock? widen --max-diff")
+        return PosePair(g[ig], e[ie], te[ie], len(g), len(e))
+    g, e = read_poses(gp), read_poses(ep)
+    if g.shape[0] != e.shape[0]:
+        raise PoseFileError(
+            f"{gp} has {g.shape[0]} poses but {ep} has {e.shape[0]}: lengths differ (KITTI files "
+            "pair line by line; TUM files on both sides pair by stamp)"
+        )
+    return PosePair(g, e, None, len(g), len(e))
+
+
 def evaluate_files(
     gt_paths: Sequence[str | os.PathLike[str]] | str | os.PathLike[str],
     est_paths: Sequence[str | os.PathLike[str]] | str | os.PathLike[str],
+    align: str = "se3",
+    max_diff: float = MAX_DIFF_S,
 ) -> Metrics:
-    """Read pose files (KITTI or TUM, detected) pairwise and :func:`evaluate` them, pooled.
+    """Read pose files (KITTI or TUM, detected) pairwise (:func:`read_pose_pair`, by stamp within
+    ``max_diff`` s for two TUM files) and :func:`evaluate` them, pooled, with ``align``.
 
     The readers (:func:`caelo_graph.io.poses.read_poses`) refuse, naming file and line, any pose
     whose rotation block is not a rotation (orthonormal, det +1, to ``se3.check_se3``'s tolerance),
@@ -403,8 +546,8 @@ def evaluate_files(
 
     Raises:
         PoseFileError: an unreadable/malformed file (including a non-rotation or a file that is not
-            UTF-8), different numbers of files, or a GT and an estimate file of different lengths
-            (both files and both lengths are named).
+            UTF-8), different numbers of files, a GT and an estimate KITTI file of different
+            lengths (both files and both lengths are named), or TUM files without a common stamp.
     """
     gps = [gt_paths] if isinstance(gt_paths, str | os.PathLike) else list(gt_paths)
     eps = [est_paths] if isinstance(est_paths, str | os.PathLike) else list(est_paths)
@@ -412,15 +555,5 @@ def evaluate_files(
         raise PoseFileError(f"{len(gps)} ground-truth files but {len(eps)} estimate files")
     if not gps:
         raise PoseFileError("no pose files given")
-    from caelo_graph.io.poses import read_poses
-
-    gts, ests = [], []
-    for gp, ep in zip(gps, eps, strict=True):
-        g, e = read_poses(Path(gp)), read_poses(Path(ep))
-        if g.shape[0] != e.shape[0]:
-            raise PoseFileError(
-                f"{gp} has {g.shape[0]} poses but {ep} has {e.shape[0]}: lengths differ"
-            )
-        gts.append(g)
-        ests.append(e)
-    return evaluate(gts, ests)
+    pairs = [read_pose_pair(gp, ep, max_diff) for gp, ep in zip(gps, eps, strict=True)]
+    return evaluate([p.gt for p in pairs], [p.est for p in pairs], align)

@@ -71,6 +71,10 @@ class StopSignals:
         self._previous.clear()
 
 
+#: The ATE's label for each alignment of :func:`caelo_graph.evaluation.evaluate`.
+ALIGNED = {"se3": "SE3-aligned", "sim3": "Sim3-aligned", "none": "unaligned"}
+
+
 def format_metrics(d: dict) -> str:
     """The metrics of :func:`caelo_graph.evaluation.evaluate` as a short table."""
 
@@ -80,7 +84,9 @@ def format_metrics(d: dict) -> str:
     lines = [
         f"frames {d.get('frames')}, path {f(d.get('path_length_m'), '.1f')} m, devkit segments {d.get('segments')}",
         f"  devkit drift     t_err {f(d.get('t_err_pct'), '.3f')} %   r_err {f(d.get('r_err_deg_per_100m'), '.4f')} deg/100 m",
-        f"  ATE (SE3-aligned) {f(d.get('ate_m'), '.3f')} m    end-point drift {f(d.get('endpoint_drift_pct'), '.3f')} %",
+        f"  ATE ({ALIGNED.get(d.get('alignment') or 'se3', 'SE3-aligned')}) {f(d.get('ate_m'), '.3f')} m"
+        + (f" (scale {d['scale']:.6g})" if d.get("scale") is not None else "")
+        + f"    end-point drift {f(d.get('endpoint_drift_pct'), '.3f')} %",
         f"  consecutive pairs RTE {f(d.get('rte_mean_m'), '.3f')} m   RRE {f(d.get('rre_mean_deg'), '.3f')} deg "
         f"(geodesic {f(d.get('rre_geodesic_mean_deg'), '.3f')})   success {f(d.get('success_pct'), '.1f')} %",
     ]

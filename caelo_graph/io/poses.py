@@ -10,10 +10,12 @@ Both readers skip blank lines and lines starting with ``#``, accept spaces, tabs
 between numbers, accept (and drop) a leading UTF-8 byte-order mark, and raise
 :class:`~caelo_graph.errors.PoseFileError` with a one-line message naming the file and the
 (1-based, physical) line number for: a wrong column count, a non-numeric value, NaN/inf, a zero (or
-unusable) quaternion, a rotation block that is not a rotation (KITTI: ``R^T R != I`` or
-``det R != +1``, to the tolerance of :func:`caelo_graph.se3.check_se3`), an empty file, a
-missing/unreadable file, or a file that is not UTF-8 text. The readers never raise anything else
-for any byte content.
+unusable) quaternion, a rotation block that is not a rotation (KITTI: ``max |R^T R - I|`` over
+:data:`REORTHONORMALISE_MAX` or ``det R <= 0``; blocks off by less than that but more than
+:func:`caelo_graph.se3.check_se3`'s 1e-6 are re-orthonormalised with a warning), an empty file, a
+missing/unreadable file, a file that is not a regular file (``/dev/zero``, a pipe) or is larger
+than :data:`MAX_POSE_FILE_BYTES`, or a file that is not UTF-8 text. The readers never raise
+anything else for any byte content.
 
 Writers write the whole file to a temporary file in the same folder and ``os.replace`` it into
 place, so a failed write leaves nothing half-written. Numbers are written with Python's shortest
@@ -26,6 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import stat
 from pathlib import Path
 from typing import Literal
 
@@ -33,7 +36,7 @@ import numpy as np
 
 from caelo_graph.errors import GeometryError, PoseFileError
 from caelo_graph.io.files import write_text_atomic
-from caelo_graph.se3 import check_se3
+from caelo_graph.se3 import check_se3, project_to_so3
 
 __all__ = [
     "PoseFormat",
@@ -52,6 +55,12 @@ log = logging.getLogger(__name__)
 PoseFormat = Literal["kitti", "tum"]
 _COLUMNS: dict[str, int] = {"kitti": 12, "tum": 8}
 _PathLike = str | os.PathLike[str]
+#: Largest ``max |R^T R - I|`` of a rotation block that a reader projects onto the nearest rotation
+#: (with a warning) instead of refusing: pose files written with 6-7 significant digits are off by
+#: ~1e-6 (a LIO trajectory tried: 1.1e-6), just past :func:`check_se3`'s 1e-6.
+REORTHONORMALISE_MAX = 1e-4
+#: Largest pose file read (bytes): ~250,000 KITTI lines at full precision, 7 h of a 10 Hz drive.
+MAX_POSE_FILE_BYTES = 64 * 2**20
 
 
 # ----------------------------------------------------------------------------------------------
@@ -110,15 +119,36 @@ def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # Reading
 # ----------------------------------------------------------------------------------------------
-def _read_text(path: Path) -> str:
+def _read_bounded(path: Path) -> bytes:
+    """The bytes of a regular file of at most :data:`MAX_POSE_FILE_BYTES`; a device
+    (``/dev/zero``), FIFO, socket or folder is refused before it is opened, and the read stops one
+    byte past the bound (a file that grows while read is refused too)."""
     try:
-        data = path.read_bytes()
+        st = path.stat()
     except FileNotFoundError:
         raise PoseFileError(f"{path}: pose file not found") from None
-    except IsADirectoryError:
-        raise PoseFileError(f"{path}: is a directory, not a pose file") from None
     except OSError as err:
         raise PoseFileError(f"{path}: cannot read pose file ({err.strerror or err})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise PoseFileError(f"{path}: is a directory, not a pose file")
+    if not stat.S_ISREG(st.st_mode):
+        raise PoseFileError(f"{path}: not a regular file (a device, pipe or socket); give a pose file")
+    too_big = (f"{path}: larger than {MAX_POSE_FILE_BYTES // 2**20} MiB, the bound of a pose file "
+               f"(~{MAX_POSE_FILE_BYTES // 250:,} KITTI lines); not a pose file?")
+    if st.st_size > MAX_POSE_FILE_BYTES:
+        raise PoseFileError(too_big)
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_POSE_FILE_BYTES + 1)
+    except OSError as err:
+        raise PoseFileError(f"{path}: cannot read pose file ({err.strerror or err})") from None
+    if len(data) > MAX_POSE_FILE_BYTES:
+        raise PoseFileError(too_big)
+    return data
+
+
+def _read_text(path: Path) -> str:
+    data = _read_bounded(path)
     if data.startswith((b"\xff\xfe", b"\xfe\xff")):
         raise PoseFileError(f"{path}, line 1: not a UTF-8 pose file (UTF-16 byte-order mark; save it as UTF-8)")
     try:
@@ -169,27 +199,41 @@ def _parse(path: Path, fmt: str) -> tuple[np.ndarray, list[int]]:
     return out, [lineno for lineno, _ in rows]
 
 
-def _check_rotations(path: Path, poses: np.ndarray, lines: list[int]) -> None:
-    """Refuse the first pose whose rotation block fails :func:`caelo_graph.se3.check_se3`.
+def _check_rotations(path: Path, poses: np.ndarray, lines: list[int]) -> np.ndarray:
+    """``poses`` with every rotation block a rotation, or the first pose that cannot be one refused.
 
-    The test and its tolerance are ``check_se3``'s (the package's one SE(3) check); the message is
-    its reason, prefixed with the file and line, plus the size of the defect.
+    A block that passes :func:`caelo_graph.se3.check_se3` (the package's one SE(3) check, 1e-6)
+    is kept as written. One off by at most :data:`REORTHONORMALISE_MAX` (``max |R^T R - I|``;
+    files written with 6-7 digits are off by ~1e-6), with ``det R > 0`` and a last row
+    ``[0, 0, 0, 1]``, is replaced by its nearest rotation (:func:`caelo_graph.se3.project_to_so3`,
+    the translation kept), with one warning for the file. Anything else is a
+    :class:`PoseFileError` naming the file, the line and the size of the defect.
     """
     with np.errstate(all="ignore"):  # huge entries overflow R^T R to inf: "not orthonormal"
         try:
             check_se3(poses)
-            return
+            return poses
         except GeometryError:
             pass
+        fixed, worst = poses.copy(), 0.0
         for k, T in enumerate(poses):
             try:
                 check_se3(T, name=f"{path}, line {lines[k]}")
+                continue
             except GeometryError as err:
                 R = T[:3, :3]
                 off = float(np.max(np.abs(R.T @ R - np.eye(3))))
                 det = float(np.linalg.det(R))
-                raise PoseFileError(f"{err} (max |R^T R - I| = {off:.3g}, det = {det:.6g})") from None
-    raise PoseFileError(f"{path}: rotation blocks are not rotations")  # pragma: no cover (per-pose check finds it)
+                last_ok = np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6)
+                if not (off <= REORTHONORMALISE_MAX and det > 0 and last_ok):
+                    raise PoseFileError(f"{err} (max |R^T R - I| = {off:.3g}, det = {det:.6g}; up to "
+                                        f"{REORTHONORMALISE_MAX:g} is re-orthonormalised)") from None
+            fixed[k, :3, :3] = project_to_so3(T[:3, :3])
+            worst = max(worst, off)
+    bad = int(np.count_nonzero(np.any(fixed != poses, axis=(1, 2))))
+    log.warning("%s: %d rotation block(s) off orthonormal by up to %.2g (max |R^T R - I|, <= %g): "
+                "re-orthonormalised to the nearest rotations", path, bad, worst, REORTHONORMALISE_MAX)
+    return fixed
 
 
 def _kitti_from_values(values: np.ndarray) -> np.ndarray:
@@ -212,7 +256,7 @@ def _tum_from_values(
     poses[:, :3, :3] = matrix_from_quaternion(q)
     poses[:, :3, 3] = values[:, 1:4]
     poses[:, 3, 3] = 1.0
-    _check_rotations(path, poses, lines)  # a normalised quaternion always passes; kept as a guard
+    poses = _check_rotations(path, poses, lines)  # a normalised quaternion always passes; kept as a guard
     return values[:, 0].copy(), poses
 
 
@@ -220,16 +264,15 @@ def read_kitti_poses(path: _PathLike) -> np.ndarray:
     """Read a KITTI pose file -> (N, 4, 4) float64, pose i from line i (12 numbers, row-major 3x4).
 
     The frame is whatever the file holds (KITTI ground truth: camera 0 of frame i in camera 0 of
-    frame 0). The rotation blocks are returned as written (not re-orthonormalised), but each must
-    be a rotation (orthonormal, det +1) to the tolerance of :func:`caelo_graph.se3.check_se3`
-    (1e-6; the KITTI ground truth, rounded to ~1e-7, passes).
+    frame 0). The rotation blocks are returned as written when they are rotations (orthonormal,
+    det +1) to the tolerance of :func:`caelo_graph.se3.check_se3` (1e-6; the KITTI ground truth,
+    rounded to ~1e-7, passes); blocks off by up to :data:`REORTHONORMALISE_MAX` are replaced by
+    the nearest rotation with one warning; the rest are refused.
     Raises :class:`PoseFileError` (file and line named) on any malformed content.
     """
     path = Path(path)
     values, lines = _parse(path, "kitti")
-    poses = _kitti_from_values(values)
-    _check_rotations(path, poses, lines)
-    return poses
+    return _check_rotations(path, _kitti_from_values(values), lines)
 
 
 def read_tum_poses(path: _PathLike) -> tuple[np.ndarray, np.ndarray]:
