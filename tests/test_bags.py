@@ -255,3 +255,24 @@ def test_topic_on_a_folder_and_unknown_path_are_one_line_errors(tmp_path: Path, 
     (tmp_path / "notes.txt").write_text("hello")
     one_line_error(capsys, ["odom", str(tmp_path), "--no-progress"], "not a KITTI tree, a bag or a folder")
     one_line_error(capsys, ["odom", str(SAMPLE_ROOT), "--topic", "/x", "--no-progress"], "--topic is for bags")
+
+
+@pytest.mark.parametrize("bad_at", [0, 1])
+def test_a_field_claiming_2_31_values_is_one_unreadable_scan(tmp_path: Path, scans: list, bad_at: int) -> None:
+    """A PointField with count 2^31 - 1 (a dtype numpy cannot even build): the decoder's one-line
+    error, and in the bag an empty scan flagged 'unreadable' between good ones, first or not."""
+    writer = Writer2(tmp_path / "bad", version=9, storage_plugin=StoragePlugin.SQLITE3)
+    with writer:
+        conn = writer.add_connection("/velodyne_points", PC2, typestore=TS2)
+        for k, s in enumerate(scans):
+            msg = cloud_msg(TS2, s.points.astype(np.float32), s.intensity, EPOCH + s.stamp)
+            if k == bad_at:
+                msg.fields[3].count = 2**31 - 1
+                with pytest.raises(DatasetError, match=r"'intensity' \(offset 16, 2147483647 x 4 bytes\) does not fit"):
+                    decode_pointcloud2(roundtrip(msg))
+            writer.write(conn, int(round((EPOCH + s.stamp) * 1e9)), TS2.serialize_cdr(msg, PC2))
+    read = list(BagSequence(tmp_path / "bad"))
+    assert [s.flags for s in read] == [("unreadable",) if k == bad_at else () for k in range(3)]
+    for k in set(range(3)) - {bad_at}:
+        np.testing.assert_array_equal(read[k].points, scans[k].points.astype(np.float32).astype(np.float64))
+    assert read[bad_at].points.shape == (0, 3)

@@ -251,3 +251,60 @@ def test_fuzz_calib_reader(tmp_path: Path, text: str) -> None:
     except DatasetError:
         return
     assert T.shape == (4, 4)
+
+
+# -- a sequence whose times or calibration are wrong is refused when it opens ---------------------------
+def _odom_one_line(tmp_path: Path, root: Path, capsys: pytest.CaptureFixture, words: str) -> None:
+    from caelo_graph import cli
+
+    out = tmp_path / "out"
+    assert cli.main(["odom", str(root / "sequences" / "04"), "--no-progress", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1 and words in err, err
+    assert not out.exists()  # refused before the first frame: nothing computed, nothing written
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-nan"])
+def test_a_non_finite_stamp_is_refused_when_the_sequence_opens(tmp_path: Path, value: str,
+                                                               capsys: pytest.CaptureFixture) -> None:
+    root = make_tree(tmp_path / "kitti")
+    times = root / "sequences" / "04" / "times.txt"
+    lines = times.read_text().split("\n")
+    lines[1] = value
+    times.write_text("\n".join(lines))
+    with pytest.raises(DatasetError, match=r"times\.txt: value 2 \(the stamp of scan 1\) is .*, not a finite time"):
+        KittiSequence(root, "04")
+    _odom_one_line(tmp_path, root, capsys, "not a finite time")
+
+
+@pytest.mark.parametrize("scale", [2.0, 0.5, -1.0])
+def test_a_tr_that_is_not_rigid_is_refused_when_the_sequence_opens(tmp_path: Path, scale: float,
+                                                                   capsys: pytest.CaptureFixture) -> None:
+    """``Tr`` with its rotation block scaled (or mirrored: det -1) is no rigid transform; KITTI's
+    own calibrations (10 digits) and one written to 6 digits still read."""
+    root = make_tree(tmp_path / "kitti")
+    calib = root / "sequences" / "04" / "calib.txt"
+    Tr = read_calib_tr(calib)
+    bad = Tr.copy()
+    bad[:3, :3] *= scale
+    calib.write_text("Tr: " + " ".join(f"{v:.12e}" for v in bad[:3].ravel()) + "\n")
+    with pytest.raises(DatasetError, match=r"calib\.txt: Tr is not a rigid transform"):
+        KittiSequence(root, "04")
+    _odom_one_line(tmp_path, root, capsys, "Tr is not a rigid transform")
+    calib.write_text("Tr: " + " ".join(f"{v:.6f}" for v in Tr[:3].ravel()) + "\n")
+    np.testing.assert_allclose(KittiSequence(root, "04").Tr, Tr, atol=1e-6)
+    np.testing.assert_array_equal(read_calib_tr(SAMPLE_ROOT / "sequences" / "00" / "calib.txt")[3], [0, 0, 0, 1])
+
+
+def test_a_packed_scan_is_decompressed_no_further_than_its_header_claims(tmp_path: Path) -> None:
+    import lzma
+
+    from caelo_graph.io.kitti import MAX_PACKED_POINTS
+
+    f = tmp_path / "000000.xz"
+    f.write_bytes(lzma.compress(b"CGS1" + np.uint32(MAX_PACKED_POINTS + 1).tobytes() + bytes(64)))
+    with pytest.raises(DatasetError, match=r"000000\.xz: not a packed scan \(bad header\)"):
+        read_velodyne(f)
+    f.write_bytes(lzma.compress(b"CGS1" + np.uint32(1).tobytes() + bytes(13 + 1_000_000)))
+    with pytest.raises(DatasetError, match=r"000000\.xz: packed scan is truncated"):
+        read_velodyne(f)

@@ -5,6 +5,7 @@ elements around the vertices), and the fall-back to Open3D for what the fast pat
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -205,3 +206,132 @@ def test_bad_files_are_one_line_errors(tmp_path: Path) -> None:
         read_point_cloud(tmp_path / "missing.ply")
     with pytest.raises(DatasetError, match="not a .pcd or .ply"):
         read_point_cloud(tmp_path / "scan.las")
+
+
+# -- one bad file among good ones; headers that lie about their size --------------------------------
+def _pcd_header(fields: str, sizes: str, counts: str, n: str, data: str = "binary") -> bytes:
+    return pcd_bytes(f"FIELDS {fields}\nSIZE {sizes}\nTYPE F F F\nCOUNT {counts}\nWIDTH {n}\nHEIGHT 1\n"
+                     f"POINTS {n}\nDATA {data}\n", b"")
+
+
+def _bad_files(xyz: np.ndarray) -> dict[str, bytes]:
+    """Files of the sample's points whose header is malformed or claims what the file cannot hold."""
+    body = np.ascontiguousarray(xyz[:100], "<f4").tobytes()
+    buf = io.BytesIO()  # an .npz of the points, named .npy
+    np.savez(buf, points=xyz[:100])
+    ply = "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\n" \
+          "property float z\nend_header\n"
+    return {
+        "empty.npy": b"",
+        "npz.npy": buf.getvalue(),
+        "points1e12.pcd": _pcd_header("x y z", "4 4 4", "1 1 1", "1000000000000") + body,
+        "points-1e12.pcd": _pcd_header("x y z", "4 4 4", "1 1 1", "1e12") + body,
+        "size2.pcd": _pcd_header("x y z", "2 2 2", "1 1 1", "100") + body,
+        "count1e9.pcd": _pcd_header("x y z", "4 4 4", "1000000000 1 1", "100") + body,
+        "vertex-5.ply": ply.format(-5).encode() + body,
+        "vertex1e12.ply": ply.format(1_000_000_000_000).encode() + body,
+    }
+
+
+def _good_file(path: Path, xyz: np.ndarray) -> None:
+    if path.suffix == ".npy":
+        np.save(path, xyz)
+    elif path.suffix == ".pcd":
+        path.write_bytes(_pcd_header("x y z", "4 4 4", "1 1 1", str(len(xyz))) + xyz.astype("<f4").tobytes())
+    else:
+        write_open3d(path, {"xyz": xyz})
+
+
+@pytest.mark.parametrize("bad", list(_bad_files(np.zeros((100, 3), np.float32))))
+def test_one_bad_file_among_good_ones_is_an_unreadable_scan(tmp_path: Path, cloud: dict, bad: str,
+                                                            caplog: pytest.LogCaptureFixture) -> None:
+    """[good, BAD, good]: BAD is a one-line DatasetError of the reader and an empty scan flagged
+    'unreadable' in the sequence; the good scans read in full around it."""
+    from caelo_graph.io.folders import FolderSequence, read_scan_file
+
+    ext = Path(bad).suffix
+    xyz = cloud["xyz"]
+    _good_file(tmp_path / f"000000{ext}", xyz)
+    (tmp_path / f"000001{ext}").write_bytes(_bad_files(xyz)[bad])
+    _good_file(tmp_path / f"000002{ext}", xyz[::-1])
+    with pytest.raises(DatasetError) as err:
+        read_scan_file(tmp_path / f"000001{ext}")
+    assert "\n" not in str(err.value) and f"000001{ext}" in str(err.value)
+    scans = list(FolderSequence(tmp_path))
+    assert [s.flags for s in scans] == [(), ("unreadable",), ()]
+    assert scans[1].points.shape == (0, 3)
+    np.testing.assert_array_equal(scans[0].points, xyz.astype(np.float64))
+    np.testing.assert_array_equal(scans[2].points, xyz[::-1].astype(np.float64))
+    assert "000001" in caplog.text and "unreadable" in caplog.text
+
+
+def test_open3d_path_refuses_a_lying_header_too(tmp_path: Path) -> None:
+    """The Open3D reader (the fallback, and ``fast=False``) checks the header before Open3D sees
+    it; a type Open3D refuses is a one-line error, not Open3D's RuntimeError."""
+    bad = _bad_files(np.zeros((100, 3), np.float32))
+    for name in ("points1e12.pcd", "vertex1e12.ply", "count1e9.pcd"):
+        (tmp_path / name).write_bytes(bad[name])
+        with pytest.raises(DatasetError, match=r"header claims \d+ points"):
+            read_open3d(tmp_path / name)
+        with pytest.raises(DatasetError, match=r"header claims \d+ points"):
+            read_point_cloud(tmp_path / name, fast=False)
+    (tmp_path / "size2.pcd").write_bytes(bad["size2.pcd"])
+    with pytest.raises(DatasetError, match="TYPE F SIZE 2 is not a PCD type"):
+        read_open3d(tmp_path / "size2.pcd")
+
+
+_PEAK_SCRIPT = r"""
+import json, resource, sys
+import numpy as np, open3d  # noqa: F401  (imported before the baseline)
+from caelo_graph.errors import DatasetError
+from caelo_graph.io.pointclouds import read_open3d, read_point_cloud
+
+def vm_bytes():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmSize:"):
+            return int(line.split()[1]) * 1024
+
+# A safety net only: a reader that allocated what the header claims fails here rather than
+# taking the machine's memory; the test's bound on the peak is far below it.
+resource.setrlimit(resource.RLIMIT_AS, (vm_bytes() + (3 << 30), resource.RLIM_INFINITY))
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+out = {}
+for path in sys.argv[1:]:
+    for name, read in (("fast", read_point_cloud), ("open3d", read_open3d)):
+        try:
+            read(path)
+            out[f"{path} {name}"] = "read"
+        except DatasetError as err:
+            out[f"{path} {name}"] = "DatasetError: " + str(err)
+        except BaseException as err:
+            out[f"{path} {name}"] = type(err).__name__
+out["grown_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base
+print(json.dumps(out))
+"""
+
+
+def test_lying_headers_are_refused_without_allocating_them(tmp_path: Path, cloud: dict) -> None:
+    """A 424-byte ascii PCD claiming 500 million points and a 16 kB big-endian PLY claiming a
+    billion vertices (each once cost > 5 GB): refused by both readers, the peak memory of the
+    process grows by < 300 MB."""
+    import json
+    import subprocess
+    import sys
+
+    lines = "".join(f"{x:.3f} {y:.3f} {z:.3f}\n" for x, y, z in cloud["xyz"][:20])
+    pcd = tmp_path / "ascii.pcd"
+    pcd.write_bytes(_pcd_header("x y z", "4 4 4", "1 1 1", "500000000", "ascii") + lines.encode())
+    pcd.write_bytes(pcd.read_bytes()[:424])
+    ply = tmp_path / "big.ply"
+    head = b"ply\nformat binary_big_endian 1.0\nelement vertex 1000000000\nproperty float x\nproperty float y\n" \
+           b"property float z\nend_header\n"
+    ply.write_bytes(head + cloud["xyz"].astype(">f4").tobytes()[: 16_000 - len(head)])
+    assert pcd.stat().st_size == 424 and ply.stat().st_size == 16_000
+    run = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT, str(pcd), str(ply)], capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    for path, n in ((pcd, 500000000), (ply, 1000000000)):
+        for reader in ("fast", "open3d"):
+            assert out[f"{path} {reader}"].startswith(f"DatasetError: {path}: header claims {n} points"), out
+    assert out["grown_kb"] < 300_000, out
