@@ -108,10 +108,13 @@ def test_eval_cli_on_all_zero_and_scaled_matrices_is_an_error_not_ate_zero(
 
 
 def test_reader_tolerance_is_check_se3s(tmp_path: Path) -> None:
-    """The reader accepts exactly what ``se3.check_se3`` (the package's SE(3) check) accepts."""
+    """The reader keeps as written exactly what ``se3.check_se3`` (the package's SE(3) check)
+    accepts, re-orthonormalises up to ``REORTHONORMALISE_MAX`` and refuses the rest."""
+    from caelo_graph.io.poses import REORTHONORMALISE_MAX
+
     rng = np.random.default_rng(0)
     base = np.stack([se3.random_pose(rng) for _ in range(30)])
-    for k, eps in enumerate(np.geomspace(1e-8, 1e-4, 30)):
+    for k, eps in enumerate(np.geomspace(1e-8, 1e-3, 30)):
         base[k, 0, 1] += eps  # one off-diagonal entry nudged: |R^T R - I| ~ eps
     for k, T in enumerate(base):
         f = tmp_path / f"p{k}.txt"
@@ -121,8 +124,13 @@ def test_reader_tolerance_is_check_se3s(tmp_path: Path) -> None:
             ok = True
         except GeometryError:
             ok = False
+        off = np.max(np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)))
         if ok:
             np.testing.assert_array_equal(read_kitti_poses(f)[0], T)
+        elif off <= REORTHONORMALISE_MAX:
+            got = read_kitti_poses(f)[0]
+            se3.check_se3(got, atol=1e-12)
+            np.testing.assert_array_equal(got[:3, 3], T[:3, 3])
         else:
             with pytest.raises(PoseFileError, match=r"line 1: rotation block is not orthonormal"):
                 read_kitti_poses(f)

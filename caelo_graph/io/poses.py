@@ -226,8 +226,8 @@ def _check_rotations(path: Path, poses: np.ndarray, lines: list[int]) -> np.ndar
                 det = float(np.linalg.det(R))
                 last_ok = np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6)
                 if not (off <= REORTHONORMALISE_MAX and det > 0 and last_ok):
-                    raise PoseFileError(f"{err} (max |R^T R - I| = {off:.3g}, det = {det:.6g}; up to "
-                                        f"{REORTHONORMALISE_MAX:g} is re-orthonormalised)") from None
+                    raise PoseFileError(f"{err} (max |R^T R - I| = {off:.3g}, det = {det:.6g}); up to "
+                                        f"{REORTHONORMALISE_MAX:g} with det > 0 is re-orthonormalised") from None
             fixed[k, :3, :3] = project_to_so3(T[:3, :3])
             worst = max(worst, off)
     bad = int(np.count_nonzero(np.any(fixed != poses, axis=(1, 2))))
