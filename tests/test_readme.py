@@ -53,14 +53,48 @@ def test_ci_runs_the_readme_test_command() -> None:
     assert commands[1].strip() in (ROOT / ".ci" / "run").read_text()
 
 
+HASH = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
+SESSION = re.compile(r"\b(this|previous|last) session\b|\btoday\b", flags=re.I)
+
+
+def front_texts() -> dict[str, str]:
+    """The README, the changelog and every page under docs/."""
+    paths = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    return {str(p.relative_to(ROOT)): p.read_text() for p in paths if p.is_file()}
+
+
+def prose(markdown: str) -> str:
+    """The page without its fenced code blocks."""
+    return re.sub(r"^```.*?^```", "", markdown, flags=re.S | re.M)
+
+
+def heading_anchors(markdown: str) -> set[str]:
+    """GitHub's anchors of a page's headings: lower case, punctuation dropped, spaces to hyphens."""
+    heads = re.findall(r"^#+ (.+)$", prose(markdown), flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in heads}
+
+
 def test_readme_is_a_front_page() -> None:
     assert len(README.splitlines()) <= 200
-    hashes = re.findall(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b", README)
-    assert not hashes, f"commit hashes in the README: {hashes}"
-    assert not re.search(r"\b(this|previous|last) session\b|\btoday\b", README, flags=re.I)
 
 
-def test_readme_links_resolve() -> None:
-    for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", README):
-        if not target.startswith("http"):
-            assert (ROOT / target).exists(), f"README links to a missing {target}"
+def test_no_commit_hashes_or_session_talk() -> None:
+    texts = front_texts()
+    assert {"README.md", "CHANGELOG.md", "docs/results.md"} <= set(texts)
+    for name, text in texts.items():
+        assert not HASH.findall(text), f"{name}: commit hashes {HASH.findall(text)}"
+        assert not SESSION.search(text), f"{name}: {SESSION.search(text).group(0)!r}"
+
+
+def test_links_resolve() -> None:
+    """Every relative link of the README and docs/ names a file that exists, and an anchor into a
+    page names one of its headings."""
+    for name, text in front_texts().items():
+        base = (ROOT / name).parent
+        for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)\s]*))?\)", prose(text)):
+            if target.startswith("http"):
+                continue
+            page = (base / target) if target else ROOT / name
+            assert page.exists(), f"{name} links to a missing {target}"
+            if anchor and page.suffix == ".md":
+                assert anchor in heading_anchors(page.read_text()), f"{name}: no heading #{anchor} in {target}"
