@@ -71,7 +71,7 @@ def _with_rotation(line: str, R: np.ndarray) -> str:
     [
         (2.0 * np.eye(3), "rotation block is not orthonormal (max |R^T R - I| = 3,"),
         (np.zeros((3, 3)), "rotation block is not orthonormal (max |R^T R - I| = 1,"),
-        (np.diag([1.0, 1.0, -1.0]), "rotation block has determinant != +1 (max |R^T R - I| = 0, det = -1)"),
+        (np.diag([1.0, 1.0, -1.0]), "rotation block has determinant != +1 (max |R^T R - I| = 0, det = -1"),
     ],
 )
 def test_eval_refuses_non_rotations(tmp_path: Path, R: np.ndarray, words: str) -> None:
