@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -337,3 +339,97 @@ def test_module_detect_with_a_saved_weights_file(model, dev_scans, tmp_path, mon
     assert calls == [("cae2d.pt", "cpu")]
     np.testing.assert_array_equal(c.pixel, a.pixel)
     np.testing.assert_array_equal(d.pixel, a.pixel)
+
+
+# --------------------------------------------------------------------------------------------------
+# ring ids (Scan.ring) and rings of other beam counts
+# --------------------------------------------------------------------------------------------------
+def _laser_ids(points: np.ndarray) -> np.ndarray:
+    """KITTI writes a scan laser by laser, each one turn of increasing azimuth: (N,) int64 laser
+    of each point, counted by the azimuth's wraps from +pi to -pi (64 wraps, 65 runs: laser runs
+    1..63 are whole turns)."""
+    return np.r_[0, np.cumsum(np.diff(np.arctan2(points[:, 1], points[:, 0])) < -np.pi)]
+
+
+def _decimated(scan: Scan, every: int) -> tuple[Scan, ProjectionConfig]:
+    """``scan`` with one laser in ``every`` kept (laser runs 1, 1 + every, ... < 64), their ring ids
+    0..64 / every - 1 in ``Scan.ring``, and a ring of that many beams over the same field of view."""
+    laser = _laser_ids(scan.points)
+    keep = (laser % every == 1) & (laser < 64)
+    beams = 64 // every
+    ring = ((laser[keep] - 1) // every).astype(np.int32)
+    out = Scan(scan.index, scan.stamp, scan.points[keep], scan.intensity[keep], ring=ring)
+    return out, ProjectionConfig(rows=beams + 2, beams=beams, crop_rows=beams)
+
+
+def test_the_detector_projects_with_the_scans_ring_ids_at_both_call_sites(model, dev_scans):
+    """A scan's ring ids reach project_scan from detect / detect_batch and from detect_timed: the
+    keypoints are those of the ring projected with the ids, which differ from eq. 1's rows here
+    (ids that swap the rows of the left half of the scan)."""
+    scan = dev_scans[3]
+    rows = np.clip(pixel_of(scan.points)[0], 0, 63)
+    left = scan.points[:, 1] > 0
+    ids = np.where(left, 63 - rows, rows).astype(np.int32)
+    with_ids = dataclasses.replace(scan, ring=ids)
+    det = Detector(model, use_numba=False)
+    by_ids = det.detect_ring(project_scan(scan.points, ring=ids), scan.points)[0]
+    by_elevation = det.detect_ring(project_scan(scan.points), scan.points)[0]
+    assert not np.array_equal(by_ids.pixel, by_elevation.pixel)  # the ids do change the ring
+    for kps in (det.detect(with_ids)[0], det.detect_batch([with_ids])[0][0], det.detect_timed(with_ids)[0]):
+        np.testing.assert_array_equal(kps.pixel, by_ids.pixel)
+        np.testing.assert_array_equal(kps.xyz, by_ids.xyz)
+
+
+def test_extents_are_the_hdl64e_values_at_64_beams_and_scale_with_the_rows():
+    ext = detection.ring_extents(CFG, 64)
+    assert (ext.border_rows, ext.window_rows, ext.eip_rows) == (CFG.border, CFG.window_half, CFG.eip_half)
+    assert (ext.border_cols, ext.window_cols, ext.eip_cols) == (CFG.border, CFG.window_half, CFG.eip_half)
+    assert detection.ring_extents(CFG) == ext
+    sixteen = detection.ring_extents(CFG, 16)
+    assert (sixteen.border_rows, sixteen.window_rows, sixteen.eip_rows) == (2, 1, 2)
+    assert (sixteen.border_cols, sixteen.window_cols, sixteen.eip_cols) == (8, 1, 7)
+    assert detection.ring_extents(CFG, 32).border_rows == 4
+    assert detection.ring_extents(CFG, 128).window_rows == 2
+    zero = detection.ring_extents(DetectionConfig(border=0, eip_half=0), 16)
+    assert (zero.border_rows, zero.eip_rows) == (0, 0)
+
+
+@pytest.mark.parametrize("every", [2, 4])
+def test_a_beam_decimated_sample_scan_yields_keypoints(every, dev_scans):
+    """The bundled scan with every 2nd / 4th laser kept (32 / 16 beams): the shipped detector
+    finds its full 1,024 keypoints on the 32- or 16-row ring (with the HDL-64E's 8-row border a
+    16-row ring has no row left), all on beam rows, and EIP windows of the scaled row extent."""
+    from caelo_graph.frontend.detection import default_model
+
+    scan, ring = _decimated(dev_scans[5], every)
+    assert set(np.unique(scan.ring)) == set(range(64 // every))
+    kps, eips = Detector(default_model(), projection=ring).detect(scan)
+    assert len(kps) == CFG.max_keypoints
+    ext = detection.ring_extents(CFG, ring.beams)
+    assert ext.border_rows <= kps.pixel[:, 0].min() and kps.pixel[:, 0].max() < ring.beams - ext.border_rows
+    # Each EIP lies within the scaled row extent of its keypoint (2 rows at 16 beams, 4 at 32).
+    img = project_scan(scan.points, ring, ring=scan.ring)
+    row_of = {tuple(scan.points[i]): r for (r, _), i in np.ndenumerate(img.point_index) if i >= 0}
+    eip_rows = np.array([row_of[tuple(x)] for x in eips.xyz])
+    assert len(eips.xyz) > len(kps)
+    assert np.abs(eip_rows - kps.pixel[eips.keypoint, 0]).max() == ext.eip_rows
+
+
+@pytest.mark.shared
+def test_a_real_vlp16_scan_yields_keypoints():
+    """A real VLP-16 frame (16 beams, -15..+15 deg) on the VLP-16 ring: the full 1,024 keypoints
+    (none with the HDL-64E's 8-row border). The scene lies within ~7 m (median range 1.7 m), so
+    the keypoints' minimum range is lowered from KITTI's 10 m to 1 m."""
+    from caelo_graph.frontend.detection import default_model
+    from caelo_graph.io.folders import read_scan_columns
+    from caelo_graph.sensors import sensor_projection
+
+    path = Path(__file__).resolve().parents[2] / "shared/data/real_sensors/nebula_single_frames/vlp16.pcd"
+    if not path.exists():
+        pytest.skip(f"{path} not found (../shared absent)")
+    points, ring = read_scan_columns(path)
+    scan = Scan(0, 0.0, np.asarray(points[:, :3], dtype=np.float64), np.zeros(len(points), np.float32),
+                ring=None if ring is None else np.asarray(ring, np.int32))
+    cfg = DetectionConfig(min_range_m=1.0)
+    kps, _ = Detector(default_model(), cfg, sensor_projection("VLP-16")).detect(scan)
+    assert len(kps) == cfg.max_keypoints
