@@ -127,7 +127,7 @@ def test_two_workers_learn_and_a_resumed_run_continues(tree: Path, local_ray, tm
     args = ["train", "cae2d", "--kitti-root", str(tree), "--seqs", "00", "02", "--ray", "--workers", "2",
             "--batch-size", "2", "--lr", "3e-3", "--out", str(out), "--no-progress"]
     assert main([*args, "--epochs", "2"]) == 0
-    first = torch.load(out / "checkpoint.pt", weights_only=False)
+    first = torch.load(out / "checkpoint.pt", weights_only=True)
     # 12 scans, 6 a worker, 2 a step: 3 steps an epoch; the loss is the mean over both workers.
     assert first["epoch"] == 2 and first["step"] == 6 and first["identity"]["workers"] == 2
     assert first["epoch_losses"][1] < first["epoch_losses"][0]
@@ -138,7 +138,7 @@ def test_two_workers_learn_and_a_resumed_run_continues(tree: Path, local_ray, tm
 
     assert main([*args, "--epochs", "3"]) == 2  # a checkpoint is there: --resume or another folder
     assert main([*args, "--epochs", "3", "--resume"]) == 0
-    more = torch.load(out / "checkpoint.pt", weights_only=False)
+    more = torch.load(out / "checkpoint.pt", weights_only=True)
     assert more["epoch"] == 3 and more["step"] == 9
     assert more["step_losses"][:6] == first["step_losses"] and more["epoch_losses"][:2] == first["epoch_losses"]
     assert more["epoch_losses"][2] < first["epoch_losses"][0]

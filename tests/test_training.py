@@ -101,7 +101,7 @@ def test_resume_after_a_kill_mid_epoch_equals_an_uninterrupted_run(small_crops, 
 
     with pytest.raises(KeyboardInterrupt):  # killed at step 7, after the checkpoint of step 6
         T.fit_cae2d(crops, masks, tmp_path / "part", hooks=Recorder(stop_at=7), **kw)
-    ck = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)
+    ck = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)
     assert ck["step"] == 6 and ck["epoch"] == 1 and ck["step_in_epoch"] == 2 and len(ck["step_losses"]) == 6
 
     hooks = Recorder()

@@ -240,7 +240,6 @@ def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -
     Exit code 1 when any sequence failed (each failure is in the summary with its error)."""
     from caelo_graph.runs import batch
     from caelo_graph.errors import ConfigError
-    from caelo_graph.io.results import ResultsFolder
 
     if getattr(args, "path", None):
         raise ConfigError("several sequences come from --kitti-root/--seq, not PATH")
@@ -250,48 +249,51 @@ def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -
         raise ConfigError(f"--seq names a sequence twice: {' '.join(seqs)}")
     sets = [*(args.set or []), *backend_sets(args)]
     load_config(getattr(args, "config", None), sets)  # every value checked before anything runs
-    root = ResultsFolder.open(args.out, "batch", overwrite=args.overwrite or args.resume)
-    tasks, skipped = [], []
-    for s in seqs:
-        out = root.path / s
-        if args.resume and batch.is_complete(out):
-            skipped.append(s)
-            continue
-        tasks.append(batch.SequenceTask(s, str(out), args.kitti_root, args.frames, getattr(args, "config", None),
-                                        tuple(sets), overwrite=True))
+    root = batch.open_batch_root(args.out, args.overwrite, args.resume,
+                                 {"sequences": seqs, "command": command_line()})
+    # A Ray worker runs in another folder: the data and the config go to it as absolute paths.
+    kitti_root = str(Path(args.kitti_root).expanduser().resolve()) if args.kitti_root else None
+    config = getattr(args, "config", None)
+    config = str(Path(config).resolve()) if config and Path(config).is_file() else config
+    every = [batch.SequenceTask(s, str(root.path / s), kitti_root, args.frames, config, tuple(sets), overwrite=True)
+             for s in seqs]
+
+    def note(message: str) -> None:
+        print(f"caelo-graph odom: {message}", file=sys.stderr)
+
+    try:
+        tasks, skipped = batch.resume_plan(every, args.resume, note)
+    except BaseException:
+        batch.abandon_marked(root)
+        raise
     if skipped:
-        print(f"caelo-graph odom: --resume: skipped {len(skipped)} complete sequence(s): {' '.join(skipped)}",
-              file=sys.stderr)
-    mode = f"Ray ({args.ray})" if args.ray else "one after another"
-    print(f"caelo-graph odom: {len(tasks)} sequence(s), {mode} -> {root.path}", file=sys.stderr)
+        note(f"--resume: skipped {len(skipped)} complete sequence(s): {' '.join(t.seq for t in skipped)}")
+    note(f"{len(tasks)} sequence(s), {f'Ray ({args.ray})' if args.ray else 'one after another'} -> {root.path}")
     bar = bar_cls(len(tasks), "sequences", "seq", not args.no_progress)
-    frames_bar = bar_cls(None, "frames", "frame", not args.no_progress and not args.ray)
+    frames_bar = bar_cls(None, "frames", "frame", not args.no_progress)
 
     def on_done(r: batch.TaskResult) -> None:
         bar.update(1, last=f"{r.seq} {'ok' if r.ok else 'failed'}")
         if not r.ok:
-            print(f"caelo-graph odom: sequence {r.seq} failed: {r.error}", file=sys.stderr)
+            note(f"sequence {r.seq} failed: {r.error}")
 
     try:
         with StopSignals() as stop:
             results = batch.run_batch(tasks, args.ray, on_frame=lambda s, i, st: frames_bar.update(1, seq=s),
                                       on_done=on_done, should_stop=lambda: stop.requested)
     except BaseException:
-        root.abandon()
+        batch.abandon_marked(root)
         raise
     finally:
         bar.close()
         frames_bar.close()
-    done = [batch.TaskResult(s, True, str(root.path / s), _read_metrics(root.path / s)) for s in skipped]
+    done = [batch.TaskResult(t.seq, True, t.out, _read_metrics(Path(t.out))) for t in skipped]
     everything = sorted(done + results, key=lambda r: seqs.index(r.seq))
-    all_tasks = {t.seq: t for t in tasks}
-    for s in skipped:
-        all_tasks[s] = batch.SequenceTask(s, str(root.path / s), args.kitti_root, args.frames,
-                                          getattr(args, "config", None), tuple(sets))
-    ordered_tasks = [all_tasks[r.seq] for r in everything]
-    summary = batch.pooled_summary(everything, batch.written_trajectories(ordered_tasks, everything))
+    by_seq = {t.seq: t for t in every}
+    summary = batch.pooled_summary(everything, batch.written_trajectories([by_seq[r.seq] for r in everything],
+                                                                          everything))
     batch.write_summary(root.staging(), summary)
-    root.commit("complete", {"sequences": seqs, "command": command_line()})
+    root.commit("interrupted" if stop.requested else "complete", {"sequences": seqs, "command": command_line()})
     pooled = summary["pooled"]
     print(f"{len(summary['sequences'])} sequence(s) done, {len(summary['failed'])} failed")
     if pooled.get("segments"):

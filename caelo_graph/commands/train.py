@@ -71,15 +71,61 @@ class _TrainBar:
             self.bar.close()
 
 
+def training_files(net: str) -> list[str]:
+    """The files a training run of ``net`` writes into its folder."""
+    from caelo_graph.train.local import CHECKPOINT_NAME
+
+    return [CHECKPOINT_NAME, f"{net}.pt", f"loss_{net}.png"]
+
+
+def training_inputs(seqs: list[Sequence], extra: list[str | None]) -> list[Path]:
+    """What a training run reads: every sequence's files and scan folder, the weights, the config."""
+    from caelo_graph.runs.outputs import sequence_inputs
+
+    inputs = [p for s in seqs for p in sequence_inputs(s)]
+    inputs += sorted({Path(f).parent for s in seqs for f in (getattr(s, "files", None) or [])[:1]})
+    return inputs + [Path(e) for e in extra if e]
+
+
+def open_training_folder(args: argparse.Namespace, out: Path, inputs: list[Path]) -> Any:
+    """``--out`` under the results-folder rules (:class:`caelo_graph.io.results.ResultsFolder`): a
+    new or empty folder, or an earlier training run with ``--resume`` (continue it) or
+    ``--overwrite`` (start afresh; only the files training writes are replaced), never one holding
+    files caelo-graph did not write, nor an input's folder. Marked at once, so a run killed
+    outright can be resumed."""
+    from caelo_graph.io.results import ResultsFolder, read_marker
+    from caelo_graph.runs.batch import mark_folder
+    from caelo_graph.train.local import CHECKPOINT_NAME, read_checkpoint
+
+    if read_marker(out) is not None and not (args.resume or args.overwrite):
+        raise OutputError(f"--out {out}: holds an earlier training run; pass --resume to continue it, --overwrite "
+                          "to start afresh, or give another folder")
+    folder = ResultsFolder.open(out, f"train_{args.net}", inputs, overwrite=args.resume or args.overwrite)
+    ours = {n for net in ("cae2d", "cae3d") for n in training_files(net)}
+    earlier = [f for f in (folder.previous or {}).get("files", []) if f in ours]
+    files = sorted(set(earlier) | set(training_files(args.net)))
+    try:
+        if args.resume:  # refused here, before anything is written or read
+            read_checkpoint(folder.path / CHECKPOINT_NAME)
+        mark_folder(folder.path, "interrupted", files, {"net": args.net, "command": command_line()})
+    except BaseException:
+        folder.abandon()
+        raise
+    return folder, files
+
+
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
-    from caelo_graph.train import local as training
     from caelo_graph.config import check_device
-    from caelo_graph.models.loading import load_cae2d
+    from caelo_graph.models.loading import resolve_weights
+    from caelo_graph.runs.batch import abandon_marked, mark_folder
 
     cfg = config_from_args(args)
     ray_address = getattr(args, "ray", None)
     if ray_address is None and (getattr(args, "workers", None) or getattr(args, "cpus_per_worker", None)):
         raise ConfigError("--workers and --cpus-per-worker need --ray")
+    if args.resume and getattr(args, "overwrite", False):
+        raise ConfigError("--resume continues the run in --out, --overwrite starts it afresh: give one")
+    args.overwrite = getattr(args, "overwrite", False)
     if ray_address is not None:
         args.workers, args.cpus_per_worker = args.workers or 1, args.cpus_per_worker or 1
         # The GPUs are the workers', which this machine need not have: checked against the cluster.
@@ -89,36 +135,49 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     else:
         device = check_device(args.device, "--device")
     out = Path(args.out or Path("runs") / args.net)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"--out {out}: is a file, not a folder")
-    if (out / training.CHECKPOINT_NAME).exists() and not args.resume:
-        raise OutputError(f"--out {out}: holds a training checkpoint; pass --resume to continue it, or give another folder")
     scans, data = training_scans(args.kitti_root, args.seqs, cfg)
+    weights = str(resolve_weights(args.cae2d)) if args.net == "cae3d" else None
+    folder, files = open_training_folder(args, out, training_inputs(scans.seqs, [weights, getattr(args, "config", None)]))
+    out = folder.path
+    try:
+        res = _train(args, bar_cls, cfg, scans, data, out, device, weights)
+    except BaseException:
+        abandon_marked(folder)
+        raise
+    mark_folder(out, "complete", [f for f in files if (out / f).is_file()],
+                {"net": args.net, "command": command_line(), "steps": res.steps})
+    folder.close()
+    print(f"{args.net}: {res.epochs} epochs, {res.steps} steps, {res.samples} samples, final loss {res.final_loss:.5g}, "
+          f"{res.seconds_per_step:.3g} s/step")
+    print(f"weights: {res.weights}\ncheckpoint: {res.checkpoint}\nloss curve: {res.curve}")
+    return 0
+
+
+def _train(args: argparse.Namespace, bar_cls: Any, cfg: PipelineConfig, scans: _ConcatScans, data: str,
+           out: Path, device: str, weights: str | None) -> Any:
+    """One training run into ``out`` (already opened and marked), in one process or on Ray."""
+    from caelo_graph.models.loading import load_cae2d
+    from caelo_graph.train import local as training
+
     hooks = _TrainBar(bar_cls, not args.no_progress)
     kw: dict[str, Any] = dict(epochs=args.epochs, lr=args.lr, seed=args.seed, device=device,
                               resume=args.resume, hooks=hooks, data=data, command=command_line())
     if args.batch_size is not None:
         kw["batch_size"] = args.batch_size
     try:
-        if ray_address is not None:
+        if args.ray is not None:
             from caelo_graph.train.ray import train_on_ray
 
-            print(f"caelo-graph train {args.net}: Ray ({ray_address}), {args.workers} worker(s) x "
+            print(f"caelo-graph train {args.net}: Ray ({args.ray}), {args.workers} worker(s) x "
                   f"{args.cpus_per_worker} CPU, device {device}, {data} -> {out}", file=sys.stderr)
-            res = train_on_ray(args.net, scans.seqs, out, address=ray_address, workers=args.workers,
-                               cpus_per_worker=args.cpus_per_worker, progress=not args.no_progress,
-                               cae2d=load_cae2d(args.cae2d, "cpu") if args.net == "cae3d" else None,
-                               detection=cfg.detection, description=cfg.description,
-                               projection=cfg.projection, **kw)
-        elif args.net == "cae2d":
-            res = training.train_cae2d(scans, out, projection=cfg.projection, **kw)
-        else:
-            res = training.train_cae3d(scans, load_cae2d(args.cae2d, device), out,
-                                       detection=cfg.detection, description=cfg.description,
-                                       projection=cfg.projection, **kw)
+            return train_on_ray(args.net, scans.seqs, out, address=args.ray, workers=args.workers,
+                                cpus_per_worker=args.cpus_per_worker, progress=not args.no_progress,
+                                cae2d=load_cae2d(weights, "cpu") if args.net == "cae3d" else None,
+                                detection=cfg.detection, description=cfg.description,
+                                projection=cfg.projection, **kw)
+        if args.net == "cae2d":
+            return training.train_cae2d(scans, out, projection=cfg.projection, **kw)
+        return training.train_cae3d(scans, load_cae2d(weights, device), out, detection=cfg.detection,
+                                    description=cfg.description, projection=cfg.projection, **kw)
     finally:
         hooks.close()
-    print(f"{args.net}: {res.epochs} epochs, {res.steps} steps, {res.samples} samples, final loss {res.final_loss:.5g}, "
-          f"{res.seconds_per_step:.3g} s/step")
-    print(f"weights: {res.weights}\ncheckpoint: {res.checkpoint}\nloss curve: {res.curve}")
-    return 0

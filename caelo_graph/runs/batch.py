@@ -1,45 +1,45 @@
 """Several sequences in one run, one after another or as Ray tasks, and their pooled summary.
 
 Each sequence is one task (:func:`run_sequence_task`): open it, run the odometry, write its usual
-results folder ``OUT/SS/`` (:mod:`caelo_graph.io.results`). The tasks are independent and
-deterministic, so a sequence's poses are those of its own single run, whichever way it ran. A
-failing sequence is recorded with its one-line error; the others complete.
+results folder ``OUT/SS/`` (:mod:`caelo_graph.io.results`) with, in its ``metrics.json``, the
+task's identity (:func:`task_identity`: the resolved config, the weights' SHA-256, the frames and
+the data). The tasks are independent and deterministic, so a sequence's poses are those of its own
+single run, whichever way it ran. A failing sequence is recorded with its one-line error; the
+others complete. ``OUT`` is marked as caelo-graph's when it is opened (:func:`open_batch_root`),
+so a batch killed outright is finished by ``--resume``, which skips a sequence only when its
+folder is complete for the same identity (:func:`resume_plan`).
 
-``OUT/summary.json`` (:func:`pooled_summary`):
+``OUT/summary.json`` (:func:`pooled_summary`): ``sequences`` (each ``metrics.json``), ``pooled``
+(the KITTI devkit drift pooled over all segments of all sequences, ATE and RTE per sequence and
+their means) and ``failed`` (each sequence that failed, with its one-line error).
 
-- ``sequences``: per sequence, the figures of its ``metrics.json``;
-- ``pooled``: the KITTI devkit drift pooled over all segments of all sequences (as the leaderboard
-  does), ATE and RTE per sequence and their means;
-- ``failed``: every sequence that failed, with its one-line error.
-
-Ray (``pip install caelo-graph[ray]``) is imported only when ``ray_address`` is not None: a local
-Ray sized to the machine (``"local"``) or a cluster (``"auto"`` or ``"ray://host:port"``). Each task
-asks for ``cpus_per_task`` CPUs, so on a 2-core machine the tasks run one at a time, as serially.
-:func:`start_ray` and :func:`ray_map` are shared with ``match --seqs --ray``
-(:mod:`caelo_graph.commands.match`) and ``train --ray`` (:mod:`caelo_graph.train.ray`).
+Ray (``pip install caelo-graph[ray]``) is imported only when ``ray_address`` is not None
+(:mod:`caelo_graph.runs.ray_session`: a local Ray on the loopback interface, or a cluster). Each
+task asks for ``cpus_per_task`` CPUs, so on a 2-core machine the tasks run one at a time. A stop
+reaches the running tasks, which write their frames done as a serial run does.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
-from caelo_graph.errors import CaeloError, ConfigError
+from caelo_graph.errors import CaeloError
 from caelo_graph.io.files import write_text_atomic
-from caelo_graph.io.results import read_marker
+from caelo_graph.io.results import LOCK, MARKER, ResultsFolder, read_marker
+from caelo_graph.runs.ray_session import NOT_RUN, TaskLink, ray_map, start_ray  # noqa: F401 - shared names
 
 log = logging.getLogger(__name__)
 
 SUMMARY = "summary.json"
-NOT_RUN = "not run: the batch was stopped"
-R = TypeVar("R")
+IDENTITY_KEY = "batch_task"  # metrics.json: what the sequence was run with
 
 
 @dataclass(frozen=True)
@@ -64,10 +64,112 @@ class TaskResult:
     error: str = ""
 
 
-def is_complete(folder: Path) -> bool:
-    """Whether ``folder`` holds a complete caelo-graph result (for ``--resume``)."""
+def task_identity(task: SequenceTask) -> dict[str, Any]:
+    """What a sequence's result depends on: the data (root, sequence, frames as a slice), the
+    resolved config (weights as absolute paths) and the weights' SHA-256; JSON types only."""
+    from caelo_graph.config import config_to_dict, load_config
+    from caelo_graph.io.datasets import parse_frames
+    from caelo_graph.io.kitti import resolve_root
+    from caelo_graph.runs.outputs import resolved_weights
+
+    cfg = load_config(task.config, list(task.sets))
+    out_cfg, weights = resolved_weights(cfg)
+    frames = parse_frames(task.frames)
+    identity = {
+        "sequence": task.seq,
+        "kitti_root": str(resolve_root(task.kitti_root, cfg.data.kitti_root).resolve()),
+        "frames": None if frames is None else [frames.start, frames.stop, frames.step],
+        "config": config_to_dict(out_cfg),
+        "weights": {k: v.get("sha256") for k, v in weights.items()},
+    }
+    return json.loads(json.dumps(identity))
+
+
+def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """The dotted keys where two JSON values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b), key=str):
+            out += _differences(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def resume_state(folder: Path, identity: dict[str, Any] | None = None) -> tuple[str, str]:
+    """``(state, reason)`` of a sequence folder for ``--resume``: ``complete`` (a complete result,
+    of ``identity`` when given), ``other`` (complete, but for other settings: reason names them),
+    ``unfinished`` (interrupted, killed, or no result yet)."""
     marker = read_marker(folder)
-    return bool(marker) and marker.get("state") == "complete" and (folder / "metrics.json").is_file()
+    if not marker or marker.get("state") != "complete":
+        why = "interrupted" if marker else "no complete result"
+        return "unfinished", why
+    try:
+        metrics = json.loads((Path(folder) / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return "unfinished", "no readable metrics.json"
+    if identity is None:
+        return "complete", ""
+    diff = _differences(metrics.get(IDENTITY_KEY), identity)
+    if diff:
+        shown = ", ".join(diff[:3]) + (f" and {len(diff) - 3} more" if len(diff) > 3 else "")
+        return "other", f"it ran with other settings ({shown})"
+    return "complete", ""
+
+
+def is_complete(folder: Path, identity: dict[str, Any] | None = None) -> bool:
+    """Whether ``folder`` holds a complete caelo-graph result (of ``identity`` when given)."""
+    return resume_state(folder, identity)[0] == "complete"
+
+
+def resume_plan(tasks: list[SequenceTask], resume: bool,
+                note: Callable[[str], None] = lambda m: None) -> tuple[list[SequenceTask], list[SequenceTask]]:
+    """``(to_run, skipped)``: with ``resume``, a task whose folder is complete for its identity is
+    skipped; one complete for other settings is run again, and ``note`` says why."""
+    if not resume:
+        return list(tasks), []
+    run, skipped = [], []
+    for t in tasks:
+        state, why = resume_state(Path(t.out), task_identity(t))
+        if state == "complete":
+            skipped.append(t)
+            continue
+        if state == "other":
+            note(f"--resume: sequence {t.seq} runs again: {why}")
+        run.append(t)
+    return run, skipped
+
+
+def mark_folder(folder: Path, state: str, files: list[str], info: dict[str, Any] | None = None) -> None:
+    """Write ``folder``'s marker (:data:`caelo_graph.io.results.MARKER`, the format that
+    :meth:`ResultsFolder.commit` writes) before anything else is written there, so a run killed
+    outright leaves a folder that caelo-graph knows as its own."""
+    marker = {"tool": "caelo-graph", "state": state, "files": sorted(files),
+              "written": datetime.now().isoformat(timespec="seconds"), **(info or {})}
+    write_text_atomic(Path(folder) / MARKER, json.dumps(marker, indent=2) + "\n")
+
+
+def open_batch_root(out: Any, overwrite: bool, resume: bool, info: dict[str, Any]) -> ResultsFolder:
+    """The batch's ``--out``, opened by :meth:`ResultsFolder.open` (a new or empty folder, or an
+    earlier batch with ``--resume`` or ``--overwrite``) and marked at once as an unfinished batch
+    (the summary is its only file; the sequence folders carry their own markers)."""
+    root = ResultsFolder.open(out, "batch", overwrite=overwrite or resume)
+    try:
+        files = [f for f in (root.previous or {}).get("files", []) if f == SUMMARY]
+        mark_folder(root.path, "interrupted", files, info)
+    except BaseException:
+        root.abandon()
+        raise
+    return root
+
+
+def abandon_marked(folder: ResultsFolder) -> None:
+    """The run ended before it wrote anything: a folder it made and left holding only the marker
+    of :func:`mark_folder` is removed; anything else stays, marked, for ``--resume``."""
+    if folder.created and folder.path.is_dir():
+        rest = [e for e in folder.path.iterdir() if e.name not in (MARKER, LOCK)]
+        if not rest:
+            (folder.path / MARKER).unlink(missing_ok=True)
+    folder.abandon()
 
 
 def run_sequence_task(
@@ -75,83 +177,34 @@ def run_sequence_task(
     on_frame: Callable[[int, dict[str, Any]], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
 ) -> TaskResult:
-    """Run one sequence into ``task.out``; a :class:`CaeloError` becomes a failed result, a stop
-    request an interrupted one (its frames so far are written, as a single run does)."""
+    """Run one sequence into ``task.out``; an error (a :class:`CaeloError` or not) becomes a failed
+    result with its one-line message, a stop request an interrupted one (its frames so far are
+    written, as a single run does)."""
     from caelo_graph.config import load_config
     from caelo_graph.io.datasets import open_sequence, parse_frames
     from caelo_graph.runs.outputs import run_to_folder
 
     try:
+        identity = task_identity(task)
         cfg = load_config(task.config, list(task.sets))
         seq = open_sequence(task.seq, cfg, task.kitti_root, parse_frames(task.frames))
         run = run_to_folder(seq, cfg, Path(task.out), overwrite=task.overwrite, config_file=task.config,
-                            on_frame=on_frame, should_stop=should_stop)
+                            info={IDENTITY_KEY: identity}, on_frame=on_frame, should_stop=should_stop)
     except CaeloError as err:
         return TaskResult(task.seq, False, task.out, error=str(err))
+    except Exception as err:  # noqa: BLE001 - an unexpected error fails this sequence only
+        first = (str(err).splitlines() or [""])[0]
+        log.debug("sequence %s", task.seq, exc_info=True)
+        return TaskResult(task.seq, False, task.out, error=f"{type(err).__name__}: {first}")
     if run.interrupted:
-        return TaskResult(task.seq, False, task.out, run.metrics, error="interrupted: the frames done so far are written")
+        return TaskResult(task.seq, False, task.out, run.metrics,
+                          error=f"interrupted: the {len(run.result.poses)} frames done are written to {task.out}")
     return TaskResult(task.seq, True, task.out, run.metrics)
 
 
-def start_ray(address: str) -> Any:
-    """The ``ray`` module, connected: a local Ray sized to the machine (``"local"``) or the cluster
-    at ``address`` (``"auto"``, ``"ray://host:10001"``); an already connected session is reused.
-    A one-line :class:`ConfigError` when Ray is not installed."""
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("--ray needs Ray: pip install 'caelo-graph[ray]' (or pip install 'ray[data,train]>=2.9')") from None
-    if not ray.is_initialized():
-        kw: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
-        if address == "local":
-            ray.init(num_cpus=os.cpu_count() or 1, **kw)
-        else:
-            ray.init(address=address, **kw)
-    return ray
-
-
-_ray_module = start_ray  # the earlier name
-
-
-def ray_map(
-    fn: Callable[[Any], R],
-    tasks: list[Any],
-    ray_address: str,
-    failed: Callable[[Any, str], R],
-    cpus_per_task: int = 2,
-    on_done: Callable[[R], None] | None = None,
-    should_stop: Callable[[], bool] = lambda: False,
-) -> list[R]:
-    """``fn(task)`` for every task as one Ray task each; the results in task order.
-
-    A task whose worker raised (a crash, not a result that says it failed) gives ``failed(task,
-    one-line error)``; ``on_done`` is called as each ends, in completion order. Once
-    ``should_stop()`` is true the tasks still running are cancelled and give ``failed(task, "not
-    run: the batch was stopped")``. Each task asks for ``cpus_per_task`` CPUs (at most the machine's).
-    """
-    ray = start_ray(ray_address)
-    remote = ray.remote(num_cpus=min(cpus_per_task, os.cpu_count() or 1))(fn)
-    refs = {remote.remote(t): k for k, t in enumerate(tasks)}
-    out: list[Any] = [None] * len(tasks)
-    pending = list(refs)
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
-        if should_stop():
-            for ref in pending:
-                ray.cancel(ref)
-                k = refs[ref]
-                out[k] = failed(tasks[k], NOT_RUN)
-            pending = []
-        for ref in done:
-            k = refs[ref]
-            try:
-                r = ray.get(ref)
-            except Exception as err:  # noqa: BLE001 - a worker crash fails that task only
-                r = failed(tasks[k], f"{type(err).__name__}: {(str(err).splitlines() or [''])[0]}")
-            out[k] = r
-            if on_done:
-                on_done(r)
-    return [r for r in out if r is not None]
+def sequence_task_on_ray(task: SequenceTask, link: TaskLink) -> TaskResult:
+    """:func:`run_sequence_task` in a Ray worker: its frames go to the driver, its stop comes from it."""
+    return run_sequence_task(task, lambda index, state: link.frame(index), link.should_stop)
 
 
 def run_batch(
@@ -162,11 +215,12 @@ def run_batch(
     on_done: Callable[[TaskResult], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
 ) -> list[TaskResult]:
-    """Run ``tasks`` serially (``ray_address`` None) or as Ray tasks; results in task order.
+    """Run ``tasks`` serially (``ray_address`` None) or as Ray tasks; one result per task, in order.
 
-    ``on_frame(seq, index, info)`` is called per frame in the serial path; ``on_done`` when a
-    sequence ends, in completion order. Once ``should_stop()`` is true, the running sequence
-    writes its frames so far (serial) and the sequences not started are reported as not run.
+    ``on_frame(seq, index, info)`` is called per frame (under Ray with an empty ``info``, as the
+    driver learns of it); ``on_done`` when a sequence ends, in completion order. Once
+    ``should_stop()`` is true, every running sequence writes its frames so far and those not
+    started are reported as not run.
     """
     if ray_address is None:
         results = []
@@ -180,8 +234,10 @@ def run_batch(
             if on_done:
                 on_done(r)
         return results
-    return ray_map(run_sequence_task, tasks, ray_address, lambda t, err: TaskResult(t.seq, False, t.out, error=err),
-                   cpus_per_task, on_done, should_stop)
+    frames = (lambda t, i: on_frame(t.seq, i, {})) if on_frame else None
+    return ray_map(sequence_task_on_ray, tasks, ray_address,
+                   lambda t, err: TaskResult(t.seq, False, t.out, error=err),
+                   cpus_per_task, on_done, should_stop, on_frame=frames, linked=True)
 
 
 def pooled_summary(results: list[TaskResult], sequences: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, Any]:

@@ -357,15 +357,32 @@ def checkpoint_identity(kind: Kind, samples: int, batch_size: int, seed: int, wo
     return identity
 
 
+CHECKPOINT_KEYS = ("identity", "model", "optimizer", "epoch", "step_in_epoch", "step", "step_losses",
+                   "epoch_losses", "torch_rng")
+
+
 def read_checkpoint(path: Path) -> dict[str, Any] | None:
-    """The checkpoint at ``path`` (None when there is none); a one-line error when it is unreadable."""
+    """The checkpoint at ``path`` (None when there is none), read with ``torch.load(weights_only=True)``:
+    tensors, numbers, strings and their dicts, lists and tuples only, so a file whose pickle names
+    anything else (a function to call, a class to build) is refused unread, in one line, and so is
+    one without the keys :func:`_fit` writes."""
+    import pickle
+
     path = Path(path)
     if not path.is_file():
         return None
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:
-        raise DatasetError(f"{path}: unreadable checkpoint ({type(err).__name__})") from err
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise DatasetError(f"{path}: refused: this checkpoint needs more than tensors, numbers and lists to load "
+                           "(its pickle would build objects or call functions); remove it or give another "
+                           "--out") from None
+    except Exception as err:  # noqa: BLE001 - a truncated or foreign file: one line
+        raise DatasetError(f"{path}: unreadable checkpoint ({type(err).__name__})") from None
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(ck, dict) or k not in ck]
+    if missing:
+        raise DatasetError(f"{path}: not a caelo-graph training checkpoint (no {', '.join(missing)})")
+    return ck
 
 
 def shuffle_seed(seed: int, epoch: int, rank: int = 0) -> list[int]:

@@ -300,7 +300,8 @@ def train_on_ray(
     workers; the arguments and the files written are those of :func:`caelo_graph.train.local.train_cae2d`
     / ``train_cae3d`` (``batch_size``: per worker). ``cae2d``: the trained 2D CAE (cae3d only).
     ``device``: ``cpu``, ``cuda`` (one GPU per worker) or ``auto`` (cuda where the cluster has a GPU
-    for every worker). See the module docstring."""
+    for every worker). A local Ray started here is shut down at the end, however it ends
+    (:func:`caelo_graph.runs.ray_session.ray_session`). See the module docstring."""
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     if cpus_per_worker < 1:
@@ -313,73 +314,109 @@ def train_on_ray(
     batch_size = batch_size or _default(fit, "batch_size")
     checkpoint_every = checkpoint_every or _default(fit, "checkpoint_every")
     out_dir = Path(out_dir).expanduser().resolve()  # a worker runs in another folder
+    items = scan_items(sequences)
+    if not items:
+        raise DatasetError("training set is empty: no scans given")
+    ckpt = training.read_checkpoint(out_dir / training.CHECKPOINT_NAME) if resume else None
 
-    from caelo_graph.runs.batch import start_ray
+    from caelo_graph.runs.ray_session import ray_session
 
-    ray = start_ray(address)
+    with ray_session(address) as ray:
+        ray_data = _ray_data(progress)
+        use_gpu = _use_gpu(ray, device, workers, cpus_per_worker)
+        t0 = time.perf_counter()
+        ds, extra = _training_set(ray_data, kind, items, cae2d, patches_per_scan, seed, detection, description,
+                                  projection)
+        samples = ds.count()
+        if kind == "cae3d":
+            occupied = int(ds.sum("occupied"))
+            size = description.patch_size
+            if pos_weight == "auto":
+                pos_weight = training.pos_weight_from_counts(samples, occupied, size)
+            extra["occupied_fraction"] = occupied / max(1, samples * size**3)
+        log.info("train_%s: %d samples on Ray in %.1f s", kind, samples, time.perf_counter() - t0)
+        if samples < workers:
+            raise DatasetError(f"{samples} training samples for {workers} workers")
+        if samples % workers:
+            log.info("%d of the %d samples left out: %d for each of the %d workers", samples % workers, samples,
+                     samples // workers, workers)
+        identity = training.checkpoint_identity(kind, samples, batch_size, seed, workers)
+        if ckpt is not None and ckpt.get("identity") != identity:
+            raise ConfigError(f"{out_dir / training.CHECKPOINT_NAME}: checkpoint of a different run "
+                              f"{ckpt.get('identity')}, this is {identity}")
+        meta = {"data": data or f"{len(items)} scans", "command": command, **extra,
+                "ray": {"address": address, "workers": workers, "cpus_per_worker": cpus_per_worker,
+                        "samples_per_worker": samples // workers, "global_batch": workers * batch_size}}
+        config = {
+            "kind": kind, "out_dir": str(out_dir), "epochs": epochs, "batch_size": batch_size, "lr": lr,
+            "seed": seed, "resume": resume, "max_steps": max_steps, "checkpoint_every": checkpoint_every,
+            "masked": masked, "pos_weight": pos_weight, "patch_size": description.patch_size,
+            "samples": samples, "checkpoint": ckpt, "meta": meta, "threads": cpus_per_worker, "use_gpu": use_gpu,
+        }
+        result = _run_trainer(ray, kind, config, ds.split(workers, equal=True), workers, cpus_per_worker, use_gpu,
+                              hooks)
+    return training.TrainResult(
+        weights=out_dir / f"{kind}.pt",
+        checkpoint=out_dir / training.CHECKPOINT_NAME,
+        curve=None if result["curve"] is None else Path(result["curve"]),
+        epochs=result["epochs"],
+        steps=result["steps"],
+        final_loss=result["final_loss"],
+        step_losses=list(result["step_losses"]),
+        epoch_losses=list(result["epoch_losses"]),
+        samples=samples,
+        seconds_per_step=result["seconds_per_step"],
+        meta=result["meta"],
+    )
+
+
+def _ray_data(progress: bool) -> Any:
+    """``ray.data``, set up to keep the order and to show progress bars only when asked."""
     try:
         import ray.data as ray_data
-        import ray.train
-        import ray.train.torch
-        from ray.util.queue import Queue
+        import ray.train  # noqa: F401 - checked here, used by _run_trainer
+        import ray.train.torch  # noqa: F401
+        from ray.util.queue import Queue  # noqa: F401
     except ImportError as err:
         raise ConfigError(f"train --ray needs Ray Train and Ray Data ({err.name} is missing): "
                           "pip install 'caelo-graph[ray]'") from None
+    ray_data.DataContext.get_current().execution_options.preserve_order = True
+    ray_data.DataContext.get_current().enable_progress_bars = progress
+    if not progress:
+        logging.getLogger("ray.data").setLevel(logging.ERROR)
+    return ray_data
+
+
+def _use_gpu(ray: Any, device: str, workers: int, cpus_per_worker: int) -> bool:
+    """Whether the workers train on GPUs; a one-line error when the cluster lacks what they need."""
     have = ray.cluster_resources()
     use_gpu = device == "cuda" or (device == "auto" and have.get("GPU", 0) >= workers)
     need = {"CPU": workers * cpus_per_worker, **({"GPU": workers} if use_gpu else {})}
     for res, n in need.items():
         if have.get(res, 0) < n:
             raise ConfigError(f"--workers {workers}: needs {n} {res}(s), the Ray cluster has {have.get(res, 0):g}")
-    ray_data.DataContext.get_current().execution_options.preserve_order = True
-    ray_data.DataContext.get_current().enable_progress_bars = progress
-    if not progress:
-        logging.getLogger("ray.data").setLevel(logging.ERROR)
+    return use_gpu
 
-    items = scan_items(sequences)
-    if not items:
-        raise DatasetError("training set is empty: no scans given")
-    t0 = time.perf_counter()
-    extra: dict[str, Any] = {}
+
+def _training_set(ray_data: Any, kind: str, items: list[dict[str, Any]], cae2d: Any, patches_per_scan: int,
+                  seed: int, detection: DetectionConfig, description: DescriptionConfig,
+                  projection: ProjectionConfig) -> tuple[Any, dict[str, Any]]:
+    """The materialised training set and the meta it adds."""
     if kind == "cae2d":
-        ds = crops_dataset(ray_data, items, projection)
-    else:
-        ds, n_kp = patches_dataset(ray_data, items, cae2d, patches_per_scan, seed, detection, description,
-                                   projection)
-        extra = {"patches_per_scan": patches_per_scan, "voxel_sizes_m": list(description.voxel_sizes_m)}
-    ds = ds.materialize()
-    samples = ds.count()
-    if kind == "cae3d":
-        occupied = int(ds.sum("occupied"))
-        size = description.patch_size
-        if pos_weight == "auto":
-            pos_weight = training.pos_weight_from_counts(samples, occupied, size)
-        extra["occupied_fraction"] = occupied / max(1, samples * size**3)
-        log.info("train_cae3d: %d patches (%d keypoints) on Ray in %.1f s", samples, n_kp, time.perf_counter() - t0)
-    else:
-        log.info("train_cae2d: %d ring crops on Ray in %.1f s", samples, time.perf_counter() - t0)
-    if samples < workers:
-        raise DatasetError(f"{samples} training samples for {workers} workers")
-    if samples % workers:
-        log.info("%d of the %d samples left out: %d for each of the %d workers", samples % workers, samples,
-                 samples // workers, workers)
-    parts = ds.split(workers, equal=True)
+        return crops_dataset(ray_data, items, projection).materialize(), {}
+    ds, n_kp = patches_dataset(ray_data, items, cae2d, patches_per_scan, seed, detection, description, projection)
+    log.info("train_cae3d: %d keypoints", n_kp)
+    return ds.materialize(), {"patches_per_scan": patches_per_scan,
+                              "voxel_sizes_m": list(description.voxel_sizes_m)}
 
-    ckpt = training.read_checkpoint(out_dir / training.CHECKPOINT_NAME) if resume else None
-    identity = training.checkpoint_identity(kind, samples, batch_size, seed, workers)
-    if ckpt is not None and ckpt.get("identity") != identity:
-        raise ConfigError(f"{out_dir / training.CHECKPOINT_NAME}: checkpoint of a different run "
-                          f"{ckpt.get('identity')}, this is {identity}")
+
+def _run_trainer(ray: Any, kind: str, config: dict[str, Any], parts: list[Any], workers: int,
+                 cpus_per_worker: int, use_gpu: bool, hooks: Any) -> dict[str, Any]:
+    """Ray Train's ``TorchTrainer`` over ``parts``; rank 0's result, relayed with its progress."""
+    from ray.util.queue import Queue
+
     queue = Queue(actor_options={"num_cpus": 0})
-    meta = {"data": data or f"{len(items)} scans", "command": command, **extra,
-            "ray": {"address": address, "workers": workers, "cpus_per_worker": cpus_per_worker,
-                    "samples_per_worker": samples // workers, "global_batch": workers * batch_size}}
-    config = {
-        "kind": kind, "out_dir": str(out_dir), "epochs": epochs, "batch_size": batch_size, "lr": lr, "seed": seed,
-        "resume": resume, "max_steps": max_steps, "checkpoint_every": checkpoint_every, "masked": masked,
-        "pos_weight": pos_weight, "patch_size": description.patch_size, "samples": samples,
-        "checkpoint": ckpt, "queue": queue, "meta": meta, "threads": cpus_per_worker, "use_gpu": use_gpu,
-    }
+    config = {**config, "queue": queue}
     storage = tempfile.mkdtemp(prefix="caelo-ray-train-")
     result: dict[str, Any] = {}
     done = threading.Event()
@@ -413,16 +450,4 @@ def train_on_ray(
             pass
     if not result:
         raise CaeloError("training on Ray ended without a result from rank 0")
-    return training.TrainResult(
-        weights=out_dir / f"{kind}.pt",
-        checkpoint=out_dir / training.CHECKPOINT_NAME,
-        curve=None if result["curve"] is None else Path(result["curve"]),
-        epochs=result["epochs"],
-        steps=result["steps"],
-        final_loss=result["final_loss"],
-        step_losses=list(result["step_losses"]),
-        epoch_losses=list(result["epoch_losses"]),
-        samples=samples,
-        seconds_per_step=result["seconds_per_step"],
-        meta=result["meta"],
-    )
+    return result
