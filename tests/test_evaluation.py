@@ -315,3 +315,127 @@ def test_evaluate_files_length_mismatch(tmp_path: Path) -> None:
         evaluate_files([g, g], [p])
     with pytest.raises(PoseFileError, match="pose file not found"):
         evaluate_files([g], [tmp_path / "missing.txt"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Files paired by stamp, the three alignments, few-digit files: the same figures as evo
+# ----------------------------------------------------------------------------------------------
+SAMPLE_SEQ = Path(__file__).resolve().parents[1] / "caelo_graph" / "data" / "kitti_sample"
+
+
+def _drifting_estimate(gt: np.ndarray, seed: int, scale: float = 1.0) -> np.ndarray:
+    """The ground truth's steps, each off by a small random motion (an odometry's drift), chained,
+    scaled and placed in another world: a trajectory no alignment fits exactly."""
+    rng = np.random.default_rng(seed)
+    steps = se3.relative(gt[:-1], gt[1:])
+    out = [se3.make_pose(se3.so3_exp(np.array([0.1, 0.2, -0.3])), np.array([5.0, -2.0, 1.0]))]
+    for T in steps:
+        noise = se3.make_pose(se3.so3_exp(rng.normal(scale=2e-3, size=3)), rng.normal(scale=0.02, size=3))
+        out.append(out[-1] @ T @ noise)
+    P = np.stack(out)
+    P[:, :3, 3] *= scale
+    return P
+
+
+def _write_six_digits_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """TUM with 6 significant digits (as other tools write them)."""
+    from caelo_graph.io.poses import quaternion_from_matrix
+
+    q = quaternion_from_matrix(poses[:, :3, :3])
+    rows = np.concatenate([stamps[:, None], poses[:, :3, 3], q], axis=1)
+    path.write_text("".join(f"{r[0]:.6f} " + " ".join(f"{v:.5e}" for v in r[1:]) + "\n" for r in rows))
+
+
+def _evo_ape(gt_path: Path, est_path: Path, align: str, max_diff: float = 0.01) -> tuple[float, int]:
+    """evo_ape's translation RMSE through evo's Python API (association, alignment, APE)."""
+    metrics = pytest.importorskip("evo.core.metrics")
+    from evo.core import sync
+    from evo.tools import file_interface
+
+    if gt_path.suffix == ".tum":
+        ref = file_interface.read_tum_trajectory_file(str(gt_path))
+        est = file_interface.read_tum_trajectory_file(str(est_path))
+        ref, est = sync.associate_trajectories(ref, est, max_diff=max_diff)
+    else:
+        ref = file_interface.read_kitti_poses_file(str(gt_path))
+        est = file_interface.read_kitti_poses_file(str(est_path))
+    if align != "none":
+        est.align(ref, correct_scale=align == "sim3")
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    return float(ape.get_statistic(metrics.StatisticsType.rmse)), ref.num_poses
+
+
+@pytest.fixture(scope="module")
+def evo_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The sample's real ground truth and stamps; estimates with fewer poses and other stamps
+    (every third pose dropped, stamps off by up to 4 ms, two past the 10 ms window), and the
+    ground truth written with 6 digits in a turned world (rotations off by ~1e-6)."""
+    d = tmp_path_factory.mktemp("evo")
+    gt = read_kitti_poses(SAMPLE_SEQ / "poses" / "00.txt")
+    stamps = np.loadtxt(SAMPLE_SEQ / "sequences" / "00" / "times.txt")
+    rng = np.random.default_rng(3)
+    est = _drifting_estimate(gt, 1, scale=0.9)
+    keep = np.array([k for k in range(len(gt)) if k % 3 != 1])
+    est_stamps = stamps[keep] + rng.uniform(-0.004, 0.004, size=keep.size)
+    est_stamps[[2, 7]] += 0.02  # no ground truth within 10 ms
+    world = se3.make_pose(se3.so3_exp(np.array([0.3, -0.5, 0.7])), np.array([1.0, 2.0, 3.0]))
+    files = {"gt.tum": d / "gt.tum", "est.tum": d / "est.tum", "gt6.tum": d / "gt6.tum",
+             "gt6.txt": d / "gt6.txt", "est.txt": d / "est.txt"}
+    write_tum_poses(files["gt.tum"], stamps, gt)
+    write_tum_poses(files["est.tum"], est_stamps, est[keep])
+    _write_six_digits_tum(files["gt6.tum"], stamps, world @ gt)
+    files["gt6.txt"].write_text("".join(" ".join(f"{v:.5e}" for v in T[:3].ravel()) + "\n" for T in world @ gt))
+    write_kitti_poses(files["est.txt"], est)
+    return files
+
+
+@pytest.mark.parametrize("align", ["se3", "sim3", "none"])
+@pytest.mark.parametrize("gt_name, est_name", [("gt.tum", "est.tum"), ("gt6.tum", "est.tum"), ("gt6.txt", "est.txt")])
+def test_ate_matches_evo_ape(evo_files: dict[str, Path], align: str, gt_name: str, est_name: str) -> None:
+    gt, est = evo_files[gt_name], evo_files[est_name]
+    m = evaluate_files(gt, est, align=align, max_diff=0.01)
+    want, paired = _evo_ape(gt, est, align)
+    assert m.frames == paired == (11 if est_name == "est.tum" else 20)  # 13 kept, 2 past 10 ms
+    assert abs(m.ate_m - want) <= 1e-9, (m.ate_m, want)
+    assert m.alignment == align and (m.scale is not None) == (align == "sim3")
+
+
+def test_the_alignments_differ(evo_files: dict[str, Path]) -> None:
+    """So that matching evo with each is three checks, not one: the files need each alignment."""
+    ates = [evaluate_files(evo_files["gt6.tum"], evo_files["est.tum"], align=a).ate_m for a in ("sim3", "se3", "none")]
+    assert ates[0] < ates[1] < ates[2] and ates[2] > 1.0
+
+
+def test_association_is_evos_on_sorted_and_unsorted_stamps() -> None:
+    sync = pytest.importorskip("evo.core.sync")
+    from caelo_graph.evaluation import associate
+
+    rng = np.random.default_rng(5)
+    for trial in range(40):
+        s2 = np.round(np.sort(rng.uniform(0, 2, size=rng.integers(1, 60))), 2)  # ties on a 10 ms grid
+        s1 = np.round(rng.uniform(-0.1, 2.1, size=rng.integers(1, 60)), 3)
+        if trial % 2:
+            rng.shuffle(s2)  # evo's linear search
+        want = sync.matching_time_indices(s1, s2.copy(), max_diff=0.01)
+        got = associate(s1, s2, 0.01)
+        assert list(got[0]) == want[0] and list(got[1]) == want[1]
+
+
+def test_sim3_recovers_a_known_scale() -> None:
+    rng = np.random.default_rng(2)
+    gt = np.stack([se3.random_pose(rng) for _ in range(30)])
+    W = se3.make_pose(se3.so3_exp(np.array([0.4, 0.1, -1.2])), np.array([3.0, 1.0, -2.0]))
+    est = W @ gt
+    est[:, :3, 3] *= 0.25  # est = 0.25 (R gt + t): the fit onto gt scales by 4
+    m = evaluate(gt, est, align="sim3")
+    assert abs(m.scale - 4.0) < 1e-12 and m.ate_m < 1e-12
+    assert evaluate(gt, est, align="se3").ate_m > 1.0
+
+
+def test_tum_files_without_common_stamps_are_refused(evo_files: dict[str, Path], tmp_path: Path) -> None:
+    stamps, poses = np.arange(5) + 1000.0, read_kitti_poses(SAMPLE_SEQ / "poses" / "00.txt")[:5]
+    other = tmp_path / "other_clock.tum"
+    write_tum_poses(other, stamps, poses)
+    with pytest.raises(PoseFileError, match=r"no stamps within 0.01 s of each other"):
+        evaluate_files(evo_files["gt.tum"], other)

@@ -280,3 +280,80 @@ def teardown_module() -> None:
     for p in Path(_FUZZ_DIR).iterdir():
         os.unlink(p)
     os.rmdir(_FUZZ_DIR)
+
+
+# ----------------------------------------------------------------------------------------------
+# Real files written with few digits; files that are not pose files at all
+# ----------------------------------------------------------------------------------------------
+SAMPLE_GT = Path(pio.__file__).resolve().parents[1] / "data" / "kitti_sample" / "poses" / "00.txt"
+
+
+def _rounded_copy(path: Path, digits: int) -> Path:
+    """The sample's ground truth in a turned world (rotations far from the identity, as most of a
+    drive's are), written with ``digits`` significant digits as trajectories from other tools
+    are: rotations then drift off orthonormal by ~10^-digits (6 digits: 1.1e-6)."""
+    world = se3.make_pose(se3.so3_exp(np.array([0.3, -0.5, 0.7])), np.zeros(3))
+    P = world @ read_kitti_poses(SAMPLE_GT)
+    path.write_text("".join(" ".join(f"{v:.{digits - 1}e}" for v in T[:3].ravel()) + "\n" for T in P))
+    return path
+
+
+def test_few_digits_rotations_are_reorthonormalised_with_one_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    f = _rounded_copy(tmp_path / "six_digits.txt", 6)
+    raw = np.loadtxt(f).reshape(-1, 3, 4)
+    off = np.abs(np.swapaxes(raw[:, :, :3], 1, 2) @ raw[:, :, :3] - np.eye(3)).max()
+    assert 1e-6 < off < pio.REORTHONORMALISE_MAX  # the case: within the bound ...
+    refused = []
+    for k, T in enumerate(raw):
+        try:
+            se3.check_se3(np.vstack([T, [0.0, 0.0, 0.0, 1.0]]))
+        except GeometryError:
+            refused.append(k)
+    assert refused  # ... and past check_se3's tolerance, which refused the file before
+    with caplog.at_level("WARNING", logger="caelo_graph.io.poses"):
+        P = read_kitti_poses(f)
+    warnings = [r for r in caplog.records if "re-orthonormalised" in r.getMessage()]
+    assert len(warnings) == 1 and str(f) in warnings[0].getMessage()
+    se3.check_se3(P[refused], atol=1e-12)  # those: the nearest rotations
+    kept = [k for k in range(len(raw)) if k not in refused]
+    np.testing.assert_array_equal(P[kept, :3, :], raw[kept])  # the others as written
+    np.testing.assert_array_equal(P[:, :3, 3], raw[:, :, 3])  # translations as written
+    np.testing.assert_allclose(P[:, :3, :3], raw[:, :, :3], atol=1e-5)  # the nearest rotations
+    world = se3.make_pose(se3.so3_exp(np.array([0.3, -0.5, 0.7])), np.zeros(3))
+    np.testing.assert_allclose(P, world @ read_kitti_poses(SAMPLE_GT), atol=1e-4)
+
+
+def test_rotations_beyond_the_bound_are_refused(tmp_path: Path) -> None:
+    f = _rounded_copy(tmp_path / "three_digits.txt", 3)  # off by ~1e-3
+    with pytest.raises(PoseFileError, match=r"line \d+: rotation block is not orthonormal .*up to 0.0001"):
+        read_kitti_poses(f)
+    P = read_kitti_poses(SAMPLE_GT)
+    P[4, :3, :3] = P[4, :3, :3] @ np.diag([1.0, 1.0, -1.0])  # a reflection: never "repaired"
+    g = tmp_path / "reflection.txt"
+    write_kitti_poses_unchecked(g, P)
+    with pytest.raises(PoseFileError, match=r"line 5: rotation block has determinant != \+1"):
+        read_kitti_poses(g)
+
+
+def write_kitti_poses_unchecked(path: Path, P: np.ndarray) -> None:
+    path.write_text("".join(" ".join(repr(float(v)) for v in T[:3].ravel()) + "\n" for T in P))
+
+
+def test_a_device_is_refused_before_it_is_read() -> None:
+    with pytest.raises(PoseFileError, match=r"/dev/zero: not a regular file"):
+        read_poses("/dev/zero")
+    with pytest.raises(PoseFileError, match=r"is a directory"):
+        read_poses(SAMPLE_GT.parent)
+
+
+def test_a_file_past_the_size_bound_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    f = tmp_path / "big.txt"
+    f.write_text(SAMPLE_GT.read_text())
+    size = f.stat().st_size
+    monkeypatch.setattr(pio, "MAX_POSE_FILE_BYTES", size)
+    assert read_kitti_poses(f).shape == (20, 4, 4)  # at the bound: read
+    monkeypatch.setattr(pio, "MAX_POSE_FILE_BYTES", size - 1)
+    with pytest.raises(PoseFileError, match=r"big.txt: larger than"):
+        read_kitti_poses(f)
