@@ -316,10 +316,13 @@ class _Range:
         return self.hi is None or x < self.hi or (not self.hi_open and x == self.hi)
 
     def __str__(self) -> str:
+        def text(x: float) -> str:  # 1000000, not 1e+06
+            return str(int(x)) if float(x).is_integer() else f"{x:g}"
+
         if self.hi is None:
-            return f"{'>' if self.lo_open else '>='} {self.lo:g}"
+            return f"{'>' if self.lo_open else '>='} {text(self.lo)}"
         left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
-        return f"in {left}{self.lo:g}, {self.hi:g}{right}"
+        return f"in {left}{text(self.lo)}, {text(self.hi)}{right}"
 
 
 _POSITIVE = _Range(0, lo_open=True)
@@ -327,10 +330,12 @@ _NON_NEGATIVE = _Range(0)
 _AT_LEAST_1 = _Range(1)
 
 #: Range of each numeric field where a value outside it is nonsense (for a tuple: of each item).
-#: Every float must also be finite. Fields not listed take any finite value of their type.
+#: Every float must also be finite. Fields not listed take any finite value of their type. The
+#: upper bounds of sizes and counts lie far beyond what any sensor or run needs, and keep a typo
+#: (``cols=10000000``, ``max_iterations=1000000000``) from allocating gigabytes or running for hours.
 _RULES: dict[str, _Range] = {
-    "projection.rows": _POSITIVE,
-    "projection.cols": _POSITIVE,
+    "projection.rows": _Range(0, 1024, lo_open=True),  # upper bounds: far beyond any sensor (128 beams)
+    "projection.cols": _Range(0, 16_384, lo_open=True),  # 0.022 deg; the finest spinning LiDAR ~0.08
     "projection.beams": _Range(2),  # the row height divides by beams - 1
     "projection.crop_rows": _POSITIVE,
     "projection.crop_cols": _POSITIVE,
@@ -338,19 +343,19 @@ _RULES: dict[str, _Range] = {
     "detection.window_half": _AT_LEAST_1,
     "detection.border": _NON_NEGATIVE,
     "detection.eip_half": _NON_NEGATIVE,
-    "detection.max_keypoints": _POSITIVE,
+    "detection.max_keypoints": _Range(0, 100_000, lo_open=True),  # 100x N_delta
     "detection.min_range_m": _NON_NEGATIVE,
     "description.voxel_sizes_m": _POSITIVE,
-    "description.patch_size": _POSITIVE,
-    "description.batch_size": _POSITIVE,
+    "description.patch_size": _Range(0, 64, lo_open=True),  # 64^3 voxels a patch
+    "description.batch_size": _Range(0, 65_536, lo_open=True),
     "description.max_voxels": _NON_NEGATIVE,  # 0: all occupied voxels
     "matching.inlier_threshold_m": _POSITIVE,
     "matching.min_iterations": _AT_LEAST_1,
-    "matching.max_iterations": _AT_LEAST_1,
+    "matching.max_iterations": _Range(1, 1_000_000),  # RANSAC: 100x the paper's 10,000
     "matching.confidence": _Range(0, 1, lo_open=True, hi_open=True),
     "matching.min_inliers": _Range(3),  # a rigid fit needs 3 pairs
     "matching.refine_scale_m": _NON_NEGATIVE,  # 0: plain least squares
-    "matching.refine_iterations": _NON_NEGATIVE,
+    "matching.refine_iterations": _Range(0, 1_000),
     "matching.seed": _NON_NEGATIVE,  # np.random.default_rng refuses negative seeds
     "matching.point_sigma_floor_m": _POSITIVE,  # a zero sigma is an infinite information
     "matching.max_step_change_m": _NON_NEGATIVE,  # 0: off
@@ -360,21 +365,21 @@ _RULES: dict[str, _Range] = {
     "registration.initial_threshold_m": _POSITIVE,
     "registration.decay": _Range(0, 1, lo_open=True),
     "registration.min_threshold_m": _NON_NEGATIVE,  # 0: eq. 7 without a floor
-    "registration.max_iterations": _AT_LEAST_1,
+    "registration.max_iterations": _Range(1, 10_000),  # ICP: 200x the default 50
     "registration.ground_voxel_m": _POSITIVE,
     "registration.max_correction_deg": _POSITIVE,
     "registration.max_correction_m": _POSITIVE,
     "registration.min_correspondences": _AT_LEAST_1,
     "registration.point_sigma_floor_m": _POSITIVE,
     "backend.robust_k": _POSITIVE,
-    "loops.rings": _AT_LEAST_1,
-    "loops.sectors": _Range(4),
+    "loops.rings": _Range(1, 1_000),
+    "loops.sectors": _Range(4, 3_600),  # 0.1 deg
     "loops.max_range_m": _POSITIVE,
     "loops.skip_recent_s": _NON_NEGATIVE,
     "loops.prior_radius_m": _POSITIVE,
     "loops.prior_drift": _NON_NEGATIVE,
-    "loops.retrieval_candidates": _AT_LEAST_1,
-    "loops.verify_candidates": _AT_LEAST_1,
+    "loops.retrieval_candidates": _Range(1, 10_000),
+    "loops.verify_candidates": _Range(1, 1_000),
     "loops.max_context_distance": _Range(0, 1),
     "loops.redescribe_above_deg": _Range(0, 180),
     "loops.min_inliers": _Range(3),
@@ -384,17 +389,17 @@ _RULES: dict[str, _Range] = {
     "loops.max_distance_m": _POSITIVE,
     "loops.sigma_floor_rot_rad": _POSITIVE,
     "loops.sigma_floor_trans_m": _POSITIVE,
-    "loops.satellites": _NON_NEGATIVE,
+    "loops.satellites": _Range(0, 1_000),
     "loops.reanchor_neighbours": _NON_NEGATIVE,
-    "loops.database_keypoints": _AT_LEAST_1,
+    "loops.database_keypoints": _Range(1, 100_000),
     "loops.database_voxel_m": _POSITIVE,
     "loops.database_budget_bytes": _AT_LEAST_1,
     "backend.relinearize_threshold": _NON_NEGATIVE,  # 0: relinearise on every update
     "backend.prediction_sigma_rot_rad": _POSITIVE,
     "backend.prediction_sigma_trans_m": _POSITIVE,
     "backend.loop_kernel_k": _POSITIVE,  # sigmas; a zero gate switches every loop off
-    "model.frame_workers": _NON_NEGATIVE,  # 0: automatic
-    "model.threads": _NON_NEGATIVE,  # 0: automatic
+    "model.frame_workers": _Range(0, 256),  # 0: automatic
+    "model.threads": _Range(0, 4_096),  # 0: automatic
     "synthetic.frames": _AT_LEAST_1,
     "synthetic.seed": _NON_NEGATIVE,
     "synthetic.range_noise_m": _NON_NEGATIVE,
@@ -609,6 +614,8 @@ def _yaml_value(raw: str, where: str) -> Any:
         return yaml.safe_load(raw)
     except yaml.YAMLError as err:
         raise ConfigError(f"{where}: {raw!r} is not a YAML value ({_first_line(err)})") from err
+    except RecursionError:
+        raise ConfigError(f"{where}: {raw[:20]!r}... is not a YAML value (nested too deeply)") from None
 
 
 def _apply(obj: Any, overrides: dict[str, Any], prefix: str = "") -> Any:
@@ -666,6 +673,8 @@ def _read_yaml(path: Path) -> dict[str, Any]:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML ({_first_line(err)})") from err
+    except RecursionError:
+        raise ConfigError(f"{path}: not a config file (YAML nested too deeply to read)") from None
     if data is None:
         return {}
     if not isinstance(data, dict):

@@ -231,16 +231,17 @@ def test_float_field_refuses_a_boolean() -> None:
 @pytest.mark.parametrize(
     "item, words",
     [
-        ("projection.rows=0", "projection.rows: 0 must be > 0"),
-        ("projection.cols=-1", "projection.cols: -1 must be > 0"),
+        ("projection.rows=0", r"projection.rows: 0 must be in \(0, 1024\]"),
+        ("projection.cols=-1", r"projection.cols: -1 must be in \(0, 16384\]"),
+        ("projection.cols=10000000", r"projection.cols: 10000000 must be in \(0, 16384\]"),
         ("projection.beams=1", "projection.beams: 1 must be >= 2"),
         ("projection.crop_cols=0", "projection.crop_cols: 0 must be > 0"),
         ("detection.window_half=0", "detection.window_half: 0 must be >= 1"),
         ("detection.border=-1", "detection.border: -1 must be >= 0"),
-        ("detection.max_keypoints=0", "detection.max_keypoints: 0 must be > 0"),
+        ("detection.max_keypoints=0", r"detection.max_keypoints: 0 must be in \(0, 100000\]"),
         ("detection.min_range_m=-1", r"detection.min_range_m: -1.0 must be >= 0"),
-        ("description.patch_size=0", "description.patch_size: 0 must be > 0"),
-        ("description.batch_size=0", "description.batch_size: 0 must be > 0"),
+        ("description.patch_size=0", r"description.patch_size: 0 must be in \(0, 64\]"),
+        ("description.batch_size=0", r"description.batch_size: 0 must be in \(0, 65536\]"),
         ("description.max_voxels=-1", "description.max_voxels: -1 must be >= 0"),
         ("matching.inlier_threshold_m=0", r"matching.inlier_threshold_m: 0.0 must be > 0"),
         ("matching.min_iterations=0", "matching.min_iterations: 0 must be >= 1"),
@@ -254,12 +255,15 @@ def test_float_field_refuses_a_boolean() -> None:
         ("registration.decay=0", r"registration.decay: 0.0 must be in \(0, 1\]"),
         ("registration.decay=1.01", r"registration.decay: 1.01 must be in \(0, 1\]"),
         ("registration.min_threshold_m=-0.1", "registration.min_threshold_m: -0.1 must be >= 0"),
-        ("registration.max_iterations=0", "registration.max_iterations: 0 must be >= 1"),
+        ("registration.max_iterations=0", r"registration.max_iterations: 0 must be in \[1, 10000\]"),
+        ("registration.max_iterations=1000000000", r"registration.max_iterations: 1000000000 must be in \[1, 10000\]"),
+        ("matching.max_iterations=1000000001", r"matching.max_iterations: 1000000001 must be in \[1, 1000000\]"),
+        ("loops.sectors=36001", r"loops.sectors: 36001 must be in \[4, 3600\]"),
         ("registration.ground_voxel_m=0", "registration.ground_voxel_m: 0.0 must be > 0"),
         ("registration.max_correction_m=0", "registration.max_correction_m: 0.0 must be > 0"),
         ("backend.robust_k=0", "backend.robust_k: 0.0 must be > 0"),
-        ("model.frame_workers=-1", "model.frame_workers: -1 must be >= 0"),
-        ("model.threads=-2", "model.threads: -2 must be >= 0"),
+        ("model.frame_workers=-1", r"model.frame_workers: -1 must be in \[0, 256\]"),
+        ("model.threads=-2", r"model.threads: -2 must be in \[0, 4096\]"),
         ("synthetic.frames=0", "synthetic.frames: 0 must be >= 1"),
         ("synthetic.range_noise_m=-0.01", "synthetic.range_noise_m: -0.01 must be >= 0"),
     ],
@@ -282,6 +286,8 @@ def test_out_of_range_values_are_refused(item: str, words: str) -> None:
             "keyframes.max_gap=5",
         ],
         ["projection.rows=64", "projection.crop_rows=64", "projection.crop_cols=1800"],
+        ["projection.rows=1024", "projection.cols=16384", "registration.max_iterations=10000",
+         "matching.max_iterations=1000000", "detection.max_keypoints=100000", "model.threads=4096"],
     ],
 )
 def test_edge_values_are_accepted(items: list[str]) -> None:
@@ -486,6 +492,19 @@ def test_directory_as_config_is_one_line_error(tmp_path: Path) -> None:
 def test_empty_file_gives_the_defaults(tmp_path: Path, text: str) -> None:
     (tmp_path / "c.yaml").write_text(text)
     assert load_config(tmp_path / "c.yaml") == PipelineConfig()
+
+
+def test_yaml_nested_too_deeply_is_one_line(tmp_path: Path) -> None:
+    """100,000 nested lists or mappings (file or --set): one line, no RecursionError."""
+    f = tmp_path / "deep.yaml"
+    for text in ("matching: " + "[" * 100_000 + "]" * 100_000 + "\n", "a:\n" + "".join(
+            " " * k + "b:\n" for k in range(1, 3_000)) + "c: 1\n", "x: " + "{a: " * 100_000 + "1" + "}" * 100_000):
+        f.write_text(text)
+        with pytest.raises(ConfigError) as err:
+            load_config(f)
+        assert "\n" not in str(err.value) and str(f) in str(err.value)
+    with pytest.raises(ConfigError, match=r"--set matching.seed: .* is not a YAML value \(nested too deeply\)"):
+        load_config(None, ["matching.seed=" + "[" * 100_000])
 
 
 @pytest.mark.parametrize(
