@@ -296,3 +296,52 @@ def test_models_on_gpu_match_cpu():
         got3 = m3.to("cuda").encode(x3.to("cuda")).cpu()
     torch.testing.assert_close(got2, ref2, rtol=1e-3, atol=1e-3)
     torch.testing.assert_close(got3, ref3, rtol=1e-3, atol=1e-3)
+
+
+_HASH_SCRIPT = r"""
+import json, resource, sys
+from caelo_graph.errors import WeightsError
+from caelo_graph.models.loading import weights_record
+
+vm = next(int(l.split()[1]) * 1024 for l in open("/proc/self/status") if l.startswith("VmSize:"))
+resource.setrlimit(resource.RLIMIT_AS, (vm + (3 << 30), resource.RLIM_INFINITY))  # a safety net only
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+out = {}
+for path in sys.argv[1:]:
+    try:
+        out[path] = weights_record(path)["sha256"]
+    except WeightsError as err:
+        out[path] = "WeightsError: " + str(err)
+    except BaseException as err:
+        out[path] = type(err).__name__
+out["grown_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base
+print(json.dumps(out))
+"""
+
+
+def test_weights_are_hashed_in_a_stream_and_huge_files_refused(tmp_path: Path):
+    """A 512 MiB weights file is hashed without holding it (peak growth < 300 MB, the SHA-256 of
+    its bytes); a 6 GiB one (``model.cae2d=`` a wrong file) is refused before it is hashed or
+    loaded, in one line. Both files are sparse: no disk is used."""
+    import hashlib
+    import json
+    import subprocess
+    import sys
+
+    mid, huge = tmp_path / "mid.pt", tmp_path / "huge.pt"
+    for path, size in ((mid, 512 << 20), (huge, 6 << 30)):
+        with path.open("wb") as f:
+            f.truncate(size)
+    for load in (load_cae2d, load_cae3d):
+        with pytest.raises(WeightsError, match=r"huge\.pt: 6\.0 GiB is no CAE weights file \(at most 1 GiB"):
+            load(huge)
+    run = subprocess.run([sys.executable, "-c", _HASH_SCRIPT, str(mid), str(huge)], capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    zeros = hashlib.sha256()
+    for _ in range(512):
+        zeros.update(bytes(1 << 20))
+    assert out[str(mid)] == zeros.hexdigest()
+    assert out[str(huge)].startswith(f"WeightsError: {huge}: 6.0 GiB is no CAE weights file"), out
+    assert out["grown_kb"] < 300_000, out

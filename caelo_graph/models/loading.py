@@ -21,6 +21,19 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
 SHIPPED = ("cae2d.pt", "cae3d.pt")
+#: The largest weights file read (bytes): the shipped ones are 28 kB and 3.6 MB; anything near
+#: this is no CAE's weights, and is refused before it is hashed or loaded.
+MAX_WEIGHTS_BYTES = 1 << 30
+
+
+def check_weights_size(path: Path) -> int:
+    """The size of the weights file at ``path``; a one-line :class:`WeightsError` above
+    :data:`MAX_WEIGHTS_BYTES`."""
+    size = path.stat().st_size
+    if size > MAX_WEIGHTS_BYTES:
+        raise WeightsError(f"{path}: {size / 2**30:.1f} GiB is no CAE weights file "
+                           f"(at most {MAX_WEIGHTS_BYTES / 2**30:g} GiB is read)")
+    return size
 
 
 def resolve_weights(name_or_path: str | Path) -> Path:
@@ -43,13 +56,17 @@ def resolve_weights(name_or_path: str | Path) -> Path:
 
 
 def weights_record(path: str | Path) -> dict[str, Any]:
-    """Path, size and SHA-256 of a weights file, for a run's metrics.json."""
+    """Path, size and SHA-256 of a weights file, for a run's metrics.json (hashed in 1 MiB
+    chunks; a file over :data:`MAX_WEIGHTS_BYTES` is a :class:`WeightsError`)."""
     import hashlib
 
     p = Path(path)
-    digest = hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
-    return {"path": str(p), "bytes": p.stat().st_size if p.is_file() else None, "sha256": digest,
-            "shipped": p.parent == WEIGHTS_DIR}
+    size = digest = None
+    if p.is_file():
+        size = check_weights_size(p)
+        with p.open("rb") as f:
+            digest = hashlib.file_digest(f, "sha256").hexdigest()
+    return {"path": str(p), "bytes": size, "sha256": digest, "shipped": p.parent == WEIGHTS_DIR}
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
@@ -79,6 +96,7 @@ def _load(name_or_path: str | Path, arch: str, model: nn.Module, device: str) ->
     path = resolve_weights(name_or_path)
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found")
+    check_weights_size(path)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unreadable file is the same user error
@@ -108,6 +126,7 @@ def load_cae3d(name_or_path: str | Path = "cae3d.pt", device: str = "cpu") -> CA
     path = resolve_weights(name_or_path)
     activation = "relu"
     if path.is_file():
+        check_weights_size(path)
         try:
             activation = torch.load(path, map_location="cpu", weights_only=True).get("activation", "relu")
         except Exception:  # noqa: BLE001 - _load reports it
@@ -118,5 +137,6 @@ def load_cae3d(name_or_path: str | Path = "cae3d.pt", device: str = "cpu") -> CA
 
 def weights_meta(name_or_path: str | Path) -> dict[str, Any]:
     path = resolve_weights(name_or_path)
+    check_weights_size(path)
     payload = torch.load(path, map_location="cpu", weights_only=True)
     return dict(payload.get("meta", {}))
