@@ -14,19 +14,10 @@ import pytest
 
 from caelo_graph import se3
 from caelo_graph.config import load_config
-from caelo_graph.loops.detector import (
-    KeyframeEntry,
-    LoopDetector,
-    WindowFrame,
-    adjoint,
-    align_contexts,
-    loop_information,
-    other_shift,
-    polar_context,
-    ring_key,
-    yaw_of_shift,
-    yaw_pose,
-)
+from caelo_graph.loops.context import align_contexts, other_shift, polar_context, ring_key, yaw_of_shift, yaw_pose
+from caelo_graph.loops.database import KeyframeEntry, WindowFrame
+from caelo_graph.loops.detector import LoopDetector, adjoint
+from caelo_graph.loops.verification import loop_information
 from caelo_graph.types import Scan
 
 SECTOR_DEG = 6.0  # the default 60 sectors
