@@ -17,7 +17,8 @@ from caelo_graph.io.datasets import open_path, open_sequence
 from caelo_graph.io.kitti import SYNTHETIC_MARKER, KittiSequence, read_calib_tr
 from caelo_graph.io.kitti_export import KITTI_00_TR, check_target, write_kitti_sequence
 from caelo_graph.se3 import check_se3
-from caelo_graph.sim.synthetic import LANE_HALF_M, SyntheticSequence
+from caelo_graph.sim.routes import LANE_HALF_M
+from caelo_graph.sim.synthetic import SyntheticSequence
 
 CLI = [sys.executable, "-m", "caelo_graph.cli"]
 

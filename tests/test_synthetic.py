@@ -1,4 +1,5 @@
-"""The simulated HDL-64E and its procedural street drive (caelo_graph/sim/synthetic.py)."""
+"""The simulated HDL-64E and its procedural street drive (caelo_graph/sim/: routes, scene,
+raycast, synthetic)."""
 
 from __future__ import annotations
 
@@ -8,19 +9,18 @@ from scipy.spatial import cKDTree
 
 from caelo_graph.errors import ConfigError
 from caelo_graph.se3 import check_se3, exp, relative, transform_points
-from caelo_graph.sim.synthetic import (
+from caelo_graph.sim.raycast import (
     AZIMUTH_STEP_DEG,
-    KIND_INDEX,
     MAX_RANGE_M,
     MIN_RANGE_M,
     N_BEAMS,
     SENSOR_HEIGHT_M,
     RayCaster,
-    Scene,
-    SyntheticSequence,
     beam_elevations_deg,
     column_azimuths_rad,
 )
+from caelo_graph.sim.scene import KIND_INDEX, Scene
+from caelo_graph.sim.synthetic import SyntheticSequence
 
 
 @pytest.fixture(scope="module")
@@ -329,7 +329,7 @@ class _BruteLaidRoad:
 
 
 def test_laid_road_grid_matches_brute_force() -> None:
-    from caelo_graph.sim.synthetic import _LaidRoad
+    from caelo_graph.sim.routes import _LaidRoad
 
     rng = np.random.default_rng(5)
     fast, slow = _LaidRoad(), _BruteLaidRoad()
@@ -346,13 +346,13 @@ def test_laid_road_grid_matches_brute_force() -> None:
 
 def test_build_path_and_sequence_unchanged_by_the_grid(monkeypatch: pytest.MonkeyPatch) -> None:
     """The grid gives the same drive as the old quadratic scan, to the bit (frames=100, seed=0)."""
-    import caelo_graph.sim.synthetic as synthetic
+    import caelo_graph.sim.routes as routes
 
     fast = SyntheticSequence(frames=100, seed=0)
-    long_fast = synthetic.build_path(np.random.default_rng(2), 4000.0)
-    monkeypatch.setattr(synthetic, "_LaidRoad", _BruteLaidRoad)
+    long_fast = routes.build_path(np.random.default_rng(2), 4000.0)
+    monkeypatch.setattr(routes, "_LaidRoad", _BruteLaidRoad)
     slow = SyntheticSequence(frames=100, seed=0)
-    long_slow = synthetic.build_path(np.random.default_rng(2), 4000.0)
+    long_slow = routes.build_path(np.random.default_rng(2), 4000.0)
     np.testing.assert_array_equal(long_fast.xy, long_slow.xy)
     np.testing.assert_array_equal(fast.gt_poses, slow.gt_poses)
     for name in Scene.__dataclass_fields__:
