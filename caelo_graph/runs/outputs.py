@@ -23,7 +23,7 @@ import numpy as np
 
 from caelo_graph import se3
 from caelo_graph.config import PipelineConfig, dump_config
-from caelo_graph.errors import CaeloError
+from caelo_graph.errors import CaeloError, OutputError
 from caelo_graph.io.datasets import Sequence, dataloader_name, pose_frame, stamp_source
 from caelo_graph.io.files import write_text_atomic
 from caelo_graph.io.results import ResultsFolder
@@ -79,7 +79,7 @@ def write_ground_truth(folder: Path, seq: Sequence, est: np.ndarray, stamps: np.
     if gt is None or len(est) == 0:
         return None
     gt = np.asarray(gt[: len(est)], dtype=np.float64)
-    anchored = (est[0] @ se3.inverse(gt[0])) @ gt
+    anchored = (est[0] @ np.linalg.inv(gt[0])) @ gt  # the general inverse: G_0 to the last bit
     write_kitti_poses(folder / "gt_kitti.txt", anchored)
     write_tum_poses(folder / "gt_tum.txt", stamps[: len(anchored)], anchored)
     return {"kitti": "gt_kitti.txt", "tum": "gt_tum.txt", "frames": len(anchored),
@@ -108,8 +108,17 @@ class KeypointCounts:
                 "mean": float(c.mean()), "frames_without": int(np.count_nonzero(c == 0))}
 
 
+#: Every file a results folder of :func:`run_to_folder` may hold: an earlier run's marker may list
+#: these only (``--overwrite`` replaces or removes no other file). A new output is named here too.
+RUN_FILES = frozenset({
+    "poses.txt", "poses_f2f.txt", "poses_tum.txt", "gt_kitti.txt", "gt_tum.txt", "keyframes.txt",
+    "loops.txt", "graph.g2o", "config.yaml", "map.ply", "metrics.json", "trajectory.png",
+})
+
+
 def sequence_inputs(seq: Sequence) -> list[Path]:
-    """The files and folders a sequence reads (``--out`` may not be one of them or above one)."""
+    """The files and folders a sequence reads: no output lies inside their folders
+    (:func:`caelo_graph.io.results.check_outside_data`)."""
     declared = getattr(seq, "inputs", None)
     if declared is not None:
         return [Path(p) for p in declared]
@@ -320,6 +329,28 @@ class FolderRun:
     interrupted: bool
 
 
+def stage_outputs(folder: ResultsFolder, marker: dict[str, Any], write: Callable[[Path], Any]) -> Any:
+    """``write(staging)`` into the folder's staging folder; returns what it returns. When a write
+    fails (a full disk, a quota) the files staged before it are kept: committed with the state
+    ``partial``, and a one-line :class:`OutputError` names the file, the cause and what was kept."""
+    staging = folder.staging()
+    try:
+        return write(staging)
+    except (OSError, OutputError) as err:
+        if isinstance(err, OutputError):
+            cause = str(err)
+        else:
+            cause = f"{err.filename or folder.path}: {err.strerror or err}"
+        cause = cause.replace(str(staging), str(folder.path))
+        if not any(staging.iterdir()):
+            raise OutputError(f"{cause}; nothing written") from None
+        try:
+            kept = folder.commit("partial", marker)
+        except OutputError as also:
+            raise OutputError(f"{cause}; then {also}") from None
+        raise OutputError(f"{cause}; kept {', '.join(kept)} (marked partial)") from None
+
+
 def run_to_folder(
     seq: Sequence,
     cfg: PipelineConfig,
@@ -345,10 +376,9 @@ def run_to_folder(
     from caelo_graph.pipeline import run as run_odometry
 
     out_cfg, weights = resolved_weights(cfg)
-    inputs = sequence_inputs(seq) + [Path(out_cfg.model.cae2d), Path(out_cfg.model.cae3d)]
-    if config_file:
-        inputs.append(Path(config_file))
-    folder = ResultsFolder.open(out, seq.name, inputs, overwrite=overwrite)
+    inputs = [Path(out_cfg.model.cae2d), Path(out_cfg.model.cae3d)] + ([Path(config_file)] if config_file else [])
+    folder = ResultsFolder.open(out, seq.name, inputs, overwrite=overwrite, data=sequence_inputs(seq),
+                                writes=RUN_FILES)
     info = dict(info or {})
     try:
         odo = Odometry(cfg)
@@ -379,11 +409,11 @@ def run_to_folder(
             if vmap is None:
                 info["map"] = "left out: stopped while fusing the map"
         info["keypoints_per_frame"] = keypoints.summary()
-        metrics = write_run_outputs(folder.staging(), seq, out_cfg, result, command, weights,
-                                    stamps=np.array(recorder.stamps), vmap=vmap, info=info)
+        marker = {"sequence": seq.name, "frames": len(result.poses), "command": command}
+        metrics = stage_outputs(folder, marker, lambda staging: write_run_outputs(
+            staging, seq, out_cfg, result, command, weights, stamps=np.array(recorder.stamps), vmap=vmap, info=info))
         interrupted = interrupted or should_stop()
-        folder.commit("interrupted" if interrupted else "complete",
-                      {"sequence": seq.name, "frames": len(result.poses), "command": command})
+        folder.commit("interrupted" if interrupted else "complete", marker)
     except BaseException:
         folder.abandon()
         raise
