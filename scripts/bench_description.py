@@ -34,7 +34,7 @@ from caelo_graph.config import DescriptionConfig
 from caelo_graph.frontend.description import (
     Describer,
     SparsePatches,
-    _unique_patches,
+    unique_patches as _unique_patches,
     encode_dense,
     encode_patches,
     voxel_patches,

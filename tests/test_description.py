@@ -11,16 +11,8 @@ import pytest
 import torch
 
 from caelo_graph.config import DescriptionConfig
-from caelo_graph.frontend.description import (
-    Describer,
-    SparsePatches,
-    _unique_patches,
-    describe,
-    encode_dense,
-    encode_patches,
-    layer1_pooled,
-    voxel_patches,
-)
+from caelo_graph.frontend.description import Describer, describe, encode_dense, encode_patches, layer1_pooled
+from caelo_graph.frontend.patches import SparsePatches, unique_patches, voxel_patches
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
 from caelo_graph.types import Keypoints, Scan
@@ -201,7 +193,7 @@ def test_tap_table_cache_follows_weights(sample_scan: Scan) -> None:
 def test_unique_patches_inverse(sample_scan: Scan) -> None:
     centers = _far_keypoints(sample_scan, 64, seed=15)
     patches = voxel_patches(sample_scan.points, np.concatenate([centers, centers[::3]]), 0.02)
-    uniq, inverse = _unique_patches(patches)
+    uniq, inverse = unique_patches(patches)
     np.testing.assert_array_equal(uniq.to_dense()[inverse], patches.to_dense())
     dense = patches.to_dense().reshape(patches.count, -1)
     assert uniq.count == len(np.unique(dense, axis=0)) < patches.count
@@ -337,7 +329,7 @@ def test_encoder_batches_take_few_shapes(sample_scan: Scan) -> None:
     want: list[int] = []
     for k in (1, 37, 130, 300):
         patches = voxel_patches(sample_scan.points, centers[:k], 0.16)
-        u = _unique_patches(patches)[0].count
+        u = unique_patches(patches)[0].count
         want += [256] * (u // 256) + ([-(-(u % 256) // SHAPE_STEP) * SHAPE_STEP] if u % 256 else [])
         got = encode_patches(enc, patches, batch_size=256)
         n = len(seen)

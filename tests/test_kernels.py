@@ -23,13 +23,10 @@ pytest.importorskip("numba")
 from caelo_graph import kernels  # noqa: E402
 from caelo_graph.frontend.description import (  # noqa: E402
     Describer,
-    SparsePatches,
     _tap_tables,
-    _unique_patches,
     encode_dense,
     encode_patches,
     layer1_pooled,
-    voxel_patches,
 )
 from caelo_graph.frontend.detection import (  # noqa: E402
     Detector,
@@ -39,6 +36,7 @@ from caelo_graph.frontend.detection import (  # noqa: E402
     score_map,
     select_keypoints,
 )
+from caelo_graph.frontend.patches import SparsePatches, unique_patches, voxel_patches  # noqa: E402
 from caelo_graph.frontend.projection import cae_inputs, project_scan  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
@@ -199,7 +197,7 @@ def test_unique_bitmaps_match_numpy(detected: list) -> None:
     parts = [voxel_patches(scan.points, kps.xyz, s) for s in (0.02, 0.16, 0.64)]
     # Repeats of whole sets (and an empty patch) make the duplicates certain.
     allp = SparsePatches.concatenate([*parts, parts[0], SparsePatches(np.zeros(0, np.int64), np.zeros((0, 3), np.int64), 2)])
-    uniq, inverse = _unique_patches(allp)
+    uniq, inverse = unique_patches(allp)
     starts = kernels.patch_starts(allp.patch, allp.count)
     reps, inv2 = kernels.unique_bitmaps(allp.slot, starts, 16)
     np.testing.assert_array_equal(inverse, inv2)

@@ -1,15 +1,9 @@
-"""Multi-resolution occupancy voxel patches around keypoints -> 60-D descriptors (CAE-LO section 3.3).
+"""60-D descriptors of keypoints from their voxel patches through the 3D CAE (CAE-LO section 3.3).
 
-For a keypoint ``p`` (metres, LiDAR frame) and a voxel size ``s`` the keypoint's voxel is
-``x_V = floor(p / s)`` per axis (x, y, z), and its patch covers the voxel indices
-``[x_V - 8, x_V + 7]`` in each axis (``S_P = 16``); a cell is 1 when at least one scan point falls
-in it. Patch axes are ``(D, H, W) = (x, y, z)``. Each patch goes through the Table 2 encoder
-(``models/cae3d.py``); the three 20-D codes at ``S = {0.02, 0.16, 0.64}`` m are concatenated
-into the 60-D descriptor.
-
-Patches are kept sparse (:class:`SparsePatches`: the occupied cells only). The encoder's fast path
-(:func:`encode_patches`) gives the same codes as the dense ``encoder(dense_patches)`` within float
-tolerance, but
+Each keypoint's occupancy patches (:mod:`caelo_graph.frontend.patches`) go through the Table 2
+encoder (``models/cae3d.py``); the three 20-D codes at ``S = {0.02, 0.16, 0.64}`` m are
+concatenated into the 60-D descriptor. The encoder's fast path (:func:`encode_patches`) gives the
+same codes as the dense ``encoder(dense_patches)`` within float tolerance, but
 
 - evaluates layer 1 (Conv3D on a binary input) + activation + MaxPool straight from the occupied
   voxels (:func:`layer1_pooled`: sums of precomputed kernel-tap tables, 'same' zero padding at the
@@ -19,8 +13,8 @@ tolerance, but
 - encodes every distinct occupancy pattern once (identical patches are common at 0.02 m and
   across scales);
 - runs in batches padded to a few fixed sizes (so that oneDNN's per-shape kernel cache stays
-  small: with a new batch size each frame the process grew ~2 MB a frame and ran ~30 % slower),
-  optionally with the dense layers in bfloat16 (``dtype``).
+  small: a new batch size each frame grows the process and slows it), optionally with the dense
+  layers in bfloat16 (``dtype``).
 """
 
 from __future__ import annotations
@@ -39,259 +33,15 @@ import torch
 
 from caelo_graph.config import DescriptionConfig
 from caelo_graph.frontend.compiled import kernels_for
+from caelo_graph.frontend.patches import PatchLayout, SparsePatches, unique_patches, as_xyz, voxel_patches
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
 from caelo_graph.types import Descriptors, Keypoints, Scan
 
 logger = logging.getLogger(__name__)
 
-PatchLayout = Literal["centred", "wrapped"]
 CODE_DIM = 20
 SHAPE_STEP = 128  # encoder batches are padded to a multiple of this many patches (see encode_patches)
-
-
-
-@dataclass(frozen=True)
-class SparsePatches:
-    """Binary occupancy patches stored as their occupied cells.
-
-    patch: (M,) int64, index of the patch (keypoint) each occupied cell belongs to, ascending.
-    slot: (M, 3) int64, (d, h, w) = (x, y, z) cell of the patch, each in [0, size).
-    count: K, the number of patches (patches may be empty).
-    size: S_P, the patch edge in cells (16).
-
-    Within a patch the cells are in ascending flat order ``d * S^2 + h * S + w`` and unique.
-    """
-
-    patch: np.ndarray
-    slot: np.ndarray
-    count: int
-    size: int = 16
-
-    @property
-    def flat(self) -> np.ndarray:
-        """(M,) int64 flat cell index ``d * S^2 + h * S + w`` in [0, S^3)."""
-        s = self.size
-        return (self.slot[:, 0] * s + self.slot[:, 1]) * s + self.slot[:, 2]
-
-    def occupancy(self) -> np.ndarray:
-        """(K,) int64, the number of occupied cells of each patch."""
-        return np.bincount(self.patch, minlength=self.count).astype(np.int64)
-
-    def to_dense(self, dtype: type | np.dtype = bool) -> np.ndarray:
-        """(K, S, S, S) dense occupancy, axes (x, y, z); ``dtype`` bool (default) or float32."""
-        s = self.size
-        out = np.zeros((self.count, s**3), dtype=dtype)
-        out[self.patch, self.flat] = 1
-        return out.reshape(self.count, s, s, s)
-
-    def select(self, index: np.ndarray) -> SparsePatches:
-        """The patches ``index`` (a (K',) int array; repeats allowed) as a new set, in that order."""
-        index = np.asarray(index, dtype=np.int64)
-        # ``patch`` is ascending: patch k's cells are the run starts[k] .. starts[k + 1]; gather
-        # the runs in the new order (no sort).
-        starts = np.searchsorted(self.patch, np.arange(self.count + 1))
-        n = starts[index + 1] - starts[index]
-        total = int(n.sum())
-        run_start = np.cumsum(n) - n
-        cells = np.arange(total, dtype=np.int64) + np.repeat(starts[index] - run_start, n)
-        patch = np.repeat(np.arange(len(index), dtype=np.int64), n)
-        return SparsePatches(patch, self.slot[cells], len(index), self.size)
-
-    @staticmethod
-    def concatenate(parts: Sequence[SparsePatches]) -> SparsePatches:
-        """Stack patch sets (same size) one after the other; patch indices are offset."""
-        if not parts:
-            return SparsePatches(np.zeros(0, np.int64), np.zeros((0, 3), np.int64), 0)
-        size = parts[0].size
-        if any(p.size != size for p in parts):
-            raise ConfigError("cannot concatenate patches of different sizes")
-        offsets = np.cumsum([0] + [p.count for p in parts])
-        patch = np.concatenate([p.patch + o for p, o in zip(parts, offsets[:-1])])
-        slot = np.concatenate([p.slot for p in parts]).reshape(-1, 3)
-        return SparsePatches(patch.astype(np.int64), slot.astype(np.int64), int(offsets[-1]), size)
-
-
-def _as_xyz(a: np.ndarray, name: str) -> np.ndarray:
-    a = np.asarray(a, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise GeometryError(f"{name} must be an (N, 3) array, got shape {a.shape}")
-    return a
-
-
-def _voxel_keys(points: np.ndarray, voxel_size: float, lo: np.ndarray, span: np.ndarray) -> np.ndarray:
-    """Sorted unique keys ``(qx * span_y + qy) * span_z + qz`` of the occupied voxels
-    ``q = floor(p / s) - lo`` inside the box ``[0, span)`` (int64; one pass per axis, no (N, 3)
-    boolean temporaries; the scan order makes the sort nearly free).
-
-    Points outside the box are dropped, those whose voxel index does not fit in int64 included
-    (``|p / s| >= 2^62``, e.g. 1e17 m at 0.02 m, or ``p / s`` overflowing to inf): they are
-    clipped to just outside the box before the cast, so no index wraps around into it.
-    """
-    with np.errstate(over="ignore"):  # p / s of a point near float64's max is inf: clipped below
-        vq = np.floor(points / voxel_size)
-    if len(vq) and max(-vq.min(), vq.max()) >= 2.0**62:
-        # Clip before the cast (slow with per-axis bounds, so only when needed).
-        np.clip(vq, lo - 1, lo + span, out=vq)
-    q = vq.astype(np.int64)
-    q -= lo
-    u = q.view(np.uint64)  # negative offsets wrap to huge values: one compare per axis
-    ok = u[:, 0] < np.uint64(span[0])
-    ok &= u[:, 1] < np.uint64(span[1])
-    ok &= u[:, 2] < np.uint64(span[2])
-    q = q[ok]
-    keys = q[:, 0] * span[1]
-    keys += q[:, 1]
-    keys *= span[2]
-    keys += q[:, 2]
-    keys.sort()
-    if len(keys):
-        keys = keys[np.r_[True, keys[1:] != keys[:-1]]]
-    return keys
-
-
-def voxel_patches(
-    points: np.ndarray,
-    centers: np.ndarray,
-    voxel_size: float,
-    patch_size: int = 16,
-    layout: PatchLayout = "centred",
-    max_voxels: int | None = None,
-    *,
-    use_numba: bool | None = None,
-) -> SparsePatches:
-    """Binary occupancy voxel patches around ``centers`` (section 3.3).
-
-    points: (N, 3) float, metres, LiDAR frame (non-finite rows are dropped with a warning; points
-        outside every patch, however far, are dropped: see :func:`_voxel_keys`).
-    centers: (K, 3) float, keypoints, metres, same frame.
-    voxel_size: s, metres. Voxel of a point ``p``: ``floor(p / s)`` per axis.
-    patch_size: S_P; the patch of a centre in voxel ``c`` covers voxels ``c + o`` for offsets
-        ``o`` in ``[-S_P/2, S_P/2 - 1]`` per axis (``[-8, 7]`` for 16).
-    layout: ``"centred"``: offset ``o`` -> slot ``o + S_P/2`` (the keypoint's voxel is slot 8);
-        ``"wrapped"``: offset ``o`` -> slot ``o mod S_P`` (numpy-style negative index, the
-        authors' code: the keypoint's voxel is slot 0). Use ``"wrapped"`` only to run their weights.
-    max_voxels: keep only this many occupied voxels per patch, the nearest to the keypoint
-        (Euclidean distance from the keypoint to the voxel centre, ties by flat slot); the authors
-        keep 496. ``None`` keeps all.
-
-    Returns :class:`SparsePatches` with ``count = K``. Vectorised: the scan is voxelised once
-    (unique voxel keys), then every keypoint's ``S_P^2`` columns of ``S_P`` voxels along z are
-    found by binary search in the sorted keys; there is no loop over keypoints.
-
-    use_numba: None: for the centred layout without ``max_voxels``, the compiled kernels
-    (:func:`caelo_graph.kernels.voxel_keys` and :func:`~caelo_graph.kernels.window_cells`: the
-    same patches, GIL-free) where numba is available; False: the numpy path (their oracle);
-    True: the kernels where they apply.
-    """
-    points = _as_xyz(points, "points")
-    centers = _as_xyz(centers, "centers")
-    if not (np.isfinite(voxel_size) and voxel_size > 0):
-        raise ConfigError(f"voxel_size must be a positive number of metres, got {voxel_size}")
-    if int(patch_size) != patch_size or patch_size < 1:
-        raise ConfigError(f"patch_size must be a positive integer, got {patch_size}")
-    if layout not in ("centred", "wrapped"):
-        raise ConfigError(f"layout must be 'centred' or 'wrapped', got {layout!r}")
-    if max_voxels is not None and (int(max_voxels) != max_voxels or max_voxels < 1):
-        raise ConfigError(f"max_voxels must be a positive integer or None, got {max_voxels}")
-    if not np.isfinite(centers).all():
-        raise GeometryError("centers contain NaN or inf")
-    S = int(patch_size)
-    half = S // 2
-    K = len(centers)
-    empty = SparsePatches(np.zeros(0, np.int64), np.zeros((0, 3), np.int64), K, S)
-    if K == 0:
-        return empty
-    if not np.isfinite(points).all():  # (one flat pass; the per-row test only when needed)
-        finite = np.isfinite(points).all(axis=1)
-        logger.warning("voxel_patches: dropping %d non-finite points", int((~finite).sum()))
-        points = points[finite]
-
-    vc = np.floor(centers / voxel_size).astype(np.int64)  # (K, 3) keypoint voxels
-    lo = vc.min(axis=0) - half  # bounding box of all windows, voxel units
-    hi = vc.max(axis=0) + (S - half - 1)
-    span = hi - lo + 1
-    if int(span[0]) * int(span[1]) * int(span[2]) >= 2**62:
-        raise GeometryError("centers spread too far apart for one voxel key space")
-    kernels = kernels_for(use_numba) if layout == "centred" and max_voxels is None else None
-    if kernels is not None:
-        keys = kernels.voxel_keys(np.ascontiguousarray(points), float(voxel_size), lo, span)
-        patch, slot = kernels.window_cells(keys, np.ascontiguousarray(vc - lo), span, S)
-        return SparsePatches(patch, slot, K, S)
-    keys = _voxel_keys(points, voxel_size, lo, span)  # sorted occupied voxels in the box
-    if len(keys) == 0:
-        return empty
-
-    # Slabs: for keypoint k and x offset dx, the voxels (cx+dx, cy-half .. cy+S-half-1, any z) are a
-    # contiguous run of keys; the z range is filtered afterwards (columns hold few voxels).
-    offs = np.arange(-half, S - half, dtype=np.int64)
-    qc = vc - lo  # (K, 3)
-    row = (qc[:, 0, None] + offs[None, :]) * span[1]  # (K, S)
-    first = np.searchsorted(keys, ((row + qc[:, 1, None] - half) * span[2]).ravel(), side="left")
-    last = np.searchsorted(
-        keys,
-        ((row + qc[:, 1, None] + (S - half - 1)) * span[2] + (span[2] - 1)).ravel(),
-        side="right",
-    )
-    n = last - first  # (K*S,)
-    total = int(n.sum())
-    if total == 0:
-        return empty
-    run_start = np.cumsum(n) - n
-    idx = np.arange(total, dtype=np.int64) + np.repeat(first - run_start, n)
-    slab = np.repeat(np.arange(K * S, dtype=np.int64), n)  # (T,) slab (keypoint, x offset)
-    # Within a slab the key minus the window's first key is (y slot) * span_z + z: one division.
-    origin = ((row + qc[:, 1, None] - half) * span[2]).ravel()  # (K*S,) first key of each slab
-    rel = keys[idx] - origin[slab]
-    ys, vz = np.divmod(rel, span[2])
-    zoff = vz - np.repeat(qc[:, 2], S)[slab]
-    keep = (zoff >= -half) & (zoff <= S - half - 1)
-    slab, ys, zoff = slab[keep], ys[keep], zoff[keep]
-    M = len(slab)
-    if M == 0:
-        return empty
-    patch = slab // S
-    off = np.stack([slab - patch * S - half, ys - half, zoff], axis=1)  # (M, 3) in [-half, S-half-1]
-    slot = off + half if layout == "centred" else np.mod(off, S)
-    flat = (slot[:, 0] * S + slot[:, 1]) * S + slot[:, 2]
-
-    if layout == "wrapped":
-        order = np.argsort(patch * S**3 + flat, kind="stable")
-        patch, slot, flat, off = patch[order], slot[order], flat[order], off[order]
-
-    if max_voxels is not None:
-        centre_m = (off + vc[patch] + 0.5) * voxel_size  # voxel centres, metres
-        d2 = ((centre_m - centers[patch]) ** 2).sum(axis=1)
-        order = np.lexsort((flat, d2, patch))
-        starts = np.searchsorted(patch, np.arange(K))  # patch is ascending
-        rank = np.arange(M) - starts[patch[order]]
-        keep = np.sort(order[rank < max_voxels])
-        patch, slot = patch[keep], slot[keep]
-
-    return SparsePatches(patch, slot.astype(np.int64), K, S)
-
-
-def _unique_patches(patches: SparsePatches) -> tuple[SparsePatches, np.ndarray]:
-    """Distinct occupancy patterns: (unique patches U, (K,) int64 inverse: patch k = unique[inverse[k]]).
-
-    Exact (compares packed bitmaps, no hashing). Unique patches are in first-occurrence order.
-    """
-    K, s3 = patches.count, patches.size**3
-    nbytes = (s3 + 7) // 8
-    flat = patches.flat
-    # Packed bitmap straight from the occupied cells: distinct bits of a byte, so the sum is an OR.
-    packed = np.bincount(
-        patches.patch * nbytes + (flat >> 3),
-        weights=np.left_shift(1, flat & 7),
-        minlength=K * nbytes,
-    ).astype(np.uint8).reshape(K, nbytes)
-    rows = packed.view(np.dtype((np.void, packed.shape[1]))).ravel()
-    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
-    # Re-number in first-occurrence order (deterministic and independent of byte order).
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    return patches.select(first[order]), rank[inverse.ravel()].astype(np.int64)
 
 
 _CORNERS = torch.tensor(
@@ -551,12 +301,9 @@ def encode_patches(
     accumulation (codes differ from float32 by ~2e-2 abs; layers 1-2 stay float32 and exact). ``device``: where torch runs; the encoder's parameters
     must already be there. Runs under ``torch.inference_mode()``.
 
-    use_numba: None: on the CPU, where numba is available, layers 1-2 run in one compiled,
-    GIL-free pass straight from the occupied cells (:func:`caelo_graph.kernels.encode_layer12`,
-    the same values as :func:`layer1_pooled`) and the distinct patterns are found by
-    :func:`caelo_graph.kernels.unique_bitmaps` (the same as :func:`_unique_patches`), and in
-    bfloat16 layer 4 (MaxPool + ReLU) by :func:`caelo_graph.kernels.pool_relu_bits`: the codes are
-    those of the torch path, bit for bit; False: the torch path (the kernels' oracle); True: the
+    use_numba: None: on the CPU where numba is available, the compiled kernels for layers 1-2
+    (:func:`caelo_graph.kernels.encode_layer12`), the distinct patterns and bfloat16 layer 4
+    (MaxPool + ReLU): the torch path's codes bit for bit; False: the torch path; True: the
     kernels (CPU only).
     """
     encoder = _encoder_of(encoder)
@@ -576,7 +323,7 @@ def encode_patches(
     if kernels is not None and dev.type == "cpu":
         return _encode_compiled(kernels, encoder, patches, batch_size, dtype, deduplicate)
     if deduplicate:
-        uniq, inverse = _unique_patches(patches)
+        uniq, inverse = unique_patches(patches)
     else:
         uniq, inverse = patches, np.arange(K, dtype=np.int64)
     U = uniq.count
@@ -770,7 +517,7 @@ class Describer:
         half of them do. One keypoint per voxel is built; ``max_voxels`` ranks voxels by the
         distance to the keypoint itself, so then every keypoint keeps its own patch.
         """
-        xyz = _as_xyz(xyz, "keypoints")
+        xyz = as_xyz(xyz, "keypoints")
         if self.max_voxels is not None or len(xyz) == 0 or not np.isfinite(xyz).all():
             return xyz, np.arange(len(xyz), dtype=np.int64)
         vc = np.floor(xyz / size).astype(np.int64)

@@ -1,46 +1,32 @@
 """Spherical ring projection of a LiDAR scan (CAE-LO eq. 1-2, sections 3.2 and 4.1.1).
 
-The ring is an (H, W) = (69, 1800) image of the HDL-64E sweep: 64 beam rows plus 5 safety rows,
-and 0.2 deg azimuth columns. Every pixel keeps the (x, y, z) of the point that fell into it, a
-validity mask and the index of that point in ``Scan.points``.
+The ring is an (H, W) = (69, 1800) image of the HDL-64E sweep (64 beam rows, 5 safety rows, 0.2 deg
+columns); a pixel keeps the (x, y, z) of its point, a validity mask and the point's index.
 
 Conventions (all angles in the LiDAR frame: x forward, y left, z up):
 
-* Elevation ``phi = atan2(z, hypot(x, y))``; vertical step
-  ``d_v = (fov_up - fov_down) / (beams - 1)`` = (2 + 24.8) / 63 deg, about 0.4254 deg.
+* Elevation ``phi = atan2(z, hypot(x, y))``; step ``d_v = (fov_up - fov_down) / (beams - 1)`` ~0.4254 deg.
   Row ``u = floor((fov_up - phi) / d_v + 1/2)``: rows are centred on the beam elevations, row 0 is
   +2 deg, row 63 is -24.8 deg, each row covers +-d_v / 2 about its centre (eq. 1).
-* Safety rows: rows 64..68 continue the same grid below -24.8 deg (down to -24.8 - 5.5 d_v, about
-  -27.14 deg), for points the platform's motion pushes below the lowest beam. The CAE input crop
-  [0:64, 0:1792] discards them. Points below the last safety row are dropped.
-* Points above the top row (phi > fov_up + d_v / 2, about +2.21 deg) are **dropped** by default
-  (``above_fov="drop"``); on KITTI that is 0.3-3 % of a scan (up to ~+4 deg, mostly tall
-  structures at 10-40 m), which the ring has no row for. ``above_fov="clamp"`` puts them into row
-  0 instead, where they compete with row 0's own points under the last-wins rule.
+* Safety rows 64..68 continue the grid below -24.8 deg (to about -27.14 deg) for points the
+  platform's motion pushes below the lowest beam; the CAE input crop [0:64, 0:1792] discards
+  them. Points below the last safety row are dropped.
+* Points above the top row (phi > fov_up + d_v / 2, about +2.21 deg; 0.3-3 % of a KITTI scan)
+  are **dropped** by default (``above_fov="drop"``); ``"clamp"`` puts them into row 0.
 * Azimuth ``theta = atan2(y, x)`` in (-pi, pi]; column ``v = floor((pi - theta) / d_h) mod W``
   with ``d_h = 360 / W`` = 0.2 deg (eq. 2). Column 0 starts straight behind the sensor
-  (theta = +pi) and the columns run clockwise seen from above: left (+y) is column 450, forward
-  (+x) is column 900 (mid image), right (-y) is column 1350. The 8 columns the crop discards
-  (1792..1799) lie just left of straight behind.
+  (theta = +pi), clockwise seen from above: left (+y) is column 450, forward (+x) 900, right
+  (-y) 1350; the 8 columns the crop discards (1792..1799) lie just left of straight behind.
 * Points at the origin (range 0), non-finite points and points farther than
-  :data:`MAX_RANGE_M` (1 km) from the sensor are dropped (:func:`in_range`): no LiDAR
-  returns from there, and one such point in the ring would dominate the 2D CAE's input and
-  the scores around it (eq. 3-4). Every later stage sees only the ring's points.
+  :data:`MAX_RANGE_M` (1 km) from the sensor are dropped (:func:`in_range`): no returns come from
+  there, and one such point would dominate the 2D CAE's input and its scores (eq. 3-4).
 * Several points in one pixel: the **last** one (highest index in ``Scan.points``) wins
-  (section 4.1.1), done with ``np.maximum.at`` on the point indices, which is order-independent
-  and so guaranteed (fancy assignment with repeated indices is not).
-* Per-point ring ids (``Scan.ring``, passed as ``ring=``): the row of a point is its beam's row
-  instead of eq. 1's elevation row, so that one beam fills one row even where the beams are not
-  evenly spaced (the HDL-64E's are not) and points at nearly equal elevations of two beams
-  cannot swap rows. Ring ids are driver numbering, not elevation order (HDL-64E drivers
-  interleave the upper and lower blocks), so :func:`ring_rows` sorts the ids present in the
-  scan by their mean elevation (highest first): with all ``beams`` ids present the k-th is row
-  k; with fewer (beams without returns), the k-th of K goes to eq. 1's row of its mean
-  elevation, clipped to k..beams - K + k and pushed down to one below the row above where it
-  would not be, so that the rows stay in elevation order, one per id. Every kept point then has
-  a beam row: ``above_fov`` does not apply and the safety rows stay empty. Ids outside 0..beams - 1
-  (a ring of another sensor), or a ring array of the wrong shape, fall back to eq. 1 with a
-  warning (once a process). Without ``ring`` the projection is eq. 1-2 exactly as above.
+  (section 4.1.1), by ``np.maximum.at`` on the point indices (order-independent, unlike fancy
+  assignment with repeated indices).
+* Per-point ring ids (``Scan.ring``, passed as ``ring=``): a point's row is its beam's row
+  instead of eq. 1's (one beam fills one row even where the beams are unevenly spaced);
+  :func:`ring_rows` orders the ids by mean elevation (docs/design/projection.md). Ids that do not
+  fit the ring fall back to eq. 1 with one warning. Without ``ring``: eq. 1-2 exactly as above.
 """
 
 from __future__ import annotations
