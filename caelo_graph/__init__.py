@@ -17,7 +17,7 @@ _LAZY = {
     "backward_update": "caelo_graph.backend.backward",
     "apply_backward_updates": "caelo_graph.backend.backward",
     "PoseGraph": "caelo_graph.backend.graph",
-    "smooth_trajectory": "caelo_graph.backend.graph",
+    "smooth_trajectory": "caelo_graph.backend.trajectory",
     "information_from_sigmas": "caelo_graph.frontend.information",
     "information_from_point_pairs": "caelo_graph.frontend.information",
     "detect": "caelo_graph.frontend.detection",

@@ -4,24 +4,22 @@ Per frame j (:meth:`Odometry.register_frame`):
 
 1. detect interest points and EIPs on the spherical ring (eq. 1-5, section 4.3);
 2. describe them with the 3D CAE at three scales (section 3.3);
-3. match to frame j-1 and fit ``T_{j-1,j}`` by RANSAC (section 4.2); a failed pair gets a
-   constant-velocity prediction and is marked;
+3. match to frame j-1 and fit ``T_{j-1,j}`` by RANSAC (section 4.2); a failed or implausible pair
+   gets a constant-velocity prediction and is marked;
 4. push the edge into the keyframe selector (eq. 6); when a keyframe k is decided, refine the
-   keyframe edge (k_prev, k) by EIP ICP with a decaying threshold (section 3.4, eq. 7).
+   keyframe edge (k_prev, k) by EIP ICP with a decaying threshold (section 3.4, eq. 7), and with
+   loop closure search the keyframe database and update the online keyframe graph
+   (:mod:`caelo_graph.backend.online`).
 
-:meth:`Odometry.finish` closes the last keyframe, then the back end turns the frame-to-frame
-chain and the refined keyframe edges into the final trajectory:
+:meth:`Odometry.finish` closes the last keyframe, then a back end
+(:mod:`caelo_graph.backend.trajectory`: ``none``, ``backward`` or ``graph``) turns the chain and
+the refined keyframe edges into the final trajectory.
 
-- ``none``: keyframes take the refined chain, the frames between move rigidly with the keyframe
-  before them (the "snap" that the paper's Figure 10 shows as a jump);
-- ``backward``: the paper's backward pose update (eq. 9-14) over each keyframe segment;
-- ``graph``: a GTSAM factor graph over all frames (RANSAC + ICP between-factors), batch LM or iSAM2.
+Steps 1-2 depend on the scan alone (:meth:`Odometry.front_end`), so :meth:`Odometry.register_frames`
+runs them for the next frames in worker threads (:mod:`caelo_graph.frontend.parallel`) while the
+main thread does steps 3-4 in order.
 
-Steps 1-2 depend on the scan alone (:meth:`Odometry.front_end`), so
-:meth:`Odometry.register_frames` runs them for the next frames in worker threads while the
-main thread does steps 3-4 in order (on 2 cores: 2 workers x 1 torch thread).
-
-Memory is bounded: only the frames since the last keyframe keep their EIPs and their edges'
+Memory is bounded: only the frames since the last keyframe keep their front ends and their edges'
 inlier pairs; every earlier frame keeps only its pose and its edge (transform, information).
 """
 
@@ -29,122 +27,32 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import time
-from collections import defaultdict, deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from caelo_graph import se3
+from caelo_graph.backend.trajectory import apply_backend
 from caelo_graph.config import PipelineConfig
-from caelo_graph.types import Descriptors, Edge, Keypoints, Scan
+from caelo_graph.errors import GeometryError
+from caelo_graph.frontend.parallel import FrontEnd, frame_workers, parallel_front_ends, torch_threads
+from caelo_graph.types import Edge, Scan
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class FrontEnd:
-    """What :meth:`Odometry.front_end` computes for a scan (independent of every other frame);
-    the odometry keeps it for the frames since the last keyframe."""
-
-    keypoints: Keypoints
-    descriptors: Descriptors
-    eips: np.ndarray  # (M, 3) float64 LiDAR frame
-    ground: np.ndarray | None  # (G, 3) float64 LiDAR frame
-    points_digest: tuple[int, float]
-    times: dict[str, float]  # ms per stage
-    flags: tuple[str, ...] = ()  # what the front end noticed about the scan (see front_end)
-
-
-def frame_workers(cfg: PipelineConfig) -> int:
-    """``cfg.model.frame_workers``, or for 0: 2 on a CPU device with >= 2 cores, else 1."""
-    if cfg.model.frame_workers > 0:
-        return cfg.model.frame_workers
-    return 2 if cfg.model.device == "cpu" and (os.cpu_count() or 1) >= 2 else 1
-
-
-def torch_threads(cfg: PipelineConfig, workers: int) -> int:
-    """``cfg.model.threads``, or for 0: the CPU count / ``workers`` (at least 1)."""
-    if cfg.model.threads > 0:
-        return cfg.model.threads
-    return max(1, (os.cpu_count() or 1) // max(1, workers))
-
-
-def _set_torch_threads(n: int) -> int:
-    """Set torch's intra-op thread count; returns the previous one."""
-    import torch
-
-    before = torch.get_num_threads()
-    if n != before:
-        torch.set_num_threads(n)
-    return before
-
-
-#: Scans queued to the front-end workers beyond one each. The consuming thread refines a keyframe
-#: edge by ICP (~0.3-0.5 s, one core) about every 10-20 frames; with only ``workers`` scans in
-#: flight the workers then finish theirs and wait, and a core idles. With this many more queued
-#: they go on through the next scans (measured on KITTI 00 frames 0-39, 2 cores: the CPU time used
-#: per wall second rose from ~1.4-1.7 to ~1.85 cores). The results do not depend on it.
-FRONT_END_LOOKAHEAD = 4
-
-
-def parallel_front_ends(
-    front_end: Callable[[Scan], FrontEnd],
-    scans: Iterable[Scan],
-    workers: int,
-    threads: int,
-    lookahead: int = FRONT_END_LOOKAHEAD,
-) -> Iterator[tuple[Scan, FrontEnd]]:
-    """``(scan, front_end(scan))`` in scan order, computing up to ``workers`` front ends at once in
-    threads, each torch op on ``threads`` threads (restored afterwards), with up to
-    ``workers + lookahead`` scans taken from ``scans`` and not yet yielded.
-
-    On Ctrl-C (KeyboardInterrupt in the consuming thread) the scans already read (at most
-    ``workers + lookahead``, well under a second of work) are finished and yielded in order, up to
-    the first that failed, then the interrupt is raised again.
-    """
-    if workers < 1:
-        from caelo_graph.errors import ConfigError
-
-        raise ConfigError(f"frame workers must be >= 1, got {workers}")
-    before = _set_torch_threads(threads)
-    try:
-        if workers == 1:
-            for scan in scans:
-                yield scan, front_end(scan)
-            return
-        pool = ThreadPoolExecutor(workers, thread_name_prefix="front-end")
-        pending: deque[tuple[Scan, Future[FrontEnd]]] = deque()
-        try:
-            for scan in scans:
-                pending.append((scan, pool.submit(front_end, scan)))
-                if len(pending) >= workers + max(0, lookahead):
-                    done, fut = pending.popleft()
-                    yield done, fut.result()
-            while pending:
-                done, fut = pending.popleft()
-                yield done, fut.result()
-        except KeyboardInterrupt:
-            pool.shutdown(wait=True)  # the scans already read: their front ends finish
-            while pending and not pending[0][1].cancelled():
-                done, fut = pending.popleft()
-                if fut.exception() is not None:
-                    break
-                yield done, fut.result()
-            raise
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-    finally:
-        _set_torch_threads(before)
-
-
-@dataclass
 class RunResult:
-    """Outputs of a run. Poses are LiDAR poses ``T_w_lidar_i`` (N, 4, 4), world = frame 0's LiDAR."""
+    """Outputs of a run. Poses are LiDAR poses ``T_w_lidar_i`` (N, 4, 4), world = frame 0's LiDAR.
+
+    interrupted: the run stopped early (a signal, or ``error``); the result covers the frames done.
+    error: ``"frame k: Type: message"`` when an unexpected error in frame k ended the run (the
+    result then covers frames 0..k-1), else None.
+    """
 
     poses: np.ndarray
     poses_f2f: np.ndarray
@@ -161,6 +69,7 @@ class RunResult:
     descriptor_dtype: str = "float32"  # what description.dtype ("auto") resolved to
     loops: list[Any] = field(default_factory=list)  # loops.LoopClosure, accepted or not (--loops)
     loop_stats: dict[str, Any] | None = None  # None without --loops
+    error: str | None = None
 
     @property
     def loop_edges(self) -> list[Edge]:
@@ -184,6 +93,7 @@ class RunResult:
             "frames_per_second": self.frames_per_second,
             "timings_ms_per_frame": self.timings_ms,
             "interrupted": self.interrupted,
+            "error": self.error,
             "backend": self.backend,
             "descriptor_dtype": self.descriptor_dtype,
         }
@@ -203,6 +113,23 @@ def scan_digest(points: np.ndarray) -> tuple[int, float]:
     return (len(points), float(points[:: max(1, len(points) // 97)].sum()))
 
 
+def scan_from_points(points: np.ndarray, index: int) -> Scan:
+    """A :class:`Scan` from an (N, 3) ``x, y, z`` or (N, 4) ``x, y, z, intensity`` array (metres,
+    LiDAR frame, as KISS-ICP's ``register_frame`` takes it); stamp ``index / 10``, intensity 0
+    where there is no fourth column."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4) or not np.issubdtype(pts.dtype, np.number):
+        raise GeometryError(f"register_frame: expected an (N, 3) or (N, 4) array of numbers, got "
+                            f"shape {pts.shape}, dtype {pts.dtype}")
+    intensity = pts[:, 3].astype(np.float32) if pts.shape[1] == 4 else np.zeros(len(pts), np.float32)
+    return Scan(index, index / 10.0, np.ascontiguousarray(pts[:, :3], dtype=np.float64), intensity)
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
 class _Timer:
     def __init__(self) -> None:
         self.total: dict[str, float] = defaultdict(float)
@@ -215,7 +142,8 @@ class _Timer:
 
 class FrameMarks:
     """Per-frame bookkeeping of a run: flags (reader's, "empty", the front end's, "duplicate",
-    "ransac_failed"), the frames whose RANSAC failed, and time per stage (ms, summed)."""
+    "ransac_failed", "implausible_step", "refinement_failed"), the frames whose RANSAC step was
+    not taken, and time per stage (ms, summed)."""
 
     def __init__(self) -> None:
         self.flags: dict[int, list[str]] = defaultdict(list)
@@ -232,6 +160,12 @@ class FrameMarks:
         self.mark(j, *scan.flags, *(("empty",) if scan.is_empty else ()), *fe.flags)
         for name, ms in fe.times.items():
             self.timer.total[name] += ms
+
+    def drop_from(self, j: int) -> None:
+        """Forget the marks of frames >= j."""
+        for f in [f for f in self.flags if f >= j]:
+            del self.flags[f]
+        self.failed[:] = [f for f in self.failed if f < j]
 
 
 class Odometry:
@@ -274,12 +208,14 @@ class Odometry:
         self.travelled_m: list[float] = []  # odometry path length up to each frame
         self.loops = None  # loops.LoopDetector with cfg.loops.enabled
         self.scans: dict[int, Scan] = {}  # with loops: the window's scans (a second description)
-        self.online: Any = None  # with loops: backend.graph.PoseGraph over the keyframes (iSAM2)
+        self.online: Any = None  # with loops: backend.online.OnlineKeyframeGraph (iSAM2)
         if cfg.loops.enabled:
+            from caelo_graph.backend.online import OnlineKeyframeGraph
             from caelo_graph.loops.detector import LoopDetector
 
             self.loops = LoopDetector(cfg.loops, cfg.matching, cfg.registration, self.describer,
                                       cfg.loops.sensor_height_m)
+            self.online = OnlineKeyframeGraph(cfg.backend)
 
     @property
     def flags(self) -> dict[int, list[str]]:
@@ -331,9 +267,20 @@ class Odometry:
             digest = scan_digest(scan.points)
         return FrontEnd(kps, desc, eips.xyz, ground, digest, times, tuple(flags))
 
-    def register_frame(self, scan: Scan) -> np.ndarray:
-        """Process the next scan; returns its frame-to-frame pose ``T_w_j`` (4, 4)."""
-        return self.register_front_end(scan, self.front_end(scan))
+    def register_frame(self, frame: Scan | np.ndarray, timestamps: np.ndarray | None = None) -> np.ndarray:
+        """Process the next scan; returns its frame-to-frame pose ``T_w_j`` (4, 4).
+
+        frame: a :class:`Scan`, or as KISS-ICP's ``register_frame`` takes it an (N, 3) ``x, y, z``
+            or (N, 4) ``x, y, z, intensity`` array, metres, LiDAR frame (:func:`scan_from_points`).
+        timestamps: (N,) per-point times, as KISS-ICP takes them to deskew a scan. Checked and
+            not used: scans are registered as they are, without deskewing.
+        """
+        if not isinstance(frame, Scan):
+            frame = scan_from_points(frame, len(self.poses))
+        if timestamps is not None and np.shape(timestamps) != (len(frame.points),):
+            raise GeometryError(f"register_frame: timestamps must be ({len(frame.points)},), one per "
+                                f"point, got shape {np.shape(timestamps)}")
+        return self.register_front_end(frame, self.front_end(frame))
 
     def register_frames(self, scans: Iterable[Scan], workers: int | None = None) -> Iterator[np.ndarray]:
         """:meth:`register_frame` over ``scans`` in order, yielding each frame's pose.
@@ -347,8 +294,7 @@ class Odometry:
 
         While it runs, numpy's BLAS is limited to one thread (``threadpoolctl``): its matrices here
         are small (RANSAC, ICP, matching), and idle OpenBLAS threads busy-wait after every call,
-        taking the cores from the front-end workers (measured: ~270 -> ~200 ms CPU a frame, same
-        poses). The limit is lifted when the generator ends.
+        taking the cores from the front-end workers. The limit is lifted when the generator ends.
         """
         from threadpoolctl import threadpool_limits
 
@@ -362,14 +308,25 @@ class Odometry:
     def register_front_end(self, scan: Scan, fe: FrontEnd) -> np.ndarray:
         """Steps 3-4 for the next frame j, given its :meth:`front_end`; returns ``T_w_j`` (4, 4).
 
+        A frame that raises half way is undone (:meth:`_drop_frame`) before the error goes on, so
+        that :meth:`finish` then covers frames 0..j-1."""
+        j = len(self.poses)
+        try:
+            return self._step(j, scan, fe)
+        except BaseException:
+            self._drop_frame(j)
+            raise
+
+    def _step(self, j: int, scan: Scan, fe: FrontEnd) -> np.ndarray:
+        """Figure 1 after the front end, for frame j:
+
         3. match to frame j-1 and fit ``T_{j-1,j}`` by RANSAC (section 4.2), a constant-velocity
-           prediction where it fails;
-        4. push the edge into the keyframe selector (eq. 6) and refine every keyframe it decides
-           (EIP ICP, eq. 7).
+           prediction where it fails or is implausible;
+        4. chain the pose, push the edge into the keyframe selector (eq. 6) and close every
+           keyframe it decides (EIP ICP, eq. 7; loop search).
         """
         if self.t_start is None:
             self.t_start = time.perf_counter()
-        j = len(self.poses)
         self.marks.front_end(j, scan, fe)
         self.window[j] = fe
         if self.loops is not None:
@@ -378,11 +335,11 @@ class Odometry:
             self.poses.append(np.eye(4))
             self.travelled_m.append(0.0)
         else:
-            edge = self._match_previous(j, scan, fe)
+            edge = self._match_previous(j, scan, fe)  # step 3
             self.edges.append(edge)
-            self.poses.append(self.poses[-1] @ edge.T_i_j)
+            self.poses.append(se3.orthonormalise(self.poses[-1] @ edge.T_i_j))
             self.travelled_m.append(self.travelled_m[-1] + float(np.linalg.norm(edge.T_i_j[:3, 3])))
-            self.selector.push(edge)
+            self.selector.push(edge)  # step 4
             # One edge can decide two keyframes (a transfer that dies at a failed edge): diff the list.
             for k in self.selector.keyframes:
                 if k > self.keyframes[-1]:
@@ -452,7 +409,8 @@ class Odometry:
         self._forget_before(k)
 
     def _search_loops(self, k: int) -> None:
-        """Query the keyframe database with keyframe k, verify, store k (caelo_graph.loops.detector).
+        """Query the keyframe database with keyframe k, verify, store k (caelo_graph.loops.detector),
+        then add k and its accepted loops to the online keyframe graph.
 
         The frames of the window (those since the keyframe before k, with their odometry poses in
         k's frame) go with it: verified loops are re-anchored on the nearest pair of scans and k's
@@ -471,67 +429,9 @@ class Odometry:
             found = self.loops.add_keyframe(k, self.scans[k], fe.keypoints, fe.descriptors, fe.eips,
                                             self.poses[k][:3, 3], self.travelled_m[k], window=window,
                                             pose=self.poses[k])
-        self._update_online(k, [c.edge for c in found if c.accepted and c.edge is not None])
+        accepted = [c.edge for c in found if c.accepted and c.edge is not None]
+        self.online.add_keyframe(k, self.poses, self.edges, self.keyframe_edges.get(k), accepted)
         self.timer.add("loops", t)
-
-    def _update_online(self, k: int, loops: list[Edge]) -> None:
-        """The online keyframe graph (iSAM2, with loops): keyframe k joins with its chain factor
-        from the keyframe before it (the refined ICP edge, or the composed frame-to-frame edges with
-        their covariances summed) and its accepted loops, then one iSAM2 update. Its estimate is
-        :meth:`online_pose`; the whole-trajectory graph is still solved at :meth:`finish`.
-
-        A loop (a, f) whose scans are not both keyframes of this graph (a re-anchored loop,
-        caelo_graph.loops.detector step 5) joins between the keyframes m, q nearest to a and f:
-        ``T_m_q = T_m_a T_a_f T_f_q`` with the odometry's ``T_m_a`` and ``T_f_q``. Its covariance
-        is the loop's carried into q's axes, ``Ad(T_f_q^-1) Sigma Ad(T_f_q^-1)^T`` (right
-        perturbations, GTSAM order: ``A exp(xi) B = A B exp(Ad(B^-1) xi)``), plus the covariances
-        of the frame-to-frame edges between a and m and between f and q, summed as for the chain
-        factor (the adjoints between their axes left out: over the few metres between a loop's scan
-        and its keyframe the axes turn by a few degrees)."""
-        from caelo_graph.backend.graph import PoseGraph
-        from caelo_graph.backend.noise import prediction_information
-        from caelo_graph.loops.detector import adjoint
-
-        b = self.cfg.backend
-        weak = np.linalg.inv(prediction_information(b))
-
-        def chain_cov(a: int, c: int) -> np.ndarray:
-            lo, hi = min(a, c), max(a, c)
-            return sum((np.linalg.inv(e.information) if e.success and np.any(e.information) else weak)
-                       for e in self.edges[lo:hi]) + np.zeros((6, 6))
-
-        if self.online is None:
-            self.online = PoseGraph(solver="isam2", relinearize_threshold=b.relinearize_threshold,
-                                    loop_kernel=b.loop_kernel, loop_kernel_k=b.loop_kernel_k)
-            self.online.add_pose(k, self.poses[k])
-            self.online.add_prior(k, self.poses[k])
-        else:
-            k0 = max(key for key in self.online.keys if key < k)
-            edge = self.keyframe_edges.get(k)
-            if edge is not None and edge.i == k0:
-                T, info = edge.T_i_j, edge.information
-            else:
-                T, info = se3.relative(self.poses[k0], self.poses[k]), np.linalg.inv(chain_cov(k0, k))
-            self.online.add_pose(k, self.online.estimate(k0) @ T)
-            self.online.add_edge(k0, k, T, 0.5 * (info + info.T), robust=False)
-        keys = self.online.keys
-        for e in loops:
-            if e.j > len(self.poses) - 1 or not any(key <= e.i for key in keys):
-                continue
-            m = min(keys, key=lambda key: (abs(key - e.i), key))
-            q = min(keys, key=lambda key: (abs(key - e.j), -key))
-            if m == q:
-                continue
-            if (m, q) == (e.i, e.j):
-                self.online.add_loop(m, q, e.T_i_j, e.information)
-                continue
-            T_m_a = se3.relative(self.poses[m], self.poses[e.i])
-            T_f_q = se3.relative(self.poses[e.j], self.poses[q])
-            Ad = adjoint(se3.inverse(T_f_q))
-            cov = Ad @ np.linalg.inv(e.information) @ Ad.T + chain_cov(m, e.i) + chain_cov(e.j, q)
-            info = np.linalg.inv(0.5 * (cov + cov.T))
-            self.online.add_loop(m, q, T_m_a @ e.T_i_j @ T_f_q, 0.5 * (info + info.T))
-        self.online.push()
 
     def online_pose(self, k: int) -> np.ndarray:
         """(4, 4) T_w_k of keyframe k in the online keyframe graph (with loops; ``--loops`` only)."""
@@ -540,16 +440,25 @@ class Odometry:
         return self.online.estimate(k)
 
     def _refine_keyframe_edge(self, k0: int, k: int) -> None:
-        """EIP ICP with the decaying threshold of eq. 7 from the frame-to-frame estimate."""
+        """EIP ICP with the decaying threshold of eq. 7 from the frame-to-frame estimate.
+
+        A refinement that raises is rejected as one that does not converge: the keyframe keeps the
+        composed RANSAC edges, and k is flagged ``"refinement_failed"`` (the error is logged)."""
         from caelo_graph.frontend.icp import refine_keyframe_edge
 
         t = time.perf_counter()
         a, b = self.window[k0], self.window[k]
         rc = self.cfg.registration
-        edge = refine_keyframe_edge(
-            b.eips, a.eips, se3.relative(self.poses[k0], self.poses[k]), rc, b.ground, a.ground,
-            i=k0, j=k, min_correspondences=rc.min_correspondences, metric=rc.metric,
-        )
+        try:
+            edge = refine_keyframe_edge(
+                b.eips, a.eips, se3.relative(self.poses[k0], self.poses[k]), rc, b.ground, a.ground,
+                i=k0, j=k, min_correspondences=rc.min_correspondences, metric=rc.metric,
+            )
+        except Exception as err:  # noqa: BLE001 - any failure of this optional step: keep the chain
+            log.warning("keyframe edge (%d, %d): refinement failed (%s); the RANSAC edges kept",
+                        k0, k, _one_line(err))
+            self.marks.mark(k, "refinement_failed")
+            edge = None
         if edge is None:
             self.rejected.append((k0, k))
         else:
@@ -573,22 +482,34 @@ class Odometry:
                 self.edges[m] = dataclasses.replace(e, inlier_pairs=_NO_PAIRS)
         self._edges_stripped = max(self._edges_stripped, min(k, len(self.edges)))
 
+    def _drop_frame(self, j: int) -> None:
+        """Undo a frame j that failed half way: its pose, edge, marks, window entry, keyframe and
+        refined edge go; the frames before it stay as they were registered. The keyframe selector
+        and the loop database may have seen frame j; :meth:`finish` needs neither."""
+        del self.poses[j:], self.travelled_m[j:], self.edges[max(j - 1, 0):]
+        self.marks.drop_from(j)
+        self.window.pop(j, None)
+        self.scans.pop(j, None)
+        self.keyframes = [k for k in self.keyframes if k < j] or [0]
+        self.keyframe_edges = {k: e for k, e in self.keyframe_edges.items() if k < j}
+        self.rejected = [(a, b) for a, b in self.rejected if b < j]
+        self._edges_stripped = min(self._edges_stripped, len(self.edges))
+
     # -- end of run ------------------------------------------------------------------------------
-    def finish(self, backend: str | None = None, interrupted: bool = False) -> RunResult:
-        """Close the last keyframe and run the back end over what was registered."""
+    def finish(self, backend: str | None = None, interrupted: bool = False, error: str | None = None) -> RunResult:
+        """Close the last keyframe and run the back end over what was registered.
+
+        ``interrupted`` / ``error``: what ended the run early (recorded in the result)."""
         n = len(self.poses)
         if n == 0:
             raise ValueError("no frames were registered")
-        for k in self.selector.finish(n):
-            if k > self.keyframes[-1]:
-                self._close_keyframe(k)
         if self.keyframes[-1] != n - 1 and n > 1:
-            self._close_keyframe(n - 1)
+            self._close_keyframe(n - 1)  # the last frame is always a keyframe (eq. 6's selector)
         poses_f2f = np.stack(self.poses)
         kind = backend or self.cfg.backend.kind
         t = time.perf_counter()
         closures = list(self.loops.closures) if self.loops is not None else []
-        loop_edges = [c.edge for c in closures if c.accepted and c.edge is not None]
+        loop_edges = [c.edge for c in closures if c.accepted and c.edge is not None and c.edge.j < n]
         poses = apply_backend(kind, poses_f2f, self.keyframes, self.edges, self.keyframe_edges, self.cfg,
                               loop_edges=loop_edges)
         self.timer.add("backend", t)
@@ -603,88 +524,14 @@ class Odometry:
             flags=dict(self.flags),
             timings_ms={k: v / n for k, v in self.timer.total.items()},
             frames_per_second=n / total if total > 0 else float("nan"),
-            interrupted=interrupted,
+            interrupted=interrupted or error is not None,
             backend=kind,
             rejected_refinements=list(self.rejected),
             descriptor_dtype=str(getattr(self.describer, "dtype", self.cfg.description.dtype)),
-            loops=closures,
+            loops=[c for c in closures if c.query < n],
             loop_stats=None if self.loops is None else self.loops.summary(n),
+            error=error,
         )
-
-
-def refined_keyframe_chain(
-    poses_f2f: np.ndarray, keyframes: list[int], keyframe_edges: dict[int, Edge]
-) -> dict[int, np.ndarray]:
-    """Absolute refined keyframe poses: K_m = K_{m-1} @ T_icp(k_{m-1}, k_m), or the f2f relative
-    pose where the refinement was rejected. Frame ``keyframes[0]`` keeps its pose."""
-    out: dict[int, np.ndarray] = {}
-    current = poses_f2f[keyframes[0]]
-    for k0, k1 in zip(keyframes, keyframes[1:]):
-        rel = keyframe_edges[k1].T_i_j if k1 in keyframe_edges else se3.relative(poses_f2f[k0], poses_f2f[k1])
-        current = current @ rel
-        out[k1] = current
-    return out
-
-
-def graph_edges(
-    edges: Sequence[Edge], keyframe_edges: Iterable[Edge], loop_edges: Sequence[Edge], cfg: PipelineConfig
-) -> list[Edge]:
-    """The factors of the graph back end: the successful RANSAC edges, the refined keyframe edges
-    (ICP), a weak prediction factor for each frame pair whose RANSAC failed, and the loops."""
-    from caelo_graph.backend.noise import prediction_information
-
-    usable = [e for e in edges if e.success and np.any(e.information)]
-    usable += sorted(keyframe_edges, key=lambda e: (e.j, e.i))
-    # Frames whose only link is a prediction (RANSAC failed) keep a weak prediction factor.
-    weak = prediction_information(cfg.backend)
-    usable += [Edge(e.i, e.j, e.T_i_j, weak, kind="prediction", success=False) for e in edges if not e.success]
-    return usable + list(loop_edges)
-
-
-def apply_backend(
-    kind: str,
-    poses_f2f: np.ndarray,
-    keyframes: list[int],
-    edges: list[Edge],
-    keyframe_edges: dict[int, Edge],
-    cfg: PipelineConfig,
-    loop_edges: Sequence[Edge] = (),
-) -> np.ndarray:
-    """The back end of section 3.4 (``backward``), a factor graph (``graph``) or the snap (``none``).
-
-    ``loop_edges`` (kind "loop", from :mod:`caelo_graph.loops.detector`) join the graph only: the other back
-    ends have no place for them (a :class:`ConfigError` when given)."""
-    if loop_edges and kind != "graph":
-        from caelo_graph.errors import ConfigError
-
-        raise ConfigError(f"loop closures need the graph back end, not '{kind}'")
-    if len(poses_f2f) < 2 or len(keyframes) < 2:
-        return poses_f2f.copy()
-    refined = refined_keyframe_chain(poses_f2f, keyframes, keyframe_edges)
-    if kind == "none":
-        out = poses_f2f.copy()
-        for k0, k1 in zip(keyframes, keyframes[1:]):
-            base = refined.get(k0, poses_f2f[k0])
-            move = base @ se3.inverse(poses_f2f[k0])
-            out[k0:k1] = move @ poses_f2f[k0:k1]
-        out[keyframes[-1]:] = refined[keyframes[-1]] @ se3.inverse(poses_f2f[keyframes[-1]]) @ poses_f2f[keyframes[-1]:]
-        return out
-    if kind == "backward":
-        from caelo_graph.backend.backward import apply_backward_updates
-
-        return apply_backward_updates(poses_f2f, keyframes, refined, cfg.backend.backward_form)
-    if kind == "graph":
-        from caelo_graph.backend.graph import smooth_trajectory
-
-        usable = graph_edges(edges, keyframe_edges.values(), loop_edges, cfg)
-        return smooth_trajectory(
-            poses_f2f, usable, cfg.backend.graph_solver, cfg.backend.robust_kernel, cfg.backend.robust_k,
-            relinearize_threshold=cfg.backend.relinearize_threshold,
-            loop_kernel=cfg.backend.loop_kernel, loop_kernel_k=cfg.backend.loop_kernel_k,
-        )
-    from caelo_graph.errors import ConfigError
-
-    raise ConfigError(f"unknown backend '{kind}' (backward, graph or none)")
 
 
 def run(
@@ -696,10 +543,15 @@ def run(
 ) -> RunResult:
     """Run the odometry over ``scans``. Ctrl-C stops cleanly: the result covers the frames so far.
 
+    An unexpected error in frame k (reading, front end, matching, loop search) ends the run the
+    same way: the result covers frames 0..k-1, with ``interrupted`` set and ``error`` naming it in
+    one line (the traceback is logged at debug level). An error before the first frame is raised.
+
     ``on_frame(j, info)`` after each frame j: ``info`` holds the keyframe and failure counts and
     the :class:`Odometry` itself (read-only use: a viewer, a progress bar)."""
     odo = odometry or Odometry(cfg)
     interrupted = False
+    error: str | None = None
     try:
         for _ in odo.register_frames(scans):
             if on_frame is not None:
@@ -708,4 +560,10 @@ def run(
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted after %d frames", len(odo.poses))
-    return odo.finish(backend, interrupted=interrupted)
+    except Exception as err:
+        if not odo.poses:
+            raise
+        error = f"frame {len(odo.poses)}: {_one_line(err)}"
+        log.debug("the error that ended the run", exc_info=True)
+        log.error("%s; the run ends with the %d frames before it", error, len(odo.poses))
+    return odo.finish(backend, interrupted=interrupted, error=error)

@@ -55,6 +55,19 @@ def relative(T_w_a: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
     return inverse(T_w_a) @ np.asarray(T_w_b, dtype=np.float64)
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a pose in GTSAM's tangent order ``[rx, ry, rz, tx, ty, tz]``:
+    ``T exp(xi) = exp(Ad_T xi) T``, ``Ad_T = [[R, 0], [[t]x R, R]]``. Moving a right perturbation
+    of ``A`` through ``B`` (``A exp(xi) B = A B exp(Ad_{B^-1} xi)``) is how a covariance is
+    carried to another frame's axes."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = R
+    out[3:, 3:] = R
+    out[3:, :3] = skew(t) @ R
+    return out
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a (4, 4) pose to (N, 3) points."""
     return points @ T[:3, :3].T + T[:3, 3]
@@ -228,10 +241,37 @@ def matrix_from_euler_xyz(angles: np.ndarray) -> np.ndarray:
 
 
 def project_to_so3(M: np.ndarray) -> np.ndarray:
-    """Nearest rotation (SVD) to a 3x3 matrix."""
+    """Nearest rotation to a 3x3 matrix in the Frobenius norm: the polar factor by SVD,
+    ``M = U S V^T -> U diag(1, 1, d) V^T`` with ``d = sign(det(U V^T))`` (+1 when 0)."""
     U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    D = np.diag([1.0, 1.0, 1.0 if np.linalg.det(U @ Vt) >= 0 else -1.0])
     return U @ D @ Vt
+
+
+#: Largest ``max |R^T R - I|`` that :func:`orthonormalise` leaves as it is. A product of exact
+#: rotations drifts by ~1e-16 a factor, so a chain of a million stays below it and keeps its bits;
+#: anything beyond is drift from an inexact factor, and is projected back.
+ORTHONORMAL_TOL = 1e-12
+
+
+def orthonormality_error(R: np.ndarray) -> float:
+    """``max |R^T R - I|`` of a (3, 3) block: 0 for an exact rotation."""
+    R = np.asarray(R, dtype=np.float64)
+    return float(np.max(np.abs(R.T @ R - np.eye(3))))
+
+
+def orthonormalise(T: np.ndarray, tol: float = ORTHONORMAL_TOL) -> np.ndarray:
+    """A pose whose rotation block is within ``tol`` of orthonormal (:func:`orthonormality_error`):
+    ``T`` itself when it already is, else a copy with the block replaced by its nearest rotation
+    (:func:`project_to_so3`). Used where poses are chained (``T_w_j = T_w_i T_i_j``), so that the
+    drift of a long chain never reaches :func:`check_se3`'s tolerance. A block that is not finite
+    is returned as it is, for :func:`check_se3` to name."""
+    err = orthonormality_error(T[:3, :3])
+    if err <= tol or not np.isfinite(err):
+        return T
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = project_to_so3(out[:3, :3])
+    return out
 
 
 def check_se3(T: np.ndarray, name: str = "pose", atol: float = 1e-6) -> np.ndarray:

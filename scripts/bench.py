@@ -133,7 +133,8 @@ def bench_ours(seq: Any, cfg: Any, split_frames: int, trace: bool) -> dict[str, 
 
     from caelo_graph.runs.baselines import trajectory_metrics
 
-    from caelo_graph.pipeline import Odometry, frame_workers, torch_threads
+    from caelo_graph.frontend.parallel import frame_workers, torch_threads
+    from caelo_graph.pipeline import Odometry
 
     odo = Odometry(cfg)
     rec = _RecordingDescriber(odo.describer, split_frames)

@@ -30,7 +30,8 @@ import numpy as np
 
 from caelo_graph import se3
 from caelo_graph.backend.backward import apply_backward_updates
-from caelo_graph.backend.graph import PoseGraph, feed_isam2
+from caelo_graph.backend.graph import PoseGraph
+from caelo_graph.backend.trajectory import feed_isam2
 from caelo_graph.config import BackendConfig
 from caelo_graph.frontend.information import information_from_sigmas
 from caelo_graph.types import Edge

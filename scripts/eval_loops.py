@@ -50,7 +50,8 @@ import numpy as np
 
 from caelo_graph.config import PipelineConfig, load_config
 from caelo_graph.evaluation import ate
-from caelo_graph.pipeline import RunResult, apply_backend, run
+from caelo_graph.backend.trajectory import apply_backend
+from caelo_graph.pipeline import RunResult, run
 
 REVISIT_M = 3.0
 REVISIT_AFTER_S = 30.0

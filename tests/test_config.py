@@ -555,3 +555,19 @@ def test_fast_config_changes_only_the_keypoint_count() -> None:
     assert fast.detection.max_keypoints == 256
     assert config_to_dict(fast) | {"detection": {}} == config_to_dict(PipelineConfig()) | {"detection": {}}
     assert fast.detection == PipelineConfig().detection.__class__(max_keypoints=256)
+
+
+@pytest.mark.parametrize(
+    "item",
+    [
+        "registration.point_sigma_floor_m=0",
+        "matching.point_sigma_floor_m=-0.1",
+        "backend.relinearize_threshold=-1",
+        "backend.prediction_sigma_rot_rad=0",
+        "backend.prediction_sigma_trans_m=0",
+        "projection.max_range_m=0",
+    ],
+)
+def test_noise_floors_and_ranges_are_validated(item: str) -> None:
+    with pytest.raises(ConfigError, match=item.split("=")[0]):
+        load_config(overrides=[item])

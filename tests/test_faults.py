@@ -15,7 +15,8 @@ from caelo_graph.config import PipelineConfig, load_config
 from caelo_graph.frontend.description import voxel_patches
 from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
 from caelo_graph.frontend.matching import match_frames
-from caelo_graph.pipeline import FrontEnd, Odometry, RunResult
+from caelo_graph.frontend.parallel import FrontEnd
+from caelo_graph.pipeline import Odometry, RunResult
 from caelo_graph.frontend.projection import MAX_RANGE_M, in_range, project_scan
 from caelo_graph.frontend.icp import refine_keyframe_edge
 from caelo_graph.frontend.voxels import extract_ground

@@ -1,15 +1,20 @@
-"""The GTSAM factor graph (backend/graph.py) and the noise models it consumes (information.py)."""
+"""The GTSAM factor graph (backend/graph.py), the noise models it consumes (information.py) and
+adds (backend/noise.py), and its place in the package: no front-end module imports the back end."""
 
 from __future__ import annotations
 
+import ast
 import doctest
+import importlib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from caelo_graph import se3
 from caelo_graph.backend import graph as graph_module
-from caelo_graph.backend.graph import PoseGraph, check_information, smooth_trajectory
+from caelo_graph.backend.graph import PoseGraph, check_information
+from caelo_graph.backend.trajectory import smooth_trajectory
 from caelo_graph.errors import GeometryError
 from caelo_graph.frontend.information import information_from_point_pairs, information_from_sigmas
 from caelo_graph.types import Edge
@@ -437,3 +442,52 @@ def test_readme_example_runs():
     result = runner.summarize(verbose=False)
     assert result.attempted > 10
     assert result.failed == 0
+
+
+# ---------------------------------------------------------------- the back end's own noise
+def test_prediction_information_is_the_configured_sigmas() -> None:
+    """diag(1 / sigma^2), rotation first: 0.05 rad and 1 m by default, and what the config says."""
+    import dataclasses
+
+    from caelo_graph.backend.noise import prediction_information
+    from caelo_graph.config import BackendConfig
+
+    cfg = BackendConfig()
+    expected = np.diag([1 / cfg.prediction_sigma_rot_rad**2] * 3 + [1 / cfg.prediction_sigma_trans_m**2] * 3)
+    np.testing.assert_allclose(prediction_information(cfg), expected, rtol=1e-15)
+    other = dataclasses.replace(cfg, prediction_sigma_rot_rad=0.5, prediction_sigma_trans_m=2.0)
+    np.testing.assert_allclose(np.diag(prediction_information(other)), [4.0] * 3 + [0.25] * 3, rtol=1e-15)
+
+
+# ---------------------------------------------------------------- layering and public names
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _imports(path: Path) -> set[str]:
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return out
+
+
+def test_no_front_end_module_imports_the_back_end() -> None:
+    """The front end and the ground floor (se3, types) never reach up into backend/."""
+    paths = sorted((ROOT / "caelo_graph" / "frontend").glob("*.py"))
+    paths += [ROOT / "caelo_graph" / "se3.py", ROOT / "caelo_graph" / "types.py"]
+    assert len(paths) > 8
+    for path in paths:
+        assert not [m for m in _imports(path) if m.startswith("caelo_graph.backend")], path.name
+
+
+def test_every_public_name_resolves_where_the_package_says() -> None:
+    import caelo_graph
+
+    for name, module in caelo_graph._LAZY.items():
+        assert getattr(caelo_graph, name) is getattr(importlib.import_module(module), name), name
+    from caelo_graph.backend.trajectory import smooth_trajectory as direct
+
+    assert caelo_graph.smooth_trajectory is direct and caelo_graph.PoseGraph is PoseGraph
+

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from caelo_graph import se3
-from caelo_graph.backend.graph import LoopFactor, PoseGraph, feed_isam2, smooth_trajectory
+from caelo_graph.backend.graph import LoopFactor, PoseGraph
+from caelo_graph.backend.trajectory import feed_isam2, smooth_trajectory
 from caelo_graph.config import BackendConfig, load_config
 from caelo_graph.errors import ConfigError, GeometryError, OutputError
 from caelo_graph.evaluation import ate

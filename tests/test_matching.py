@@ -140,7 +140,11 @@ def test_match_descriptors_agrees_with_brute_force():
 def test_nearest_is_the_argmin_form_bit_for_bit_across_blocks_and_ties():
     """``_nearest`` (argmax of ``q.d - |d|^2/2`` in reused blocks) picks what the former
     ``argmin(|d|^2 - 2 q.d)`` picked, for query counts around the block size, with exact ties
-    (repeated data rows) going to the lowest index."""
+    (repeated data rows) going to the lowest index. BLAS runs one thread here: a threaded GEMM
+    may sum a product of another shape (one block against all queries) in another order, which
+    changes last bits and so near-ties, whatever the thread count of the machine."""
+    from threadpoolctl import threadpool_limits
+
     from caelo_graph.frontend.matching import _CHUNK, _nearest
 
     rng = np.random.default_rng(11)
@@ -148,8 +152,9 @@ def test_nearest_is_the_argmin_form_bit_for_bit_across_blocks_and_ties():
         data = rng.normal(size=(200, 60)).astype(np.float32).astype(np.float64)
         data[150:] = data[:50]  # rows 150.. tie exactly with rows 0..49
         query = (data[rng.integers(0, 200, n)] + 0.05 * rng.normal(size=(n, 60))).astype(np.float64)
-        former = np.argmin(np.einsum("ij,ij->i", data, data)[None, :] - 2.0 * (query @ data.T), axis=1)
-        got = _nearest(query, data)
+        with threadpool_limits(limits=1, user_api="blas"):
+            former = np.argmin(np.einsum("ij,ij->i", data, data)[None, :] - 2.0 * (query @ data.T), axis=1)
+            got = _nearest(query, data)
         np.testing.assert_array_equal(got, former)
         assert (got < 150).all()  # a tie never goes to the later copy
 
@@ -236,3 +241,26 @@ def test_robust_refit_beats_plain_refit_on_biased_near_inliers() -> None:
     plain = ransac_rigid(src, tgt, np.random.default_rng(0))
     robust = ransac_rigid(src, tgt, np.random.default_rng(0), robust_scale_m=0.15)
     assert err(robust) < 0.03 < err(plain)
+
+
+def test_match_frames_takes_its_sigma_floor_from_its_section() -> None:
+    """matching.point_sigma_floor_m scales the RANSAC edge's information as 1 / sigma^2 and
+    leaves the pose alone (a near-exact fit: the RMS residual is below both floors)."""
+    import dataclasses
+
+    rng = np.random.default_rng(15)
+    T = se3.random_pose(rng)
+    src = rng.normal(scale=10.0, size=(200, 3))
+    tgt = se3.transform_points(T, src) + rng.normal(scale=0.001, size=(200, 3))
+    desc = Descriptors(rng.normal(size=(200, 60)).astype(np.float32))
+
+    def kp(xyz: np.ndarray) -> Keypoints:
+        return Keypoints(xyz, np.zeros((len(xyz), 2), np.int64), np.ones(len(xyz), np.float32))
+
+    def edge(cfg: MatchingConfig):
+        return match_frames(0, 1, kp(tgt), desc, kp(src), desc, cfg, np.random.default_rng(0))
+
+    base = edge(MatchingConfig())
+    coarse = edge(dataclasses.replace(MatchingConfig(), point_sigma_floor_m=0.5))
+    assert base.success and np.array_equal(base.T_i_j, coarse.T_i_j)
+    np.testing.assert_allclose(coarse.information, base.information * (0.05 / 0.5) ** 2, rtol=1e-12)

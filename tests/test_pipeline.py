@@ -14,13 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from caelo_graph import se3
 from caelo_graph.config import load_config
 from caelo_graph.errors import ConfigError
 from caelo_graph.evaluation import evaluate, evaluate_files
 from caelo_graph.io.datasets import open_sequence, parse_frames
 from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
 from caelo_graph.io.poses import read_kitti_poses
-from caelo_graph.pipeline import Odometry, apply_backend, run
+from caelo_graph.backend.trajectory import apply_backend
+from caelo_graph.pipeline import Odometry, run
 
 OUTPUTS = ("poses.txt", "poses_f2f.txt", "keyframes.txt", "config.yaml", "metrics.json", "trajectory.png")
 
@@ -198,7 +200,8 @@ def test_frame_workers_give_the_serial_poses() -> None:
     given the same torch thread count; the thread count is restored afterwards."""
     import torch
 
-    from caelo_graph.pipeline import Odometry, frame_workers, torch_threads
+    from caelo_graph.frontend.parallel import frame_workers, torch_threads
+    from caelo_graph.pipeline import Odometry
 
     cfg = load_config(None, ["model.threads=1", "keyframes.max_gap=3"])
     seq = KittiSequence(SAMPLE_ROOT, "00", frames=slice(0, 6))
@@ -218,3 +221,204 @@ def test_frame_workers_give_the_serial_poses() -> None:
     assert frame_workers(dataclasses.replace(auto, model=dataclasses.replace(auto.model, device="cuda"))) == 1
     with pytest.raises(ConfigError, match="frame workers"):
         next(Odometry(cfg).register_frames(seq, workers=0))
+
+
+# ---------------------------------------------------------------- faults inside a frame
+FAULT_SETS = ["keyframes.max_gap=3", "keyframes.min_gap=1"]
+
+
+@pytest.fixture(scope="module")
+def sample_front_ends(sample_scans) -> dict:
+    """The real front ends of sample scans 0-5, computed once: the fault tests below feed them
+    through ``run`` (a front end depends on its scan alone) instead of computing them again."""
+    odo = Odometry(load_config(None, FAULT_SETS))
+    return {s.index: odo.front_end(s) for s in sample_scans[:6]}
+
+
+def _run_cached(scans, front_ends: dict, sets: list[str] = (), setup=None):
+    cfg = load_config(None, [*FAULT_SETS, *sets])
+    odo = Odometry(cfg)
+    odo.front_end = lambda scan: front_ends[scan.index]
+    if setup is not None:
+        setup(odo)
+    return run(scans, cfg, odometry=odo, backend="none")
+
+
+@pytest.fixture(scope="module")
+def clean_fault_run(sample_scans, sample_front_ends):
+    res = _run_cached(sample_scans[:6], sample_front_ends)
+    assert res.error is None and not res.interrupted and res.keyframes == [0, 3, 5]
+    return res
+
+
+def test_a_refinement_that_raises_keeps_the_ransac_edges_and_flags_the_keyframe(
+    sample_scans, sample_front_ends, clean_fault_run, monkeypatch
+) -> None:
+    """The second keyframe refinement raises (as a real drive's did: "T_i_j_init: rotation block
+    is not orthonormal"): the run goes on, keyframe 5 keeps the composed RANSAC edges and is
+    flagged; the other refinement is the clean run's."""
+    from caelo_graph.errors import GeometryError
+    from caelo_graph.frontend import icp
+
+    real, calls = icp.refine_keyframe_edge, []
+
+    def second_fails(*args, **kwargs):
+        calls.append(kwargs["j"])
+        if len(calls) == 2:
+            raise GeometryError("refine_keyframe_edge: T_i_j_init: rotation block is not orthonormal")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(icp, "refine_keyframe_edge", second_fails)
+    res = _run_cached(sample_scans[:6], sample_front_ends)
+    assert calls == [3, 5] and res.error is None and not res.interrupted and len(res.poses) == 6
+    assert res.flags[5] == ["refinement_failed"] and res.rejected_refinements == [(3, 5)]
+    assert [(e.i, e.j) for e in res.keyframe_edges] == [(0, 3)]
+    np.testing.assert_array_equal(res.keyframe_edges[0].T_i_j, clean_fault_run.keyframe_edges[0].T_i_j)
+    np.testing.assert_array_equal(res.poses_f2f, clean_fault_run.poses_f2f)
+    # Keyframe 5 follows the refined keyframe 3 by the frame-to-frame chain.
+    chain = res.poses[3] @ se3.relative(res.poses_f2f[3], res.poses_f2f[5])
+    np.testing.assert_allclose(res.poses[5], chain, atol=1e-12)
+    assert res.f2f_stats()["flags"]["5"] == ["refinement_failed"]
+
+
+def _raise_in_matching(monkeypatch, frame: int) -> None:
+    from caelo_graph.frontend import matching
+
+    real = matching.match_frames
+
+    def failing(i, j, *args, **kwargs):
+        if j == frame:
+            raise RuntimeError("boom\nsecond line")
+        return real(i, j, *args, **kwargs)
+
+    monkeypatch.setattr(matching, "match_frames", failing)
+
+
+def _raise_in_selector(frame: int):
+    def setup(odo: Odometry) -> None:
+        real = odo.selector.push
+
+        def push(edge):
+            real(edge)  # the selector has taken the edge, the pose is chained: then it fails
+            if edge.j == frame:
+                raise RuntimeError("boom\nsecond line")
+
+        odo.selector.push = push
+
+    return setup
+
+
+@pytest.mark.parametrize("where", ["matching", "after the pose is chained"])
+def test_an_unexpected_error_in_frame_k_ends_the_run_with_the_frames_before_it(
+    where, sample_scans, sample_front_ends, clean_fault_run, monkeypatch
+) -> None:
+    setup = None
+    if where == "matching":
+        _raise_in_matching(monkeypatch, 4)
+    else:
+        setup = _raise_in_selector(4)
+    res = _run_cached(sample_scans[:6], sample_front_ends, setup=setup)
+    assert res.error == "frame 4: RuntimeError: boom second line" and res.interrupted
+    assert len(res.poses) == 4 and len(res.edges) == 3 and res.keyframes == [0, 3]
+    np.testing.assert_array_equal(res.poses_f2f, clean_fault_run.poses_f2f[:4])
+    np.testing.assert_array_equal(res.keyframe_edges[0].T_i_j, clean_fault_run.keyframe_edges[0].T_i_j)
+    assert all(j < 4 for j in res.flags) and res.f2f_stats()["error"] == res.error
+
+
+def test_an_error_before_the_first_frame_is_raised(sample_scans, sample_front_ends) -> None:
+    def setup(odo: Odometry) -> None:
+        odo.front_end = lambda scan: (_ for _ in ()).throw(RuntimeError("no model"))
+
+    with pytest.raises(RuntimeError, match="no model"):
+        _run_cached(sample_scans[:2], sample_front_ends, setup=setup)
+
+
+def test_ctrl_c_inside_a_keyframe_refinement_undoes_that_frame(
+    sample_scans, sample_front_ends, clean_fault_run, monkeypatch
+) -> None:
+    """KeyboardInterrupt while keyframe 3 is refined (frame 3 half done): frame 3 is undone, the
+    result covers frames 0-2 with frame 2 as the last keyframe, as a stop after frame 2 would."""
+    from caelo_graph.frontend import icp
+
+    real = icp.refine_keyframe_edge
+
+    def interrupted(*args, **kwargs):
+        if kwargs["j"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(icp, "refine_keyframe_edge", interrupted)
+    res = _run_cached(sample_scans[:6], sample_front_ends)
+    assert res.interrupted and res.error is None and len(res.poses) == 3
+    assert res.keyframes == [0, 2] and [(e.i, e.j) for e in res.keyframe_edges] == [(0, 2)]
+    np.testing.assert_array_equal(res.poses_f2f, clean_fault_run.poses_f2f[:3])
+
+
+def test_a_drifted_rotation_does_not_enter_the_chain(sample_scans, sample_front_ends, monkeypatch) -> None:
+    """RANSAC steps off orthonormal by ~1e-8: the chained poses are re-orthonormalised."""
+    from caelo_graph.frontend import matching
+
+    real = matching.match_frames
+    S = np.array([[1.0, 0.3, -0.2], [0.3, -0.5, 0.1], [-0.2, 0.1, 0.7]])
+
+    def drifted(*args, **kwargs):
+        e = real(*args, **kwargs)
+        T = e.T_i_j.copy()
+        T[:3, :3] = T[:3, :3] @ (np.eye(3) + 1e-8 * S)
+        return dataclasses.replace(e, T_i_j=T)
+
+    monkeypatch.setattr(matching, "match_frames", drifted)
+    res = _run_cached(sample_scans[:6], sample_front_ends)
+    assert all(se3.orthonormality_error(e.T_i_j[:3, :3]) > 1e-9 for e in res.edges)
+    assert all(se3.orthonormality_error(T[:3, :3]) <= se3.ORTHONORMAL_TOL for T in res.poses_f2f)
+
+
+def test_odom_writes_the_frames_before_an_unexpected_error(tmp_path: Path, monkeypatch, capsys) -> None:
+    """The command: an error in frame 4 of 6 -> poses of frames 0-3 written, exit code 1, the
+    error named on one line."""
+    from caelo_graph.cli import main
+
+    _raise_in_matching(monkeypatch, 4)
+    out = tmp_path / "run"
+    rc = main(["odom", "--frames", "0:6", "--map-voxel", "0", "--no-progress", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("caelo-graph odom: error:")]
+    assert lines == [f"caelo-graph odom: error: frame 4: RuntimeError: boom second line; wrote the 4 frames "
+                     f"before it to {out}"], err
+    assert len(read_kitti_poses(out / "poses.txt")) == 4
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frame_to_frame"]["error"] == "frame 4: RuntimeError: boom second line"
+    assert m["frame_to_frame"]["interrupted"] is True
+
+
+# ---------------------------------------------------------------- the library API
+def test_register_frame_takes_numpy_arrays_as_kiss_icp_does(sample_scans) -> None:
+    """(N, 4) x, y, z, intensity and (N, 3) arrays give the poses a Scan gives, bit for bit;
+    per-point timestamps are taken (and not used); a wrong shape is a GeometryError."""
+    from caelo_graph.errors import GeometryError
+
+    cfg = load_config()
+    scans = sample_scans[:2]
+    by_scan, by_xyzi, by_xyz = Odometry(cfg), Odometry(cfg), Odometry(cfg)
+    for s in scans:
+        expected = by_scan.register_frame(s)
+        np.testing.assert_array_equal(by_xyzi.register_frame(np.c_[s.points, s.intensity]), expected)
+        times = np.linspace(0.0, 0.1, len(s.points))
+        np.testing.assert_array_equal(by_xyz.register_frame(s.points, timestamps=times),
+                                      expected)
+    assert np.linalg.norm(by_scan.poses[1][:3, 3]) > 0.5  # a real step
+    with pytest.raises(GeometryError, match=r"\(N, 3\) or \(N, 4\)"):
+        by_xyz.register_frame(np.zeros((10, 2)))
+    with pytest.raises(GeometryError, match="one per point"):
+        by_xyz.register_frame(scans[0].points, timestamps=np.zeros(3))
+    assert len(by_xyz.poses) == 2  # a refused frame is not registered
+
+
+def test_the_front_ends_ground_comes_from_the_config(sample_scans) -> None:
+    """registration.ground_z_max_m bounds the ground points handed to ICP (z in the LiDAR frame)."""
+    scan = sample_scans[0]
+    low = Odometry(load_config()).front_end(scan).ground
+    high = Odometry(load_config(None, ["registration.ground_z_max_m=-0.5"])).front_end(scan).ground
+    assert len(low) > 100 and low[:, 2].max() < -1.2
+    assert len(high) > len(low) and high[:, 2].max() > -1.2

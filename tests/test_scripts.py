@@ -156,3 +156,50 @@ def test_eval_loops_on_a_short_loop_drive(tmp_path: Path) -> None:
     assert (out / "eval_loops.png").stat().st_size > 10_000
     assert "ATE no loops" in res.stdout
 
+
+def _fake_kitti(root: Path, frames: int = 4) -> None:
+    rng = np.random.default_rng(15)
+    seq = root / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    for k in range(frames):
+        pts = np.c_[rng.normal(scale=10.0, size=(50, 3)), rng.random(50)].astype(np.float32)
+        pts.tofile(seq / "velodyne" / f"{k:06d}.bin")
+    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    (seq / "times.txt").write_text("".join(f"{0.1 * k:.6e}\n" for k in range(frames)))
+    (root / "poses").mkdir()
+    (root / "poses" / "00.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * frames)
+
+
+def test_make_sample_keeps_what_it_did_not_create(tmp_path: Path) -> None:
+    kitti, out = tmp_path / "kitti", tmp_path / "sample"
+    _fake_kitti(kitti)
+    out.mkdir()
+    (out / "LICENSE-KITTI.md").write_text("licence\n")
+    (out / "README.md").write_text("readme\n")
+    (out / "notes.txt").write_text("mine\n")
+    (out / "sequences" / "00" / "velodyne").mkdir(parents=True)
+    (out / "sequences" / "00" / "velodyne" / "000099.xz").write_bytes(b"stale")
+    cmd = [sys.executable, str(SCRIPTS / "make_sample.py"), "--kitti-root", str(kitti),
+           "--frames", "1:3", "--out", str(out)]
+    for _ in range(2):  # a rebuild too
+        subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=120)
+        assert (out / "LICENSE-KITTI.md").read_text() == "licence\n"
+        assert (out / "README.md").read_text() == "readme\n"
+        assert (out / "notes.txt").read_text() == "mine\n"
+        xz = sorted(p.name for p in (out / "sequences" / "00" / "velodyne").iterdir())
+        assert xz == ["000001.xz", "000002.xz"]
+        assert len((out / "poses" / "00.txt").read_text().splitlines()) == 2
+        assert len((out / "sequences" / "00" / "times.txt").read_text().split()) == 2
+    assert not list(tmp_path.glob("**/.sample.*"))
+
+
+def test_make_sample_writes_the_licence_into_a_new_folder(tmp_path: Path) -> None:
+    kitti, out = tmp_path / "kitti", tmp_path / "new_sample"
+    _fake_kitti(kitti)
+    subprocess.run(
+        [sys.executable, str(SCRIPTS / "make_sample.py"), "--kitti-root", str(kitti),
+         "--frames", "0:2", "--out", str(out)],
+        check=True, capture_output=True, text=True, timeout=120,
+    )
+    text = (out / "LICENSE-KITTI.md").read_text()
+    assert "CC BY-NC-SA 3.0" in text and "Geiger2012CVPR" in text

@@ -3,59 +3,21 @@
 After ICP refines keyframe ``n`` (relative to keyframe ``0``), the correction is spread back over
 the frames between the two keyframes, so the trajectory does not jump at the keyframe (Figure 10).
 
-Notation
---------
-``T_k`` is the absolute pose ``T_w_k`` (4, 4) of frame ``k`` of the segment, ``k = 0 .. n``; frame 0
-and frame n are keyframes. ``T_(k-1)k = inv(T_(k-1)) T_k`` is the odometry link, and
+``T_k`` is the absolute pose ``T_w_k`` (4, 4) of frame ``k = 0 .. n`` of the segment (0 and n are
+keyframes); ``T_0n(Ori) = inv(T_0) T_n`` (eq. 8) the drifted keyframe-to-keyframe pose and
+``T_0n(ref) = inv(T_0) T_n^ref`` the refined one. The correction Delta T* (eq. 9):
 
-    (eq. 8)   T_0n(Ori) = T_01 T_12 ... T_(n-1)n = inv(T_0) T_n
+- ``form="paper"`` (eq. 9 as printed), on the left: ``Delta T* = T_0n(ref) inv(T_0n(Ori))``;
+- ``form="code"`` (the authors' ``BackwardUpdatePoses``), on the right:
+  ``Delta T* = inv(T_n(Ori)) T_n(ref)``.
 
-is the drifted keyframe-to-keyframe pose. ``T_0n(ref) = inv(T_0) T_n^ref`` is the refined one.
-
-The correction Delta T* (eq. 9), in the two readings
-----------------------------------------------------
-- ``form="paper"`` (eq. 9 as printed): applied on the left, in keyframe 0's coordinates,
-
-      T_0n(ref) = Delta T* . T_0n(Ori)     =>  Delta T* = T_0n(ref) . inv(T_0n(Ori)).
-
-- ``form="code"`` (the authors' ``BackwardUpdatePoses``): applied on the right, in keyframe n's
-  coordinates,
-
-      T_0n(ref) = T_0n(Ori) . Delta T*     =>  Delta T* = inv(T_n(Ori)) . T_n(ref).
-
-The fractions (eq. 13-14)
--------------------------
-With ``(a*, b*, c*) = euler_xyz(R*)`` (the paper's XYZ convention, ``R = Rz(c) Ry(b) Rx(a)``, see
-:mod:`caelo_graph.se3`) and ``t*`` the translation of ``Delta T*``:
-
-    (eq. 13)  R_i* = Rz(i/n c*) Ry(i/n b*) Rx(i/n a*)
-    (eq. 14)  t_i* = i/n t*,          Delta T_i* = [R_i*, t_i*].
-
-Stepwise solve (eq. 10-12), i = 1 .. n-1
-----------------------------------------
-Frame ``i``'s link is corrected by a right factor ``D_i`` so that the chain with links ``1 .. i-1``
-already updated (primed), link ``i`` corrected and links ``i+1 .. n`` still original reaches the
-fraction of the correction that belongs to frame ``i``:
-
-    P_i D_i N_i = G_i,   P_i = T'_01 ... T'_(i-2)(i-1) T_(i-1)i,   N_i = T_i(i+1) ... T_(n-1)n,
-    G_i = Delta T_i* . T_0n(Ori)   (paper)      G_i = T_0n(Ori) . Delta T_i*   (code),
-
-so ``D_i = inv(P_i) G_i inv(N_i)`` and the link becomes ``T'_(i-1)i = T_(i-1)i D_i``. Keyframe n's
-link is then ``T'_(n-1)n = inv(T'_0(n-1)) T_0n(ref)``, so keyframe n lands on ``T_n^ref`` exactly.
-
-Closed forms (what the stepwise solve amounts to; tested against it)
----------------------------------------------------------------------
-``T'_0i = P_i D_i = G_i inv(N_i)`` and ``inv(N_i) = inv(T_0n(Ori)) T_0i(Ori)``, hence
-
-    paper:  T'_0i = Delta T_i* . T_0i(Ori)                   T'_i = T_0 Delta T_i* inv(T_0) T_i
-    code:   T'_0i = T_0n(Ori) . Delta T_i* . T_ni(Ori)       T'_i = T_n Delta T_i* inv(T_n) T_i
-
-i.e. in both readings frame i moves by a world-frame correction ``F Delta T_i* inv(F)`` with
-``F = T_0`` (paper) or ``F = T_n`` (code), and at i = n both equal ``C = T_n^ref inv(T_n)``. With
-geodesic fractions they would agree at every i (``F exp(f log D) inv(F) = exp(f log(F D inv(F)))``),
-but the Euler-angle and linear-translation fractions of eq. 13-14 do not commute with the change of
-frame F: the readings agree exactly when the correction has no rotation, and otherwise differ at
-the intermediate frames by roughly the correction's rotation times the keyframe spacing.
+Frame i gets the fraction i/n of it (eq. 13-14): ``R_i* = Rz(i/n c*) Ry(i/n b*) Rx(i/n a*)`` with
+``(a*, b*, c*)`` the paper's XYZ Euler angles of ``R*`` (:mod:`caelo_graph.se3`) and
+``t_i* = i/n t*``. The stepwise solve of eq. 10-12 corrects link i by a right factor
+``D_i = inv(P_i) G_i inv(N_i)``; keyframe n then lands on ``T_n^ref`` exactly. Its closed forms
+(tested against it): ``T'_i = F Delta T_i* inv(F) T_i`` with ``F = T_0`` (paper) or ``F = T_n``
+(code). The readings agree exactly when the correction has no rotation. The derivation:
+docs/design/online.md.
 """
 
 from __future__ import annotations

@@ -1,94 +1,31 @@
-"""A GTSAM factor graph over all frames: batch Levenberg-Marquardt or incremental iSAM2.
+"""A GTSAM pose graph (:class:`PoseGraph`): batch Levenberg-Marquardt or incremental iSAM2.
 
 This is the only module of the package that imports gtsam; ``gtsam.Pose3`` never leaves it.
 
-Model
------
-- One ``Pose3`` variable per frame (integer key = frame index), the pose ``T_w_k`` (4, 4).
-- A prior on frame 0 (``PriorFactorPose3``), strong unless told otherwise.
-- A ``BetweenFactorPose3`` per relative-pose measurement ``T_i_j`` (pose of j in i). Its noise model
-  is ``noiseModel.Gaussian.Information(Lambda)`` with the edge's (6, 6) information ``Lambda`` in
-  GTSAM tangent order ``[rx, ry, rz, tx, ty, tz]``, perturbation on the right (frame j's
-  coordinates). Frame-to-frame RANSAC edges carry the Gauss-Newton information of their inlier
-  pairs (:func:`caelo_graph.frontend.information.information_from_point_pairs`: ``sum J^T J / sigma^2`` of
-  the point-to-point residuals); keyframe ICP edges carry ICP's information, which is built the same
-  way from many more correspondences and is therefore much stronger.
-- Optionally a robust kernel (Huber or Cauchy, threshold ``robust_k`` on the whitened error) wraps
-  the noise model of the edges flagged robust (``noiseModel.Robust``).
-- Loop closures (:meth:`PoseGraph.add_loop`, or edges of kind ``"loop"``) are between-factors of
-  their own, with their own kernel (``loop_kernel``, default DCS, see below), listed in
-  :attr:`PoseGraph.loops`; after a solve :meth:`PoseGraph.loop_weights` says which of them the
-  kernel switched off. :meth:`PoseGraph.write_g2o` writes the graph in g2o's format.
-- iSAM2 is fed frame by frame as the frames arrive (:func:`feed_isam2`): frame k with the
-  odometry's step from the current estimate of frame k-1 as its initial guess, every edge ending at
-  k, one update.
+- One ``Pose3`` variable per frame (integer key = frame index), the pose ``T_w_k`` (4, 4), and a
+  prior on the first (``PriorFactorPose3``), strong unless told otherwise.
+- A ``BetweenFactorPose3`` per relative-pose measurement ``T_i_j`` (pose of j in i), with
+  ``noiseModel.Gaussian.Information(Lambda)``: the edge's (6, 6) information in GTSAM tangent
+  order ``[rx, ry, rz, tx, ty, tz]``, perturbation on the right (frame j's coordinates).
+- Optionally a robust kernel (Huber or Cauchy, threshold ``robust_k`` on the whitened error) on
+  the edges flagged robust (``noiseModel.Robust``).
+- Loop closures (:meth:`PoseGraph.add_loop`, or edges of kind ``"loop"``) get their own kernel
+  (``loop_kernel``, default DCS: a loop within ``loop_kernel_k`` sigmas counts in full, a wrong one
+  far beyond it is switched off); :meth:`PoseGraph.loop_weights` says which were.
+  :meth:`PoseGraph.write_g2o` writes the graph in g2o's format.
 
-Defaults (kernels, relinearisation threshold) are :class:`caelo_graph.config.BackendConfig`'s.
+The whole-trajectory back end over this graph is :func:`caelo_graph.backend.trajectory.smooth_trajectory`.
+Defaults (kernels, relinearisation threshold) are :class:`caelo_graph.config.BackendConfig`'s. The
+model, the choice of DCS and its measured behaviour: docs/design/graph.md.
 
 GTSAM 4.3 accepts invalid rotations silently and can crash on bad input, so every pose and
 information matrix is validated here before it reaches gtsam.
-
-Robust loop closures: why DCS
------------------------------
-One wrong loop that slips through place recognition must bend the map locally, not wreck it. The
-loop factors therefore get a redescending kernel on their whitened error ``e = sqrt(r^T Lambda r)``
-(``r``: the between-factor's 6-D error, ``Lambda``: the loop's information). The default is
-dynamic covariance scaling (DCS; Agarwal, Tipaldi, Spinello, Stachniss, Burgard, "Robust map
-optimization using dynamic covariance scaling", ICRA 2013), GTSAM's ``mEstimator.DCS``: the
-loop's information is scaled by ``s^2`` with ``s = min(1, 2 Phi / (Phi + e^2))``, ``Phi =
-loop_kernel_k^2``. So a loop whose error is within ``loop_kernel_k`` sigmas counts in full (plain
-least squares, no bias on true loops), and beyond it its pull ``s^2 e`` falls as ``e^-3``: a loop
-tens of sigmas beyond the gate no longer moves the map. DCS is the closed form of switchable
-constraints (Suenderhauf and Protzel, IROS 2012): ``s`` is the optimal switch variable for a
-switch prior of information ``Phi``, without adding a variable per loop.
-
-Measured on the drifted circuit of tests/test_graph_loops.py (100 poses, 5 true loops of sigmas
-2 mrad / 2 cm, a false loop claiming that two poses 46 m apart coincide, as confident; seeds 0-3,
-4-20 mrad of rotation noise per step): with DCS (k = 30) the true loops cut the ATE from
-0.77-2.03 m to 0.11-0.53 m, and the false loop changes it by < 1 mm, batch and iSAM2 alike;
-without a kernel the false loop folds the circle (ATE 14.6-19.7 m).
-
-Why not the alternatives:
-
-- GNC (``gtsam.GncLMOptimizer``; Yang, Antonante, Tzoumas, Carlone, RA-L 2020) is the most robust
-  to a bad initial guess, but it is batch only: it re-solves the whole graph for each step of its
-  continuation, so it cannot run inside iSAM2, and this graph must behave the same online and
-  batch.
-- Switchable constraints as explicit switch variables: the same optimum as DCS, one variable and
-  one prior more per loop, slower convergence (Agarwal et al. 2013).
-- Cauchy (``loop_kernel="cauchy"``) down-weights every loop from the first sigma on, so it biases
-  the true loops (k = 1: ATE 0.551 m against 0.525 m for DCS and plain least squares) and iSAM2
-  no longer matches batch (0.276 m against 0.264 m), as the weights move with the linearisation
-  point; its influence decays only as ``1/e``.
-- Geman-McClure (``"geman_mcclure"``) is DCS without the flat top (DCS's weight is
-  ``min(1, 4 w_GM(e))`` with GM's ``c = sqrt(Phi)``): at the same threshold (10) it switched off
-  true loops 240 sigmas off at the odometry estimate that DCS pulled in (ATE 1.44 m against
-  0.11 m).
-- Huber (``"huber"``) bounds a false loop's pull but never removes it: the map bends (ATE 0.18 m
-  -> 0.61 m with the false loop; 0.53 m -> 12.3 m on the roughest drive).
-
-The cost of a redescending kernel: a loop far beyond its gate at the current estimate is hardly
-felt, true or not. DCS still pulled in true loops up to a few ``k^2`` sigmas off at the odometry
-estimate (with the loops' sigmas scaled down: ``k = 10``: 240 yes, 490 no; ``k = 30``: 4,760 yes,
-4,860 no; ``k = 3`` lets the test's loops, ~120 sigmas off, go), as each step raises their
-weight; so ``loop_kernel_k`` must grow with the drift at loop time in the loop's own sigmas (an
-ICP information from thousands of points claims sub-millimetre sigmas: floor them). The other
-side: the DCS loss is capped at ``1.5 k^2``, so a lone false loop is followed when bending the
-chain to it costs less than that (in the chain's own sigmas); true loops around it hold the map.
-iSAM2 evaluates the kernel at its linearisation point, which it moves as a loop pulls the map in.
-
-On the 900-frame synthetic loop drive (27 loops at the loops' 1 mrad / 1 cm floor,
-:func:`caelo_graph.loops.detector.loop_information`) the loops sit 23-47 sigmas from the no-loop estimate,
-partly beyond the flat top at k = 30, and every one ends at weight 1 (:meth:`PoseGraph.loop_weights`)
-with residuals of 0.6-4.5 sigmas: the threshold is not what limits the closure there. With the
-former 5 mrad / 5 cm floor they sat 5-7 sigmas off, and the kernel was nowhere near them either.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Literal, NamedTuple, get_args
 
@@ -111,7 +48,7 @@ _LOOP_KERNELS: tuple[str, ...] = get_args(LoopKernel)
 
 #: Default prior on frame 0: 1e-6 rad and 1e-6 m standard deviations (GTSAM order).
 DEFAULT_PRIOR_INFORMATION = information_from_sigmas(1e-6, 1e-6)
-#: Edge kinds that get the robust kernel in :func:`smooth_trajectory` / ``add_edge_obj`` by default.
+#: Edge kinds that get the robust kernel in :meth:`PoseGraph.add_edge_obj` by default.
 #: Edges of kind "loop" are loop factors (:meth:`PoseGraph.add_loop`) with the loop kernel instead.
 ROBUST_EDGE_KINDS = frozenset({"ransac", "prediction", "custom"})
 
@@ -644,108 +581,3 @@ class PoseGraph:
         except RuntimeError as err:
             raise GeometryError(f"PoseGraph.marginals: GTSAM failed: {_first_line(err)}") from None
 
-
-def smooth_trajectory(
-    initial_poses: np.ndarray,
-    edges: Sequence[Edge],
-    solver: Solver = BackendConfig.graph_solver,
-    robust_kernel: RobustKernel = BackendConfig.robust_kernel,
-    robust_k: float = BackendConfig.robust_k,
-    prior_information: np.ndarray | None = None,
-    relinearize_threshold: float = BackendConfig.relinearize_threshold,
-    loop_kernel: LoopKernel | None = None,
-    loop_kernel_k: float | None = None,
-) -> np.ndarray:
-    """Smooth a whole trajectory with the factor graph (issue 5, deliverable 2; loops: issue 12).
-
-    Args:
-        initial_poses: (N, 4, 4) float64 ``T_w_k`` of every frame (the odometry), initial guesses.
-            Frame 0's initial pose is also its prior.
-        edges: relative-pose measurements between frames in [0, N): frame-to-frame RANSAC edges
-            (robust kernel applied), keyframe ICP edges (``kind="icp"``, no kernel), loop closures
-            (``kind="loop"``: loop factors with the loop kernel, :meth:`PoseGraph.add_loop`) and
-            any other kind (robust). Each edge's ``information`` is used as is.
-        solver: ``"batch"`` (Levenberg-Marquardt over everything) or ``"isam2"`` (frames fed one by
-            one as they arrive, :func:`feed_isam2`, then iSAM2 updates until it settles).
-        robust_kernel, robust_k: see :class:`PoseGraph` (default: the pipeline's, no kernel).
-        prior_information: (6, 6) information of the prior on frame 0; default very strong.
-        relinearize_threshold: iSAM2's, see :class:`PoseGraph`.
-        loop_kernel, loop_kernel_k: the loop factors' kernel, see :class:`PoseGraph`. ``None``
-            (default): ``robust_kernel`` (and ``robust_k``), the treatment loop edges had before
-            they had their own; pass ``cfg.backend.loop_kernel`` / ``loop_kernel_k`` (DCS) for
-            robust loop closure. A ``loop_kernel`` without ``loop_kernel_k`` gets
-            ``BackendConfig.loop_kernel_k``.
-
-    Returns:
-        (N, 4, 4) float64 smoothed poses ``T_w_k``.
-    """
-    T = np.asarray(initial_poses, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0:
-        raise GeometryError(f"smooth_trajectory: initial_poses must be (N, 4, 4), got {T.shape}")
-    N = len(T)
-    for e in edges:
-        bad = [k for k in (e.i, e.j) if not 0 <= int(k) < N]
-        if bad:
-            raise GeometryError(
-                f"smooth_trajectory: edge {e.i} -> {e.j} refers to unknown frame(s) {bad} (N={N})"
-            )
-    if loop_kernel_k is None:
-        loop_kernel_k = robust_k if loop_kernel is None else BackendConfig.loop_kernel_k
-    graph = PoseGraph(
-        robust_kernel=robust_kernel,
-        robust_k=robust_k,
-        solver=solver,
-        relinearize_threshold=relinearize_threshold,
-        loop_kernel=robust_kernel if loop_kernel is None else loop_kernel,
-        loop_kernel_k=loop_kernel_k,
-    )
-    if solver == "batch":
-        for k in range(N):
-            graph.add_pose(k, T[k])
-        graph.add_prior(0, T[0], prior_information)
-        for e in edges:
-            graph.add_edge_obj(e)
-        return graph.optimize()
-
-    for _ in feed_isam2(graph, T, edges, prior_information):
-        pass
-    return graph.optimize()
-
-
-def feed_isam2(
-    graph: PoseGraph,
-    initial_poses: np.ndarray,
-    edges: Sequence[Edge],
-    prior_information: np.ndarray | None = None,
-) -> Iterator[int]:
-    """Feed an empty graph frame by frame, as an online odometry would; yields each frame index.
-
-    Frame 0 gets its initial pose and a prior there (``prior_information``, default strong);
-    frame k > 0 gets ``estimate(k - 1) @ relative(initial_poses[k - 1], initial_poses[k])`` (the
-    odometry's step from the current estimate) as its initial guess. Then every edge whose later
-    frame is k joins (:meth:`PoseGraph.add_edge_obj`: robust by kind; a loop edge (i, j) is a loop
-    factor with the graph's loop kernel, joining when frame ``max(i, j)`` arrives) and one iSAM2
-    update runs (:meth:`PoseGraph.push`); the generator yields k after that update, so the caller
-    can read :meth:`PoseGraph.estimate` or time the frame. Nothing more is solved after the last
-    frame.
-
-    Args:
-        graph: a :class:`PoseGraph` without poses.
-        initial_poses: (N, 4, 4) float64 odometry ``T_w_k``.
-        edges: measurements between frames in [0, N).
-        prior_information: (6, 6) information of the prior on frame 0.
-    """
-    T = np.asarray(initial_poses, dtype=np.float64)
-    by_last: dict[int, list[Edge]] = {}
-    for e in edges:
-        by_last.setdefault(max(int(e.i), int(e.j)), []).append(e)
-    for k in range(len(T)):
-        if k == 0:
-            graph.add_pose(0, T[0])
-            graph.add_prior(0, T[0], prior_information)
-        else:
-            graph.add_pose(k, graph.estimate(k - 1) @ se3.relative(T[k - 1], T[k]))
-        for e in by_last.get(k, []):
-            graph.add_edge_obj(e)
-        graph.push()
-        yield k

@@ -11,7 +11,8 @@ import numpy as np
 from caelo_graph import se3
 from caelo_graph.config import PipelineConfig
 from caelo_graph.evaluation import evaluate, pair_errors
-from caelo_graph.pipeline import RunResult, apply_backend
+from caelo_graph.backend.trajectory import apply_backend
+from caelo_graph.pipeline import RunResult
 
 BACKENDS: dict[str, dict[str, str]] = {
     "f2f": {},
