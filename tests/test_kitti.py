@@ -308,3 +308,55 @@ def test_a_packed_scan_is_decompressed_no_further_than_its_header_claims(tmp_pat
     f.write_bytes(lzma.compress(b"CGS1" + np.uint32(1).tobytes() + bytes(13 + 1_000_000)))
     with pytest.raises(DatasetError, match=r"000000\.xz: packed scan is truncated"):
         read_velodyne(f)
+
+
+# -- the KITTI devkit's float32 segment rule, on drives that need no ../shared ---------------------------
+def _drive_along_x(x: np.ndarray) -> np.ndarray:
+    G = np.tile(np.eye(4), (len(x), 1, 1))
+    G[:, 0, 3] = x
+    return G
+
+
+def _last_frames(dist: np.ndarray, threshold_dtype: type) -> np.ndarray:
+    """The devkit's last frame of every (first, length) segment: the first frame with
+    ``dist > dist[first] + length``, the sum in ``threshold_dtype``; ``len(dist)`` for none."""
+    from caelo_graph.evaluation import DEVKIT_LENGTHS_M, DEVKIT_STEP_SIZE
+
+    firsts = np.arange(0, len(dist), DEVKIT_STEP_SIZE)
+    thr = dist[firsts].astype(threshold_dtype)[:, None] + np.asarray(DEVKIT_LENGTHS_M, threshold_dtype)[None]
+    return np.searchsorted(dist, thr.ravel(), side="right")
+
+
+def test_devkit_segments_end_on_the_frame_of_its_float32_distances() -> None:
+    """Two straight drives, the estimate 1 % too long: the segments (first frame, length, and
+    through t_err their last frame) equal the devkit's, emulated in exact float32
+    (tests/devkit_reference.py). Each drive is checked to end some segments one frame off under a
+    plausible slip, so the test fails on it: 900 m in 0.7 m steps (float64 distances), 110 m in
+    0.125 m steps with frame 10 placed 1.5e-6 m off the grid (a float64 threshold
+    ``dist[first] + length`` of the float32 distances)."""
+    import devkit_reference
+
+    from caelo_graph.evaluation import devkit_errors, trajectory_distances
+
+    grid = 0.125 * np.arange(881)
+    grid[10:] += 3 * 2.0**-19  # 0.75 of float32's spacing at 101 m: dist[10] + 100 rounds up
+    for x, slip in ((0.7 * np.arange(1287), "float64 distances"), (grid, "float64 threshold")):
+        G = _drive_along_x(x)
+        P = G.copy()
+        P[:, 0, 3] *= 1.01
+        ours = devkit_errors(G, P)
+        ref = np.array(devkit_reference.calc_sequence_errors(devkit_reference.to_matrices(G),
+                                                             devkit_reference.to_matrices(P)))
+        assert ours.shape == ref.shape and len(ours) > 0
+        np.testing.assert_array_equal(ours[:, [0, 3]], ref[:, [0, 3]])
+        np.testing.assert_allclose(ours[:, 2], ref[:, 2], rtol=1e-12)  # a frame off: >= 1.25e-5 m/m
+        np.testing.assert_allclose(ours[:, 1], ref[:, 1], atol=1e-9)  # r_err: acos near 1 (no rotation)
+        d32 = trajectory_distances(G)
+        exact = _last_frames(d32, np.float32)
+        if slip == "float64 distances":
+            d64 = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(x)))])
+            slipped = _last_frames(d64, np.float64)
+        else:
+            slipped = _last_frames(d32, np.float64)
+        differ = (exact < len(G)) & (slipped != exact)
+        assert differ.sum() >= 7 and np.all(np.abs(slipped - exact)[differ] == 1), slip
