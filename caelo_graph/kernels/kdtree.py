@@ -20,6 +20,18 @@ def tree_depth(m, leaf):  # noqa: ANN001
 
 
 @kernel
+def push_children(st_i, sp, node, lo, mid, hi, left_near):  # noqa: ANN001
+    """Push the children of ``node`` (``[lo, mid)`` and ``[mid, hi)``) onto the search stack at
+    ``sp`` and ``sp + 1``: the near one (left where ``left_near``) last, so that it pops first."""
+    if left_near:
+        st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 2, mid, hi
+        st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 1, lo, mid
+    else:
+        st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 1, lo, mid
+        st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 2, mid, hi
+
+
+@kernel
 def kd_build(pts: np.ndarray, leaf: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """An implicit, balanced k-d tree over (M, 3) float64 ``pts``.
 
@@ -122,12 +134,7 @@ def _two_nearest(dims, splits, ordered, leaf, qx, qy, qz, r2, st_i, st_b):  # no
         diff = (qx if dim == 0 else qy if dim == 1 else qz) - splits[node]
         mid = (lo + hi) // 2
         bound = st_b[sp]
-        if diff < 0.0:  # near: left [lo, mid), pushed last; far: right
-            st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 2, mid, hi
-            st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 1, lo, mid
-        else:
-            st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 1, lo, mid
-            st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 2, mid, hi
+        push_children(st_i, sp, node, lo, mid, hi, diff < 0.0)
         st_b[sp] = max(bound, diff * diff)
         st_b[sp + 1] = bound
         sp += 2

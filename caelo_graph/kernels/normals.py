@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .jit import kernel
-from .kdtree import tree_depth
+from .kdtree import push_children, tree_depth
 
 
 @kernel
@@ -185,12 +185,7 @@ def _hybrid_search(perm, dims, splits, ordered, leaf, qt, r2, max_nn, st_i, st_o
         diff = (qx if dim == 0 else qy if dim == 1 else qz) - splits[node]
         mid = (lo + hi) // 2
         o0, o1, o2 = st_o[sp, 0], st_o[sp, 1], st_o[sp, 2]
-        if diff < 0.0:  # near: left [lo, mid), pushed last; far: right
-            st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 2, mid, hi
-            st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 1, lo, mid
-        else:
-            st_i[sp, 0], st_i[sp, 1], st_i[sp, 2] = 2 * node + 1, lo, mid
-            st_i[sp + 1, 0], st_i[sp + 1, 1], st_i[sp + 1, 2] = 2 * node + 2, mid, hi
+        push_children(st_i, sp, node, lo, mid, hi, diff < 0.0)
         st_o[sp + 1, 0], st_o[sp + 1, 1], st_o[sp + 1, 2] = o0, o1, o2
         st_o[sp, dim] = max(st_o[sp, dim], diff * diff)
         sp += 2

@@ -10,6 +10,20 @@ from .jit import kernel
 
 
 @kernel
+def _pixel_xyz(points, index):  # noqa: ANN001
+    """(P, 3) float32: the point ``index[p]`` of each pixel (float64 ``points`` cast), zero where -1."""
+    npix = index.shape[0]
+    xyz = np.zeros((npix, 3), np.float32)
+    for p in range(npix):
+        j = index[p]
+        if j >= 0:
+            xyz[p, 0] = np.float32(points[j, 0])
+            xyz[p, 1] = np.float32(points[j, 1])
+            xyz[p, 2] = np.float32(points[j, 2])
+    return xyz
+
+
+@kernel
 def ring_index(points, rho, elev, azim, up, dv, dh, rows, cols, max_r2, clamp):  # noqa: ANN001
     """Pixel assignment of :func:`caelo_graph.frontend.projection.project_scan`, last point wins.
 
@@ -43,14 +57,7 @@ def ring_index(points, rho, elev, azim, up, dv, dh, rows, cols, max_r2, clamp): 
         col = int(np.floor((math.pi - azim[i]) / dh)) % cols
         index[int(row) * cols + col] = i  # ascending i: the last point of a pixel wins
         kept += 1
-    xyz = np.zeros((npix, 3), np.float32)
-    for p in range(npix):
-        j = index[p]
-        if j >= 0:
-            xyz[p, 0] = np.float32(points[j, 0])
-            xyz[p, 1] = np.float32(points[j, 1])
-            xyz[p, 2] = np.float32(points[j, 2])
-    return index, xyz, kept
+    return index, _pixel_xyz(points, index), kept
 
 
 @kernel
@@ -71,11 +78,4 @@ def ring_index_rows(points, row, azim, dh, rows, cols):  # noqa: ANN001
         col = int(np.floor((math.pi - azim[i]) / dh)) % cols
         index[row[i] * cols + col] = i  # ascending i: the last point of a pixel wins
         kept += 1
-    xyz = np.zeros((npix, 3), np.float32)
-    for p in range(npix):
-        j = index[p]
-        if j >= 0:
-            xyz[p, 0] = np.float32(points[j, 0])
-            xyz[p, 1] = np.float32(points[j, 1])
-            xyz[p, 2] = np.float32(points[j, 2])
-    return index, xyz, kept
+    return index, _pixel_xyz(points, index), kept
