@@ -1,5 +1,5 @@
-"""Loop factors in the GTSAM graph (issue 12, deliverable 3): the loop API of PoseGraph, the DCS
-kernel that switches a false loop off, batch and iSAM2 alike, write_g2o, and the README example.
+"""Loop factors in the GTSAM graph: the loop API of PoseGraph, the DCS kernel that switches a false
+loop off, batch and iSAM2 alike, write_g2o, and the README example.
 
 The data: a drifted circuit with a known answer. 100 poses on a circle of 25 m (80 per lap, so
 poses 80..99 pass over 0..19 again), odometry steps with seeded Gaussian noise (4 mrad, 3 cm per

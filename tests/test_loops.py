@@ -97,7 +97,7 @@ def test_revisit_is_verified_at_any_heading(front_ends, sample_scans, sample_seq
     assert np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5
     assert np.linalg.norm(err[:3, 3]) < 0.2
     assert (c.edge.i, c.edge.j, c.edge.kind) == (0, 1, "loop")
-    # The database keeps <= 100 KB a keyframe (the issue's bound).
+    # The database keeps <= 100 KB a keyframe (loops.database_budget_bytes).
     assert det.stats.database_bytes / len(det.database) <= 100_000
 
 
@@ -124,6 +124,110 @@ def test_a_different_place_is_refused(front_ends, sample_scans) -> None:
     tried = [c for c in det.closures if c.match == 0]
     assert len(tried) == 2 and not any(c.accepted for c in tried)
 
+
+# ---------------------------------------------------------------- each acceptance gate alone
+# A real revisit (KITTI 00 sample scans 0 and 3, 3 m apart, the same heading) verifies at the
+# defaults. Each gate's test moves that one threshold just past the value this pair measured: the
+# pair then passes every gate but that one, so the gate alone decides (and a gate loosened or
+# removed lets the pair through). One yaw hypothesis, so that RANSAC runs once.
+
+
+def verify_revisit(odo, fe, scans, registration: dict | None = None, **loops):
+    """The one closure of sample scan 3 (the query) against sample scan 0 (the database), with
+    ``loops`` / ``registration`` overrides on the defaults."""
+    cfg = load_config(None, [])
+    lc = dataclasses.replace(cfg.loops, skip_recent_s=0.0, second_yaw=False, **loops)
+    rc = dataclasses.replace(cfg.registration, **(registration or {}))
+    det = LoopDetector(lc, cfg.matching, rc, odo.describer)
+    det.add_keyframe(0, scans[0], fe[0].keypoints, fe[0].descriptors, fe[0].eips, np.zeros(3), 0.0)
+    query = dataclasses.replace(scans[3], index=1, stamp=100.0)
+    found = det.add_keyframe(1, query, fe[3].keypoints, fe[3].descriptors, fe[3].eips, np.zeros(3), 500.0)
+    assert len(found) == 1, found
+    return found[0]
+
+
+@pytest.fixture(scope="module")
+def measured(front_ends, sample_scans):
+    """The revisit at the defaults: accepted, with its inliers, overlap and RMS."""
+    odo, fe = front_ends
+    c = verify_revisit(odo, fe, sample_scans)
+    assert c.accepted and c.reason == "accepted", c
+    cfg = load_config(None, []).loops
+    assert c.inliers >= cfg.min_inliers and c.overlap >= cfg.min_overlap and c.rms_m <= cfg.max_rms_m
+    return c
+
+
+def test_the_inlier_gate_alone(front_ends, sample_scans, measured) -> None:
+    """RANSAC's inliers n: ``min_inliers = n`` accepts, ``n + 1`` refuses for "inliers" (a gate at
+    half its value, or one off, would accept)."""
+    odo, fe = front_ends
+    n = measured.inliers
+    at = verify_revisit(odo, fe, sample_scans, min_inliers=n)
+    assert at.accepted and at.inliers == n
+    above = verify_revisit(odo, fe, sample_scans, min_inliers=n + 1)
+    assert not above.accepted and above.reason == "inliers" and above.inliers == n and above.edge is None
+
+
+def test_the_overlap_gate_alone(front_ends, sample_scans, measured) -> None:
+    odo, fe = front_ends
+    assert verify_revisit(odo, fe, sample_scans, min_overlap=measured.overlap).accepted
+    c = verify_revisit(odo, fe, sample_scans, min_overlap=measured.overlap + 1e-6)
+    assert not c.accepted and c.reason == "overlap" and c.edge is None
+    assert (c.inliers, c.overlap, c.rms_m) == (measured.inliers, measured.overlap, measured.rms_m)
+
+
+def test_the_rms_gate_alone(front_ends, sample_scans, measured) -> None:
+    odo, fe = front_ends
+    assert verify_revisit(odo, fe, sample_scans, max_rms_m=measured.rms_m).accepted
+    c = verify_revisit(odo, fe, sample_scans, max_rms_m=measured.rms_m - 1e-6)
+    assert not c.accepted and c.reason == "rms" and c.edge is None
+    assert (c.inliers, c.overlap, c.rms_m) == (measured.inliers, measured.overlap, measured.rms_m)
+
+
+@pytest.mark.parametrize("bound", ["max_correction_deg", "max_correction_m"])
+def test_the_icp_correction_gate_alone(front_ends, sample_scans, measured, bound: str) -> None:
+    """ICP always moves the RANSAC estimate a little: with either correction bound (rotation or
+    translation) at 1e-9 the same fit, which passes every other gate, is refused for
+    "icp_correction"."""
+    odo, fe = front_ends
+    c = verify_revisit(odo, fe, sample_scans, registration={bound: 1e-9})
+    assert not c.accepted and c.reason == "icp_correction" and c.edge is None
+    assert (c.inliers, c.overlap, c.rms_m) == (measured.inliers, measured.overlap, measured.rms_m)
+
+
+def test_the_second_yaw_hypothesis_verifies_a_street_seen_the_other_way(front_ends) -> None:
+    """The reverse drive (seed 0): frame 120 on the way out, frame 632 on the way back 4.4 m away
+    in the opposite lane, heading the other way (180 deg). The facades on both sides fool the
+    context: its best shift says 6 deg, RANSAC fails there; the best shift >= 90 deg from it is
+    the half turn, at which the pair verifies with the true pose. Without the second hypothesis
+    the pair is refused. (The distance gate is widened: the pair is near its 4.5 m default.)"""
+    from caelo_graph.sim.synthetic import SyntheticSequence
+
+    odo, _ = front_ends
+    seq = SyntheticSequence(frames=900, seed=0, route="reverse")
+    gt = seq.gt_poses
+    a, b = 120, 632
+    truth = se3.relative(gt[a], gt[b])
+    assert 4.0 < np.linalg.norm(truth[:3, 3]) < 4.5
+    assert np.degrees(se3.rotation_angle(truth[:3, :3])) > 175.0
+    scan_a, scan_b = seq[a], dataclasses.replace(seq[b], stamp=100.0)
+    fa, fb = odo.front_end(scan_a), odo.front_end(scan_b)
+    results = {}
+    for second in (True, False):
+        det = detector(odo, second_yaw=second, max_distance_m=6.0)
+        det.add_keyframe(a, scan_a, fa.keypoints, fa.descriptors, fa.eips, gt[a][:3, 3], 0.0)
+        found = det.add_keyframe(b, scan_b, fb.keypoints, fb.descriptors, fb.eips, gt[b][:3, 3], 500.0)
+        assert len(found) == 1, found
+        results[second] = found[0]
+        ctx_q, ctx_db = det.context_of(scan_b, fb.eips), det.database[0].context
+    _, best = align_contexts(ctx_q, ctx_db)
+    assert abs(np.degrees(yaw_of_shift(best, 60))) <= 30.0  # the context's first hypothesis is wrong
+    without = results[False]
+    assert not without.accepted and without.reason == "inliers" and without.inliers < 30
+    c = results[True]
+    assert c.accepted and c.redescribed and abs(abs(c.yaw_deg) - 180.0) <= SECTOR_DEG, c
+    err = se3.relative(truth, c.edge.T_i_j)
+    assert np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5 and np.linalg.norm(err[:3, 3]) < 0.1
 
 
 def _pass(odo, det, scans, gt, frames: list[int], offset: int, stamp0: float) -> list:
