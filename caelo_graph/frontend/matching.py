@@ -27,6 +27,7 @@ from caelo_graph.config import MatchingConfig
 from caelo_graph.errors import GeometryError
 from caelo_graph.frontend.information import information_from_correspondences
 from caelo_graph.frontend.projection import MAX_RANGE_M, in_range
+from caelo_graph.frontend.voxels import check_cloud
 from caelo_graph.types import Descriptors, Edge, Keypoints
 
 log = logging.getLogger(__name__)
@@ -34,15 +35,6 @@ log = logging.getLogger(__name__)
 #: Hypotheses evaluated per vectorised batch in :func:`ransac_rigid`.
 RANSAC_BATCH = 100
 _CHUNK = 128  # query rows a block in _nearest (1 MB of float64 products for 1,024 data rows)
-
-
-def _check_points(a: np.ndarray, name: str) -> np.ndarray:
-    a = np.asarray(a, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise GeometryError(f"{name}: expected shape (P, 3), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise GeometryError(f"{name}: contains NaN or infinite values")
-    return a
 
 
 # ---------------------------------------------------------------------------------------------
@@ -134,8 +126,8 @@ def estimate_rigid(
     Raises:
         GeometryError: shapes differ, fewer than 3 pairs, bad weights, NaNs.
     """
-    src = _check_points(src, "estimate_rigid: src")
-    tgt = _check_points(tgt, "estimate_rigid: tgt")
+    src = check_cloud(src, "estimate_rigid: src")
+    tgt = check_cloud(tgt, "estimate_rigid: tgt")
     if src.shape != tgt.shape:
         raise GeometryError(f"estimate_rigid: src {src.shape} and tgt {tgt.shape} differ in shape")
     if weights is None:
@@ -194,6 +186,137 @@ def _degenerate(tri: np.ndarray, min_rel_area: float = 1e-2) -> np.ndarray:
     return (longest2 < 1e-6) | (cross < min_rel_area * longest2)
 
 
+def _check_ransac_inputs(
+    src_pts: np.ndarray,
+    tgt_pts: np.ndarray,
+    threshold_m: float,
+    min_iterations: int,
+    max_iterations: int,
+    confidence: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(src, tgt)`` as (P, 3) float64 arrays; GeometryError for bad shapes or parameters."""
+    src = check_cloud(src_pts, "ransac_rigid: src_pts")
+    tgt = check_cloud(tgt_pts, "ransac_rigid: tgt_pts")
+    if src.shape != tgt.shape:
+        raise GeometryError(f"ransac_rigid: src {src.shape} and tgt {tgt.shape} differ in shape")
+    if not threshold_m > 0:
+        raise GeometryError(f"ransac_rigid: threshold_m must be > 0, got {threshold_m}")
+    if not 0 < confidence < 1:
+        raise GeometryError(f"ransac_rigid: confidence must be in (0, 1), got {confidence}")
+    if min_iterations < 1 or max_iterations < min_iterations:
+        raise GeometryError(
+            f"ransac_rigid: need 1 <= min_iterations <= max_iterations, got {min_iterations}, "
+            f"{max_iterations}"
+        )
+    return src, tgt
+
+
+def _score_hypotheses(
+    src: np.ndarray, tgt: np.ndarray, srcT: np.ndarray, tgtT: np.ndarray, idx: np.ndarray, thr2: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hypotheses from the (B, 3) minimal samples ``idx``: ``(counts, Ts)``, (B,) int64 inlier counts
+    and (B, 4, 4) Kabsch fits; a degenerate sample (:func:`_degenerate`) counts 0 with T = 0.
+
+    ``srcT``, ``tgtT``: the (3, P) C-contiguous transposes of ``src``, ``tgt``; ``thr2``: the
+    squared inlier threshold.
+    """
+    B = len(idx)
+    s3 = src[idx]  # (B, 3, 3)
+    t3 = tgt[idx]
+    valid = ~(_degenerate(s3) | _degenerate(t3))
+    counts = np.zeros(B, dtype=np.int64)
+    Ts = np.zeros((B, 4, 4))
+    if np.any(valid):
+        Tv = se3.kabsch(s3[valid], t3[valid])
+        # (b, 3, P) residuals R_b src^T + t_b - tgt^T, by batched matmul.
+        r = Tv[:, :3, :3] @ srcT + (Tv[:, :3, 3:] - tgtT)
+        d2 = np.einsum("bkp,bkp->bp", r, r)
+        counts[valid] = (d2 < thr2).sum(axis=1)
+        Ts[valid] = Tv
+    return counts, Ts
+
+
+def _search(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    rng: np.random.Generator,
+    thr2: float,
+    min_iterations: int,
+    max_iterations: int,
+    confidence: float,
+) -> tuple[np.ndarray | None, int]:
+    """The hypothesis search of :func:`ransac_rigid`: ``(best T or None, hypotheses drawn)``.
+
+    Samples are drawn and scored in batches of :data:`RANSAC_BATCH`; the stopping rule is then
+    applied hypothesis by hypothesis, so the count is that of a sequential RANSAC.
+    """
+    P = len(src)
+    srcT = np.ascontiguousarray(src.T)  # (3, P)
+    tgtT = np.ascontiguousarray(tgt.T)
+    best_count = 0
+    best_T: np.ndarray | None = None
+    drawn = 0
+    stop_at = float(max_iterations)
+    while drawn < max_iterations:
+        B = min(RANSAC_BATCH, max_iterations - drawn)
+        idx = rng.integers(0, P, size=(B, 3))
+        counts, Ts = _score_hypotheses(src, tgt, srcT, tgtT, idx, thr2)
+        for b in range(B):
+            n = drawn + b + 1
+            if counts[b] > best_count:
+                best_count = int(counts[b])
+                best_T = Ts[b]
+                need = required_iterations(best_count / P, confidence)
+                stop_at = max(float(min_iterations), min(float(max_iterations), need))
+            if n >= stop_at:
+                return best_T, n
+        drawn += B
+    return best_T, drawn
+
+
+def _inliers(T: np.ndarray, src: np.ndarray, tgt: np.ndarray, thr2: float) -> np.ndarray:
+    """(P,) bool: pairs with ``|T src_k - tgt_k|^2 < thr2``."""
+    r = se3.transform_points(T, src) - tgt
+    return (r**2).sum(axis=1) < thr2
+
+
+def _refit(
+    T: np.ndarray, src: np.ndarray, tgt: np.ndarray, thr2: float, refits: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, inlier mask)`` after up to ``refits`` least-squares refit / re-score rounds on the
+    inliers; a round that loses inliers is discarded, and an unchanged inlier set ends the rounds."""
+    mask = _inliers(T, src, tgt, thr2)
+    for _ in range(refits):
+        if np.count_nonzero(mask) < 3:
+            break
+        try:
+            T_new = estimate_rigid(src[mask], tgt[mask])
+        except GeometryError:
+            break
+        mask_new = _inliers(T_new, src, tgt, thr2)
+        if np.count_nonzero(mask_new) < np.count_nonzero(mask):
+            break
+        converged = np.array_equal(mask_new, mask)
+        T, mask = T_new, mask_new
+        if converged:
+            break
+    return T, mask
+
+
+def _reweighted_refit(
+    T: np.ndarray, s_in: np.ndarray, t_in: np.ndarray, scale_m: float, iterations: int
+) -> np.ndarray:
+    """``T`` after ``iterations`` rounds of least squares on the inlier pairs ``s_in <-> t_in``
+    with Cauchy weights ``w_k = 1 / (1 + (r_k / scale_m)^2)`` (IRLS); stops early on a failed fit."""
+    for _ in range(iterations):
+        r = np.linalg.norm(se3.transform_points(T, s_in) - t_in, axis=1)
+        try:
+            T = estimate_rigid(s_in, t_in, weights=1.0 / (1.0 + (r / scale_m) ** 2))
+        except GeometryError:
+            break
+    return T
+
+
 def ransac_rigid(
     src_pts: np.ndarray,
     tgt_pts: np.ndarray,
@@ -239,6 +362,8 @@ def ransac_rigid(
         min_iterations, max_iterations: bounds on the number of hypotheses.
         confidence: p of the stopping criterion, in (0, 1).
         refits: least-squares refit / re-score rounds after the search.
+        robust_scale_m, robust_iterations: the Cauchy scale c (metres; 0: no reweighted refit)
+            and its rounds.
 
     Returns:
         :class:`RansacResult` with ``T = T_tgt_src``. Fewer than 3 pairs: identity, no inliers,
@@ -247,94 +372,20 @@ def ransac_rigid(
     Raises:
         GeometryError: bad shapes or parameters.
     """
-    src = _check_points(src_pts, "ransac_rigid: src_pts")
-    tgt = _check_points(tgt_pts, "ransac_rigid: tgt_pts")
-    if src.shape != tgt.shape:
-        raise GeometryError(f"ransac_rigid: src {src.shape} and tgt {tgt.shape} differ in shape")
-    if not threshold_m > 0:
-        raise GeometryError(f"ransac_rigid: threshold_m must be > 0, got {threshold_m}")
-    if not 0 < confidence < 1:
-        raise GeometryError(f"ransac_rigid: confidence must be in (0, 1), got {confidence}")
-    if min_iterations < 1 or max_iterations < min_iterations:
-        raise GeometryError(
-            f"ransac_rigid: need 1 <= min_iterations <= max_iterations, got {min_iterations}, "
-            f"{max_iterations}"
-        )
+    src, tgt = _check_ransac_inputs(
+        src_pts, tgt_pts, threshold_m, min_iterations, max_iterations, confidence
+    )
     P = len(src)
     if P < 3:
         return RansacResult(np.eye(4), np.zeros(P, dtype=bool), 0)
-
     thr2 = float(threshold_m) ** 2
-    srcT = np.ascontiguousarray(src.T)  # (3, P)
-    tgtT = np.ascontiguousarray(tgt.T)
-    best_count = 0
-    best_T: np.ndarray | None = None
-    drawn = 0
-    stop_at = float(max_iterations)
-    while drawn < max_iterations:
-        B = min(RANSAC_BATCH, max_iterations - drawn)
-        idx = rng.integers(0, P, size=(B, 3))
-        s3 = src[idx]  # (B, 3, 3)
-        t3 = tgt[idx]
-        valid = ~(_degenerate(s3) | _degenerate(t3))
-        counts = np.zeros(B, dtype=np.int64)
-        Ts = np.zeros((B, 4, 4))
-        if np.any(valid):
-            Tv = se3.kabsch(s3[valid], t3[valid])
-            # (b, 3, P) residuals R_b src^T + t_b - tgt^T, by batched matmul.
-            r = Tv[:, :3, :3] @ srcT + (Tv[:, :3, 3:] - tgtT)
-            d2 = np.einsum("bkp,bkp->bp", r, r)
-            counts[valid] = (d2 < thr2).sum(axis=1)
-            Ts[valid] = Tv
-        # Sequential stopping rule over this batch.
-        done = False
-        for b in range(B):
-            n = drawn + b + 1
-            if counts[b] > best_count:
-                best_count = int(counts[b])
-                best_T = Ts[b]
-                need = required_iterations(best_count / P, confidence)
-                stop_at = max(float(min_iterations), min(float(max_iterations), need))
-            if n >= stop_at:
-                drawn = n
-                done = True
-                break
-        if done:
-            break
-        drawn += B
-
+    best_T, drawn = _search(src, tgt, rng, thr2, min_iterations, max_iterations, confidence)
     if best_T is None:
         return RansacResult(np.eye(4), np.zeros(P, dtype=bool), drawn)
-
-    def score(T: np.ndarray) -> np.ndarray:
-        r = se3.transform_points(T, src) - tgt
-        return (r**2).sum(axis=1) < thr2
-
-    T = best_T.copy()
-    mask = score(T)
-    for _ in range(refits):
-        if np.count_nonzero(mask) < 3:
-            break
-        try:
-            T_new = estimate_rigid(src[mask], tgt[mask])
-        except GeometryError:
-            break
-        mask_new = score(T_new)
-        if np.count_nonzero(mask_new) < np.count_nonzero(mask):
-            break
-        converged = np.array_equal(mask_new, mask)
-        T, mask = T_new, mask_new
-        if converged:
-            break
+    T, mask = _refit(best_T.copy(), src, tgt, thr2, refits)
     if robust_scale_m > 0 and np.count_nonzero(mask) >= 3:
-        s_in, t_in = src[mask], tgt[mask]
-        for _ in range(robust_iterations):
-            r = np.linalg.norm(se3.transform_points(T, s_in) - t_in, axis=1)
-            try:
-                T = estimate_rigid(s_in, t_in, weights=1.0 / (1.0 + (r / robust_scale_m) ** 2))
-            except GeometryError:
-                break
-        mask = score(T)
+        T = _reweighted_refit(T, src[mask], tgt[mask], robust_scale_m, robust_iterations)
+        mask = _inliers(T, src, tgt, thr2)
     return RansacResult(T, mask, drawn)
 
 
@@ -357,75 +408,46 @@ def _failed_edge(i: int, j: int, ratio: float, iterations: int) -> Edge:
     )
 
 
-def match_frames(
-    i: int,
-    j: int,
-    kp_i: Keypoints,
-    desc_i: Descriptors,
-    kp_j: Keypoints,
-    desc_j: Descriptors,
-    cfg: MatchingConfig,
-    rng: np.random.Generator,
-) -> Edge:
-    """Frame-to-frame edge by descriptor matching and RANSAC (CAE-LO sections 3.4, 4.2).
-
-    Matches are nearest neighbours from frame i's descriptors to frame j's (one-way unless
-    ``cfg.mutual``), among the keypoints within :data:`~caelo_graph.frontend.projection.MAX_RANGE_M` of
-    their sensor (the others, absurd points, are dropped); RANSAC (:func:`ransac_rigid` with ``cfg``'s threshold / iteration bounds /
-    confidence) fits ``T_i_j`` with src = keypoints of j, tgt = keypoints of i.
-
-    Information: :func:`caelo_graph.frontend.information.information_from_correspondences` on the inlier
-    pairs at the refit ``T_i_j``, with a per-coordinate point sigma equal to the RMS of the inlier
-    residual coordinates, floored at ``cfg.point_sigma_floor_m`` (5 cm). The RMS measures what
-    actually limits a keypoint match - the two frames sample a surface at different points, so
-    matched keypoints are typically 0.1-0.5 m apart - and the floor keeps a handful of lucky
-    inliers from claiming centimetre accuracy (the HDL-64E's range noise is ~2 cm). Pairs are
-    treated as independent, so the information is optimistic when inliers are many; the back
-    end's robust kernel and relative weighting absorb that.
-
-    Args:
-        i, j: frame indices (the edge measures frame j in frame i).
-        kp_i, kp_j: keypoints, ``xyz`` (K, 3) float64 in each frame's LiDAR frame.
-        desc_i, desc_j: descriptors, ``values`` (K, 60), rows aligned with the keypoints.
-        cfg: the matching section of the config.
-        rng: RANSAC's sampler.
-
-    Returns:
-        :class:`Edge` with kind "ransac": ``T_i_j`` (4, 4), ``inlier_pairs`` (P, 2) int64 of
-        (index in i, index in j), ``inlier_ratio`` = inliers / matches, ``iterations``, and
-        ``information`` (6, 6) in GTSAM order. ``success`` is False when there are fewer than
-        ``max(cfg.min_inliers, 3)`` matches or inliers; such an edge has ``T_i_j`` = identity (a
-        placeholder: the pipeline substitutes a constant-velocity prediction), zero information
-        and no inlier pairs.
-
-    Raises:
-        GeometryError: keypoints and descriptors of a frame differ in length.
-    """
+def _check_frames(kp_i: Keypoints, desc_i: Descriptors, kp_j: Keypoints, desc_j: Descriptors) -> None:
+    """GeometryError where a frame's keypoints and descriptors differ in length."""
     for name, kp, desc in (("i", kp_i, desc_i), ("j", kp_j, desc_j)):
         if len(kp.xyz) != len(desc.values):
             raise GeometryError(
                 f"match_frames: frame {name} has {len(kp.xyz)} keypoints but "
                 f"{len(desc.values)} descriptors"
             )
-    need = max(int(cfg.min_inliers), 3)
+
+
+def _in_range_matches(
+    i: int, j: int, kp_i: Keypoints, desc_i: Descriptors, kp_j: Keypoints, desc_j: Descriptors,
+    mutual: bool,
+) -> np.ndarray | None:
+    """(P, 2) int64 descriptor matches (index in i, index in j) among the keypoints within
+    :data:`MAX_RANGE_M` of their sensor; None where a frame has none."""
     # Keypoints beyond MAX_RANGE_M (or not finite) take no part: they are no LiDAR returns, and
     # one far point would dominate every rigid fit it enters. Ring keypoints never are.
     keep_i, keep_j = in_range(kp_i.xyz), in_range(kp_j.xyz)
     n_i, n_j = int(keep_i.sum()), int(keep_j.sum())
     if n_i == 0 or n_j == 0:
         log.warning("edge (%d, %d): no keypoints (%d, %d)", i, j, n_i, n_j)
-        return _failed_edge(i, j, 0.0, 0)
+        return None
     if n_i == len(kp_i) and n_j == len(kp_j):
-        pairs = match_descriptors(desc_i.values, desc_j.values, mutual=cfg.mutual)
-    else:
-        log.debug("edge (%d, %d): dropping %d + %d keypoints beyond %g m", i, j,
-                  len(kp_i) - n_i, len(kp_j) - n_j, MAX_RANGE_M)
-        idx_i, idx_j = np.flatnonzero(keep_i), np.flatnonzero(keep_j)
-        sub = match_descriptors(desc_i.values[idx_i], desc_j.values[idx_j], mutual=cfg.mutual)
-        pairs = np.stack([idx_i[sub[:, 0]], idx_j[sub[:, 1]]], axis=1).astype(np.int64)
-    if len(pairs) < need:
-        log.warning("edge (%d, %d): %d matches < %d", i, j, len(pairs), need)
-        return _failed_edge(i, j, 0.0, 0)
+        return match_descriptors(desc_i.values, desc_j.values, mutual=mutual)
+    log.debug("edge (%d, %d): dropping %d + %d keypoints beyond %g m", i, j,
+              len(kp_i) - n_i, len(kp_j) - n_j, MAX_RANGE_M)
+    idx_i, idx_j = np.flatnonzero(keep_i), np.flatnonzero(keep_j)
+    sub = match_descriptors(desc_i.values[idx_i], desc_j.values[idx_j], mutual=mutual)
+    return np.stack([idx_i[sub[:, 0]], idx_j[sub[:, 1]]], axis=1).astype(np.int64)
+
+
+def _fit_edge(
+    i: int, j: int, kp_i: Keypoints, kp_j: Keypoints, pairs: np.ndarray, cfg: MatchingConfig,
+    rng: np.random.Generator,
+) -> Edge:
+    """The edge of :func:`match_frames` from its (P, 2) matches: RANSAC with src = keypoints of j,
+    tgt = keypoints of i, then the information of the inlier pairs; failed below ``cfg``'s
+    minimum of inliers."""
+    need = max(int(cfg.min_inliers), 3)
     tgt = np.asarray(kp_i.xyz, dtype=np.float64)[pairs[:, 0]]
     src = np.asarray(kp_j.xyz, dtype=np.float64)[pairs[:, 1]]
     res = ransac_rigid(
@@ -459,3 +481,59 @@ def match_frames(
         kind="ransac",
         success=True,
     )
+
+
+def match_frames(
+    i: int,
+    j: int,
+    kp_i: Keypoints,
+    desc_i: Descriptors,
+    kp_j: Keypoints,
+    desc_j: Descriptors,
+    cfg: MatchingConfig,
+    rng: np.random.Generator,
+) -> Edge:
+    """Frame-to-frame edge by descriptor matching and RANSAC (CAE-LO sections 3.4, 4.2).
+
+    Matches are nearest neighbours from frame i's descriptors to frame j's (one-way unless
+    ``cfg.mutual``), among the keypoints within :data:`~caelo_graph.frontend.projection.MAX_RANGE_M`
+    of their sensor (the others, absurd points, are dropped); RANSAC (:func:`ransac_rigid` with
+    ``cfg``'s threshold / iteration bounds / confidence) fits ``T_i_j`` with src = keypoints of j,
+    tgt = keypoints of i.
+
+    Information: :func:`caelo_graph.frontend.information.information_from_correspondences` on the inlier
+    pairs at the refit ``T_i_j``, with a per-coordinate point sigma equal to the RMS of the inlier
+    residual coordinates, floored at ``cfg.point_sigma_floor_m`` (5 cm). The RMS measures what
+    actually limits a keypoint match - the two frames sample a surface at different points, so
+    matched keypoints are typically 0.1-0.5 m apart - and the floor keeps a handful of lucky
+    inliers from claiming centimetre accuracy (the HDL-64E's range noise is ~2 cm). Pairs are
+    treated as independent, so the information is optimistic when inliers are many; the back
+    end's robust kernel and relative weighting absorb that.
+
+    Args:
+        i, j: frame indices (the edge measures frame j in frame i).
+        kp_i, kp_j: keypoints, ``xyz`` (K, 3) float64 in each frame's LiDAR frame.
+        desc_i, desc_j: descriptors, ``values`` (K, 60), rows aligned with the keypoints.
+        cfg: the matching section of the config.
+        rng: RANSAC's sampler.
+
+    Returns:
+        :class:`Edge` with kind "ransac": ``T_i_j`` (4, 4), ``inlier_pairs`` (P, 2) int64 of
+        (index in i, index in j), ``inlier_ratio`` = inliers / matches, ``iterations``, and
+        ``information`` (6, 6) in GTSAM order. ``success`` is False when there are fewer than
+        ``max(cfg.min_inliers, 3)`` matches or inliers; such an edge has ``T_i_j`` = identity (a
+        placeholder: the pipeline substitutes a constant-velocity prediction), zero information
+        and no inlier pairs.
+
+    Raises:
+        GeometryError: keypoints and descriptors of a frame differ in length.
+    """
+    _check_frames(kp_i, desc_i, kp_j, desc_j)
+    need = max(int(cfg.min_inliers), 3)
+    pairs = _in_range_matches(i, j, kp_i, desc_i, kp_j, desc_j, cfg.mutual)
+    if pairs is None:
+        return _failed_edge(i, j, 0.0, 0)
+    if len(pairs) < need:
+        log.warning("edge (%d, %d): %d matches < %d", i, j, len(pairs), need)
+        return _failed_edge(i, j, 0.0, 0)
+    return _fit_edge(i, j, kp_i, kp_j, pairs, cfg, rng)
