@@ -216,7 +216,8 @@ def _add_odom(sub: Any) -> None:
     )
     p.add_argument(
         "--overwrite", action="store_true",
-        help="replace the earlier caelo-graph result in --out (only the files that run wrote; others stay)",
+        help="replace the earlier caelo-graph result in --out (only the files that run wrote; others stay), "
+        "and an existing --viz FILE.rrd",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_odom)
@@ -288,7 +289,8 @@ def _add_match(sub: Any) -> None:
         help="with --seqs: each sequence one Ray task, a local Ray sized to the machine, or the cluster at "
         "ADDRESS ('auto', 'ray://host:10001'); the same figures; needs pip install 'caelo-graph[ray]'",
     )
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file (never an input)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_match)
 
@@ -310,7 +312,8 @@ def _add_compare(sub: Any) -> None:
     )
     add_data_args(p, seq=False, seqs="; default: all (the bundled sample without a root)")
     p.add_argument("--no-kiss", action="store_true", help="without KISS-ICP")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file (never an input)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_compare)
 

@@ -231,7 +231,7 @@ def test_train_does_not_restart_over_a_checkpoint(tmp_path: Path) -> None:
     run.mkdir()
     (run / "checkpoint.pt").write_bytes(b"earlier training")
     res = run_cli("train", "cae2d", "--out", str(run))
-    one_error_line(res, "pass --resume")
+    one_error_line(res, "holds files caelo-graph did not write")  # no marker: not a training run of ours
     assert (run / "checkpoint.pt").read_bytes() == b"earlier training"
 
 
@@ -255,3 +255,239 @@ def test_results_folder_refuses_inputs_even_through_links(tmp_path: Path) -> Non
     with pytest.raises(OutputError, match="is an input"):
         ResultsFolder.open(alias, "00", inputs=[data / "sequences"])
     assert np.array_equal(sorted(p.name for p in tmp_path.iterdir()), ["alias", "data"])
+
+
+# -- every writer: --json, --viz, markers, the data's folders (issue 21) --------------------------
+MATCH = ["match", "--frames", "0:2", "--no-progress"]
+
+
+@pytest.mark.parametrize("target", ["poses/00.txt", "sequences/00/velodyne/000009.bin"])
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_json_never_replaces_an_input(kitti_copy: Path, target: str, overwrite: bool) -> None:
+    before = snapshot(kitti_copy)
+    res = run_cli(*MATCH, "--kitti-root", str(kitti_copy), "--seq", "00", "--json", str(kitti_copy / target),
+                  *(["--overwrite"] if overwrite else []))
+    one_error_line(res, "inside the data of this run")
+    assert snapshot(kitti_copy) == before
+
+
+def test_json_replaces_an_existing_file_only_with_overwrite(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    for command in (["compare", "--no-kiss", "--frames", "0:2", "--no-progress"], MATCH):
+        res = run_cli(*command, "--json", str(notes))
+        one_error_line(res, "exists; pass --overwrite to replace it")
+        assert notes.read_text() == "my notes"
+    res = run_cli(*MATCH, "--json", str(notes), "--overwrite")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(notes.read_text())["pairs"] == 1
+
+
+def test_viz_file_is_new_or_replaced_only_with_overwrite(tmp_path: Path) -> None:
+    pytest.importorskip("rerun")
+    rrd = tmp_path / "important.rrd"
+    rrd.write_bytes(b"a recording of mine")
+    res = run_cli("odom", *FAST, "--out", str(tmp_path / "run"), "--viz", str(rrd))
+    one_error_line(res, "exists; pass --overwrite to replace it")
+    assert rrd.read_bytes() == b"a recording of mine" and not (tmp_path / "run").exists()
+    # A refused --out writes no recording either.
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "thesis.tex").write_text("mine")
+    res = run_cli("odom", *FAST, "--out", str(tmp_path / "busy"), "--viz", str(tmp_path / "new.rrd"))
+    one_error_line(res, "holds files caelo-graph did not write")
+    assert not (tmp_path / "new.rrd").exists()
+    res = run_cli("odom", "--frames", "0:2", "--no-progress", "--map-voxel", "0", "--out", str(tmp_path / "run"),
+                  "--viz", str(rrd), "--overwrite")
+    assert res.returncode == 0, res.stderr
+    assert rrd.read_bytes() != b"a recording of mine" and rrd.stat().st_size > 1000
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
+
+
+def test_viz_without_a_viewer_on_path_is_one_line(tmp_path: Path) -> None:
+    pytest.importorskip("rerun")
+    env = {**os.environ, "PATH": "/usr/bin:/bin"}
+    res = subprocess.run([*CLI, "odom", *FAST, "--out", str(tmp_path / "run"), "--viz"], capture_output=True,
+                         text=True, env=env, timeout=600)
+    one_error_line(res, "--viz: no Rerun viewer on PATH")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("listed", ["thesis.tex", "../x", ".", "sub/poses.txt", ""])
+def test_a_marker_lists_only_files_the_run_writes(tmp_path: Path, listed: str) -> None:
+    from caelo_graph.runs.outputs import RUN_FILES
+
+    out = tmp_path / "run"
+    (out / "sub").mkdir(parents=True)
+    for name in ("thesis.tex", "poses.txt", "sub/poses.txt"):
+        (out / name).write_text("mine")
+    (tmp_path / "x").write_text("mine too")
+    (out / MARKER).write_text(json.dumps({"tool": "caelo-graph", "state": "complete",
+                                          "files": ["poses.txt", listed]}))
+    before = snapshot(tmp_path)
+    with pytest.raises(OutputError, match="its marker lists"):
+        ResultsFolder.open(out, "00", overwrite=True, writes=RUN_FILES)
+    assert snapshot(tmp_path) == before
+
+
+def test_a_hand_edited_marker_is_refused_by_the_command(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "thesis.tex").write_text("three years of work")
+    (out / MARKER).write_text(json.dumps({"tool": "caelo-graph", "state": "complete", "files": ["thesis.tex"]}))
+    res = run_cli("odom", *FAST, "--out", str(out), "--overwrite")
+    one_error_line(res, "its marker lists 'thesis.tex'")
+    assert (out / "thesis.tex").read_text() == "three years of work"
+
+
+@pytest.mark.parametrize("option, target", [
+    ("--out", "sequences/00/velodyne/res.bin"),
+    ("--out", "sequences/00/velodyne/run1"),
+    ("--out", "sequences/00/run1"),
+    ("--out", "poses/run2"),
+    ("--viz", "sequences/00/velodyne/x.rrd"),
+])
+def test_no_output_inside_the_data(kitti_copy: Path, tmp_path: Path, option: str, target: str) -> None:
+    if option == "--viz":
+        pytest.importorskip("rerun")
+    before = snapshot(kitti_copy)
+    extra = ["--out", str(tmp_path / "run")] if option == "--viz" else []
+    res = run_cli("odom", "--kitti-root", str(kitti_copy), "--seq", "00", *FAST, option, str(kitti_copy / target),
+                  *extra)
+    one_error_line(res, "inside the data of this run")
+    assert snapshot(kitti_copy) == before and not (tmp_path / "run").exists()
+
+
+def test_check_outside_data_is_the_rule_for_every_writer(tmp_path: Path) -> None:
+    from caelo_graph.io.results import check_outside_data
+
+    seq = tmp_path / "kitti" / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    (tmp_path / "kitti" / "poses").mkdir()
+    bag = tmp_path / "bags" / "drive.bag"
+    bag.parent.mkdir()
+    bag.write_bytes(b"")
+    data = [seq, tmp_path / "kitti" / "poses" / "00.txt", bag]
+    for bad in (seq / "velodyne" / "x", seq, tmp_path / "kitti" / "poses" / "r", bag.parent / "run", tmp_path):
+        with pytest.raises(OutputError, match="inside the data of this run|is an input of this run"):
+            check_outside_data(bad, data, option="--out")
+    for good in (tmp_path / "runs" / "a", tmp_path / "kitti" / "results"):
+        assert check_outside_data(good, data, option="--out") == good.resolve()
+
+
+def _trial(out: str, barrier: object, k: int) -> str:
+    """One of several processes opening ``out`` at once; the winner holds it a moment before it
+    stages, as a real run does while it computes."""
+    barrier.wait()  # type: ignore[attr-defined]
+    try:
+        folder = ResultsFolder.open(Path(out), "00")
+    except OutputError:
+        return "lost"
+    try:
+        time.sleep(0.01)
+        (folder.staging() / f"run{k}.txt").write_text(f"{k}\n")
+        folder.commit("complete")
+    except Exception as err:  # noqa: BLE001 - reported to the test
+        return f"broken {type(err).__name__}: {err}"
+    return f"won{k}"
+
+
+def test_concurrent_opens_of_one_new_folder_have_one_winner(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import multiprocessing as mp
+
+    # Each process is held up for 0-4 ms before it locks, in a pattern that changes with the trial
+    # and the process: the scheduler's worst cases, reached in every run of the test.
+    lock = ResultsFolder._lock
+
+    def held_up(self: ResultsFolder) -> None:
+        time.sleep(0.001 * (hash(self.path.parent.name + str(os.getpid())) % 5))
+        lock(self)
+
+    monkeypatch.setattr(ResultsFolder, "_lock", held_up)
+    ctx = mp.get_context("fork")
+    trials, procs = 50, 4
+    with ctx.Manager() as manager, ctx.Pool(procs) as pool:
+        for t in range(trials):
+            out = tmp_path / f"t{t}" / "run"
+            barrier = manager.Barrier(procs)
+            got = pool.starmap(_trial, [(str(out), barrier, k) for k in range(procs)])
+            winners = [g for g in got if g.startswith("won")]
+            assert len(winners) == 1 and len(winners) + got.count("lost") == procs, (t, got)
+            k = int(winners[0][3:])
+            names = sorted(p.name for p in out.iterdir())
+            assert names == sorted([MARKER, LOCK, f"run{k}.txt"]), (t, names)
+            assert json.loads((out / MARKER).read_text())["files"] == [f"run{k}.txt"]
+
+
+@pytest.mark.parametrize("kind", ["loop", "long name", "long json", "long viz", "json loop"])
+def test_odd_places_are_one_line_errors(tmp_path: Path, kind: str) -> None:
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    long = tmp_path / ("n" * 300)
+    option, target, words = {
+        "loop": ("--out", str(loop / "run"), "symbolic link"),
+        "long name": ("--out", str(long), "name too long"),
+        "long json": ("--json", str(long) + ".json", "name too long"),
+        "long viz": ("--viz", str(long) + ".rrd", "name too long"),
+        "json loop": ("--json", str(loop / "x.json"), "symbolic link"),
+    }[kind]
+    if option == "--viz":
+        pytest.importorskip("rerun")
+    command = MATCH if option == "--json" else ["odom", *FAST]
+    extra = ["--out", str(tmp_path / "run")] if option == "--viz" else []
+    res = run_cli(*command, option, target, *extra)
+    one_error_line(res, words)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["loop"]
+
+
+# -- a full disk: one line naming the place and the cause; the frames done kept where they fit -----
+PAGE = 4096
+
+
+@pytest.fixture()
+def small_disk(tmp_path: Path):
+    """Mount a small tmpfs (a real full disk) and yield a function ``(bytes, inodes) -> folder``;
+    skipped where mounting is not permitted (not root, or no mount in this container)."""
+    mounts: list[Path] = []
+
+    def mount(size: int = 1 << 20, inodes: int | None = None) -> Path:
+        where = tmp_path / f"disk{len(mounts)}"
+        where.mkdir()
+        opts = f"size={size}" + (f",nr_inodes={inodes}" if inodes else "")
+        res = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(where)], capture_output=True)
+        if res.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
+        mounts.append(where)
+        return where
+
+    yield mount
+    for where in mounts:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def fill(disk: Path, leave: int) -> None:
+    """Leave ``leave`` bytes free on ``disk`` (a ballast file beside the output)."""
+    st = os.statvfs(disk)
+    (disk / "ballast").write_bytes(b"\0" * (st.f_bavail * st.f_frsize - leave))
+
+
+def test_full_disk_at_trajectory_png_keeps_the_poses(small_disk) -> None:  # noqa: ANN001
+    disk = small_disk()
+    # poses.txt, poses_f2f.txt, poses_tum.txt, keyframes.txt, config.yaml, metrics.json and the lock
+    # take a page each; four pages more do not hold trajectory.png (~35 kB).
+    fill(disk, 11 * PAGE)
+    out = disk / "run"
+    res = run_cli("odom", "--frames", "0:2", "--no-progress", "--map-voxel", "0", "--out", str(out))
+    one_error_line(res, "trajectory.png: cannot write (No space left on device)")
+    assert "kept" in res.stderr
+    assert len((out / "poses.txt").read_text().splitlines()) == 2
+    marker = json.loads((out / MARKER).read_text())
+    assert marker["state"] == "partial" and "poses.txt" in marker["files"] and "trajectory.png" not in marker["files"]
+    assert [p.name for p in out.iterdir() if p.name.startswith(".caelo-graph-partial")] == []
+
+
+def test_full_disk_while_staging_is_one_line(small_disk) -> None:  # noqa: ANN001
+    disk = small_disk(inodes=4)  # the mount's root, the folder, its lock: no inode for the staging folder
+    out = disk / "run"
+    res = run_cli("odom", "--frames", "0:2", "--no-progress", "--map-voxel", "0", "--out", str(out))
+    one_error_line(res, "No space left on device")
+    assert str(out) in res.stderr

@@ -159,3 +159,13 @@ def test_bag_ring_fills_scan_ring(tmp_path: Path, scans: list) -> None:
     got = seq[0]
     assert got.ring.dtype == np.int32
     np.testing.assert_array_equal(got.ring, ring_of(got.points.astype(np.float32)))  # as written
+
+
+def test_no_output_inside_a_scan_folder(tmp_path: Path, scans: list, capsys: pytest.CaptureFixture) -> None:
+    from caelo_graph import cli
+
+    folder = write_folder(tmp_path / "scans", "bin", scans[:2])
+    before = sorted(p.name for p in folder.iterdir())
+    assert cli.main(["odom", str(folder), "--no-progress", "--out", str(folder / "run")]) == 2
+    assert sorted(p.name for p in folder.iterdir()) == before
+    assert "inside the data of this run" in capsys.readouterr().err

@@ -20,6 +20,8 @@ from caelo_graph.se3 import check_se3
 from caelo_graph.sim.routes import LANE_HALF_M
 from caelo_graph.sim.synthetic import SyntheticSequence
 
+from test_cli_safety import small_disk  # noqa: F401 - the tmpfs fixture
+
 CLI = [sys.executable, "-m", "caelo_graph.cli"]
 
 
@@ -315,4 +317,66 @@ def test_bad_synth_input_is_one_line_error(tmp_path: Path, args: list[str], word
     assert res.returncode == 2 and "Traceback" not in res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and words in lines[0], res.stderr
+    assert not out.exists()
+
+
+def test_overwrite_keeps_the_users_files_in_the_sequence(tmp_path: Path) -> None:
+    write_kitti_sequence(SyntheticSequence(frames=3, seed=0, route="loop"), tmp_path, "91")
+    seq_dir = tmp_path / "sequences" / "91"
+    (seq_dir / "notes.txt").write_text("my notes")
+    (seq_dir / "labels").mkdir()
+    (seq_dir / "labels" / "000000.label").write_bytes(b"\x01\x02")
+    new = SyntheticSequence(frames=2, seed=1, route="loop")
+    write_kitti_sequence(new, tmp_path, "91", overwrite=True)
+    assert (seq_dir / "notes.txt").read_text() == "my notes"
+    assert (seq_dir / "labels" / "000000.label").read_bytes() == b"\x01\x02"
+    back = KittiSequence(tmp_path, "91")
+    assert len(back) == 2 and sorted(p.name for p in (seq_dir / "velodyne").iterdir()) == ["000000.bin", "000001.bin"]
+    np.testing.assert_allclose(back.gt_poses, new.gt_poses, rtol=0, atol=1e-9)
+    assert sorted(p.name for p in (tmp_path / "sequences").iterdir()) == ["91"]  # no staging left
+
+
+def test_overwrite_refuses_a_users_file_among_the_scans(tmp_path: Path) -> None:
+    write_kitti_sequence(SyntheticSequence(frames=2, seed=0, route="loop"), tmp_path, "91")
+    (tmp_path / "sequences" / "91" / "velodyne" / "mine.bin").write_bytes(b"mine")
+    before = _tree(tmp_path)
+    with pytest.raises(OutputError, match="velodyne holds files caelo-graph synth did not write"):
+        write_kitti_sequence(SyntheticSequence(frames=2, seed=1, route="loop"), tmp_path, "91", overwrite=True)
+    assert _tree(tmp_path) == before
+
+
+def test_full_disk_during_synth_is_one_line_and_writes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    from caelo_graph.io import kitti_export
+
+    real = kitti_export.write_scan
+
+    def full(path: Path, rec: np.ndarray) -> None:
+        if path.name == "000001.bin":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(path, rec)
+
+    monkeypatch.setattr(kitti_export, "write_scan", full)
+    with pytest.raises(OutputError, match=r"scan 1: cannot write \(No space left on device\); nothing written"):
+        write_kitti_sequence(SyntheticSequence(frames=3, seed=0, route="loop"), tmp_path / "root", "91")
+    assert not (tmp_path / "root").exists()
+
+
+def test_synth_checks_the_free_space_before_writing(small_disk) -> None:  # noqa: ANN001
+    disk = small_disk(2 << 20)  # 2 MB: about one scan
+    res = run_cli("synth", "--out", str(disk / "root"), "--frames", "3", "--no-progress")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "free" in lines[0] and "3 scans need about" in lines[0], res.stderr
+    assert sorted(p.name for p in disk.iterdir()) == []
+
+
+@pytest.mark.parametrize("frames", ["99999999999", "100001"])
+def test_synth_frames_have_an_upper_bound(tmp_path: Path, frames: str) -> None:
+    out = tmp_path / "out"
+    res = run_cli("synth", "--out", str(out), "--frames", frames)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "at most 100000 frames" in lines[0], res.stderr
     assert not out.exists()

@@ -1,4 +1,5 @@
-"""What the commands share: the config from the arguments, stop signals, the metrics table."""
+"""What the commands share: the config from the arguments, the data a run reads (no output goes
+inside it), stop signals, the metrics table."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import shlex
 import signal
 import sys
 import threading
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -16,6 +18,21 @@ from caelo_graph.config import PipelineConfig, load_config
 def config_from_args(args: argparse.Namespace, extra: list[str] = ()) -> PipelineConfig:  # type: ignore[assignment]
     """``--config`` then ``--set`` (then ``extra`` overrides): validated before anything runs."""
     return load_config(getattr(args, "config", None), [*getattr(args, "set", []), *extra])
+
+
+def kitti_data(root: str | Path, names: list[str | None]) -> list[Path]:
+    """What a run over the KITTI sequences ``names`` under ``root`` reads (``sequences/SS``,
+    ``poses/SS.txt``), for :func:`caelo_graph.io.results.check_outside_data`; the synthetic drive
+    (``synthetic``; None: the bundled sample's) reads no files but the sample's."""
+    from caelo_graph.io.kitti import SAMPLE_ROOT
+
+    out: list[Path] = []
+    for name in names:
+        name = name or "00"
+        if name != "synthetic":
+            base = Path(root) if root else SAMPLE_ROOT
+            out += [base / "sequences" / name, base / "poses" / f"{name}.txt"]
+    return out
 
 
 def command_line() -> str:

@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from caelo_graph.commands.common import command_line, config_from_args
-from caelo_graph.commands.match import check_output_file
+from caelo_graph.commands.match import json_target
+from caelo_graph.io.results import check_output_file
 from caelo_graph.io.kitti import has_gt_artifacts
 from caelo_graph.config import PipelineConfig
 from caelo_graph.errors import ConfigError
@@ -125,10 +126,14 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.io.files import write_text_atomic
 
     cfg = config_from_args(args)
-    json_path = check_output_file(args.json, "--json") if args.json else None
+    from caelo_graph.runs.outputs import sequence_inputs
+
+    if args.json:  # the data's own folders are checked again once the sequences are open
+        check_output_file(args.json, "--json", args.overwrite)
     frames = parse_frames(args.frames)
     # Every sequence is opened (and so checked) before the first one runs.
     seqs = [open_sequence(name, cfg, args.kitti_root, frames) for name in _sequence_names(args, cfg)]
+    json_path = json_target(args, cfg, [p for s in seqs for p in sequence_inputs(s)])
     t_all = time.perf_counter()
     if not args.no_kiss:
         from caelo_graph.runs.baselines import require_kiss_icp
@@ -157,6 +162,6 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
             print(table(report["pooled"][key]))
     report["seconds"] = time.perf_counter() - t_all
     if json_path is not None:
-        write_text_atomic(json_path, json.dumps(report, indent=2, default=float) + "\n")
+        write_text_atomic(json_path, json.dumps(report, indent=2, default=float) + "\n", replace=args.overwrite)
         print(f"wrote {json_path}")
     return 0

@@ -6,36 +6,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from caelo_graph.commands.common import command_line
+from caelo_graph.commands.common import command_line, kitti_data
 from caelo_graph.config import PipelineConfig, load_config
-from caelo_graph.errors import ConfigError, OutputError, WeightsError
+from caelo_graph.errors import ConfigError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
+from caelo_graph.io.results import check_output_file
+from caelo_graph.runs.outputs import sequence_inputs
 from caelo_graph.runs.pairs import keypoint_repeatability, pool_summaries
 
 # ``--weights authors``: the authors' Keras weights as scripts/import_keras_weights.py ports them
 # (into anchors_ported/ of the working folder), with the patch layout their 3D CAE was trained on.
 AUTHORS_DIR = Path("anchors_ported")
 AUTHORS_SETTINGS = ("description.patch_layout=wrapped", "description.max_voxels=496")
-
-def check_output_file(path: Path, option: str) -> Path:
-    """A file the command will write: not a folder, in a folder that exists and is writable."""
-    path = Path(path).expanduser()
-    if path.is_dir():
-        raise OutputError(f"{option} {path}: is a folder; give a file name")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise OutputError(f"{option} {path}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise OutputError(f"{option} {path}: not writable")
-    return path
-
 
 def weights_overrides(spec: str | None) -> list[str]:
     """``--weights``: ``ours`` (the shipped), ``authors`` (the ported Keras weights and their patch
@@ -116,12 +104,14 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         raise ConfigError("--ray runs the sequences of --seqs as Ray tasks: give --seqs SS ...")
     spec = getattr(args, "weights", None)
     cfg = load_config(getattr(args, "config", None), [*weights_overrides(spec), *getattr(args, "set", [])])
-    json_path = check_output_file(args.json, "--json") if args.json else None
+    if args.json:  # the data's own folders are checked again once known (below)
+        check_output_file(args.json, "--json", args.overwrite)
     weights = checked_weights(cfg, spec)
     frames = parse_frames(args.frames)
     if getattr(args, "seqs", None):
-        return _run_many(args, cfg, frames, weights, json_path, bar_cls)
+        return _run_many(args, cfg, frames, weights, bar_cls)
     seq = open_sequence(args.seq, cfg, args.kitti_root, frames)
+    json_path = json_target(args, cfg, sequence_inputs(seq))
     res = _match_one(seq, cfg, args.max_gap, bar_cls, not args.no_progress)
     if getattr(args, "repeatability", False):
         res["repeatability_pct"] = _pct(keypoint_repeatability(seq, cfg))
@@ -133,9 +123,21 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if "repeatability_pct" in res:
         print(f"keypoint repeatability {_fmt(res['repeatability_pct'], '.1f')} %")
     if json_path is not None:
-        write_text_atomic(json_path, json.dumps(res, indent=2) + "\n")
+        write_text_atomic(json_path, json.dumps(res, indent=2) + "\n", replace=args.overwrite)
         print(f"wrote {json_path}")
     return 0
+
+
+def json_target(args: argparse.Namespace, cfg: PipelineConfig, data: list[Path]) -> Path | None:
+    """``--json``: a new file (or any with ``--overwrite``) outside the data, its weights and config
+    (:func:`caelo_graph.io.results.check_output_file`)."""
+    if not args.json:
+        return None
+    from caelo_graph.runs.outputs import resolved_weights
+
+    model = resolved_weights(cfg)[0].model
+    others = [model.cae2d, model.cae3d, *([args.config] if getattr(args, "config", None) else [])]
+    return check_output_file(args.json, "--json", args.overwrite, data, others)
 
 
 def _pct(share: float | None) -> float | None:
@@ -143,7 +145,7 @@ def _pct(share: float | None) -> float | None:
 
 
 def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | None,
-              weights: dict[str, Any], json_path: Path | None, bar_cls: Any) -> int:
+              weights: dict[str, Any], bar_cls: Any) -> int:
     """``--seqs``: each sequence one task (one after another, or one Ray task each with ``--ray``),
     the same figures either way (the runs are deterministic); a sequence that fails is reported
     and the others complete. Exit code 1 when any failed."""
@@ -157,6 +159,7 @@ def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | Non
     ray_address = getattr(args, "ray", None)
     # A Ray worker runs in another folder: the root and the weights go to it as absolute paths.
     root = str(Path(resolve_root(args.kitti_root, cfg.data.kitti_root)).resolve())
+    json_path = json_target(args, cfg, kitti_data(root, list(names)))
     task_cfg = resolved_weights(cfg)[0]
     tasks = [MatchTask(name, task_cfg, root, frames, args.max_gap, args.repeatability) for name in names]
     progress = not args.no_progress
@@ -216,7 +219,7 @@ def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | Non
         print(f"{len(out['failed'])} sequence(s) failed: "
               + ", ".join(f"{f['sequence']} ({f['error']})" for f in out["failed"]))
     if json_path is not None:
-        write_text_atomic(json_path, json.dumps(out, indent=2) + "\n")
+        write_text_atomic(json_path, json.dumps(out, indent=2) + "\n", replace=args.overwrite)
         print(f"wrote {json_path}")
     return 1 if out["failed"] else 0
 

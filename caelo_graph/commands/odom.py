@@ -159,13 +159,16 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     bar: Any = None
     viewer: Any = None
     last: dict[str, Any] = {}
-    if getattr(args, "viz", None):
-        from caelo_graph.viz.live import RerunViewer
+    if getattr(args, "viz", None):  # checked now; the viewer starts once the results folder is open
+        from caelo_graph.runs.outputs import sequence_inputs
+        from caelo_graph.viz.live import RerunViewer, check_viz_target
 
-        viewer = RerunViewer(args.viz, f"caelo-graph {seq.name}")
+        check_viz_target(args.viz, args.overwrite, sequence_inputs(seq))
 
     def on_start(folder: Path) -> None:
-        nonlocal bar
+        nonlocal bar, viewer
+        if getattr(args, "viz", None):
+            viewer = RerunViewer(args.viz, f"caelo-graph {seq.name}", overwrite=args.overwrite)
         # Start-up is over (torch, the models, the data): those objects live as long as the run.
         # Out of the collector's sight from here on, then collection resumes (see gc.disable below).
         gc.freeze()

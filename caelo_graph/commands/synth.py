@@ -1,8 +1,8 @@
 """``caelo-graph synth``: write a simulated drive as a KITTI odometry tree.
 
-Config (``--config``, then ``--set synthetic.*``, then ``--frames``) -> the target checked
-(:func:`caelo_graph.io.kitti_export.check_target`, before any work) -> the drive
-(:class:`caelo_graph.sim.synthetic.SyntheticSequence`) -> :func:`caelo_graph.io.kitti_export.write_kitti_sequence`.
+Config (``--config``, then ``--set synthetic.*``, then ``--frames``, at most :data:`MAX_FRAMES`)
+-> the target checked (:func:`caelo_graph.io.kitti_export.check_target`, before any work) -> the drive
+(:class:`caelo_graph.sim.synthetic.SyntheticSequence`) -> :func:`caelo_graph.io.kitti_export.write_kitti_sequence` (the free space checked first).
 The tree is then read like any KITTI one, e.g. ``caelo-graph odom --kitti-root ROOT --seq 91``
 or ``caelo-graph odom ROOT/sequences/91``, and by KISS-ICP / KISS-SLAM.
 """
@@ -17,6 +17,11 @@ from typing import Any
 from caelo_graph.commands.common import StopSignals, command_line, config_from_args
 from caelo_graph.config import check_positive_int
 from caelo_graph.errors import ConfigError
+
+#: The most frames synth writes: 100,000 scans are 2.8 hours of a 10 Hz drive and about 200 GB
+#: (2 MB a scan), 22 times KITTI's longest odometry sequence (00: 4,541 scans); beyond it the drive
+#: is a mistake (99999999999 would be 200 PB, and its poses alone 13 TB of memory).
+MAX_FRAMES = 100_000
 
 
 class _Stop(StopSignals):
@@ -43,24 +48,32 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
             raise ConfigError(f"--set {key}: synth takes synthetic.* keys only")
     extra = [f"synthetic.frames={check_positive_int(args.frames, '--frames')}"] if args.frames else []
     syn = config_from_args(args, extra).synthetic
+    if syn.frames > MAX_FRAMES:
+        raise ConfigError(f"--frames {syn.frames}: synth writes at most {MAX_FRAMES} frames "
+                          f"(2.8 h at 10 Hz, about {MAX_FRAMES * 2 // 1000} GB); write several sequences instead")
     name = args.name or DEFAULT_NAMES[syn.route]
     seq_dir, poses_file = check_target(args.out, name, args.overwrite)  # before the work
     seq = SyntheticSequence(frames=syn.frames, seed=syn.seed, range_noise_m=syn.range_noise_m,
                             route=syn.route)
-    lap = f", lap {seq.lap_length_m:.0f} m" if seq.lap_length_m is not None else ""
-    print(f"caelo-graph synth: route {syn.route}, seed {syn.seed}, {syn.frames} frames, "
-          f"{seq.path_length_m:.0f} m{lap} -> {seq_dir}", file=sys.stderr)
     info = {"route": syn.route, "seed": syn.seed, "range_noise_m": syn.range_noise_m,
             "lap_length_m": seq.lap_length_m, "path_length_m": seq.path_length_m,
             "version": __version__, "command": command_line()}
-    bar = bar_cls(len(seq), "synth", "frame", not args.no_progress)
+    bars: list[Any] = []
+
+    def on_start() -> None:  # the target and the free space are checked: the writing starts
+        lap = f", lap {seq.lap_length_m:.0f} m" if seq.lap_length_m is not None else ""
+        print(f"caelo-graph synth: route {syn.route}, seed {syn.seed}, {syn.frames} frames, "
+              f"{seq.path_length_m:.0f} m{lap} -> {seq_dir}", file=sys.stderr)
+        bars.append(bar_cls(len(seq), "synth", "frame", not args.no_progress))
+
     try:
         with _Stop() as stop:
             res = write_kitti_sequence(seq, args.out, name, overwrite=args.overwrite, info=info,
-                                       on_frame=lambda i: bar.update(1),
+                                       on_start=on_start, on_frame=lambda i: bars[0].update(1),
                                        should_stop=lambda: stop.requested)
     finally:
-        bar.close()
+        for bar in bars:
+            bar.close()
     if res.interrupted:
         print(f"caelo-graph synth: {stop.name() or 'stopped'} after {res.frames} of {len(seq)} frames; "
               "nothing written", file=sys.stderr)

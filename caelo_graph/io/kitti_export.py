@@ -22,11 +22,14 @@ simulated scans, which need none, that tilts their points by 0.205 deg (the same
 ``caelo_graph.runs.baselines.kiss_icp_odometry`` (``correction="ours"``) feeds KISS-ICP our scans,
 uncorrected here.
 
-Safety: the sequence is written into a staging folder beside it (``ROOT/sequences/.SS.synth-*``,
-with the scans one level deeper so that no reader lists it) and moved into place when complete;
-an error, a Ctrl-C or a stop request removes the staging folder and leaves ROOT as it was. An
-existing non-empty ``sequences/SS`` is refused unless ``overwrite`` is given and it holds the
-marker (it was written here); an existing ``poses/SS.txt`` is refused on the same terms.
+Safety: the free space is checked first (the first scan's size times the frames); the sequence
+is written into a staging folder beside it (``ROOT/sequences/.SS.synth-*``, with the scans one
+level deeper so that no reader lists it) and moved into place when complete; an error (a full
+disk: one line naming the scan), a Ctrl-C or a stop request removes the staging folder and leaves
+ROOT as it was. An existing non-empty ``sequences/SS`` is refused unless ``overwrite`` is given
+and it holds the marker (it was written here); ``overwrite`` then replaces only what synth wrote
+(``velodyne/``, ``times.txt``, ``calib.txt``, the marker), and is refused when ``velodyne/``
+holds other files; an existing ``poses/SS.txt`` is refused on the same terms.
 """
 
 from __future__ import annotations
@@ -76,7 +79,12 @@ KITTI_00_TR[:3, :3] = project_to_so3(_KITTI_00_TR_RAW[:, :3])
 KITTI_00_TR[:3, 3] = _KITTI_00_TR_RAW[:, 3]
 KITTI_00_TR.flags.writeable = False
 
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+#: What synth writes inside ``sequences/SS`` (besides ``velodyne/``); ``--overwrite`` replaces these only.
+SEQUENCE_FILES = ("times.txt", "calib.txt", SYNTHETIC_MARKER)
+_SCAN = re.compile(r"[0-9]{6}\.bin")
+#: Bytes a frame costs beside its scan: its lines in times.txt and poses/SS.txt, its directory entry.
+FRAME_OVERHEAD = 512
 
 
 @dataclass(frozen=True)
@@ -97,10 +105,10 @@ class ExportResult:
 
 
 def check_name(name: str) -> str:
-    """A sequence name usable as a folder and a ``--seq``: letters, digits, ``_.-``; not
+    """A sequence name usable as a folder and a ``--seq``: up to 100 letters, digits, ``_.-``; not
     ``synthetic`` (``--seq synthetic`` means the simulation itself). One-line ConfigError."""
     if not isinstance(name, str) or not _NAME.fullmatch(name) or name in (".", ".."):
-        raise ConfigError(f"--name: {name!r} is not a sequence name (letters, digits, '_', '.', '-')")
+        raise ConfigError(f"--name: {name!r} is not a sequence name (up to 100 letters, digits, '_', '.', '-')")
     if name == "synthetic":
         raise ConfigError("--name: 'synthetic' would be read as the simulation itself; choose another")
     return name
@@ -114,8 +122,17 @@ def _is_ours(seq_dir: Path) -> bool:
 def check_target(root: str | os.PathLike, name: str, overwrite: bool = False) -> tuple[Path, Path]:
     """``(ROOT/sequences/SS, ROOT/poses/SS.txt)`` when the sequence may be written there; else a
     one-line :class:`OutputError`, with nothing written. See the module docstring for the rules."""
-    root = Path(root).expanduser()
     name = check_name(name)
+    try:
+        return _check_target(Path(root).expanduser(), name, overwrite)
+    except RuntimeError:  # Python < 3.13: a link loop
+        raise OutputError(f"--out {root}: a loop of symbolic links") from None
+    except OSError as err:
+        raise OutputError(f"--out {root}: {err.strerror or err}") from None
+
+
+def _check_target(root: Path, name: str, overwrite: bool) -> tuple[Path, Path]:
+    root.resolve()
     if root.exists() and not root.is_dir():
         raise OutputError(f"{root}: exists and is not a folder")
     for sub in ("sequences", "poses"):
@@ -132,6 +149,7 @@ def check_target(root: str | os.PathLike, name: str, overwrite: bool = False) ->
                                   "choose another --name")
             if not overwrite:
                 raise OutputError(f"{seq_dir}: exists (written by {WRITER}); --overwrite replaces it")
+            _check_scans_are_ours(seq_dir)
     if poses_file.exists() or poses_file.is_symlink():
         if not poses_file.is_file() or poses_file.is_symlink():
             raise OutputError(f"{poses_file}: exists and is not a file; choose another --name")
@@ -139,6 +157,40 @@ def check_target(root: str | os.PathLike, name: str, overwrite: bool = False) ->
             raise OutputError(f"{poses_file}: exists and does not belong to a sequence written by "
                               f"{WRITER}; choose another --name")
     return seq_dir, poses_file
+
+
+def _check_scans_are_ours(seq_dir: Path) -> None:
+    """``overwrite`` replaces ``velodyne/`` as a whole: refused when it holds anything but the
+    ``NNNNNN.bin`` scans synth wrote (the marker's ``frames``), or is not a plain folder."""
+    velo = seq_dir / "velodyne"
+    if not velo.exists() and not velo.is_symlink():
+        return
+    if velo.is_symlink() or not velo.is_dir():
+        raise OutputError(f"{velo}: is not the folder {WRITER} wrote; choose another --name")
+    frames = int((read_synthetic_marker(seq_dir) or {}).get("frames", 0))
+    theirs = sorted(e.name for e in velo.iterdir()
+                    if not (_SCAN.fullmatch(e.name) and int(e.name[:6]) < frames and e.is_file()))
+    if theirs:
+        raise OutputError(f"{velo} holds files {WRITER} did not write ({', '.join(theirs[:3])}); "
+                          "move them away or choose another --name")
+
+
+def check_free_space(root: Path, frames: int, scan_bytes: int) -> None:
+    """Refuse, before anything is written, a drive whose ``frames`` scans of ``scan_bytes`` each
+    (and :data:`FRAME_OVERHEAD`) do not fit the free space of the disk holding ``root``."""
+    need = frames * (scan_bytes + FRAME_OVERHEAD)
+    where = root
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if need > free:
+        raise OutputError(f"{root}: {frames} scans need about {need / 1e6:,.0f} MB, the disk has "
+                          f"{free / 1e6:,.0f} MB free; give fewer --frames or another --out")
+
+
+def write_scan(path: Path, rec: np.ndarray) -> None:
+    """One scan as KITTI's ``.bin``: the float32 rows as they are."""
+    rec.tofile(path)
 
 
 def calib_text(Tr: np.ndarray = KITTI_00_TR) -> str:
@@ -165,6 +217,7 @@ def write_kitti_sequence(
     overwrite: bool = False,
     info: dict[str, Any] | None = None,
     Tr: np.ndarray = KITTI_00_TR,
+    on_start: Callable[[], None] | None = None,
     on_frame: Callable[[int], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> ExportResult:
@@ -174,7 +227,8 @@ def write_kitti_sequence(
     intensity (N,)), with ``gt_poses`` (N, 4, 4) LiDAR poses ``T_w_lidar_i`` or None (no poses
     file then) and optionally ``stamps`` (N,) seconds (else each scan's ``stamp``). Points are
     stored as float32. info: what to record in the marker (route, seed...). Tr: the calibration
-    (4, 4) velodyne -> camera 0 written to calib.txt and used for the poses. on_frame(i): after
+    (4, 4) velodyne -> camera 0 written to calib.txt and used for the poses. on_start(): once the
+    target and the free space are checked, before anything is written. on_frame(i): after
     scan i is written. should_stop(): checked between scans; when it turns true nothing is
     written and the result says ``interrupted``.
 
@@ -186,50 +240,72 @@ def write_kitti_sequence(
     n = len(seq)
     if n < 1:
         raise ConfigError("synth: the drive has no frames")
+    first = seq[0]
+    check_free_space(Path(root).expanduser(), n, 16 * len(first.points))
+    if on_start is not None:
+        on_start()
     gt = getattr(seq, "gt_poses", None)
     stamps = getattr(seq, "stamps", None)
     created = [p for p in (seq_dir.parent.parent, seq_dir.parent, poses_file.parent) if not p.exists()]
-    for p in (seq_dir.parent, poses_file.parent):
-        p.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{name}.synth-", dir=seq_dir.parent))
-    stage = staging / name  # one level down: no reader takes the staging folder for a sequence
     done = False
+    staging: Path | None = None
     try:
-        velo = stage / "velodyne"
-        velo.mkdir(parents=True)
-        size = 0
-        seen: list[float] = []
-        for i in range(n):
-            if should_stop is not None and should_stop():
-                return ExportResult(None, None, i, size, time.perf_counter() - t0, interrupted=True)
-            scan = seq[i]
-            rec = np.empty((len(scan.points), 4), dtype=np.float32)
-            rec[:, :3] = scan.points
-            rec[:, 3] = scan.intensity
-            rec.tofile(velo / f"{i:06d}.bin")
-            size += rec.nbytes
-            seen.append(float(scan.stamp))
-            if on_frame is not None:
-                on_frame(i)
+        for p in (seq_dir.parent, poses_file.parent):
+            p.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{name}.synth-", dir=seq_dir.parent))
+        stage = staging / name  # one level down: no reader takes the staging folder for a sequence
+        size, seen = _write_scans(seq, first, stage / "velodyne", seq_dir, should_stop, on_frame)
+        if len(seen) < n or (should_stop is not None and should_stop()):
+            return ExportResult(None, None, len(seen), size, time.perf_counter() - t0, interrupted=True)
         write_text_atomic(stage / "times.txt", _times_text(seen if stamps is None else stamps))
         write_text_atomic(stage / "calib.txt", calib_text(Tr))
         marker = {"written_by": WRITER, "frames": n, "vertical_correction_deg": 0.0,
                   "calibration": "KITTI 00 (Tr's rotation orthonormalised)", **(info or {})}
         write_text_atomic(stage / SYNTHETIC_MARKER, json.dumps(marker, indent=2) + "\n")
-        if should_stop is not None and should_stop():
-            return ExportResult(None, None, n, size, time.perf_counter() - t0, interrupted=True)
         _commit(stage, seq_dir, staging / "replaced", poses_file, gt, Tr)
         done = True
         return ExportResult(seq_dir, poses_file if gt is not None else None, n, size,
                             time.perf_counter() - t0)
+    except OSError as err:
+        raise OutputError(f"{seq_dir}: cannot write ({err.strerror or err}); nothing written") from None
+    except OutputError as err:
+        if staging is None or "nothing written" in str(err):
+            raise
+        raise OutputError(f"{str(err).replace(str(staging / name), str(seq_dir))}; nothing written") from None
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
         if not done:
             for p in reversed(created):  # folders this call made, if still empty
                 try:
                     p.rmdir()
                 except OSError:
                     pass
+
+
+def _write_scans(seq: Any, first: Any, velo: Path, seq_dir: Path, should_stop: Callable[[], bool] | None,
+                 on_frame: Callable[[int], None] | None) -> tuple[int, list[float]]:
+    """Write the scans into ``velo`` (made here) until done or ``should_stop()``: (bytes, stamps
+    of the scans written). A failed write is a one-line :class:`OutputError` naming the scan."""
+    velo.mkdir(parents=True)
+    size = 0
+    seen: list[float] = []
+    for i in range(len(seq)):
+        if should_stop is not None and should_stop():
+            break
+        scan = first if i == 0 else seq[i]
+        rec = np.empty((len(scan.points), 4), dtype=np.float32)
+        rec[:, :3] = scan.points
+        rec[:, 3] = scan.intensity
+        try:
+            write_scan(velo / f"{i:06d}.bin", rec)
+        except OSError as err:
+            raise OutputError(f"{seq_dir}: scan {i}: cannot write ({err.strerror or err}); nothing written") from None
+        size += rec.nbytes
+        seen.append(float(scan.stamp))
+        if on_frame is not None:
+            on_frame(i)
+    return size, seen
 
 
 def _commit(stage: Path, seq_dir: Path, old: Path, poses_file: Path, gt: np.ndarray | None,
@@ -247,14 +323,28 @@ def _commit(stage: Path, seq_dir: Path, old: Path, poses_file: Path, gt: np.ndar
 
 
 def _swap(stage: Path, seq_dir: Path, old: Path) -> None:
-    """Rename ``stage`` onto ``seq_dir`` (absent or empty), moving a non-empty one (ours, by
-    :func:`check_target`) to ``old`` first and back if the rename fails."""
-    moved = seq_dir.is_dir() and any(seq_dir.iterdir())
-    if moved:
-        os.rename(seq_dir, old)
-    try:
+    """Move ``stage`` into place. A new or empty ``seq_dir``: one rename. An earlier sequence of
+    ours: its ``velodyne/`` and :data:`SEQUENCE_FILES` move to ``old`` and the new ones take their
+    place, the marker last; anything else in ``seq_dir`` (the user's notes) stays where it is.
+    When a rename fails the earlier entries are put back."""
+    if not (seq_dir.is_dir() and any(seq_dir.iterdir())):
         os.rename(stage, seq_dir)
+        return
+    entries = ("velodyne", *SEQUENCE_FILES)
+    old.mkdir()
+    moved: list[str] = []
+    placed: list[str] = []
+    try:
+        for e in entries:
+            if (seq_dir / e).exists() or (seq_dir / e).is_symlink():
+                os.rename(seq_dir / e, old / e)
+                moved.append(e)
+        for e in entries:
+            os.rename(stage / e, seq_dir / e)
+            placed.append(e)
     except BaseException:
-        if moved:
-            os.rename(old, seq_dir)
+        for e in placed:
+            os.rename(seq_dir / e, stage / e)
+        for e in moved:
+            os.rename(old / e, seq_dir / e)
         raise

@@ -10,17 +10,26 @@ Entities, all in the world frame (frame 0's LiDAR frame), on the timeline ``fram
 - ``world/trajectory`` and ``world/keyframes``: the frame-to-frame poses so far (every 10 frames
   and at the end), the keyframes as larger points.
 
-``target`` ``"spawn"`` opens a Rerun viewer; a path ending in ``.rrd`` saves a recording, for
-machines without a display (``rerun FILE.rrd`` opens it later).
+``target`` ``"spawn"`` opens a Rerun viewer (the ``rerun`` command, which must be on PATH); a
+path ending in ``.rrd`` saves a recording, for machines without a display (``rerun FILE.rrd``
+opens it later). The recording is a new file, or replaces one with ``overwrite``, and never lies
+inside the data (:func:`check_viz_target`, before the run); it is written beside the target
+under a hidden name and takes the target's name when the viewer closes.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from caelo_graph.errors import ConfigError
+from caelo_graph.errors import ConfigError, OutputError
+from caelo_graph.io.files import file_mode
 
 SCAN_STRIDE = 4
 TRAJECTORY_EVERY = 10
@@ -30,10 +39,30 @@ def _world(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def check_viz_target(target: str, overwrite: bool = False, data: Iterable[str | os.PathLike] = ()) -> str:
+    """``--viz``: Rerun importable; ``spawn`` with the ``rerun`` viewer on PATH, or a FILE.rrd that
+    :func:`caelo_graph.io.results.check_output_file` accepts. One-line errors, before any work."""
+    from caelo_graph.io.results import check_output_file
+
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        raise ConfigError("--viz needs Rerun: pip install 'caelo-graph[viz]' (or pip install rerun-sdk)") from None
+    if target == "spawn":
+        if shutil.which("rerun") is None:
+            raise ConfigError("--viz: no Rerun viewer on PATH (the 'rerun' command of rerun-sdk); "
+                              "pass --viz FILE.rrd to save a recording instead")
+        return target
+    if not target.endswith(".rrd"):
+        raise ConfigError(f"--viz {target}: give a FILE.rrd to save a recording, or no value to open a viewer")
+    check_output_file(target, "--viz", overwrite, data)
+    return target
+
+
 class RerunViewer:
     """Logs an odometry run to Rerun, frame by frame (:meth:`log_frame`, then :meth:`close`)."""
 
-    def __init__(self, target: str, name: str = "caelo-graph") -> None:
+    def __init__(self, target: str, name: str = "caelo-graph", overwrite: bool = False) -> None:
         try:
             import rerun as rr
         except ImportError:
@@ -42,11 +71,23 @@ class RerunViewer:
             raise ConfigError(f"--viz {target}: give a FILE.rrd to save a recording, or no value to open a viewer")
         self.rr = rr
         self.target = target
+        self.overwrite = overwrite
+        self._partial: Path | None = None
         rr.init(name, spawn=False)
         if target == "spawn":
-            rr.spawn()
-        else:
-            rr.save(target)
+            try:
+                rr.spawn()
+            except RuntimeError as err:
+                raise ConfigError(f"--viz: cannot start the Rerun viewer ({str(err).strip().splitlines()[0]})") from None
+            return
+        dest = Path(target).expanduser()
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{dest.name[:64]}.", suffix=".partial", dir=dest.parent)
+        except OSError as err:
+            raise OutputError(f"--viz {target}: cannot write there ({err.strerror or err})") from None
+        os.close(fd)
+        self._partial = Path(tmp)
+        rr.save(str(self._partial))
 
     def log_frame(self, j: int, odometry: Any, scan: Any = None) -> None:
         """Log frame j of ``odometry`` (a :class:`caelo_graph.pipeline.Odometry` after frame j)."""
@@ -79,6 +120,29 @@ class RerunViewer:
             rr.log("world/loops", rr.LineStrips3D([xyz[[e.i, e.j]] for e in loops], colors=[0, 170, 60], radii=0.15))
 
     def close(self, odometry: Any = None) -> None:
-        if odometry is not None and odometry.poses:
-            self.log_trajectory(odometry)
-        self.rr.disconnect()
+        """Log the last trajectory and close; a recording then takes its name (replacing a file
+        there only with ``overwrite``)."""
+        try:
+            if odometry is not None and odometry.poses:
+                self.log_trajectory(odometry)
+        finally:
+            self.rr.disconnect()
+            self._finish_recording()
+
+    def _finish_recording(self) -> None:
+        if self._partial is None:
+            return
+        partial, self._partial = self._partial, None
+        dest = Path(self.target).expanduser()
+        try:
+            os.chmod(partial, file_mode())
+            if self.overwrite:
+                os.replace(partial, dest)
+            else:
+                os.link(partial, dest)
+                partial.unlink()
+        except FileExistsError:
+            raise OutputError(f"--viz {dest}: exists now (made while this ran); the recording is {partial}") from None
+        except OSError as err:
+            raise OutputError(f"--viz {dest}: cannot write ({err.strerror or err}); the recording is {partial}") from None
+
