@@ -1,27 +1,27 @@
-"""Pipeline configuration: one frozen dataclass per stage, nested in :class:`PipelineConfig`.
+"""The config sections: one frozen dataclass per stage, nested in :class:`PipelineConfig`.
 
-Defaults live here; ``configs/default.yaml`` mirrors them field for field. YAML files and
-``--set section.key=value`` override them; an unknown key is a :class:`ConfigError`.
-:func:`load_config` also validates every value before it returns (:func:`validate_config`):
-``Literal`` options, integers, finite floats, the ranges of ``_RULES``, the orderings of
-``_ORDERED`` and ``model.device``, so that a bad value fails before any frame is processed.
-Each stage receives only its own section.
+Defaults live here, and each field's rule beside it, in its type: ``PositiveFloat``, ``Count``,
+``Annotated[int, Range(0, 1024, lo_open=True)]``, ``Ordered("<=", "rows")`` (see
+:mod:`caelo_graph.config.rules`). The upper bounds of sizes and counts lie far beyond what any
+sensor or run needs, and keep a typo (``cols=10000000``, ``max_iterations=1000000000``) from
+allocating gigabytes or running for hours. Each stage receives only its own section.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import math
-import numbers
-import re
-from dataclasses import dataclass, field, fields, is_dataclass
-from pathlib import Path
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
-import yaml
-
-from caelo_graph.errors import ConfigError
+from caelo_graph.config.rules import (
+    Count,
+    Fraction,
+    NonNegativeFloat,
+    NonNegativeInt,
+    Ordered,
+    PositiveFloat,
+    PositiveInt,
+    Range,
+)
 
 
 @dataclass(frozen=True)
@@ -47,42 +47,42 @@ class ProjectionConfig:
         dropped by every stage (``projection.in_range``); 1 km is far beyond any spinning LiDAR.
     """
 
-    rows: int = 69
-    cols: int = 1800
+    rows: Annotated[int, Range(0, 1024, lo_open=True)] = 69  # far beyond any sensor (128 beams)
+    cols: Annotated[int, Range(0, 16_384, lo_open=True)] = 1800  # 0.022 deg; the finest spinning LiDAR ~0.08
     fov_up_deg: float = 2.0
-    fov_down_deg: float = -24.8
-    beams: int = 64
-    crop_rows: int = 64
-    crop_cols: int = 1792
-    max_range_m: float = 1000.0
+    fov_down_deg: Annotated[float, Ordered("<", "fov_up_deg")] = -24.8
+    beams: Annotated[int, Range(2), Ordered("<=", "rows")] = 64  # the row height divides by beams - 1
+    crop_rows: Annotated[PositiveInt, Ordered("<=", "rows")] = 64
+    crop_cols: Annotated[PositiveInt, Ordered("<=", "cols")] = 1792
+    max_range_m: PositiveFloat = 1000.0
 
 
 @dataclass(frozen=True)
 class DetectionConfig:
     """Interest points (eq. 3-5) and EIPs (section 4.3)."""
 
-    window_half: int = 1          # h: the (2h+1)^2 neighbourhood of eq. 4
+    window_half: Count = 1          # h: the (2h+1)^2 neighbourhood of eq. 4
     min_valid_neighbours: int = 5
-    border: int = 8
+    border: NonNegativeInt = 8
     score_threshold: float = 0.2  # delta
-    max_keypoints: int = 1024     # N_delta
-    min_range_m: float = 10.0     # sigma
-    eip_half: int = 7             # h_E
+    max_keypoints: Annotated[int, Range(0, 100_000, lo_open=True)] = 1024  # N_delta (bound: 100x)
+    min_range_m: NonNegativeFloat = 10.0  # sigma
+    eip_half: NonNegativeInt = 7  # h_E
 
 
 @dataclass(frozen=True)
 class DescriptionConfig:
     """Multi-resolution occupancy voxel patches (section 3.3) and the 3D CAE encoder."""
 
-    voxel_sizes_m: tuple[float, float, float] = (0.02, 0.16, 0.64)
-    patch_size: int = 16
-    batch_size: int = 1024
+    voxel_sizes_m: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (0.02, 0.16, 0.64)
+    patch_size: Annotated[int, Range(0, 64, lo_open=True)] = 16  # 64^3 voxels a patch at most
+    batch_size: Annotated[int, Range(0, 65_536, lo_open=True)] = 1024
     # "auto": bfloat16 for the encoder's dense layers where the hardware computes it natively
     # (x86 AVX512-BF16 / AMX, or a CUDA GPU with bf16), else float32. Table 3 and ATE measured
     # the same either way (README); "float32" gives the exact codes.
     dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     patch_layout: Literal["centred", "wrapped"] = "centred"  # "wrapped": the authors' code layout
-    max_voxels: int = 0  # 0: all occupied voxels; the authors kept the 496 nearest
+    max_voxels: NonNegativeInt = 0  # 0: all occupied voxels; the authors kept the 496 nearest
 
 
 @dataclass(frozen=True)
@@ -95,25 +95,25 @@ class MatchingConfig:
     """
 
     mutual: bool = False
-    inlier_threshold_m: float = 1.0
-    min_iterations: int = 100
-    max_iterations: int = 10000
-    confidence: float = 0.999
-    min_inliers: int = 8
-    refine_scale_m: float = 0.15  # Cauchy IRLS refit on the inliers; 0: plain least squares
-    refine_iterations: int = 10
-    seed: int = 0
-    point_sigma_floor_m: float = 0.05
-    max_step_change_m: float = 0.3  # refuse a RANSAC step this far off the prediction (0: off; pipeline)
-    max_step_change_deg: float = 2.0
+    inlier_threshold_m: PositiveFloat = 1.0
+    min_iterations: Annotated[Count, Ordered("<=", "max_iterations")] = 100
+    max_iterations: Annotated[int, Range(1, 1_000_000)] = 10000  # bound: 100x the paper's 10,000
+    confidence: Annotated[float, Range(0, 1, lo_open=True, hi_open=True)] = 0.999
+    min_inliers: Annotated[int, Range(3)] = 8  # a rigid fit needs 3 pairs
+    refine_scale_m: NonNegativeFloat = 0.15  # Cauchy IRLS refit on the inliers; 0: plain least squares
+    refine_iterations: Annotated[int, Range(0, 1_000)] = 10
+    seed: NonNegativeInt = 0  # np.random.default_rng refuses negative seeds
+    point_sigma_floor_m: PositiveFloat = 0.05  # a zero sigma is an infinite information
+    max_step_change_m: NonNegativeFloat = 0.3  # refuse a RANSAC step this far off the prediction (0: off; pipeline)
+    max_step_change_deg: NonNegativeFloat = 2.0
 
 
 @dataclass(frozen=True)
 class KeyframeConfig:
     """Keyframes by matching-pair transfer (eq. 6)."""
 
-    max_gap: int = 20
-    min_gap: int = 1
+    max_gap: Count = 20
+    min_gap: Annotated[Count, Ordered("<=", "max_gap")] = 1
 
 
 @dataclass(frozen=True)
@@ -128,18 +128,18 @@ class RegistrationConfig:
     """
 
     enabled: bool = True
-    initial_threshold_m: float = 1.0
-    decay: float = 0.9
-    min_threshold_m: float = 0.1  # floor of the eq. 7 schedule (see registration.threshold_schedule)
-    max_iterations: int = 50
+    initial_threshold_m: PositiveFloat = 1.0
+    decay: Annotated[float, Range(0, 1, lo_open=True)] = 0.9
+    min_threshold_m: NonNegativeFloat = 0.1  # floor of the eq. 7 schedule (see registration.threshold_schedule)
+    max_iterations: Annotated[int, Range(1, 10_000)] = 50  # bound: 200x the default
     use_ground_planes: bool = True
-    ground_voxel_m: float = 0.5
-    max_correction_deg: float = 10.0
-    max_correction_m: float = 5.0
+    ground_voxel_m: PositiveFloat = 0.5
+    max_correction_deg: PositiveFloat = 10.0
+    max_correction_m: PositiveFloat = 5.0
     metric: Literal["plane", "point"] = "plane"  # the paper: point-to-point; plane measured ~4x better
-    min_correspondences: int = 30
+    min_correspondences: Count = 30
     ground_z_max_m: float = -1.2
-    point_sigma_floor_m: float = 0.02
+    point_sigma_floor_m: PositiveFloat = 0.02
 
 
 @dataclass(frozen=True)
@@ -165,12 +165,12 @@ class BackendConfig:
     backward_form: Literal["paper", "code"] = "paper"
     graph_solver: Literal["batch", "isam2"] = "batch"
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"  # see README: Huber/Cauchy measured worse
-    robust_k: float = 1.345
-    relinearize_threshold: float = 0.01
-    prediction_sigma_rot_rad: float = 0.05
-    prediction_sigma_trans_m: float = 1.0
+    robust_k: PositiveFloat = 1.345
+    relinearize_threshold: NonNegativeFloat = 0.01  # 0: relinearise on every update
+    prediction_sigma_rot_rad: PositiveFloat = 0.05
+    prediction_sigma_trans_m: PositiveFloat = 1.0
     loop_kernel: Literal["none", "huber", "cauchy", "geman_mcclure", "dcs"] = "dcs"
-    loop_kernel_k: float = 30.0
+    loop_kernel_k: PositiveFloat = 30.0  # a zero gate would switch every loop off
 
 
 @dataclass(frozen=True)
@@ -189,8 +189,8 @@ class ModelConfig:
     device: str = "cpu"
     # Frames whose front end (detection + description) runs at once, each in its own thread
     # (Odometry.register_frames); 0: 2 on a CPU with >= 2 cores, else 1.
-    frame_workers: int = 0
-    threads: int = 0  # torch threads during a run; 0: the CPU count / frame_workers
+    frame_workers: Annotated[int, Range(0, 256)] = 0
+    threads: Annotated[int, Range(0, 4_096)] = 0  # torch threads during a run; 0: the CPU count / frame_workers
 
 
 @dataclass(frozen=True)
@@ -240,32 +240,32 @@ class LoopConfig:
 
     enabled: bool = False
     context_source: Literal["eips", "points"] = "eips"
-    rings: int = 20
-    sectors: int = 60
-    max_range_m: float = 80.0
+    rings: Annotated[int, Range(1, 1_000)] = 20
+    sectors: Annotated[int, Range(4, 3_600)] = 60  # 3600: 0.1 deg
+    max_range_m: PositiveFloat = 80.0
     sensor_height_m: float = 1.73
-    skip_recent_s: float = 30.0
-    prior_radius_m: float = 15.0
-    prior_drift: float = 0.1
-    retrieval_candidates: int = 10
-    verify_candidates: int = 2
-    max_context_distance: float = 0.55
-    redescribe_above_deg: float = 30.0
+    skip_recent_s: NonNegativeFloat = 30.0
+    prior_radius_m: PositiveFloat = 15.0
+    prior_drift: NonNegativeFloat = 0.1
+    retrieval_candidates: Annotated[int, Range(1, 10_000)] = 10
+    verify_candidates: Annotated[int, Range(1, 1_000)] = 2
+    max_context_distance: Fraction = 0.55
+    redescribe_above_deg: Annotated[float, Range(0, 180)] = 30.0
     second_yaw: bool = True
-    min_inliers: int = 30
-    min_overlap: float = 0.35
-    max_rms_m: float = 0.3
-    overlap_gate_m: float = 0.5
-    max_distance_m: float = 4.5
-    sigma_floor_rot_rad: float = 0.001
-    sigma_floor_trans_m: float = 0.01
+    min_inliers: Annotated[int, Range(3)] = 30
+    min_overlap: Fraction = 0.35
+    max_rms_m: PositiveFloat = 0.3
+    overlap_gate_m: PositiveFloat = 0.5
+    max_distance_m: PositiveFloat = 4.5
+    sigma_floor_rot_rad: PositiveFloat = 0.001
+    sigma_floor_trans_m: PositiveFloat = 0.01
     reanchor: bool = True
-    reanchor_neighbours: int = 1
+    reanchor_neighbours: NonNegativeInt = 1
     track: bool = True
-    satellites: int = 1
-    database_keypoints: int = 448
-    database_voxel_m: float = 0.5
-    database_budget_bytes: int = 100_000
+    satellites: Annotated[int, Range(0, 1_000)] = 1
+    database_keypoints: Annotated[int, Range(1, 100_000)] = 448
+    database_voxel_m: PositiveFloat = 0.5
+    database_budget_bytes: Count = 100_000
 
 
 @dataclass(frozen=True)
@@ -277,9 +277,9 @@ class SyntheticConfig:
         ``reverse`` (out along a street, a turnaround, back on the opposite lane, and so on).
     """
 
-    frames: int = 100
-    seed: int = 0
-    range_noise_m: float = 0.01
+    frames: Count = 100
+    seed: NonNegativeInt = 0
+    range_noise_m: NonNegativeFloat = 0.01
     route: Literal["open", "loop", "reverse"] = "open"
 
 
@@ -296,411 +296,3 @@ class PipelineConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
-
-
-# --- Validation: the few rules a value must meet (applied by load_config / validate_config) ---
-
-
-@dataclass(frozen=True)
-class _Range:
-    """Allowed numbers: ``lo`` up to ``hi`` (``None``: unbounded), each end open or closed."""
-
-    lo: float
-    hi: float | None = None
-    lo_open: bool = False
-    hi_open: bool = False
-
-    def __contains__(self, x: float) -> bool:
-        if x < self.lo or (self.lo_open and x == self.lo):
-            return False
-        return self.hi is None or x < self.hi or (not self.hi_open and x == self.hi)
-
-    def __str__(self) -> str:
-        def text(x: float) -> str:  # 1000000, not 1e+06
-            return str(int(x)) if float(x).is_integer() else f"{x:g}"
-
-        if self.hi is None:
-            return f"{'>' if self.lo_open else '>='} {text(self.lo)}"
-        left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
-        return f"in {left}{text(self.lo)}, {text(self.hi)}{right}"
-
-
-_POSITIVE = _Range(0, lo_open=True)
-_NON_NEGATIVE = _Range(0)
-_AT_LEAST_1 = _Range(1)
-
-#: Range of each numeric field where a value outside it is nonsense (for a tuple: of each item).
-#: Every float must also be finite. Fields not listed take any finite value of their type. The
-#: upper bounds of sizes and counts lie far beyond what any sensor or run needs, and keep a typo
-#: (``cols=10000000``, ``max_iterations=1000000000``) from allocating gigabytes or running for hours.
-_RULES: dict[str, _Range] = {
-    "projection.rows": _Range(0, 1024, lo_open=True),  # upper bounds: far beyond any sensor (128 beams)
-    "projection.cols": _Range(0, 16_384, lo_open=True),  # 0.022 deg; the finest spinning LiDAR ~0.08
-    "projection.beams": _Range(2),  # the row height divides by beams - 1
-    "projection.crop_rows": _POSITIVE,
-    "projection.crop_cols": _POSITIVE,
-    "projection.max_range_m": _POSITIVE,
-    "detection.window_half": _AT_LEAST_1,
-    "detection.border": _NON_NEGATIVE,
-    "detection.eip_half": _NON_NEGATIVE,
-    "detection.max_keypoints": _Range(0, 100_000, lo_open=True),  # 100x N_delta
-    "detection.min_range_m": _NON_NEGATIVE,
-    "description.voxel_sizes_m": _POSITIVE,
-    "description.patch_size": _Range(0, 64, lo_open=True),  # 64^3 voxels a patch
-    "description.batch_size": _Range(0, 65_536, lo_open=True),
-    "description.max_voxels": _NON_NEGATIVE,  # 0: all occupied voxels
-    "matching.inlier_threshold_m": _POSITIVE,
-    "matching.min_iterations": _AT_LEAST_1,
-    "matching.max_iterations": _Range(1, 1_000_000),  # RANSAC: 100x the paper's 10,000
-    "matching.confidence": _Range(0, 1, lo_open=True, hi_open=True),
-    "matching.min_inliers": _Range(3),  # a rigid fit needs 3 pairs
-    "matching.refine_scale_m": _NON_NEGATIVE,  # 0: plain least squares
-    "matching.refine_iterations": _Range(0, 1_000),
-    "matching.seed": _NON_NEGATIVE,  # np.random.default_rng refuses negative seeds
-    "matching.point_sigma_floor_m": _POSITIVE,  # a zero sigma is an infinite information
-    "matching.max_step_change_m": _NON_NEGATIVE,  # 0: off
-    "matching.max_step_change_deg": _NON_NEGATIVE,
-    "keyframes.min_gap": _AT_LEAST_1,
-    "keyframes.max_gap": _AT_LEAST_1,
-    "registration.initial_threshold_m": _POSITIVE,
-    "registration.decay": _Range(0, 1, lo_open=True),
-    "registration.min_threshold_m": _NON_NEGATIVE,  # 0: eq. 7 without a floor
-    "registration.max_iterations": _Range(1, 10_000),  # ICP: 200x the default 50
-    "registration.ground_voxel_m": _POSITIVE,
-    "registration.max_correction_deg": _POSITIVE,
-    "registration.max_correction_m": _POSITIVE,
-    "registration.min_correspondences": _AT_LEAST_1,
-    "registration.point_sigma_floor_m": _POSITIVE,
-    "backend.robust_k": _POSITIVE,
-    "loops.rings": _Range(1, 1_000),
-    "loops.sectors": _Range(4, 3_600),  # 0.1 deg
-    "loops.max_range_m": _POSITIVE,
-    "loops.skip_recent_s": _NON_NEGATIVE,
-    "loops.prior_radius_m": _POSITIVE,
-    "loops.prior_drift": _NON_NEGATIVE,
-    "loops.retrieval_candidates": _Range(1, 10_000),
-    "loops.verify_candidates": _Range(1, 1_000),
-    "loops.max_context_distance": _Range(0, 1),
-    "loops.redescribe_above_deg": _Range(0, 180),
-    "loops.min_inliers": _Range(3),
-    "loops.min_overlap": _Range(0, 1),
-    "loops.max_rms_m": _POSITIVE,
-    "loops.overlap_gate_m": _POSITIVE,
-    "loops.max_distance_m": _POSITIVE,
-    "loops.sigma_floor_rot_rad": _POSITIVE,
-    "loops.sigma_floor_trans_m": _POSITIVE,
-    "loops.satellites": _Range(0, 1_000),
-    "loops.reanchor_neighbours": _NON_NEGATIVE,
-    "loops.database_keypoints": _Range(1, 100_000),
-    "loops.database_voxel_m": _POSITIVE,
-    "loops.database_budget_bytes": _AT_LEAST_1,
-    "backend.relinearize_threshold": _NON_NEGATIVE,  # 0: relinearise on every update
-    "backend.prediction_sigma_rot_rad": _POSITIVE,
-    "backend.prediction_sigma_trans_m": _POSITIVE,
-    "backend.loop_kernel_k": _POSITIVE,  # sigmas; a zero gate switches every loop off
-    "model.frame_workers": _Range(0, 256),  # 0: automatic
-    "model.threads": _Range(0, 4_096),  # 0: automatic
-    "synthetic.frames": _AT_LEAST_1,
-    "synthetic.seed": _NON_NEGATIVE,
-    "synthetic.range_noise_m": _NON_NEGATIVE,
-}
-
-#: Pairs ``(a, op, b)`` that must hold as ``a op b``.
-_ORDERED: tuple[tuple[str, str, str], ...] = (
-    ("matching.min_iterations", "<=", "matching.max_iterations"),
-    ("keyframes.min_gap", "<=", "keyframes.max_gap"),
-    ("projection.beams", "<=", "projection.rows"),
-    ("projection.crop_rows", "<=", "projection.rows"),
-    ("projection.crop_cols", "<=", "projection.cols"),
-    ("projection.fov_down_deg", "<", "projection.fov_up_deg"),
-)
-
-_CUDA_DEVICE = re.compile(r"cuda(:[0-9]+)?")
-
-
-def check_device(device: str, where: str) -> str:
-    """Check a torch device name and resolve ``"auto"``; ``where`` (``--device``) prefixes errors.
-
-    Accepts ``"cpu"``, ``"cuda"``, ``"cuda:N"`` and ``"auto"`` (``"cuda"`` when
-    ``torch.cuda.is_available()``, else ``"cpu"``) and returns the concrete device. Anything
-    else, or a CUDA device that torch cannot see, is a :class:`ConfigError`. torch is imported
-    only for a device other than ``"cpu"``, so a CPU config stays light.
-    """
-    if device == "cpu":
-        return device
-    if not isinstance(device, str) or not (device == "auto" or _CUDA_DEVICE.fullmatch(device)):
-        raise ConfigError(f"{where}: {device!r} is not a device (use cpu, cuda, cuda:N or auto)")
-    import torch
-
-    if not torch.cuda.is_available():
-        if device == "auto":
-            return "cpu"
-        raise ConfigError(
-            f"{where}: {device!r} requested but torch {torch.__version__} has no CUDA device "
-            "(use cpu or auto)"
-        )
-    if device == "auto":
-        return "cuda"
-    index, count = int(device.partition(":")[2] or 0), torch.cuda.device_count()
-    if index >= count:
-        raise ConfigError(f"{where}: {device!r} requested but torch sees {count} CUDA device(s)")
-    return device
-
-
-def check_positive_int(value: Any, where: str) -> int:
-    """``value`` as an int > 0 (``3``, ``"3"`` and ``3.0`` are fine); else a :class:`ConfigError`.
-
-    For command-line sizes such as ``train --batch-size``; ``where`` names the option.
-    """
-    n = _to_int(value, where)
-    _check_number(n, _POSITIVE, where)
-    return n
-
-
-def check_positive_float(value: Any, where: str) -> float:
-    """``value`` as a finite float > 0; else a :class:`ConfigError`.
-
-    For command-line values such as ``train --lr``; ``where`` names the option.
-    """
-    x = _to_float(value, where)
-    _check_number(x, _POSITIVE, where)
-    return x
-
-
-def _to_bool(value: Any, where: str) -> bool:
-    """true/false, 1/0, yes/no, on/off for a string; Python truth for anything else."""
-    if isinstance(value, str):
-        low = value.strip().lower()
-        if low in ("true", "1", "yes", "on"):
-            return True
-        if low in ("false", "0", "no", "off"):
-            return False
-        raise ConfigError(f"{where}: cannot read {value!r} as bool")
-    return bool(value)
-
-
-def _to_int(value: Any, where: str) -> int:
-    """An integral value as int (``3``, ``"3"``, ``3.0``, ``"1e3"``); refuses ``1.7``, ``True``."""
-    number = value
-    if isinstance(value, str):
-        try:
-            return int(value.strip())
-        except ValueError:
-            try:
-                number = float(value)
-            except ValueError:
-                raise ConfigError(f"{where}: cannot read {value!r} as int") from None
-    if isinstance(number, numbers.Integral) and not isinstance(number, bool):
-        return int(number)
-    if isinstance(number, float) and number.is_integer():
-        return int(number)
-    raise ConfigError(f"{where}: {value!r} is not an integer")
-
-
-def _to_float(value: Any, where: str) -> float:
-    """A number or numeric string as float (finiteness is checked by :func:`_check_number`)."""
-    if isinstance(value, bool) or not isinstance(value, (numbers.Real, str)):
-        raise ConfigError(f"{where}: {value!r} is not a number")
-    try:
-        return float(value)
-    except ValueError:
-        raise ConfigError(f"{where}: cannot read {value!r} as float") from None
-
-
-def _item_hints(args: tuple[Any, ...], n: int) -> tuple[Any, ...]:
-    """Item types of ``tuple[X, ...]`` (n times X) or ``tuple[X, Y, Z]`` (as given)."""
-    return (args[0],) * n if args[1:] == (Ellipsis,) else args
-
-
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """Convert a YAML / --set value to the field's annotated type ``hint``."""
-    if hint is bool:
-        return _to_bool(value, where)
-    if hint is int:
-        return _to_int(value, where)
-    if hint is float:
-        return _to_float(value, where)
-    if hint is str or get_origin(hint) is Literal:
-        if isinstance(value, (dict, list)):
-            raise ConfigError(f"{where}: {value!r} is not a string")
-        return str(value)
-    if get_origin(hint) is tuple:
-        if isinstance(value, str):
-            value = _yaml_value(value, where)
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: {value!r} is not a list")
-        items = _item_hints(get_args(hint), len(value))
-        if len(items) != len(value):
-            raise ConfigError(f"{where}: {list(value)!r} must have {len(items)} values")
-        return tuple(_coerce(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, items)))
-    return value
-
-
-def _check_number(value: Any, rule: _Range | None, where: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ConfigError(f"{where}: {value!r} is not a number")
-    if not math.isfinite(value):
-        raise ConfigError(f"{where}: {value!r} is not a finite number")
-    if rule is not None and value not in rule:
-        raise ConfigError(f"{where}: {value!r} must be {rule}")
-
-
-def _check_value(value: Any, hint: Any, rule: _Range | None, where: str) -> None:
-    """One field: a ``Literal`` option, an integer, a finite float, within ``rule`` if any."""
-    if get_origin(hint) is Literal:
-        allowed = get_args(hint)
-        if value not in allowed:
-            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, allowed))}")
-    elif get_origin(hint) is tuple:
-        for i, (v, t) in enumerate(zip(value, _item_hints(get_args(hint), len(value)))):
-            _check_value(v, t, rule, f"{where}[{i}]")
-    elif hint is int:
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-            raise ConfigError(f"{where}: {value!r} is not an integer")
-        _check_number(value, rule, where)
-    elif hint is float:
-        _check_number(value, rule, where)
-
-
-@functools.cache
-def _hints(cls: type) -> dict[str, Any]:
-    """The resolved field annotations of a config dataclass (they are strings in the source)."""
-    return get_type_hints(cls, include_extras=True)
-
-
-def _leaves(obj: Any, prefix: str = "") -> dict[str, tuple[Any, Any]]:
-    """``{"section.key": (value, annotation)}`` for every non-dataclass field under ``obj``."""
-    out: dict[str, tuple[Any, Any]] = {}
-    hints = _hints(type(obj))
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        if is_dataclass(value):
-            out.update(_leaves(value, f"{prefix}{f.name}."))
-        else:
-            out[f"{prefix}{f.name}"] = (value, hints[f.name])
-    return out
-
-
-def validate_config(cfg: PipelineConfig) -> PipelineConfig:
-    """Check every value of ``cfg``; return it with ``model.device`` resolved (see check_device).
-
-    ``Literal`` fields must hold one of their options, ints be ints, floats be finite, the fields
-    of ``_RULES`` lie in their range and the pairs of ``_ORDERED`` be ordered. The first broken
-    rule raises a one-line :class:`ConfigError` naming the key and the value.
-    """
-    leaves = _leaves(cfg)
-    for key, (value, hint) in leaves.items():
-        _check_value(value, hint, _RULES.get(key), f"config {key}")
-    for a, op, b in _ORDERED:
-        va, vb = leaves[a][0], leaves[b][0]
-        if not (va <= vb if op == "<=" else va < vb):
-            raise ConfigError(f"config {a}: {va!r} must be {op} {b} ({vb!r})")
-    device = check_device(cfg.model.device, "config model.device")
-    if device != cfg.model.device:
-        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, device=device))
-    return cfg
-
-
-# --- Loading ----------------------------------------------------------------------------------
-
-
-def _first_line(err: Exception) -> str:
-    return (str(err).splitlines() or [type(err).__name__])[0]
-
-
-def _yaml_value(raw: str, where: str) -> Any:
-    """A ``--set`` value or a list written as a string, parsed as YAML."""
-    try:
-        return yaml.safe_load(raw)
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{where}: {raw!r} is not a YAML value ({_first_line(err)})") from err
-    except RecursionError:
-        raise ConfigError(f"{where}: {raw[:20]!r}... is not a YAML value (nested too deeply)") from None
-
-
-def _apply(obj: Any, overrides: dict[str, Any], prefix: str = "") -> Any:
-    known = {f.name: f for f in fields(obj)}
-    hints = _hints(type(obj))
-    changes: dict[str, Any] = {}
-    for key, value in overrides.items():
-        where = f"{prefix}{key}"
-        if key not in known:
-            raise ConfigError(f"unknown config key '{where}' (known: {', '.join(known)})")
-        current = getattr(obj, key)
-        if is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ConfigError(f"config section '{where}' must be a mapping")
-            changes[key] = _apply(current, value, where + ".")
-        else:
-            changes[key] = _coerce(value, hints[key], f"config {where}")
-    return dataclasses.replace(obj, **changes)
-
-
-def parse_set(items: list[str] | None) -> dict[str, Any]:
-    """``["a.b=v", ...]`` -> nested dict; values parsed as YAML scalars."""
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError(f"--set expects key=value, got '{item}'")
-        key, raw = item.split("=", 1)
-        node = out
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            child = node.setdefault(p, {})
-            if not isinstance(child, dict):
-                raise ConfigError(f"--set {item}: '{p}' was already given a value")
-            node = child
-        node[parts[-1]] = _yaml_value(raw, f"--set {key.strip()}") if raw.strip() else ""
-    return out
-
-
-def _read_yaml(path: Path) -> dict[str, Any]:
-    """The mapping in a UTF-8 YAML file (a leading BOM is dropped)."""
-    if path.is_dir():
-        raise ConfigError(f"{path}: is a directory, not a config file")
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
-    try:
-        raw = path.read_bytes()
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read ({err.strerror or err})") from err
-    try:
-        text = raw.decode("utf-8").removeprefix("\ufeff")
-    except UnicodeDecodeError as err:
-        at = err.start
-        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{raw[at]:02x} at offset {at})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML ({_first_line(err)})") from err
-    except RecursionError:
-        raise ConfigError(f"{path}: not a config file (YAML nested too deeply to read)") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: top level must be a mapping")
-    return data
-
-
-def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> PipelineConfig:
-    """Defaults, then the YAML file at ``path`` (if any), then ``--set`` overrides, validated.
-
-    Every value is checked here (:func:`validate_config`), before any stage runs, and
-    ``model.device="auto"`` is resolved; a bad key, value or file is a :class:`ConfigError`.
-    """
-    cfg = PipelineConfig()
-    if path is not None:
-        cfg = _apply(cfg, _read_yaml(Path(path)))
-    return validate_config(_apply(cfg, parse_set(overrides)))
-
-
-def config_to_dict(cfg: Any) -> dict[str, Any]:
-    out = {}
-    for f in fields(cfg):
-        v = getattr(cfg, f.name)
-        out[f.name] = config_to_dict(v) if is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
-    return out
-
-
-def dump_config(cfg: PipelineConfig, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
