@@ -16,7 +16,7 @@ from caelo_graph import se3
 from caelo_graph.config import load_config
 from caelo_graph.loops.context import align_contexts, other_shift, polar_context, ring_key, yaw_of_shift, yaw_pose
 from caelo_graph.loops.database import KeyframeEntry, WindowFrame
-from caelo_graph.loops.detector import LoopDetector, adjoint
+from caelo_graph.loops.detector import LoopDetector
 from caelo_graph.loops.verification import loop_information
 from caelo_graph.types import Scan
 
@@ -383,16 +383,6 @@ def test_satellites_are_thinned_to_the_budget(front_ends, sample_scans, sample_s
     none = detector(odo, database_budget_bytes=own.nbytes)
     _pass(odo, none, sample_scans, gt, list(range(0, 9)), 0, 0.0)
     assert none.database[-1].satellites == ()
-
-
-def test_adjoint_moves_a_right_perturbation_through_a_pose() -> None:
-    """A exp(xi) B = A B exp(Ad(B^-1) xi), GTSAM's tangent order (rotation first)."""
-    rng = np.random.default_rng(4)
-    A, B = se3.random_pose(rng), se3.random_pose(rng)
-    xi = 1e-3 * rng.normal(size=6)
-    lhs = A @ se3.exp(xi) @ B
-    rhs = A @ B @ se3.exp(adjoint(se3.inverse(B)) @ xi)
-    assert np.allclose(lhs, rhs, atol=1e-9)
 
 
 def _entry(index: int, stamp: float, xy: tuple[float, float], travelled: float) -> KeyframeEntry:

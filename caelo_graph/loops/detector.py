@@ -380,16 +380,3 @@ class LoopDetector:
         self._slot[entry.index] = len(self.database)
         self.database.append(entry)
         self.stats.database_bytes += entry.nbytes
-
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """(6, 6) adjoint of a pose in GTSAM's tangent order ``[rx, ry, rz, tx, ty, tz]``:
-    ``T exp(xi) = exp(Ad_T xi) T``, ``Ad_T = [[R, 0], [[t]x R, R]]``. Moving a right perturbation
-    of ``A`` through ``B`` (``A exp(xi) B = A B exp(Ad_{B^-1} xi)``) is how a loop's covariance is
-    carried to another frame's axes."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.zeros((6, 6))
-    out[:3, :3] = R
-    out[3:, 3:] = R
-    out[3:, :3] = se3.skew(t) @ R
-    return out
