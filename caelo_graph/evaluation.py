@@ -1,52 +1,25 @@
 """Odometry metrics: KITTI devkit drift, frame-pair RTE/RRE/success, ATE, end-point drift.
 
-Pure numpy. All metrics are computed in whatever frame the poses are given in; the KITTI devkit
-(and the benchmark) uses the **camera-0 frame** of the ground-truth files, so callers pass
-camera-frame KITTI poses ``T_w_cam_i`` (convert lidar-frame estimates with ``Tr`` first, in
-``io/kitti.py``). Poses are (N, 4, 4) float64 stacks, metres.
+Pure numpy; the definitions, and where each follows the devkit, evo or the paper, are in
+docs/design/evaluation.md. Metrics are taken in whatever frame the poses are given in; the KITTI
+devkit (and the benchmark) uses the camera-0 frame of the ground-truth files, so callers pass
+camera-frame poses ``T_w_cam_i`` (lidar-frame estimates converted with ``Tr`` in ``io/kitti.py``).
+Poses are (N, 4, 4) float64 stacks, metres.
 
-KITTI devkit (``evaluate_odometry.cpp``, ``calcSequenceErrors``), reproduced exactly:
+- Devkit drift (``evaluate_odometry.cpp``, ``calcSequenceErrors``): segments of 100, 200, ..., 800 m
+  from every 10th frame, ended on the float32 path length as the devkit does (bit-exact), errors in
+  float64; ``t_err_pct`` (%) and ``r_err_deg_per_100m``, the mean over all segments pooled.
+- Frame pairs (CAE-LO section 4.2, the 3DFeat-Net/USIP protocol), ``E = inv(T_gt) T_est`` of the
+  relative poses: ``RTE = |t_E|`` (m), RRE the sum of |XYZ-Euler| angles of ``R_E`` (deg) and its
+  geodesic angle; success is ``RTE < 0.5 m`` and ``RRE < 1 deg``; the means are over the successful
+  pairs (the paper's Table 3), the ``*_all`` keys over all.
+- ATE: positions aligned per sequence by SE(3) (``se3``), Sim(3) (``sim3``) or not at all
+  (``none``); the RMSE pooled over all frames (evo's APE of the translation part).
+- End-point drift: the end-point error over the ground-truth path length, in %, pooled as sums; the
+  drift measure of runs too short for a 100 m segment.
 
-- ``dist``: cumulative path length of the ground-truth positions, accumulated in float32 exactly as
-  the devkit's ``vector<float>`` (so each segment ends on the same frame as in the devkit);
-- every 10th frame is a start (``step_size = 10``); lengths ``L = 100, 200, ..., 800`` m;
-- the last frame is the first ``i >= first`` with ``dist[i] > dist[first] + L`` (float32 sum);
-  a (first, L) pair without such a frame is skipped;
-- ``pose_error = inv(inv(P_first) P_last) @ (inv(G_first) G_last)`` (P estimate, G ground truth,
-  general 4x4 inverses as the devkit's ``Matrix::inv``);
-- ``r_err = acos(clip(0.5 (E00 + E11 + E22 - 1), -1, 1)) / L`` (rad/m), ``t_err = |t_E| / L``
-  (the devkit's acos form, kept here for parity; elsewhere the angle is the accurate
-  :func:`caelo_graph.se3.rotation_angle`);
-- the result is the plain mean over all segments, pooled over all sequences given, reported as
-  ``t_err_pct`` (%) and ``r_err_deg_per_100m`` (deg / 100 m).
-
-The devkit rounds the error matrix and the errors to float32; here they stay float64 (the
-devkit's float32 ``acos`` near 1 adds noise of up to ~1e-5 rad per segment, and its float32 running
-sum of thousands of segments another ~1e-5 relative). Segment selection, the discrete part, is
-bit-exact.
-
-Frame-pair metrics (CAE-LO section 4.2, the 3DFeat-Net/USIP protocol), for consecutive frames
-``(i, i+1)``: with ``E = inv(T_gt) @ T_est`` of the relative poses,
-``RTE = |t_est - t_gt| = |t_E|`` (m), ``RRE = sum |XYZ-Euler(R_gt^T R_est)|`` (degrees, the paper's
-definition, :func:`caelo_graph.se3.euler_xyz_from_matrix`), and beside it the geodesic angle of
-``R_E`` (degrees, :func:`caelo_graph.se3.rotation_angle`). A pair succeeds when ``RTE < 0.5 m``
-and ``RRE < 1 deg``. As in the paper's Table 3 (and 3DFeat-Net/USIP),
-``rte_mean_m``/``rre_mean_deg``/``rre_geodesic_mean_deg`` are averaged over the **successful**
-pairs; the ``*_all`` keys average over all pairs.
-
-ATE: per sequence, the estimated positions are aligned to the ground-truth positions by a
-least-squares rigid SE(3) transform (Umeyama without scale, :func:`caelo_graph.se3.kabsch`), a
-similarity (``sim3``: Umeyama 1991 eq. 42, ``c = tr(D S) / sigma_x^2``) or not at all (``none``);
-the RMSE of the position residuals is taken over all frames of all sequences pooled (evo's APE
-of the translation part, with ``-a`` / ``-as`` / no flag).
-
-Pose files (:func:`evaluate_files`) are paired by stamp when both are TUM files (as evo's
-``associate_trajectories``: each stamp of the file with fewer poses takes the nearest stamp of
-the other within ``max_diff`` seconds), else line by line (then their lengths must agree).
-
-End-point drift: per sequence ``|t(relative(est[0], est[-1])) - t(relative(gt[0], gt[-1]))|``
-(first poses aligned); pooled as the sum of the end-point errors over the sum of the ground-truth
-path lengths, in %. It is the drift measure for runs too short for one 100 m devkit segment.
+Pose files (:func:`evaluate_files`) are paired by stamp when both are TUM (evo's association within
+``max_diff`` s), else line by line.
 """
 
 from __future__ import annotations
@@ -367,6 +340,45 @@ def _mean(x: np.ndarray) -> float | None:
     return float(np.mean(x)) if x.size else None
 
 
+def _pooled_terms(
+    gts: list[np.ndarray], ests: list[np.ndarray], align: str
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray], float, list[float]]:
+    """The per-sequence terms of :func:`evaluate`, pooled in sequence order: ``(devkit segments
+    (:func:`devkit_errors` rows), squared ATE residuals (frames,), (RTE, RRE, geodesic) of the
+    consecutive pairs, the sum of the end-point errors, the path length of each sequence)``."""
+    segs, sq, rte, rre, geo, paths = [], [], [], [], [], []
+    end_err = 0.0
+    for k, (g, e) in enumerate(zip(gts, ests, strict=True)):
+        try:
+            G, P = _pair(g, e)
+        except GeometryError as err:
+            raise GeometryError(f"sequence {k}: {err}") from None
+        segs.append(devkit_errors(G, P))
+        sq.append(_ate_sq(G, P, align))
+        if G.shape[0] > 1:
+            r = pair_errors(se3.relative(G[:-1], G[1:]), se3.relative(P[:-1], P[1:]))
+            rte.append(r[0])
+            rre.append(r[1])
+            geo.append(r[2])
+        e_k, p_k = endpoint_drift(G, P)
+        end_err += e_k
+        paths.append(p_k)
+    rte_a, rre_a, geo_a = (np.concatenate(x) if x else np.zeros(0) for x in (rte, rre, geo))
+    return np.concatenate(segs, axis=0), np.concatenate(sq), (rte_a, rre_a, geo_a), end_err, paths
+
+
+def _notes(segments: np.ndarray, paths: list[float], rte: np.ndarray, success: np.ndarray) -> str:
+    """:attr:`Metrics.note`: why the devkit drift or the success-pair means are undefined."""
+    notes = []
+    if segments.shape[0] == 0:
+        longest = max(paths)
+        cmp = "<" if longest < DEVKIT_LENGTHS_M[0] else "not >"
+        notes.append(f"no devkit segment fits (path {longest:.1f} m {cmp} 100 m)")
+    if rte.size and not success.any():
+        notes.append("no successful frame pair: success-pair means undefined")
+    return "; ".join(notes)
+
+
 def evaluate(
     gt_list: np.ndarray | Sequence[np.ndarray],
     est_list: np.ndarray | Sequence[np.ndarray],
@@ -394,37 +406,9 @@ def evaluate(
     ests = _as_list(est_list, "est_list")
     if len(gts) != len(ests):
         raise GeometryError(f"{len(gts)} ground-truth sequences but {len(ests)} estimates")
-    segs, sq, rte, rre, geo, paths = [], [], [], [], [], []
-    end_err = 0.0
-    for k, (g, e) in enumerate(zip(gts, ests, strict=True)):
-        try:
-            G, P = _pair(g, e)
-        except GeometryError as err:
-            raise GeometryError(f"sequence {k}: {err}") from None
-        segs.append(devkit_errors(G, P))
-        sq.append(_ate_sq(G, P, align))
-        if G.shape[0] > 1:
-            r = pair_errors(se3.relative(G[:-1], G[1:]), se3.relative(P[:-1], P[1:]))
-            rte.append(r[0])
-            rre.append(r[1])
-            geo.append(r[2])
-        e_k, p_k = endpoint_drift(G, P)
-        end_err += e_k
-        paths.append(p_k)
-    S = np.concatenate(segs, axis=0)
-    sq_all = np.concatenate(sq)
-    rte_a = np.concatenate(rte) if rte else np.zeros(0)
-    rre_a = np.concatenate(rre) if rre else np.zeros(0)
-    geo_a = np.concatenate(geo) if geo else np.zeros(0)
+    S, sq_all, (rte_a, rre_a, geo_a), end_err, paths = _pooled_terms(gts, ests, align)
     success = (rte_a < RTE_SUCCESS_M) & (rre_a < RRE_SUCCESS_DEG)
     total_path = float(np.sum(paths))
-    notes = []
-    if S.shape[0] == 0:
-        longest = max(paths)
-        cmp = "<" if longest < DEVKIT_LENGTHS_M[0] else "not >"
-        notes.append(f"no devkit segment fits (path {longest:.1f} m {cmp} 100 m)")
-    if rte_a.size and not success.any():
-        notes.append("no successful frame pair: success-pair means undefined")
     m = Metrics(
         t_err_pct=float(np.mean(S[:, 2]) * 100.0) if S.shape[0] else None,
         r_err_deg_per_100m=float(np.degrees(np.mean(S[:, 1])) * 100.0) if S.shape[0] else None,
@@ -437,7 +421,7 @@ def evaluate(
         endpoint_drift_pct=100.0 * end_err / total_path if total_path > 0 else None,
         path_length_m=total_path,
         frames=int(sq_all.size),
-        note="; ".join(notes),
+        note=_notes(S, paths, rte_a, success),
         rte_mean_all_m=_mean(rte_a),
         rre_mean_all_deg=_mean(rre_a),
         rre_geodesic_mean_all_deg=_mean(geo_a),
