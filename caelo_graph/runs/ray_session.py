@@ -12,8 +12,8 @@ session, and one Ray task per item with the driver told of frames, failures and 
 :func:`ray_map` runs ``fn(item)`` as one Ray task per item. Every item gets exactly one result:
 its own, ``failed(item, error)`` for a worker that raised (any exception), or ``failed(item,
 NOT_RUN)`` for one not started when a stop came. A *linked* task gets a :class:`TaskLink`:
-``link.frame(i)`` tells the driver (``on_frame``) and answers whether a stop was asked, so a
-running task stops after its frame in flight and writes what it has done.
+``link.frame(i)`` tells the driver (``on_frame``) and learns whether a stop was asked, so a
+running task stops a frame or two later and writes what it has done.
 """
 
 from __future__ import annotations
@@ -99,22 +99,24 @@ def ray_session(address: str) -> Iterator[Any]:
 
 
 class _Board:
-    """The Ray actor between the driver and linked tasks: frames reported, the stop flag."""
+    """The Ray actor between the driver and the tasks: who started, frames reported, the stop flag."""
 
     def __init__(self) -> None:
         self.stop = False
+        self.started: set[int] = set()
         self.frames: list[tuple[int, int]] = []
 
-    def start(self) -> bool:
-        """Whether the task may start (False once a stop was asked)."""
-        return not self.stop
+    def start(self, key: int) -> None:
+        self.started.add(key)
 
     def frame(self, key: int, index: int) -> bool:
         self.frames.append((key, index))
         return self.stop
 
-    def request_stop(self) -> None:
+    def request_stop(self) -> list[int]:
+        """Set the flag; the tasks started so far."""
         self.stop = True
+        return sorted(self.started)
 
     def take_frames(self) -> list[tuple[int, int]]:
         out, self.frames = self.frames, []
@@ -122,26 +124,29 @@ class _Board:
 
 
 class TaskLink:
-    """A linked task's line to the driver (see the module docstring)."""
+    """A linked task's line to the driver (see the module docstring). A task never waits on the
+    board: one blocked in ``ray.get`` lends its CPUs to the tasks queued behind it, which would
+    then run beside it. Each frame is sent without waiting; the answer to the previous one (the
+    stop flag) is read when it has come."""
 
     def __init__(self, board: Any, key: int) -> None:
         self.board, self.key, self.stopped = board, key, False
+        self._last: Any = None
 
     def frame(self, index: int) -> None:
         import ray
 
-        self.stopped = bool(ray.get(self.board.frame.remote(self.key, index)))
+        if self._last is not None and ray.wait([self._last], timeout=0)[0]:
+            self.stopped = self.stopped or bool(ray.get(self._last))
+        self._last = self.board.frame.remote(self.key, index)
 
     def should_stop(self) -> bool:
         return self.stopped
 
 
 def _call(fn: Callable[..., Any], item: Any, board: Any, key: int, linked: bool) -> Any:
-    """The Ray task: None when a stop came before it started, else ``fn``'s result."""
-    import ray
-
-    if not ray.get(board.start.remote()):
-        return None
+    """The Ray task: tells the board it started, then ``fn``'s result."""
+    board.start.remote(key)
     return fn(item, TaskLink(board, key)) if linked else fn(item)
 
 
@@ -167,7 +172,8 @@ def ray_map(
     result per item, in item order (see the module docstring). ``on_done`` is called as each ends,
     in completion order; ``on_frame(item, index)`` as the driver learns of a linked task's frame.
     Once ``should_stop()`` is true, tasks not started give ``failed(item, NOT_RUN)``, linked running
-    tasks finish with their frames so far, other running tasks are cancelled (``NOT_RUN`` too)."""
+    tasks finish with their frames so far (a frame or two after the stop), other running tasks are
+    cancelled (``NOT_RUN`` too)."""
     with ray_session(ray_address) as ray:
         board = ray.remote(num_cpus=0)(_Board).remote()
         remote = ray.remote(num_cpus=min(cpus_per_task, os.cpu_count() or 1))(_call)
@@ -186,15 +192,14 @@ def ray_map(
             report_frames()
             if should_stop() and not stopping:
                 stopping = True
-                ray.get(board.request_stop.remote())
-                if not linked:
-                    for ref in pending:
+                started = set(ray.get(board.request_stop.remote()))
+                for ref in pending:
+                    if not linked or refs[ref] not in started:
                         ray.cancel(ref)
             for ref in done:
                 k = refs[ref]
                 try:
                     r = ray.get(ref)
-                    r = failed(items[k], NOT_RUN) if r is None else r
                 except ray.exceptions.TaskCancelledError:
                     r = failed(items[k], NOT_RUN)
                 except Exception as err:  # noqa: BLE001 - a worker's error fails that item only
