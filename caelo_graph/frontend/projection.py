@@ -86,6 +86,18 @@ def _check_config(cfg: ProjectionConfig) -> None:
         )
 
 
+def _scan_points(points: np.ndarray, cfg: ProjectionConfig, above_fov: AboveFov) -> np.ndarray:
+    """``points`` as an (N, 3) float64 array, after checking ``cfg`` and ``above_fov`` (ConfigError)
+    and the shape (GeometryError): the input of both projection paths."""
+    _check_config(cfg)
+    if above_fov not in ("drop", "clamp"):
+        raise ConfigError(f"projection: above_fov must be 'drop' or 'clamp', got {above_fov!r}")
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise GeometryError(f"project_scan: points must have shape (N, 3), got {p.shape}")
+    return p
+
+
 def vertical_step_deg(cfg: ProjectionConfig = ProjectionConfig()) -> float:
     """Row height d_v in degrees: (fov_up - fov_down) / (beams - 1), ~0.4254 for the HDL-64E."""
     return (cfg.fov_up_deg - cfg.fov_down_deg) / (cfg.beams - 1)
@@ -161,12 +173,7 @@ def pixel_of(
     Returns ``(row, col, keep)``: (N,) int64 row and column (meaningful where ``keep``), and
     (N,) bool ``keep``, False for points the ring has no pixel for (see the module docstring).
     """
-    _check_config(cfg)
-    if above_fov not in ("drop", "clamp"):
-        raise ConfigError(f"projection: above_fov must be 'drop' or 'clamp', got {above_fov!r}")
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise GeometryError(f"project_scan: points must have shape (N, 3), got {p.shape}")
+    p = _scan_points(points, cfg, above_fov)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     dv = np.deg2rad(vertical_step_deg(cfg))
     dh = np.deg2rad(horizontal_step_deg(cfg))
@@ -251,12 +258,7 @@ def _project_compiled(
     (the same ufuncs as :func:`pixel_of`, so the same bits), the pixel rules in one compiled pass;
     with a ring that fits, the rows of :func:`ring_rows` through
     :func:`caelo_graph.kernels.ring_index_rows`."""
-    _check_config(cfg)
-    if above_fov not in ("drop", "clamp"):
-        raise ConfigError(f"projection: above_fov must be 'drop' or 'clamp', got {above_fov!r}")
-    p = np.ascontiguousarray(points, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise GeometryError(f"project_scan: points must have shape (N, 3), got {p.shape}")
+    p = np.ascontiguousarray(_scan_points(points, cfg, above_fov))
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     with np.errstate(over="ignore", invalid="ignore"):
         rho = np.hypot(x, y)

@@ -20,6 +20,16 @@ def tree_depth(m, leaf):  # noqa: ANN001
 
 
 @kernel
+def point_d2(pts, t, qx, qy, qz):  # noqa: ANN001
+    """Squared distance from ``(qx, qy, qz)`` to row ``t`` of (M, 3) ``pts``, with ``d = q - p`` summed
+    ``(dx^2 + dy^2) + dz^2`` (Open3D's order, so the same bits)."""
+    dx = qx - pts[t, 0]
+    dy = qy - pts[t, 1]
+    dz = qz - pts[t, 2]
+    return (dx * dx + dy * dy) + dz * dz
+
+
+@kernel
 def push_children(st_i, sp, node, lo, mid, hi, left_near):  # noqa: ANN001
     """Push the children of ``node`` (``[lo, mid)`` and ``[mid, hi)``) onto the search stack at
     ``sp`` and ``sp + 1``: the near one (left where ``left_near``) last, so that it pops first."""
@@ -119,10 +129,7 @@ def _two_nearest(dims, splits, ordered, leaf, qx, qy, qz, r2, st_i, st_b):  # no
         node, lo, hi = st_i[sp, 0], st_i[sp, 1], st_i[sp, 2]
         if hi - lo <= leaf:
             for t in range(lo, hi):
-                dx = qx - ordered[t, 0]
-                dy = qy - ordered[t, 1]
-                dz = qz - ordered[t, 2]
-                d2 = (dx * dx + dy * dy) + dz * dz
+                d2 = point_d2(ordered, t, qx, qy, qz)
                 if d2 < best1:
                     best2 = best1
                     best1 = d2
@@ -181,18 +188,13 @@ def kd_track(
     st_b = np.empty(depth + 2, np.float64)
     for i in range(nq):
         qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
-        dx = qx - prev[i, 0]
-        dy = qy - prev[i, 1]
-        dz = qz - prev[i, 2]
+        moved2 = point_d2(prev, i, qx, qy, qz)
         prev[i, 0], prev[i, 1], prev[i, 2] = qx, qy, qz
-        lower = others[i] - np.sqrt((dx * dx + dy * dy) + dz * dz)
+        lower = others[i] - np.sqrt(moved2)
         others[i] = lower
         j = nearest[i]
         if j >= 0:
-            dx = qx - ordered[j, 0]  # ``nearest`` holds positions in ``ordered``
-            dy = qy - ordered[j, 1]
-            dz = qz - ordered[j, 2]
-            d2 = (dx * dx + dy * dy) + dz * dz
+            d2 = point_d2(ordered, j, qx, qy, qz)  # ``nearest`` holds positions in ``ordered``
             if np.sqrt(d2) < lower - 2.0 * eps:  # j is still the nearest
                 if d2 < r2:
                     out[i] = perm[j]

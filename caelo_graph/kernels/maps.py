@@ -32,6 +32,21 @@ def _probe(table, row_keys, key, shift, low):  # noqa: ANN001
 
 
 @kernel
+def _row_of(table, row_keys, acc, key, shift, low, n):  # noqa: ANN001
+    """``(row of key, rows)`` among the ``n`` hashed rows ``row_keys[:n]``: an absent key becomes row
+    ``n`` (hashed, its ``acc`` (R, 5) sums zero) and the rows ``n + 1``."""
+    j, r = _probe(table, row_keys, key, shift, low)
+    if r < 0:
+        r = n
+        table[j] = r
+        row_keys[r] = key
+        for c in range(5):
+            acc[r, c] = 0.0
+        n += 1
+    return r, n
+
+
+@kernel
 def _table_shift(cap):  # noqa: ANN001
     """``64 - log2(cap)`` for a power-of-two ``cap``."""
     bits = 0
@@ -91,14 +106,7 @@ def scan_voxels(points, intensity, rot, trans, r2_max, voxel_m, lim, table, keys
         kept += 1
         key = ((np.int64(qx) + half) << np.int64(42)) | ((np.int64(qy) + half) << np.int64(21)) | (np.int64(qz) + half)
         if key != last:  # (neighbouring points of a scan often share a voxel)
-            j, u = _probe(table, keys, key, shift, low)
-            if u < 0:
-                u = m
-                table[j] = u
-                keys[u] = key
-                for c in range(5):
-                    sums[u, c] = 0.0
-                m += 1
+            u, m = _row_of(table, keys, sums, key, shift, low, m)
             last = key
             last_u = u
         else:
@@ -144,15 +152,10 @@ def merge_scan_voxels(keys, sums, table, row_keys, row_acc, row_chunk, n, chunk_
     low = cap - 1
     for i in range(keys.shape[0]):
         key = keys[i]
-        j, r = _probe(table, row_keys, key, shift, low)
-        if r < 0:
-            r = n
-            table[j] = r
-            row_keys[r] = key
-            for c in range(5):
-                row_acc[r, c] = 0.0
+        r, rows = _row_of(table, row_keys, row_acc, key, shift, low, n)
+        if rows > n:  # a new row, in no chunk yet
             row_chunk[r] = -1
-            n += 1
+            n = rows
         s = row_chunk[r]
         if s < 0:
             s = nc

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .jit import kernel
-from .kdtree import push_children, tree_depth
+from .kdtree import point_d2, push_children, tree_depth
 
 
 @kernel
@@ -41,6 +41,21 @@ def _eigvec0(a00, a01, a02, a11, a12, a22, ev):  # noqa: ANN001, ANN202
 
 
 @kernel
+def _unit_pair(a, b):  # noqa: ANN001, ANN202
+    """``(a, b) / |(a, b)|`` as ``ComputeEigenvector1`` normalises a row of its 2x2 matrix: divided
+    by the larger magnitude first (not both zero), then scaled by ``1 / sqrt(1 + ratio^2)``."""
+    if abs(a) >= abs(b):
+        b /= a
+        a = 1.0 / np.sqrt(1.0 + b * b)
+        b *= a
+    else:
+        a /= b
+        b = 1.0 / np.sqrt(1.0 + a * a)
+        a *= b
+    return a, b
+
+
+@kernel
 def _eigvec1(a00, a01, a02, a11, a12, a22, e0, e1, e2, ev):  # noqa: ANN001, ANN202
     """Open3D's ``ComputeEigenvector1``: the eigenvector for ``ev`` orthogonal to the unit
     eigenvector ``(e0, e1, e2)``, from the 2x2 problem in the plane orthogonal to it."""
@@ -63,27 +78,30 @@ def _eigvec1(a00, a01, a02, a11, a12, a22, e0, e1, e2, ev):  # noqa: ANN001, ANN
     abs00, abs01, abs11 = abs(m00), abs(m01), abs(m11)
     if abs00 >= abs11:
         if max(abs00, abs01) > 0:
-            if abs00 >= abs01:
-                m01 /= m00
-                m00 = 1.0 / np.sqrt(1.0 + m01 * m01)
-                m01 *= m00
-            else:
-                m00 /= m01
-                m01 = 1.0 / np.sqrt(1.0 + m00 * m00)
-                m00 *= m01
+            m00, m01 = _unit_pair(m00, m01)
             return m01 * ux - m00 * vx, m01 * uy - m00 * vy, m01 * uz - m00 * vz
         return ux, uy, uz
     if max(abs11, abs01) > 0:
-        if abs11 >= abs01:
-            m01 /= m11
-            m11 = 1.0 / np.sqrt(1.0 + m01 * m01)
-            m01 *= m11
-        else:
-            m11 /= m01
-            m01 = 1.0 / np.sqrt(1.0 + m11 * m11)
-            m11 *= m01
+        m11, m01 = _unit_pair(m11, m01)
         return m11 * ux - m01 * vx, m11 * uy - m01 * vy, m11 * uz - m01 * vz
     return ux, uy, uz
+
+
+@kernel
+def _smallest_eigvec(a00, a01, a02, a11, a12, a22, e_out, e1, e_far, out_is_ev2):  # noqa: ANN001, ANN202
+    """The end of ``FastEigen3x3``: the eigenvector of the smallest of the eigenvalues ``e_out``
+    (ev2 where det >= 0, else ev0: its vector by :func:`_eigvec0`), ``e1`` (ev1: :func:`_eigvec1`)
+    and ``e_far`` (the cross product of the other two, in index order: evec1 x evec2 or evec0 x
+    evec1, as ``out_is_ev2``)."""
+    x0, x1, x2 = _eigvec0(a00, a01, a02, a11, a12, a22, e_out)
+    if e_out < e_far and e_out < e1:
+        return x0, x1, x2
+    y0, y1, y2 = _eigvec1(a00, a01, a02, a11, a12, a22, x0, x1, x2, e1)
+    if e1 < e_far and e1 < e_out:
+        return y0, y1, y2
+    if out_is_ev2:
+        return y1 * x2 - y2 * x1, y2 * x0 - y0 * x2, y0 * x1 - y1 * x0  # evec1 x evec2
+    return x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0  # evec0 x evec1
 
 
 @kernel
@@ -111,20 +129,8 @@ def fast_eigen3x3(c00, c01, c02, c11, c12, c22):  # noqa: ANN001, ANN202
         beta1 = -(beta0 + beta2)
         ev0, ev1, ev2 = q + p * beta0, q + p * beta1, q + p * beta2
         if half_det >= 0:
-            x0, x1, x2 = _eigvec0(a00, a01, a02, a11, a12, a22, ev2)
-            if ev2 < ev0 and ev2 < ev1:
-                return x0, x1, x2
-            y0, y1, y2 = _eigvec1(a00, a01, a02, a11, a12, a22, x0, x1, x2, ev1)
-            if ev1 < ev0 and ev1 < ev2:
-                return y0, y1, y2
-            return y1 * x2 - y2 * x1, y2 * x0 - y0 * x2, y0 * x1 - y1 * x0  # evec1 x evec2
-        x0, x1, x2 = _eigvec0(a00, a01, a02, a11, a12, a22, ev0)
-        if ev0 < ev1 and ev0 < ev2:
-            return x0, x1, x2
-        y0, y1, y2 = _eigvec1(a00, a01, a02, a11, a12, a22, x0, x1, x2, ev1)
-        if ev1 < ev0 and ev1 < ev2:
-            return y0, y1, y2
-        return x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0  # evec0 x evec1
+            return _smallest_eigvec(a00, a01, a02, a11, a12, a22, ev2, ev1, ev0, True)
+        return _smallest_eigvec(a00, a01, a02, a11, a12, a22, ev0, ev1, ev2, False)
     d00, d11, d22 = a00 * m, a11 * m, a22 * m  # Open3D scales back before comparing
     if d00 < d11 and d00 < d22:
         return 1.0, 0.0, 0.0
@@ -160,10 +166,7 @@ def _hybrid_search(perm, dims, splits, ordered, leaf, qt, r2, max_nn, st_i, st_o
         node, lo, hi = st_i[sp, 0], st_i[sp, 1], st_i[sp, 2]
         if hi - lo <= leaf:
             for t in range(lo, hi):
-                dx = qx - ordered[t, 0]
-                dy = qy - ordered[t, 1]
-                dz = qz - ordered[t, 2]
-                d2 = (dx * dx + dy * dy) + dz * dz
+                d2 = point_d2(ordered, t, qx, qy, qz)
                 if not d2 < r2:
                     continue
                 j = perm[t]
