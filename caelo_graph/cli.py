@@ -475,7 +475,7 @@ def main(argv: list[str] | None = None) -> int:
 def entry() -> None:
     """The console script (and ``python -m caelo_graph.cli``): :func:`main`, then the process ends
     without the interpreter's teardown. With torch loaded that teardown (freeing ~200k objects
-    module by module, then torch's C++ registries) takes ~0.5 s of a one-frame run (issue 11).
+    module by module, then torch's C++ registries) takes ~0.5 s of a one-frame run.
     The atexit handlers still run and the streams are flushed; main() itself, as called by
     tests and scripts, returns as before."""
     import atexit

@@ -2,37 +2,10 @@
 
 ``caelo-graph compare`` runs KISS-ICP beside our back ends; ``scripts/bench.py`` times both peers
 against ours. KISS-ICP comes with the ``peers`` extra (``pip install caelo-graph[peers]``) and is
-imported inside the functions that use it; Open3D is a dependency of the package.
-
-KISS-ICP (PyPI ``kiss-icp``, default config)
-    ``kiss_icp.config.load_config(None)``: max_range 100 m, min_range 0, voxel 1.0 m (max_range/100),
-    adaptive threshold, deskew on but, as in KISS-ICP's own KITTI loader, no per-point timestamps are
-    given (an empty array), so no deskewing happens. Scans are fed in order, ``register_frame`` is the
-    only call timed (as KISS-ICP's own pipeline does); poses are ``KissICP.last_pose`` after each
-    frame, ``T_w_lidar_i`` with frame 0 the identity, the LiDAR frame.
-
-    Vertical correction: our ``KittiSequence`` already rotates every point by
-    ``data.vertical_correction_deg`` (0.22 deg, the paper's value). KISS-ICP's KITTI loader would apply
-    its own fix (``kiss_icp_pybind._correct_kitti_scan``, 0.205 deg) to the raw scans. By default
-    (``correction="ours"``) KISS-ICP gets exactly the scans our odometry gets (0.22 deg applied, its
-    own 0.205 deg fix not applied on top), so both methods see the same points. ``correction="kiss"``
-    re-reads the raw scans of a KITTI sequence and applies KISS-ICP's own fix instead, as its KITTI
-    pipeline would (for a check that the choice does not matter).
-
-Open3D FPFH + RANSAC (the Open3D "Global registration" tutorial, scaled to LiDAR)
-    voxel downsampling (``voxel_m`` = 0.5 m), normals with radius ``2 voxel`` (max 30 neighbours),
-    FPFH with radius ``5 voxel`` (max 100), ``registration_ransac_based_on_feature_matching`` with
-    the mutual filter, max correspondence distance ``1.5 voxel``, point-to-point estimation,
-    ``ransac_n = 3``, the edge-length (0.9) and distance checkers, and
-    ``RANSACConvergenceCriteria(100000, 0.999)``. Features are computed once per frame (cached, as
-    ``caelo-graph match`` does) and every pair (i, i+k), k = 1..K is registered with source = frame
-    i+k and target = frame i, so the result is ``T_i_j``. The figures are those of
-    :func:`caelo_graph.runs.pairs.summarize_pairs` (the paper's Table 3: success = RANSAC found a model and
-    RTE < 0.5 m and RRE < 1 deg; RTE/RRE means over successes; inlier ratio over all pairs). Inlier
-    ratio = inliers / matches: matches are the mutual nearest neighbours in FPFH space (the set
-    Open3D's mutual filter forms), inliers those whose points lie within the correspondence distance
-    after the estimated transform. Open3D's own ``fitness`` (inlier points / source points) is
-    reported beside it; Open3D does not report its RANSAC iterations (``iterations_mean`` is None).
+imported inside the functions that use it; Open3D is a dependency of the package. Each peer runs as
+its own pipeline or tutorial runs it: :func:`kiss_icp_odometry` with KISS-ICP's default config and
+the scans our odometry reads, :func:`run_fpfh_ransac` with the Open3D global-registration tutorial's
+parameters scaled to LiDAR (:class:`FpfhParams`), reported as ``caelo-graph match`` reports ours.
 """
 
 from __future__ import annotations
@@ -107,7 +80,20 @@ def _kiss_scans(seq: Sequence, correction: KissCorrection) -> Iterator[np.ndarra
 
 
 def kiss_icp_odometry(seq: Sequence, correction: KissCorrection = "ours") -> PeerOdometry:
-    """KISS-ICP with its default config on ``seq``'s scans, in order (see the module docstring)."""
+    """KISS-ICP (PyPI ``kiss-icp``) with its default config on ``seq``'s scans, in order.
+
+    ``kiss_icp.config.load_config(None)``: max_range 100 m, min_range 0, voxel 1.0 m (max_range/100),
+    adaptive threshold, deskew on but, as in KISS-ICP's own KITTI loader, no per-point timestamps
+    (an empty array), so no deskewing happens. ``register_frame`` is the only call timed (as
+    KISS-ICP's own pipeline does); poses are ``KissICP.last_pose`` after each frame, ``T_w_lidar_i``
+    with frame 0 the identity, the LiDAR frame.
+
+    correction: ``"ours"`` (default): exactly the scans our odometry gets (``KittiSequence`` has
+    rotated them by ``data.vertical_correction_deg``, 0.22 deg, the paper's value; KISS-ICP's own
+    0.205 deg fix, ``kiss_icp_pybind._correct_kitti_scan``, is not applied on top), so both methods
+    see the same points. ``"kiss"``: the raw scans of a KITTI sequence with KISS-ICP's own fix, as
+    its KITTI pipeline would (a check that the choice does not matter).
+    """
     if correction not in ("ours", "kiss"):
         raise ConfigError(f"KISS-ICP correction must be 'ours' or 'kiss', got {correction!r}")
     kiss_load_config, KissICP = require_kiss_icp()
@@ -141,7 +127,14 @@ def kiss_icp_odometry(seq: Sequence, correction: KissCorrection = "ours") -> Pee
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class FpfhParams:
-    """The Open3D global-registration tutorial's parameters, in units of the voxel size (m)."""
+    """The Open3D global-registration tutorial's parameters, in units of the voxel size (m).
+
+    Voxel downsampling (``voxel_m`` = 0.5 m), normals with radius 2 voxels (max 30 neighbours),
+    FPFH with radius 5 voxels (max 100), ``registration_ransac_based_on_feature_matching`` with the
+    mutual filter, max correspondence distance 1.5 voxels, point-to-point estimation,
+    ``ransac_n = 3``, the edge-length (0.9) and distance checkers, and
+    ``RANSACConvergenceCriteria(100000, 0.999)``.
+    """
 
     voxel_m: float = 0.5
     normal_radius_voxels: float = 2.0
@@ -251,6 +244,13 @@ def run_fpfh_ransac(
     seq: Sequence, pairs: list[tuple[int, int]], params: FpfhParams | None = None
 ) -> dict[str, Any]:
     """Open3D FPFH + RANSAC on ``pairs`` of ``seq`` (needs ground truth), the paper's Table 3 figures.
+
+    Features are computed once per frame (as ``caelo-graph match`` does); each pair (i, j) is
+    registered with source j and target i, so the result is ``T_i_j``. Success: RANSAC found a model
+    and RTE < 0.5 m and RRE < 1 deg. Inlier ratio = inliers / matches, the matches being the mutual
+    nearest neighbours in FPFH space (the set Open3D's mutual filter forms) and the inliers those
+    within the correspondence distance after the estimated transform; Open3D's own ``fitness``
+    (inlier points / source points) beside it. Open3D does not report its RANSAC iterations.
 
     Returns a JSON-ready dict: the keys of :func:`caelo_graph.runs.pairs.summarize_pairs` (overall and
     ``per_gap`` success %, inlier ratio %, RTE/RRE means over successes, RANSAC ms per pair,

@@ -1,4 +1,4 @@
-"""Back ends side by side on the same front-end output (issue 5): the notebook and benchmarks call this."""
+"""Back ends side by side on the same front-end output: the notebook and benchmarks call this."""
 
 from __future__ import annotations
 

@@ -167,7 +167,7 @@ def build_map(
     compiled path), at most :data:`MAP_SCANS_AHEAD` scans ahead: the map does not depend on the
     threads' timing. use_numba: the map's path (:class:`~caelo_graph.io.maps.VoxelMap`); None
     takes the compiled path only where the front end has loaded the kernels already, so that a
-    one-frame run does not import numba for its map (start-up, issue 11).
+    one-frame run does not pay numba's import (~0.3 s) for its map.
     """
     from collections import deque
     from concurrent.futures import Future, ThreadPoolExecutor
@@ -239,7 +239,7 @@ def write_graph_g2o(path: Path, result: Any, cfg: PipelineConfig) -> None:
 
 def loop_metrics(result: Any, gt_lidar: np.ndarray | None) -> dict[str, Any]:
     """metrics.json's ``loops``: the detector's counts and costs, and with ground truth the largest
-    distance between the two scans of an accepted loop (the issue's 5 m bound)."""
+    distance between the two scans of an accepted loop (a loop counts as correct within 5 m)."""
     out = dict(result.loop_stats)
     if gt_lidar is not None and result.loops:
         gaps = [float(np.linalg.norm(gt_lidar[c.query, :3, 3] - gt_lidar[c.match, :3, 3]))
