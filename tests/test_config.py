@@ -1,9 +1,11 @@
-"""Config: defaults, YAML and --set overrides, unknown keys, the shipped default.yaml mirrors the
-code, and the checks load_config makes on every value (options, integers, finite floats, ranges,
-device, the file itself)."""
+"""Config: defaults, YAML and --set overrides, unknown keys, the shipped default.yaml is what
+dump-config prints, the checks load_config makes on every value (options, integers, finite floats,
+the range and order rules beside each field, device, the file itself), and the one config of
+every command (--config, --sensor, --set)."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import re
 import subprocess
@@ -15,17 +17,22 @@ import numpy as np
 import pytest
 import yaml
 
+from caelo_graph import cli
+from caelo_graph.commands.common import config_from_args
+from caelo_graph.commands.dump_config import DEFAULT_YAML_HEADER, default_yaml
 from caelo_graph.config import (
-    _ORDERED,
-    _RULES,
     DescriptionConfig,
+    Ordered,
     PipelineConfig,
+    Range,
     check_device,
     check_positive_float,
     check_positive_int,
     config_to_dict,
     dump_config,
+    explicit_vertical_correction,
     load_config,
+    split_hint,
     validate_config,
 )
 from caelo_graph.errors import ConfigError
@@ -33,7 +40,12 @@ from caelo_graph.errors import ConfigError
 DEFAULT_YAML = Path(__file__).resolve().parents[1] / "caelo_graph" / "configs" / "default.yaml"
 
 
-def test_default_yaml_mirrors_code() -> None:
+def test_default_yaml_is_what_dump_config_prints(capsys: pytest.CaptureFixture[str]) -> None:
+    """A default changed in the code and not regenerated into default.yaml fails here."""
+    assert cli.main(["dump-config"]) == 0
+    printed = capsys.readouterr().out
+    assert DEFAULT_YAML.read_text() == DEFAULT_YAML_HEADER + printed == default_yaml(), (
+        "regenerate: python -m caelo_graph.commands.dump_config > caelo_graph/configs/default.yaml")
     assert yaml.safe_load(DEFAULT_YAML.read_text()) == config_to_dict(PipelineConfig())
 
 
@@ -64,12 +76,13 @@ def test_missing_or_bad_file(tmp_path: Path) -> None:
 # --- Validation at load: Literal options, integers, finite floats, ranges, device, files ---
 
 
-def _annotations() -> dict[str, typing.Any]:
-    """``{"section.key": annotation}`` of every field, read independently of config.py's walker."""
+def _annotations(rules: bool = False) -> dict[str, typing.Any]:
+    """``{"section.key": annotation}`` of every field, read independently of the config's walker:
+    the plain type (``int``), or with ``rules`` the full ``Annotated[int, Range(...)]``."""
     out: dict[str, typing.Any] = {}
     for sec in dataclasses.fields(PipelineConfig):
         hints = typing.get_type_hints(
-            type(getattr(PipelineConfig(), sec.name)), include_extras=True
+            type(getattr(PipelineConfig(), sec.name)), include_extras=rules
         )
         out.update({f"{sec.name}.{name}": hint for name, hint in hints.items()})
     return out
@@ -92,11 +105,55 @@ def test_default_config_passes_validation() -> None:
     assert load_config(DEFAULT_YAML) == PipelineConfig()
 
 
-def test_every_rule_names_a_field() -> None:
-    """A misspelt key in the rule tables would silently check nothing."""
-    assert set(_RULES) <= set(_LEAVES)
-    assert {k for a, _, b in _ORDERED for k in (a, b)} <= set(_LEAVES)
-    assert LITERAL_KEYS and FLOAT_KEYS and INT_KEYS
+def _ranged() -> list[tuple[str, typing.Any, Range]]:
+    """``(key, int or float, its Range)`` of every number field with a range rule."""
+    out = []
+    for key, hint in _annotations(rules=True).items():
+        base, rules = split_hint(hint)
+        out += [(key, base, r) for r in rules if isinstance(r, Range)]
+    return out
+
+
+def test_every_rule_sits_on_a_field_it_can_check() -> None:
+    """A range on a field that is no number, or an order naming no sibling of the same type,
+    would silently check nothing."""
+    hints = _annotations(rules=True)
+    ranged = orders = 0
+    for key, hint in hints.items():
+        base, rules = split_hint(hint)
+        for rule in rules:
+            if isinstance(rule, Range):
+                assert base in (int, float), key
+                ranged += 1
+            elif isinstance(rule, Ordered):
+                other = key.split(".")[0] + "." + rule.other
+                assert other in _LEAVES and _LEAVES[other] is _LEAVES[key], key
+                orders += 1
+            else:
+                raise AssertionError(f"{key}: unknown rule {rule!r}")
+    items = typing.get_args(_LEAVES["description.voxel_sizes_m"])  # a rule on each item's type
+    assert all(isinstance(split_hint(h)[1][0], Range) for h in typing.get_args(hints["description.voxel_sizes_m"]))
+    assert items == (float, float, float)
+    # At least the ranges and orders of today (the walker sees the rules inside Annotated types).
+    assert ranged >= 68 and orders >= 6 and LITERAL_KEYS and FLOAT_KEYS and INT_KEYS
+
+
+def _outside(rule: Range, base: type) -> list[float]:
+    """The nearest values of type ``base`` just outside ``rule``."""
+    step = 1 if base is int else 0.5
+    out = [rule.lo if rule.lo_open else rule.lo - step]
+    if rule.hi is not None:
+        out.append(rule.hi if rule.hi_open else rule.hi + step)
+    return [base(v) for v in out]
+
+
+@pytest.mark.parametrize("key, base, rule", _ranged(), ids=[k for k, _, _ in _ranged()])
+def test_every_range_rule_is_enforced(key: str, base: type, rule: Range) -> None:
+    """The validator reads each field's own rule: the values just outside it are refused."""
+    for value in _outside(rule, base):
+        with pytest.raises(ConfigError, match=f"^config {re.escape(key)}: {re.escape(repr(value))} must be "
+                           f"{re.escape(str(rule))}$"):
+            load_config(None, [f"{key}={value}"])
 
 
 @pytest.mark.parametrize("key", LITERAL_KEYS)
@@ -571,3 +628,42 @@ def test_fast_config_changes_only_the_keypoint_count() -> None:
 def test_noise_floors_and_ranges_are_validated(item: str) -> None:
     with pytest.raises(ConfigError, match=item.split("=")[0]):
         load_config(overrides=[item])
+
+
+# --- The one config of every command, and "did the user set it?" ---
+
+
+def _args(sets: list[str] = (), config: str | None = None, sensor: str | None = None) -> argparse.Namespace:  # type: ignore[assignment]
+    return argparse.Namespace(set=list(sets), config=config, sensor=sensor)
+
+
+def test_config_from_args_applies_file_preset_defaults_sets_flags_in_order(tmp_path: Path) -> None:
+    """--config < --sensor preset < a command's defaults (before) < --set < its flags (extra)."""
+    f = tmp_path / "c.yaml"
+    f.write_text("projection:\n  beams: 40\n  cols: 1900\nmatching:\n  seed: 1\n")
+    assert config_from_args(_args(config=str(f))).projection.cols == 1900
+    cfg = config_from_args(_args(config=str(f), sensor="VLP-16"))
+    assert (cfg.projection.beams, cfg.projection.cols, cfg.matching.seed) == (16, 1800, 1)  # preset > file
+    assert config_from_args(_args(config=str(f), sensor="VLP-16"), before=["projection.cols=2000"]).projection.cols == 2000
+    cfg = config_from_args(_args(["projection.cols=2048"], str(f), "VLP-16"), before=["projection.cols=2000"])
+    assert cfg.projection.cols == 2048  # --set beats the command's default and the preset
+    assert config_from_args(_args(["projection.cols=2048"]), ["projection.cols=1900"]).projection.cols == 1900
+    assert config_from_args(_args(), before=["matching.seed=4"]).matching.seed == 4
+
+
+def test_explicit_vertical_correction(tmp_path: Path) -> None:
+    """Set means named by --set (any value, the default too) or differing from the default; a
+    copy of default.yaml names every key and must not turn KITTI's fix on for a bag."""
+
+    def explicit(sets: list[str], config: str | None = None) -> float | None:
+        return explicit_vertical_correction(config_from_args(_args(sets, config)), sets)
+
+    assert explicit([]) is None
+    assert explicit(["data.vertical_correction_deg=0.22"]) == 0.22  # named: kept, even at the default
+    assert explicit([" data.vertical_correction_deg =0"]) == 0.0
+    assert explicit(["matching.seed=3"]) is None
+    assert explicit([], str(DEFAULT_YAML)) is None
+    copy = tmp_path / "c.yaml"
+    copy.write_text("data:\n  vertical_correction_deg: 0.1\n")
+    assert explicit([], str(copy)) == 0.1
+    assert explicit_vertical_correction(load_config(None, ["data.vertical_correction_deg=0.3"])) == 0.3

@@ -4,7 +4,6 @@ the streamed voxel map; ``dump-config``; sensor presets."""
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -256,23 +255,6 @@ def test_dump_config_prints_the_resolved_config(capsys: pytest.CaptureFixture) -
     assert cli.main(["dump-config", "--set", "projection.cols=2048", "--sensor", "OS1-64"]) == 0
     assert yaml.safe_load(capsys.readouterr().out)["projection"]["cols"] == 2048  # --set beats the preset
     assert cli.main(["dump-config", "--set", "nope.key=1"]) == 2
-
-
-def test_explicit_vertical_correction(tmp_path: Path) -> None:
-    from caelo_graph.commands.odom import explicit_vertical_correction, odom_config
-
-    def explicit(sets: list[str], config: str | None = None) -> float | None:
-        args = argparse.Namespace(set=sets, config=config, sensor=None)
-        return explicit_vertical_correction(args, odom_config(args))
-
-    assert explicit([]) is None
-    assert explicit(["data.vertical_correction_deg=0.22"]) == 0.22  # named: kept, even at the default
-    assert explicit(["data.vertical_correction_deg=0"]) == 0.0
-    copy = tmp_path / "c.yaml"
-    copy.write_text("data:\n  vertical_correction_deg: 0.22\n")  # e.g. a copy of default.yaml
-    assert explicit([], str(copy)) is None
-    copy.write_text("data:\n  vertical_correction_deg: 0.1\n")
-    assert explicit([], str(copy)) == 0.1
 
 
 def test_sensor_presets() -> None:

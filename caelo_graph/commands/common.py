@@ -8,6 +8,7 @@ import shlex
 import signal
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -15,9 +16,26 @@ from typing import Any
 from caelo_graph.config import PipelineConfig, load_config
 
 
-def config_from_args(args: argparse.Namespace, extra: list[str] = ()) -> PipelineConfig:  # type: ignore[assignment]
-    """``--config`` then ``--set`` (then ``extra`` overrides): validated before anything runs."""
-    return load_config(getattr(args, "config", None), [*getattr(args, "set", []), *extra])
+def config_sets(
+    args: argparse.Namespace, extra: Sequence[str] = (), before: Sequence[str] = ()
+) -> list[str]:
+    """The ``--set`` items the arguments stand for, in the order they apply: the ``--sensor``
+    preset, ``before`` (a command's defaults that ``--set`` overrides: ``match --weights``), each
+    ``--set``, then ``extra`` (flags that override ``--set``: ``--backend``, ``--loops``)."""
+    preset: list[str] = []
+    if getattr(args, "sensor", None):
+        from caelo_graph.sensors import projection_overrides
+
+        preset = projection_overrides(args.sensor)
+    return [*preset, *before, *(getattr(args, "set", None) or []), *extra]
+
+
+def config_from_args(
+    args: argparse.Namespace, extra: Sequence[str] = (), before: Sequence[str] = ()
+) -> PipelineConfig:
+    """``--config``, then :func:`config_sets`: the one config of every command, validated before
+    anything runs."""
+    return load_config(getattr(args, "config", None), config_sets(args, extra, before))
 
 
 def kitti_data(root: str | Path, names: list[str | None]) -> list[Path]:

@@ -1,22 +1,38 @@
-"""``caelo-graph dump-config``: the resolved config (defaults, ``--config``, ``--sensor``, ``--set``) as YAML."""
+"""``caelo-graph dump-config``: the resolved config (defaults, ``--config``, ``--sensor``, ``--set``) as YAML.
+
+The shipped ``caelo_graph/configs/default.yaml`` is :func:`default_yaml`: a header line, then what
+``caelo-graph dump-config`` prints with no options. Regenerate it with
+``python -m caelo_graph.commands.dump_config > caelo_graph/configs/default.yaml``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-import yaml
+from caelo_graph.commands.common import config_from_args
+from caelo_graph.config import config_yaml
 
-from caelo_graph.config import config_to_dict
+DEFAULT_YAML_HEADER = (
+    "# caelo-graph defaults: what `caelo-graph dump-config` prints; do not edit (a test checks it).\n"
+    "# Regenerate: python -m caelo_graph.commands.dump_config > caelo_graph/configs/default.yaml\n"
+)
 
 
 def resolved_yaml(args: argparse.Namespace) -> str:
     """The YAML text of the config ``odom`` would run with these options (validated)."""
-    from caelo_graph.commands.odom import odom_config
+    return config_yaml(config_from_args(args))
 
-    return yaml.safe_dump(config_to_dict(odom_config(args)), sort_keys=False)
+
+def default_yaml() -> str:
+    """The text of ``configs/default.yaml``: the header, then ``dump-config`` with no options."""
+    return DEFAULT_YAML_HEADER + resolved_yaml(argparse.Namespace(config=None, set=[], sensor=None))
 
 
 def run(args: argparse.Namespace) -> int:
     sys.stdout.write(resolved_yaml(args))
     return 0
+
+
+if __name__ == "__main__":
+    sys.stdout.write(default_yaml())

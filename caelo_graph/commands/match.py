@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from caelo_graph.commands.common import command_line, kitti_data
-from caelo_graph.config import PipelineConfig, load_config
+from caelo_graph.commands.common import command_line, config_from_args, kitti_data
+from caelo_graph.config import PipelineConfig
 from caelo_graph.errors import ConfigError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
 from caelo_graph.io.results import check_output_file
@@ -103,7 +103,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if getattr(args, "ray", None) and not getattr(args, "seqs", None):
         raise ConfigError("--ray runs the sequences of --seqs as Ray tasks: give --seqs SS ...")
     spec = getattr(args, "weights", None)
-    cfg = load_config(getattr(args, "config", None), [*weights_overrides(spec), *getattr(args, "set", [])])
+    cfg = config_from_args(args, before=weights_overrides(spec))
     if args.json:  # the data's own folders are checked again once known (below)
         check_output_file(args.json, "--json", args.overwrite)
     weights = checked_weights(cfg, spec)

@@ -19,38 +19,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from caelo_graph.commands.common import StopSignals, command_line, format_metrics
-from caelo_graph.config import PipelineConfig, load_config
+from caelo_graph.commands.common import (
+    StopSignals, command_line, config_from_args, config_sets, format_metrics,
+)
+from caelo_graph.config import PipelineConfig, explicit_vertical_correction, load_config
 from caelo_graph.io.datasets import open_sequence, parse_frames
 
 log = logging.getLogger(__name__)
-
-VC_KEY = "data.vertical_correction_deg"
-
-
-def odom_config(args: argparse.Namespace, extra: list[str] = ()) -> PipelineConfig:  # type: ignore[assignment]
-    """``--config``, then the ``--sensor`` preset, then ``--set``, then ``extra``, validated."""
-    preset: list[str] = []
-    if getattr(args, "sensor", None):
-        from caelo_graph.sensors import projection_overrides
-
-        preset = projection_overrides(args.sensor)
-    return load_config(getattr(args, "config", None), [*preset, *getattr(args, "set", []), *extra])
-
-
-def explicit_vertical_correction(args: argparse.Namespace, cfg: PipelineConfig) -> float | None:
-    """``data.vertical_correction_deg`` when the user set it, else None (KITTI's default then
-    applies to KITTI trees only). Set means: named by ``--set`` (any value, 0.22 too), or given by
-    the ``--config`` file with a value other than the default (a copy of the bundled default.yaml,
-    which names every key, does not turn KITTI's fix on for a bag)."""
-    from caelo_graph.config import DataConfig
-
-    if any(item.split("=", 1)[0].strip() == VC_KEY for item in getattr(args, "set", []) or []):
-        return cfg.data.vertical_correction_deg
-    if getattr(args, "config", None) and cfg.data.vertical_correction_deg != DataConfig().vertical_correction_deg:
-        return cfg.data.vertical_correction_deg
-    return None
-
 
 def backend_sets(args: argparse.Namespace) -> list[str]:
     """The ``--set`` items that ``--backend`` and ``--loops`` stand for. ``--loops`` turns the loop
@@ -133,13 +108,13 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     seqs = args.seq if isinstance(args.seq, list) else ([args.seq] if args.seq else [])
     if len(seqs) > 1 or getattr(args, "ray", None) or getattr(args, "resume", False):
         return run_batch_command(args, bar_cls, seqs)
-    cfg = odom_config(args, backend_sets(args))
+    cfg = config_from_args(args, backend_sets(args))
     refuse_ambiguous_root(args, cfg)
     path = getattr(args, "path", None)
     seq = open_sequence(
         seqs[0] if seqs else None, cfg, args.kitti_root, parse_frames(args.frames), path=path,
         dataloader=getattr(args, "dataloader", None), topic=getattr(args, "topic", None),
-        vertical_correction_deg=explicit_vertical_correction(args, cfg),
+        vertical_correction_deg=explicit_vertical_correction(cfg, args.set or []),
     )
     warning = ring_warning(cfg.projection)
     if warning:
@@ -250,7 +225,7 @@ def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -
         raise ConfigError("--ray / --resume need the sequences: --seq 00 01 ...")
     if len(set(seqs)) != len(seqs):
         raise ConfigError(f"--seq names a sequence twice: {' '.join(seqs)}")
-    sets = [*(args.set or []), *backend_sets(args)]
+    sets = config_sets(args, backend_sets(args))
     load_config(getattr(args, "config", None), sets)  # every value checked before anything runs
     root = batch.open_batch_root(args.out, args.overwrite, args.resume,
                                  {"sequences": seqs, "command": command_line()})

@@ -1,4 +1,5 @@
-# caelo-graph defaults: mirrors caelo_graph/config.py field for field (tests/test_config.py checks it).
+# caelo-graph defaults: what `caelo-graph dump-config` prints; do not edit (a test checks it).
+# Regenerate: python -m caelo_graph.commands.dump_config > caelo_graph/configs/default.yaml
 data:
   kitti_root: ''
   vertical_correction_deg: 0.22

@@ -27,7 +27,7 @@ from typing import Iterator, Literal, Protocol, get_args
 
 import numpy as np
 
-from caelo_graph.config import DataConfig, PipelineConfig
+from caelo_graph.config import PipelineConfig, explicit_vertical_correction
 from caelo_graph.errors import ConfigError, DatasetError
 from caelo_graph.io.kitti import (
     SAMPLE_ROOT,
@@ -168,13 +168,13 @@ def guess_dataloader(path: str | os.PathLike) -> Dataloader:
 
 def resolve_vertical_correction(kind: Dataloader, cfg: PipelineConfig, explicit: float | None) -> float | None:
     """The vertical correction (deg) for a dataloader: ``explicit`` when given; else the config's
-    value when it differs from the default (then the user set it); else None for KITTI trees (the
-    reader's default: 0.22 deg, 0 for a tree written by ``caelo-graph synth``) and 0 for other
-    inputs."""
+    value when the user set it (:func:`caelo_graph.config.explicit_vertical_correction`); else
+    None for KITTI trees (the reader's default: 0.22 deg, 0 for a tree written by
+    ``caelo-graph synth``) and 0 for other inputs."""
     if explicit is not None:
         return float(explicit)
-    value = cfg.data.vertical_correction_deg
-    if value != DataConfig().vertical_correction_deg:
+    value = explicit_vertical_correction(cfg)
+    if value is not None:
         return value
     return None if kind == "kitti" else 0.0
 
