@@ -9,6 +9,8 @@ from caelo_graph import se3
 from caelo_graph.config import MatchingConfig
 from caelo_graph.errors import GeometryError
 from caelo_graph.frontend.matching import (
+    RANSAC_BATCH,
+    _degenerate,
     estimate_rigid,
     match_descriptors,
     match_frames,
@@ -97,6 +99,47 @@ def test_ransac_early_stop_falls_with_inlier_ratio():
     assert iters[0.25] > iters[0.4] > iters[0.6] >= iters[0.95] == 100, iters
     # w = 0.25: N = log(0.001) / log(1 - 0.25^3) ~ 439 -> a few hundred, far below the cap.
     assert iters[0.25] < 2000
+
+
+def _sequential_ransac(src, tgt, rng, threshold_m, min_iterations, max_iterations, confidence):
+    """The stated RANSAC, one hypothesis at a time: (best T or None, hypotheses drawn). Samples are
+    drawn as ransac_rigid draws them (RANSAC_BATCH rows of 3 a call), so both see the same ones."""
+    P, best, best_T, n, stop_at = len(src), 0, None, 0, float(max_iterations)
+    while n < max_iterations:
+        for sample in rng.integers(0, P, size=(min(RANSAC_BATCH, max_iterations - n), 3)):
+            n += 1
+            s3, t3 = src[sample][None], tgt[sample][None]
+            if not (_degenerate(s3)[0] or _degenerate(t3)[0]):
+                T = se3.kabsch(s3, t3)[0]
+                count = int(np.sum(np.sum((se3.transform_points(T, src) - tgt) ** 2, axis=1) < threshold_m**2))
+                if count > best:
+                    best, best_T = count, T
+                    need = required_iterations(best / P, confidence)
+                    stop_at = max(float(min_iterations), min(float(max_iterations), need))
+            if n >= stop_at:
+                return best_T, n
+    return best_T, n
+
+
+@pytest.mark.parametrize(
+    ("frac_in", "min_iterations", "max_iterations", "repeated"),
+    [(0.9, 1, 10000, 0), (0.35, 1, 10000, 0), (0.3, 100, 250, 0), (0.5, 1, 10000, 120), (0.6, 1, 500, 199)],
+)
+def test_ransac_count_and_model_are_the_sequential_ransacs(frac_in, min_iterations, max_iterations, repeated):
+    """Batched scoring with the rule applied hypothesis by hypothesis gives the sequential RANSAC's
+    count, to the hypothesis (stops inside the first and the second batch, a last batch cut short at
+    max_iterations, many degenerate samples, only degenerate ones), and its winning model (with no
+    refit, T is the winning hypothesis)."""
+    rng = np.random.default_rng(11)
+    T_true = se3.make_pose(se3.so3_exp([0.02, -0.01, 0.2]), [1.5, -0.3, 0.1])
+    src, tgt, _ = _pairs_with_outliers(rng, 200, 1.0 - frac_in, T_true)
+    src[:repeated] = src[0]  # samples drawing two of these rows are degenerate
+    tgt[:repeated] = tgt[0]
+    args = (0.5, min_iterations, max_iterations, 0.999)
+    want_T, want_n = _sequential_ransac(src, tgt, np.random.default_rng(3), *args)
+    res = ransac_rigid(src, tgt, np.random.default_rng(3), *args, refits=0)
+    assert res.iterations == want_n
+    np.testing.assert_allclose(res.T, np.eye(4) if want_T is None else want_T, rtol=0, atol=1e-12)
 
 
 def test_ransac_max_iterations_cap_and_degenerate_input():
