@@ -1,0 +1,172 @@
+"""Ring geometry from the data (``--sensor auto``): beams, elevations and columns of real scans.
+
+The bundled KITTI sample, decimated laser by laser (ids from the unwrapped azimuth), must give 64,
+32 and 16 beams; the real single frames of 12 sensors (../shared, marked ``shared``) their true
+beam counts (the README's models); the Luminar bag (a raster, not a ring) a one-line refusal.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from caelo_graph.io.kitti import KittiSequence, SAMPLE_ROOT, SAMPLE_SEQUENCE
+from caelo_graph.io.ring_geometry import (
+    NotARingError,
+    RingGeometry,
+    estimate_ring_geometry,
+    fill_gaps,
+    kitti_laser_ids,
+)
+from caelo_graph.types import Scan
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_sensors"
+NEBULA = REAL / "nebula_single_frames"
+
+#: True beam counts of the nebula frames (the sensors' data sheets; README of the folder).
+NEBULA_BEAMS = {
+    "vlp16": 16, "xt16": 16, "vlp32": 32, "xt32": 32, "xt32m": 32, "40p": 40, "64": 64, "qt64": 64,
+    "vls128": 128, "ot128": 128, "qt128": 128, "at128": 128,
+}
+#: Frames whose beam count the elevation histogram does not recover: beams with no returns at the
+#: edge of the field of view (40p: -19 and -25 deg; qt128: the lower half), beams that share
+#: elevations (ot128), a beam of 3 points (qt64), and a mirror scanner whose rows tilt (at128).
+NOT_RECOVERED = {
+    "40p": "the two lowest beams have no returns",
+    "qt64": "the lowest beam has 3 returns",
+    "qt128": "the lower beams have no returns",
+    "ot128": "channels share elevations",
+    "at128": "a rotating-mirror scanner: rows tilt with azimuth",
+}
+
+
+def _scan(points: np.ndarray, ring: np.ndarray | None = None) -> Scan:
+    p = np.asarray(points, np.float64)
+    return Scan(0, 0.0, p, np.zeros(len(p), np.float32), ring=ring)
+
+
+def _sample_scans(every: int) -> list[Scan]:
+    seq = KittiSequence(SAMPLE_ROOT, SAMPLE_SEQUENCE)
+    out = []
+    for i in range(3):
+        p = seq[i].points
+        keep = kitti_laser_ids(p) % every == 0
+        out.append(_scan(p[keep]))
+    return out
+
+
+def test_kitti_laser_ids_find_the_64_lasers_of_the_sample() -> None:
+    p = KittiSequence(SAMPLE_ROOT, SAMPLE_SEQUENCE)[0].points
+    ids = kitti_laser_ids(p)
+    assert ids.max() + 1 == 64
+    # each laser is one elevation band: the lasers' median elevations fall from the first to the last
+    elev = np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
+    med = np.array([np.median(elev[ids == k]) for k in range(64)])
+    assert med[0] > 2.0 and med[-1] < -22.0
+    assert np.sum(np.diff(med) > 0) <= 4  # the HDL-64E stores its two blocks nearly in order
+
+
+@pytest.mark.parametrize("every, beams", [(1, 64), (2, 32), (4, 16)])
+def test_beam_decimated_kitti_gives_its_beam_count(every: int, beams: int) -> None:
+    g = estimate_ring_geometry(_sample_scans(every))
+    assert g.beams == beams
+    assert g.source == "azimuth turns"
+    assert 1800 <= g.cols <= 2200  # the HDL-64E: ~2000 returns a laser and turn at 10 Hz
+    assert g.elevations_deg[0] > 2.0 and g.elevations_deg[-1] < -20.0
+
+
+def test_histogram_rows_and_columns_of_an_ideal_ring() -> None:
+    """A 24-beam ring at -12..+11 deg in 1 deg steps, points shuffled, with 0.25 deg columns, one beam dead:
+    24 beams (the dead one filled), 1440 columns, the elevations to 0.01 deg."""
+    rng = np.random.default_rng(0)
+    elev = np.deg2rad(np.arange(-12.0, 12.0, 1.0))
+    az = np.deg2rad(np.arange(0, 360, 0.25))
+    e, a = np.meshgrid(np.delete(elev, 7), az, indexing="ij")
+    r = rng.uniform(2, 40, e.shape)
+    pts = np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], -1).reshape(-1, 3)
+    g = estimate_ring_geometry([_scan(rng.permutation(pts))])
+    assert g.beams == 24 and g.filled == 1 and g.cols == 1440
+    np.testing.assert_allclose(g.elevations_deg, np.rad2deg(elev)[::-1], atol=0.01)
+    assert g.uniform
+
+
+def test_fill_gaps_inserts_only_regular_gaps() -> None:
+    e = np.array([0.0, 1.0, 2.0, 4.0, 5.0, 6.0])
+    filled, n = fill_gaps(e)
+    assert n == 1 and np.allclose(filled, np.arange(7.0))
+    uneven = np.array([0.0, 1.0, 2.0, 4.0, 7.0, 8.0])  # sides differ: not one missing beam
+    assert fill_gaps(uneven)[1] == 0
+
+
+def test_ring_field_counts_beams_without_returns() -> None:
+    """Ids 1..15 present (beam 0 dead): 16 beams, from the ring field."""
+    rng = np.random.default_rng(1)
+    ids = np.repeat(np.arange(1, 16), 500)
+    e = np.deg2rad(-15.0 + 2.0 * ids)
+    a = rng.uniform(-np.pi, np.pi, len(ids))
+    pts = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1) * 5.0
+    g = estimate_ring_geometry([_scan(pts, ids.astype(np.int32))])
+    assert g.beams == 16 and g.source == "ring field" and g.filled == 1
+
+
+def test_projection_sets_give_a_valid_config() -> None:
+    from caelo_graph.config import load_config
+
+    g = RingGeometry(16, tuple(np.linspace(15, -15, 16)), 1800, "elevation histogram")
+    cfg = load_config(None, g.projection_sets())
+    p = cfg.projection
+    assert (p.beams, p.rows, p.cols, p.crop_rows, p.crop_cols) == (16, 18, 1800, 16, 1792)
+    assert p.fov_up_deg == 15.0 and p.fov_down_deg == -15.0
+
+
+def test_too_few_points_is_one_line() -> None:
+    from caelo_graph.errors import DatasetError
+
+    with pytest.raises(DatasetError, match="too few to infer"):
+        estimate_ring_geometry([_scan(np.ones((10, 3)))])
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("model", sorted(NEBULA_BEAMS))
+def test_real_single_frames_give_their_beam_count(model: str) -> None:
+    if not NEBULA.is_dir():
+        pytest.skip("../shared/data/real_sensors is absent")
+    if model in NOT_RECOVERED:
+        pytest.xfail(NOT_RECOVERED[model])
+    from caelo_graph.io.pointclouds import read_point_cloud
+
+    cols = read_point_cloud(NEBULA / f"{model}.pcd")
+    p = cols.xyzi[:, :3]
+    fin = np.isfinite(p).all(axis=1)
+    ring = None if cols.ring is None else cols.ring[fin]
+    g = estimate_ring_geometry([_scan(p[fin], ring)])
+    assert g.beams == NEBULA_BEAMS[model]
+
+
+@pytest.mark.shared
+def test_luminar_raster_is_refused_in_one_line() -> None:
+    bag = REAL / "luminar_ros1" / "luminar.bag"
+    if not bag.is_file():
+        pytest.skip("../shared/data/real_sensors is absent")
+    from caelo_graph.io.bags import BagSequence
+
+    with pytest.raises(NotARingError, match="not a spinning LiDAR ring") as err:
+        estimate_ring_geometry(iter(BagSequence(bag)), name="luminar")
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.shared
+def test_real_xt32_indoor_is_a_uniform_ring() -> None:
+    """The handheld XT32 (no ring field, ranges cropped to 3-16 m): 1 deg rows, 2000 columns."""
+    folder = REAL / "hilti2023_xt32" / "clouds"
+    if not folder.is_dir():
+        pytest.skip("../shared/data/real_sensors is absent")
+    from caelo_graph.io.folders import FolderSequence
+
+    g = estimate_ring_geometry(iter(FolderSequence(folder)))
+    assert g.uniform and g.cols == 2000
+    assert abs(g.elevations_deg[0] - 15.0) < 0.2
+    steps = -np.diff(g.elevations_deg)
+    assert np.allclose(steps, 1.0, atol=0.05)
