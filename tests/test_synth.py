@@ -167,7 +167,9 @@ def test_written_tree_reads_back_exactly(tmp_path: Path, route: str, frames: int
     res = write_kitti_sequence(seq, tmp_path, "91", info={"route": route, "seed": 1}, on_frame=done.append)
     assert res.frames == frames and done == list(range(frames)) and not res.interrupted
     seq_dir = tmp_path / "sequences" / "91"
-    assert sorted(p.name for p in seq_dir.iterdir()) == [SYNTHETIC_MARKER, "calib.txt", "times.txt", "velodyne"]
+    assert sorted(p.name for p in seq_dir.iterdir()) == [SYNTHETIC_MARKER, "calib.txt", "origin.txt", "times.txt",
+                                                         "velodyne"]
+    np.testing.assert_allclose(np.loadtxt(seq_dir / "origin.txt"), np.eye(4)[:3].ravel(), rtol=0, atol=1e-12)
     assert sorted(p.name for p in (seq_dir / "velodyne").iterdir()) == [f"{i:06d}.bin" for i in range(frames)]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["poses", "sequences"]  # no staging left
     assert sorted(p.name for p in (tmp_path / "sequences").iterdir()) == ["91"]

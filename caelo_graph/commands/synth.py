@@ -40,7 +40,7 @@ class _Stop(StopSignals):
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph import __version__
     from caelo_graph.io.kitti_export import DEFAULT_NAMES, check_target, write_kitti_sequence
-    from caelo_graph.sim.synthetic import SyntheticSequence
+    from caelo_graph.sim.synthetic import from_config
 
     for item in args.set or []:
         key = item.split("=", 1)[0].strip()
@@ -53,9 +53,9 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
                           f"(2.8 h at 10 Hz, about {MAX_FRAMES * 2 // 1000} GB); write several sequences instead")
     name = args.name or DEFAULT_NAMES[syn.route]
     seq_dir, poses_file = check_target(args.out, name, args.overwrite)  # before the work
-    seq = SyntheticSequence(frames=syn.frames, seed=syn.seed, range_noise_m=syn.range_noise_m,
-                            route=syn.route)
+    seq = from_config(syn)
     info = {"route": syn.route, "seed": syn.seed, "range_noise_m": syn.range_noise_m,
+            "start_m": syn.start_m, "direction": syn.direction, "drive_seed": seq.drive_seed,
             "lap_length_m": seq.lap_length_m, "path_length_m": seq.path_length_m,
             "version": __version__, "command": command_line()}
     bars: list[Any] = []

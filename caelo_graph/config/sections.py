@@ -275,12 +275,18 @@ class SyntheticConfig:
     route: the drive's shape (see :mod:`caelo_graph.sim.synthetic`): ``open`` (a street network that
         never comes back), ``loop`` (a closed circuit of >= 300 m, driven round and round) or
         ``reverse`` (out along a street, a turnaround, back on the opposite lane, and so on).
+    start_m: where along the route the drive starts (metres; a ``loop`` or ``reverse`` route).
+    direction: ``forward``, or ``backward`` (the route driven the other way; not ``route: reverse``).
+    drive_seed: the sensor noise's seed; -1: ``seed``. The scene is ``seed``'s either way.
     """
 
     frames: Count = 100
     seed: NonNegativeInt = 0
     range_noise_m: NonNegativeFloat = 0.01
     route: Literal["open", "loop", "reverse"] = "open"
+    start_m: NonNegativeFloat = 0.0
+    direction: Literal["forward", "backward"] = "forward"
+    drive_seed: Annotated[int, Range(-1)] = -1
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,9 @@ synthetic:
   seed: 0
   range_noise_m: 0.01
   route: open
+  start_m: 0.0
+  direction: forward
+  drive_seed: -1
 loops:
   enabled: false
   context_source: eips

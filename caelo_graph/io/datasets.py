@@ -111,12 +111,9 @@ def open_sequence(
     if topic is not None:
         raise ConfigError("--topic needs a bag PATH")
     if seq == SYNTHETIC:
-        from caelo_graph.sim.synthetic import SyntheticSequence
+        from caelo_graph.sim.synthetic import from_config
 
-        syn = SyntheticSequence(
-            frames=cfg.synthetic.frames, seed=cfg.synthetic.seed, range_noise_m=cfg.synthetic.range_noise_m,
-            route=cfg.synthetic.route,
-        )
+        syn = from_config(cfg.synthetic)
         return syn if frames is None else _Sliced(syn, frames)
     root = resolve_root(kitti_root, cfg.data.kitti_root)
     if seq is None:

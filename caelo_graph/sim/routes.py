@@ -212,9 +212,13 @@ def build_path(rng: np.random.Generator, length_m: float) -> Path2D:
 
 
 def speed_profile(
-    rng: np.random.Generator, path: Path2D, frames: int, dt: float
+    rng: np.random.Generator, path: Path2D, frames: int, dt: float, *, start_m: float = 0.0,
+    sign: float = 1.0,
 ) -> np.ndarray:
-    """Arc length (frames,) of every frame: smooth speed in [3, 12] m/s, slower in tight curves."""
+    """Arc length (frames,) of every frame: smooth speed in [3, 12] m/s, slower in tight curves.
+
+    The drive starts at ``start_m`` along ``path`` and runs towards larger arc lengths
+    (``sign = 1``) or smaller ones (``sign = -1``, the route driven the other way)."""
     t1, t2 = rng.uniform(25.0, 45.0), rng.uniform(8.0, 15.0)
     p1, p2 = rng.uniform(0.0, 2 * np.pi, size=2)
     # Lateral acceleration limit (3 m/s^2) before and through the curves, smoothed along the path.
@@ -222,12 +226,13 @@ def speed_profile(
     v_lim = _moving_min(v_lim, int(15.0 / PATH_DS_M), int(30.0 / PATH_DS_M))
     v_lim = _moving_average(v_lim, int(20.0 / PATH_DS_M))
     s = np.zeros(frames)
+    s[0] = start_m
     for k in range(1, frames):
         t = (k - 1) * dt
         wave = 0.6 * np.sin(2 * np.pi * t / t1 + p1) + 0.4 * np.sin(2 * np.pi * t / t2 + p2)
         v = 8.0 + 4.0 * wave
         v = min(v, float(np.interp(s[k - 1], path.s, v_lim)))
-        s[k] = s[k - 1] + float(np.clip(v, 3.0, 12.0)) * dt
+        s[k] = s[k - 1] + sign * float(np.clip(v, 3.0, 12.0)) * dt
     return s
 
 

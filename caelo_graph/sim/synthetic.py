@@ -17,21 +17,34 @@ Noise: range ``N(0, range_noise_m)`` along the ray, returns kept in [2, 80] m; r
 value per surface (kind plus a per-object offset) plus ``N(0, reflectance_noise)``, float32 in
 [0, 1]; a smooth pitch and roll of ``tilt_deg`` amplitude. Each scan is taken at
 ``gt_poses[i]`` (no motion distortion).
+
+Drives that come back: ``start_m`` (where along the route frame 0 is), ``direction``
+(``backward`` drives the route the other way) and ``drive_seed`` (the sensor noise) change the
+drive, not the scene, which ``seed`` and ``route`` set (a ``loop`` or ``reverse`` route: its lap
+does not depend on ``frames``). ``origin_pose`` is frame 0 in the scene's frame: the lidar pose of
+the default drive's frame 0 (``start_m = 0``, forward), so two drives of one scene compare as
+``origin_a^-1 @ origin_b @ gt_b``.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Iterator
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from caelo_graph.errors import ConfigError
 from caelo_graph.se3 import inverse, matrix_from_euler_xyz
 from caelo_graph.sim.raycast import FRAME_RATE_HZ, MAX_RANGE_M, MIN_RANGE_M, SENSOR_HEIGHT_M, RayCaster
-from caelo_graph.sim.routes import LEAD_IN_M, ROUTES, Route, speed_profile, build_path, build_route
+from caelo_graph.sim.routes import (
+    LEAD_IN_M, ROUTES, Route, RoutePlan, build_path, build_route, speed_profile,
+)
 from caelo_graph.sim.scene import build_route_scene, build_scene
 from caelo_graph.types import Scan
+
+if TYPE_CHECKING:
+    from caelo_graph.config import SyntheticConfig
 
 logger = logging.getLogger(__name__)
 
@@ -44,6 +57,9 @@ class SyntheticSequence:
     tilt_deg: amplitude of the smooth pitch and roll (degrees; both are 0 at frame 0).
     reflectance_noise: standard deviation of the per-point reflectance noise.
     route: ``open`` (default), ``loop`` or ``reverse`` (:mod:`caelo_graph.sim.routes`).
+    start_m: arc length (metres) along the route of frame 0 (a ``loop`` or ``reverse`` route).
+    direction: ``forward`` or ``backward`` (the route driven the other way, heading turned by pi).
+    drive_seed: the sensor noise's seed (default ``seed``); the scene stays ``seed``'s.
 
     The trajectory and scene are built at construction, in time linear in ``frames``; scans are
     ray cast on access, frame ``i`` with noise from ``np.random.default_rng([seed, i])``, so
@@ -61,6 +77,9 @@ class SyntheticSequence:
         tilt_deg: float = 0.5,
         reflectance_noise: float = 0.02,
         route: Route = "open",
+        start_m: float = 0.0,
+        direction: Literal["forward", "backward"] = "forward",
+        drive_seed: int | None = None,
     ) -> None:
         if route not in ROUTES:
             raise ConfigError(f"synthetic.route: {route!r} is not one of {', '.join(ROUTES)}")
@@ -72,23 +91,32 @@ class SyntheticSequence:
             raise ConfigError(f"synthetic.range_noise_m must be >= 0, got {range_noise_m!r}")
         if not np.isfinite(tilt_deg) or abs(tilt_deg) > 10:
             raise ConfigError(f"synthetic tilt_deg must be within [-10, 10], got {tilt_deg!r}")
+        _check_drive(route, start_m, direction, drive_seed)
         self.frames = int(frames)
         self.seed = int(seed)
+        self.drive_seed = self.seed if drive_seed is None else int(drive_seed)
+        self.start_m = float(start_m)
+        self.direction = direction
         self.range_noise_m = float(range_noise_m)
         self.reflectance_noise = float(reflectance_noise)
         self.route: Route = route
         dt = 1.0 / FRAME_RATE_HZ
         rng = np.random.default_rng([self.seed, 0x5CE2E])
         plan = None
+        reach = self.frames * dt * 12.0 + 10.0
+        s0 = 0.0
         if route == "open":
-            self.path = build_path(rng, length_m=self.frames * dt * 12.0 + 10.0)
+            self.path = build_path(rng, length_m=reach)
         else:
-            plan = build_route(route, rng, length_m=self.frames * dt * 12.0 + 10.0)
+            plan, s0 = _drive_plan(route, rng, reach, self.start_m, direction)
             self.path = plan.path
         #: Length of one lap (metres) of a closed route; None for the open one.
         self.lap_length_m: float | None = None if plan is None else plan.lap_m
-        self._s = speed_profile(rng, self.path, self.frames, dt)
+        sign = -1.0 if direction == "backward" else 1.0
+        self._s = speed_profile(rng, self.path, self.frames, dt, start_m=s0, sign=sign)
         xy, yaw = self.path.at(self._s)
+        if direction == "backward":
+            yaw = yaw + np.pi
         t = np.arange(self.frames) * dt
         w = rng.uniform(0.3, 1.2, size=4)  # rad/s; zero phase so frame 0 is level
         tilt = np.deg2rad(tilt_deg)
@@ -100,6 +128,9 @@ class SyntheticSequence:
         T[:, :2, 3] = xy
         T[:, 2, 3] = SENSOR_HEIGHT_M
         self._T_map_lidar = T
+        level = np.eye(4)
+        level[2, 3] = SENSOR_HEIGHT_M  # the default drive's frame 0: s = 0, heading +x, level
+        self._origin = inverse(level) @ T[0]
         self._T_world_map = inverse(T[0])
         self._gt = self._T_world_map @ T
         if plan is None:
@@ -130,6 +161,12 @@ class SyntheticSequence:
         return self._T_world_map.copy()
 
     @property
+    def origin_pose(self) -> np.ndarray:
+        """(4, 4) float64: frame 0's lidar pose in the scene's frame (the lidar frame of frame 0
+        of the drive with ``start_m = 0``, ``forward``); the identity for that drive."""
+        return self._origin.copy()
+
+    @property
     def stamps(self) -> np.ndarray:
         """(N,) float64 seconds, ``i / 10``."""
         return np.arange(self.frames) / FRAME_RATE_HZ
@@ -157,7 +194,7 @@ class SyntheticSequence:
     def scan_with_labels(self, i: int) -> tuple[Scan, np.ndarray]:
         """Scan ``i`` and the (N,) int64 surface kind of every point (index into ``KINDS``)."""
         i = self._index(i)
-        rng = np.random.default_rng([self.seed, i])
+        rng = np.random.default_rng([self.drive_seed, i])
         t, sid = self._caster.cast(self._T_map_lidar[i])
         noise = rng.standard_normal(t.shape) * self.range_noise_m
         r = t + noise
@@ -174,3 +211,48 @@ class SyntheticSequence:
     def __getitem__(self, i: int) -> Scan:
         """Scan ``i``: points (N, 3) float64, lidar frame at ``gt_poses[i]``; intensity (N,) f32."""
         return self.scan_with_labels(i)[0]
+
+
+def from_config(syn: "SyntheticConfig") -> SyntheticSequence:
+    """The drive that a ``synthetic`` config section describes (``drive_seed = -1``: ``seed``)."""
+    return SyntheticSequence(
+        frames=syn.frames, seed=syn.seed, range_noise_m=syn.range_noise_m, route=syn.route,
+        start_m=syn.start_m, direction=syn.direction,
+        drive_seed=None if syn.drive_seed < 0 else syn.drive_seed,
+    )
+
+
+def _check_drive(route: Route, start_m: float, direction: str, drive_seed: int | None) -> None:
+    """One-line :class:`ConfigError` for a drive the scene cannot take."""
+    if direction not in ("forward", "backward"):
+        raise ConfigError(f"synthetic.direction: {direction!r} is not one of forward, backward")
+    if not np.isfinite(start_m) or start_m < 0:
+        raise ConfigError(f"synthetic.start_m must be >= 0, got {start_m!r}")
+    if drive_seed is not None and (isinstance(drive_seed, bool) or not isinstance(drive_seed, (int, np.integer))
+                                   or drive_seed < 0):
+        raise ConfigError(f"synthetic.drive_seed must be a non-negative integer, got {drive_seed!r}")
+    if route == "open" and (start_m != 0 or direction != "forward"):
+        raise ConfigError("synthetic.start_m and synthetic.direction need a route that comes back "
+                          "(route: loop or reverse); the open road is laid as long as one drive needs")
+
+
+def _drive_plan(route: Route, rng: np.random.Generator, reach: float, start_m: float, direction: str
+                ) -> tuple[RoutePlan, float]:
+    """The plan of a ``loop`` or ``reverse`` route and frame 0's arc length on its path.
+
+    The plan's draws from ``rng`` do not depend on its length, so the plan is built once to learn
+    the lap, then again from the same generator state as long as the drive needs (the path covers
+    one lap behind s = 0): a backward drive starts whole laps further on, at the same place."""
+    state = rng.bit_generator.state
+    plan = build_route(route, rng, length_m=reach)
+    if start_m == 0 and direction == "forward":
+        return plan, 0.0
+    lap = float(plan.lap_m)
+    s0 = start_m % lap
+    if direction == "backward":
+        s0 += lap * np.ceil(reach / lap)
+    after = rng.bit_generator.state
+    rng.bit_generator.state = state
+    plan = build_route(route, rng, length_m=s0 + reach)
+    assert rng.bit_generator.state == after
+    return plan, s0
