@@ -24,6 +24,8 @@ class Scan:
     ring: (N,) int32 beam id of each point from the sensor driver (a PointCloud2, PCD or PLY
         ``ring`` field), or None where the data has none; an id, not a ring row
         (:func:`caelo_graph.frontend.projection.pixel_of` maps ids to rows by elevation).
+    time: (N,) float32 seconds of each point from the scan's first one (a time field of the file
+        or message, :mod:`caelo_graph.frontend.deskew`), or None where the data has none.
     """
 
     index: int
@@ -32,6 +34,7 @@ class Scan:
     intensity: np.ndarray
     flags: tuple[str, ...] = ()
     ring: np.ndarray | None = None
+    time: np.ndarray | None = None
 
     @property
     def is_empty(self) -> bool:

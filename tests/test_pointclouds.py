@@ -335,3 +335,34 @@ def test_lying_headers_are_refused_without_allocating_them(tmp_path: Path, cloud
         for reader in ("fast", "open3d"):
             assert out[f"{path} {reader}"].startswith(f"DatasetError: {path}: header claims {n} points"), out
     assert out["grown_kb"] < 300_000, out
+
+
+@pytest.mark.parametrize("name,kind,scale", [("t", "F", 1.0), ("time", "F", 1e6), ("t", "U", 1e9),
+                                             ("offset_time", "U", 1e9), ("timestamp", "F", 1.0)])
+def test_pcd_and_ply_time_fields_become_seconds_from_the_start(tmp_path: Path, name: str, kind: str,
+                                                               scale: float) -> None:
+    """A time field of any name and unit reads as float32 seconds (0 .. 0.1 s), on both readers;
+    an absolute float stamp (``timestamp``: epoch seconds, float64) from the earliest point."""
+    n = 50
+    t = np.linspace(0.0, 0.1, n)
+    size = 8 if name == "timestamp" else 4
+    tdt = {"F": f"<f{size}", "U": "<u4"}[kind]
+    rec = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), (name, tdt)])
+    pts = np.zeros(n, rec)
+    pts["x"] = np.arange(n)
+    pts[name] = (1.7e9 + t) if name == "timestamp" else np.round(t * scale) if kind == "U" else t * scale
+    header = (f"FIELDS x y z intensity {name}\nSIZE 4 4 4 4 {size}\nTYPE F F F F {kind}\nCOUNT 1 1 1 1 1\n"
+              f"WIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA binary\n")
+    path = tmp_path / "timed.pcd"
+    path.write_bytes(pcd_bytes(header, pts.tobytes()))
+    cols = read_point_cloud(path)
+    assert cols.time is not None and cols.time.dtype == np.float32
+    np.testing.assert_allclose(cols.time, t, atol=1e-6)
+    ply_type = {"<f4": "float", "<f8": "double", "<u4": "uint"}[tdt]
+    props = [("float", "x"), ("float", "y"), ("float", "z"), ("float", "intensity"), (ply_type, name)]
+    ply = tmp_path / "timed.ply"
+    ply.write_bytes(ply_bytes("binary_little_endian", props, n, pts.tobytes()))
+    np.testing.assert_allclose(read_point_cloud(ply).time, t, atol=1e-6)
+    no_time = tmp_path / "plain.pcd"
+    no_time.write_bytes(pcd_bytes(header.replace(f" {name}\n", " ring\n"), pts.tobytes()))
+    assert read_point_cloud(no_time).time is None

@@ -10,8 +10,8 @@ Decoding (:func:`decode_pointcloud2`) honours every field's ``offset``, ``dataty
 organised clouds) and drops the points whose x, y or z is not finite (NaN padding of organised
 or ``is_dense=false`` clouds). It reads x, y, z and, where present, intensity (``intensity``,
 ``reflectance``, ``reflectivity``, ``i``), ring (``ring``, ``channel``, ``line``) and per-point
-time (``time``, ``t``, ``timestamp``, ``time_offset``, ``offset_time``; float fields are seconds,
-integer fields nanoseconds).
+time (:data:`caelo_graph.frontend.deskew.TIME_FIELDS`, or ``time_sec`` + ``time_nsec``; the unit
+told by the span, :func:`~caelo_graph.frontend.deskew.seconds_from_start`) into ``Scan.time``.
 
 Stamps are the message headers' ``stamp`` (seconds); a zero header stamp falls back to the bag's
 receive time. Scans are read lazily: iterating streams the bag once in log-time order;
@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from caelo_graph.errors import ConfigError, DatasetError
+from caelo_graph.frontend.deskew import time_from_fields
 from caelo_graph.io.kitti import correct_vertical_angle, format_frames, natural_key
 from caelo_graph.types import Scan
 
@@ -44,7 +45,6 @@ POINTCLOUD2 = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
 _DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 _INTENSITY = ("intensity", "reflectance", "reflectivity", "i")
 _RING = ("ring", "channel", "line")
-_TIME = ("time", "t", "timestamp", "time_offset", "offset_time")
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class DecodedCloud:
     intensity: (N,) float32; float fields as recorded, integer fields scaled to [0, 1] by their
         type's maximum; zeros when the cloud has no intensity field.
     ring: (N,) int32 beam index, or None.
-    time: (N,) float64 seconds (integer fields read as nanoseconds), or None.
+    time: (N,) float32 seconds from the cloud's first point, or None without a time field.
     """
 
     xyz: np.ndarray
@@ -178,10 +178,7 @@ def decode_pointcloud2(msg: Any) -> DecodedCloud:
         intensity = inten.astype(np.float32)
     ring_col = column(_first(names, _RING))
     ring = None if ring_col is None else ring_col.astype(np.int32)
-    time_col = column(_first(names, _TIME))
-    time = None
-    if time_col is not None:
-        time = time_col.astype(np.float64) * (1e-9 if time_col.dtype.kind in "iu" else 1.0)
+    time = time_from_fields(column, names)
     return DecodedCloud(xyz, intensity, ring, time)
 
 
@@ -342,7 +339,8 @@ class BagSequence:
             log.warning("%s: message %d of %s: empty scan (0 points)", self.path, int(self.positions[i]), self.topic)
             flags = ("empty",)
         points = correct_vertical_angle(cloud.xyz, self.vertical_correction_deg)
-        return Scan(index=i, stamp=stamp, points=points, intensity=cloud.intensity, flags=flags, ring=cloud.ring)
+        return Scan(index=i, stamp=stamp, points=points, intensity=cloud.intensity, flags=flags, ring=cloud.ring,
+                    time=cloud.time)
 
     def __iter__(self) -> Iterator[Scan]:
         if len(self.positions) > 1 and np.any(np.diff(self.positions) <= 0):

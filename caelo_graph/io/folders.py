@@ -7,9 +7,10 @@ Formats, by extension:
   common variants (binary, ascii, PCD binary_compressed), Open3D's tensor readers
   (``open3d.t.io.read_point_cloud``) for the rest; the ``intensity`` (or ``reflectance``,
   ``reflectivity``, ``scalar_intensity``, ``i``) field is kept as recorded where present, else
-  zeros; a ``ring`` (``channel``, ``line``) field fills ``Scan.ring``;
+  zeros; a ``ring`` (``channel``, ``line``) field fills ``Scan.ring``, a time field
+  (:func:`caelo_graph.frontend.deskew.time_from_fields`) ``Scan.time``;
 - ``.npy``: an (N, 3) or (N, >= 4) array (column 3: intensity), or a structured array with fields
-  x, y, z (and intensity, ring).
+  x, y, z (and intensity, ring, time).
 
 A folder holds one of these kinds (a mix is a one-line :class:`DatasetError` naming the counts).
 Scans load lazily, one at a time, in :func:`caelo_graph.io.kitti.natural_key` order of the file
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from caelo_graph.errors import DatasetError
+from caelo_graph.frontend.deskew import time_from_fields
 from caelo_graph.io.kitti import natural_key, read_velodyne, scan_from_file, select_positions
 from caelo_graph.io.pointclouds import INTENSITY_FIELDS, RING_FIELDS, read_point_cloud
 from caelo_graph.types import Scan
@@ -71,7 +73,10 @@ def _npy_array(path: Path) -> np.ndarray:
     return arr
 
 
-def _npy_scan(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+Columns = tuple[np.ndarray, np.ndarray | None, np.ndarray | None]  # xyzi, ring, time
+
+
+def _npy_scan(path: Path) -> Columns:
     arr = _npy_array(path)
     if arr.dtype.names:
         if not {"x", "y", "z"} <= set(arr.dtype.names):
@@ -83,12 +88,28 @@ def _npy_scan(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         if name is not None:
             out[:, 3] = arr[name].reshape(-1)
         ring = next((n for n in RING_FIELDS if n in arr.dtype.names), None)
-        return out, None if ring is None else arr[ring].reshape(-1).astype(np.int32)
+        time = time_from_fields(lambda c: arr[c].reshape(-1), arr.dtype.names)
+        return out, None if ring is None else arr[ring].reshape(-1).astype(np.int32), time
     if arr.ndim != 2 or arr.shape[1] < 3 or arr.dtype.kind not in "fiu":
         raise DatasetError(f"{path}: expected an (N, 3) or (N, 4) numeric array, got {arr.dtype} {arr.shape}")
     out = np.zeros((len(arr), 4), np.float64)
     out[:, : min(arr.shape[1], 4)] = arr[:, :4]
-    return out, None
+    return out, None, None
+
+
+def read_scan_fields(path: str | os.PathLike) -> Columns:
+    """One scan file -> ``(xyzi, ring, time)``: :func:`read_scan_columns` and the (N,) float32
+    seconds of each row from the earliest (None without a time field; ``.bin`` has none)."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".bin":
+        return read_velodyne(path), None, None
+    if ext == ".npy":
+        return _npy_scan(path)
+    if ext in (".pcd", ".ply"):
+        cols = read_point_cloud(path)
+        return cols.xyzi, cols.ring, cols.time
+    raise DatasetError(f"{path}: unknown scan format '{ext}' (expected {', '.join(SCAN_EXTENSIONS)})")
 
 
 def read_scan_columns(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
@@ -98,16 +119,7 @@ def read_scan_columns(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray |
 
     Raises :class:`DatasetError` for a file that cannot be read.
     """
-    path = Path(path)
-    ext = path.suffix.lower()
-    if ext == ".bin":
-        return read_velodyne(path), None
-    if ext == ".npy":
-        return _npy_scan(path)
-    if ext in (".pcd", ".ply"):
-        cols = read_point_cloud(path)
-        return cols.xyzi, cols.ring
-    raise DatasetError(f"{path}: unknown scan format '{ext}' (expected {', '.join(SCAN_EXTENSIONS)})")
+    return read_scan_fields(path)[:2]
 
 
 def read_scan_file(path: str | os.PathLike) -> np.ndarray:
@@ -119,20 +131,23 @@ def read_scan_file(path: str | os.PathLike) -> np.ndarray:
 
 def read_scan(path: Path, index: int, stamp: float, vertical_correction_deg: float) -> Scan:
     """One scan file as a :class:`Scan` (:func:`caelo_graph.io.kitti.scan_from_file`'s rules:
-    unreadable and empty flags, non-finite points dropped), ``ring`` filled where the file has one."""
-    read: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+    unreadable and empty flags, non-finite points dropped), ``ring`` and ``time`` filled where the
+    file has them."""
+    read: dict[str, Columns] = {}
 
     def columns(p: Path) -> np.ndarray:
-        read["data"] = read_scan_columns(p)
+        read["data"] = read_scan_fields(p)
         return read["data"][0]
 
     scan = scan_from_file(path, columns, index, stamp, vertical_correction_deg)
-    data, ring = read.get("data", (None, None))
-    if ring is None or data is None or "unreadable" in scan.flags:
+    data, ring, time = read.get("data", (None, None, None))
+    if (ring is None and time is None) or data is None or "unreadable" in scan.flags:
         return scan
-    if len(ring) != len(scan.points):  # scan_from_file dropped the non-finite points
-        ring = ring[np.all(np.isfinite(data[:, :3]), axis=1)]
-    return dataclasses.replace(scan, ring=ring)
+    if len(data) != len(scan.points):  # scan_from_file dropped the non-finite points
+        finite = np.all(np.isfinite(data[:, :3]), axis=1)
+        ring = None if ring is None else ring[finite]
+        time = None if time is None else time[finite]
+    return dataclasses.replace(scan, ring=ring, time=time)
 
 
 class FolderSequence:

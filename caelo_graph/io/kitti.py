@@ -21,6 +21,11 @@ Ground truth is converted between the camera and the LiDAR frame here and only h
 The bundled sample stores scans as ``NNNNNN.xz`` (millimetre-quantised, lzma-packed; see
 :func:`pack_scan`); the reader takes either form.
 
+Scans may also be ``NNNNNN.pcd`` (``caelo-graph synth --format pcd``: fields ``x y z intensity
+t``), read by :func:`caelo_graph.io.folders.read_scan` with their per-point time (``Scan.time``).
+``motion_compensated`` says whether the scans are already deskewed: KITTI's odometry scans are
+(its readme), a ``.pcd`` tree or a synthetic one written with a sweep (``sweep_s`` > 0) is not.
+
 Vertical correction: KITTI's scans need a 0.22 deg fix (:func:`correct_vertical_angle`), which
 :class:`KittiSequence` applies by default. A sequence folder holding :data:`SYNTHETIC_MARKER`
 was written by ``caelo-graph synth`` (:mod:`caelo_graph.io.kitti_export`): simulated scans that
@@ -348,9 +353,12 @@ class KittiSequence:
         if not velo.is_dir():
             raise DatasetError(f"{velo}: velodyne folder not found")
         found = [p for p in velo.iterdir() if p.suffix in (".bin", ".xz")]
+        found = found or [p for p in velo.iterdir() if p.suffix == ".pcd"]
         all_scans = sorted(found, key=lambda p: natural_key(p.name))
         if not all_scans:
-            raise DatasetError(f"{velo}: no .bin scans")
+            raise DatasetError(f"{velo}: no .bin or .pcd scans")
+        swept = float((self.synthetic_info or {}).get("sweep_s", 0.0) or 0.0) > 0
+        self.motion_compensated = all_scans[0].suffix != ".pcd" and not swept
         if all_scans != sorted(found, key=lambda p: p.name):
             shown = ", ".join(p.name for p in all_scans[:3])
             log.warning(
@@ -396,6 +404,10 @@ class KittiSequence:
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         i = i % len(self)
+        if self._scans[i].suffix == ".pcd":
+            from caelo_graph.io.folders import read_scan
+
+            return read_scan(self._scans[i], i, float(self._stamps[i]), self.vertical_correction_deg)
         return scan_from_file(self._scans[i], read_velodyne, i, float(self._stamps[i]), self.vertical_correction_deg)
 
     def to_camera(self, poses_lidar: np.ndarray) -> np.ndarray:

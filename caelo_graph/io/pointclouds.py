@@ -27,7 +27,9 @@ Columns, in either path:
 - intensity: the first of :data:`INTENSITY_FIELDS` present, first element, **as recorded** (an
   integer field is not rescaled: a ``uint8`` 255 reads 255.0); 0 where there is none;
 - ring: the first of :data:`RING_FIELDS` present, as int32 (the driver's beam id, not a ring
-  row: :func:`caelo_graph.frontend.projection.pixel_of` maps it), or None.
+  row: :func:`caelo_graph.frontend.projection.pixel_of` maps it), or None;
+- time: a per-point time field (:func:`caelo_graph.frontend.deskew.time_from_fields`) as float32
+  seconds from the earliest point, or None.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from caelo_graph.errors import DatasetError
+from caelo_graph.frontend.deskew import SPLIT_TIME_FIELDS, TIME_FIELDS, time_from_fields
 
 log = logging.getLogger(__name__)
 
@@ -71,12 +74,14 @@ class PointColumns:
     ring: (N,) int32 beam id per point, or None without a ring field.
     has_intensity: whether the file has an intensity field.
     reader: ``"numpy"`` (the fast path) or ``"open3d"`` (the fallback).
+    time: (N,) float32 seconds from the earliest point, or None without a time field.
     """
 
     xyzi: np.ndarray
     ring: np.ndarray | None
     has_intensity: bool
     reader: str
+    time: np.ndarray | None = None
 
 
 class _Unsupported(Exception):
@@ -109,7 +114,7 @@ def _columns(get: Callable[[str], np.ndarray], names: Any, n: int, reader: str) 
     ring_name = _first(names, RING_FIELDS)
     with np.errstate(invalid="ignore"):  # a NaN ring (of a NaN padding point) casts to anything
         ring = None if ring_name is None else first_col(ring_name).astype(np.int32)
-    return PointColumns(out, ring, inten is not None, reader)
+    return PointColumns(out, ring, inten is not None, reader, time_from_fields(first_col, names))
 
 
 def _nonempty_bytes(path: str | os.PathLike, blob: bytes | None) -> bytes:
@@ -473,8 +478,8 @@ def read_open3d(path: str | os.PathLike) -> PointColumns:
     n = len(xyz)
     have = set(cloud.point)
     parts = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
-    for name in (_first(have, INTENSITY_FIELDS), _first(have, RING_FIELDS)):
-        if name is not None:
+    for name in (_first(have, INTENSITY_FIELDS), _first(have, RING_FIELDS), *TIME_FIELDS, *SPLIT_TIME_FIELDS):
+        if name is not None and name in have:
             parts[name] = cloud.point[name].numpy()
     return _columns(lambda c: parts[c], parts, n, "open3d")
 

@@ -1,0 +1,194 @@
+"""Per-point time and motion compensation ("deskewing") of spinning-LiDAR scans.
+
+A spinning LiDAR takes a turn (~0.1 s) to sweep a scan while the vehicle moves; each point is
+measured from the pose the sensor had at that point's time. :func:`deskew_points` moves every
+point into the sensor frame at one reference time with a constant-velocity motion, as KISS-ICP's
+``DeSkewScan`` does: with ``xi = Log(T_{j-1,j})`` the motion over one scan period ``dt`` and
+``s_i = (t_i - t_ref) / dt``, the point becomes ``Exp(s_i xi) p_i`` (Barfoot, *State Estimation
+for Robotics*, eq. 7.85-7.86 for the closed form of ``Exp``). The reference time is the middle of
+the scan's time span (:data:`REFERENCE`): a deskewed scan's pose is the sensor pose at mid-scan.
+
+Per-point time (``Scan.time``, float32 seconds from the scan's first point) comes from:
+
+- a time field of the file or message (:data:`TIME_FIELDS`, or ``time_sec`` + ``time_nsec``);
+  :func:`seconds_from_start` tells seconds, milliseconds, microseconds and nanoseconds apart by
+  the span of the values (a scan lasts well under 2 s);
+- else, for a spinning ring stored in firing order, the azimuth (:func:`azimuth_time`): the
+  direction of the turn and its start are taken from the order of the points;
+- else none (``"none"``: the scan is left as it is).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Literal
+
+import numpy as np
+
+from caelo_graph import se3
+
+#: Per-point time field names, in order of preference (drivers' spellings: Ouster ``t``, Velodyne
+#: ``time``, Hesai ``timestamp``, Nebula ``time_stamp``, Livox ``offset_time``).
+TIME_FIELDS = ("t", "time", "time_stamp", "timestamp", "offset_time", "time_offset", "timeOffset")
+#: Split seconds / nanoseconds fields (Luminar).
+SPLIT_TIME_FIELDS = ("time_sec", "time_nsec")
+#: The time a deskewed scan (and its pose) refers to.
+REFERENCE = "mid-scan"
+#: Sweep period (s) assumed for azimuth time: a 10 Hz spinning LiDAR.
+DEFAULT_PERIOD_S = 0.1
+
+TimeSource = Literal["field", "azimuth", "none"]
+
+
+def seconds_from_start(values: np.ndarray) -> np.ndarray:
+    """(N,) times of any unit -> (N,) float32 seconds from the scan's start.
+
+    Values already relative to the scan (the smallest in [0, span]: a driver's offsets, some of
+    whose first points may have been dropped) keep their origin; absolute stamps (an epoch time,
+    far beyond the span) are taken from the earliest. Integer fields are nanoseconds (Ouster ``t``,
+    Livox ``offset_time``, Nebula ``time_stamp``), subtracted in int64 so that absolute stamps lose
+    nothing; for float fields the unit is told by the span: < 2 -> s, < 2e3 -> ms, < 2e6 -> us, else
+    ns (a 0.1 s sweep spans 0.1, 100, 1e5 or 1e8). Non-finite values read 0."""
+    v = np.asarray(values)
+    if len(v) == 0:
+        return np.zeros(0, np.float32)
+    if v.dtype.kind in "iu":
+        lo, hi = int(v.min()), int(v.max())
+        origin = lo if lo < 0 or lo > hi - lo else 0
+        rel = (v.astype(np.int64) - origin).astype(np.float64)
+    else:
+        v = np.where(np.isfinite(v), v.astype(np.float64), np.nan)
+        lo, hi = (float(np.nanmin(v)), float(np.nanmax(v))) if np.isfinite(v).any() else (0.0, 0.0)
+        rel = np.nan_to_num(v - (lo if lo < 0 or lo > hi - lo else 0.0), nan=0.0)
+    span = float(rel.max() - rel.min())
+    scale = 1e-9 if v.dtype.kind in "iu" else 1.0 if span < 2.0 else 1e-3 if span < 2e3 else 1e-6 if span < 2e6 else 1e-9
+    return (rel * scale).astype(np.float32)
+
+
+def split_seconds(sec: np.ndarray, nsec: np.ndarray) -> np.ndarray:
+    """``time_sec`` + ``time_nsec`` fields -> (N,) float32 seconds from the earliest."""
+    total = sec.astype(np.int64) * 1_000_000_000 + nsec.astype(np.int64)
+    return ((total - total.min()) * 1e-9).astype(np.float32) if len(total) else np.zeros(0, np.float32)
+
+
+def time_from_fields(get, names) -> np.ndarray | None:  # noqa: ANN001 - a column getter, a name set
+    """Per-point seconds from a record's fields: ``get(name)`` is field ``name``'s (N,) values,
+    ``names`` the field names. The first of :data:`TIME_FIELDS`, else ``time_sec`` + ``time_nsec``,
+    else None."""
+    name = next((n for n in TIME_FIELDS if n in names), None)
+    if name is not None:
+        return seconds_from_start(get(name))
+    if all(n in names for n in SPLIT_TIME_FIELDS):
+        return split_seconds(get(SPLIT_TIME_FIELDS[0]), get(SPLIT_TIME_FIELDS[1]))
+    return None
+
+
+def azimuth_time(points: np.ndarray, period_s: float = DEFAULT_PERIOD_S) -> np.ndarray | None:
+    """(N,) float32 seconds from the azimuth of a spinning ring stored in firing order, or None.
+
+    Consecutive points of a ring stored in firing order (beam by beam, or column by column) lie
+    close in azimuth: the mean wrapped step must be under 3 deg, else (shuffled, sorted, or not a
+    ring) None. The direction of the turn is the sign of the summed wrapped steps (which must
+    cover at least half a turn), its start the first point's azimuth; a point's time is its angle
+    turned from the start, ``period_s`` a full turn."""
+    if len(points) < 16:
+        return None
+    az = np.arctan2(points[:, 1], points[:, 0])
+    step = np.angle(np.exp(1j * np.diff(az)))  # wrapped to (-pi, pi]
+    if float(np.mean(np.abs(step))) > np.deg2rad(3.0):
+        return None
+    total = float(step.sum())
+    if abs(total) < np.pi:
+        return None
+    turned = np.mod((az - az[0]) * np.sign(total), 2 * np.pi)
+    return (turned * (period_s / (2 * np.pi))).astype(np.float32)
+
+
+def scan_time(points: np.ndarray, time: np.ndarray | None,
+              period_s: float = DEFAULT_PERIOD_S) -> tuple[np.ndarray | None, TimeSource]:
+    """The per-point time to deskew a scan with, and where it came from.
+
+    The scan's time field (``"field"``) where it spans at least a fifth of ``period_s``; a field
+    spanning less while the points cover a whole turn holds offsets within each packet (Nebula's
+    ``time_stamp`` of a VLP-16: 1.3 ms, restarting every ~100 points), and then, as without a
+    field, the azimuth (``"azimuth"``, :func:`azimuth_time`); else ``(None, "none")``."""
+    if time is not None and len(time) and float(time.max() - time.min()) >= 0.2 * period_s:
+        return time, "field"
+    az = azimuth_time(points, period_s)
+    if az is not None:
+        return az, "azimuth"
+    if time is not None and len(time) and float(time.max() - time.min()) > 0:
+        return time, "field"
+    return None, "none"
+
+
+def reference_time(time: np.ndarray) -> float:
+    """The reference time (s from the scan start) of :data:`REFERENCE`: the middle of the span."""
+    return 0.5 * (float(time.min()) + float(time.max())) if len(time) else 0.0
+
+
+def _deskew_loop(points: np.ndarray, s: np.ndarray, k: np.ndarray, v: np.ndarray, theta: float,
+                 out: np.ndarray) -> None:
+    """:func:`deskew_points`' closed form, point by point, for ``|s theta| < 0.2`` (compiled by
+    numba where it runs)."""
+    kv0, kv1, kv2 = k[1] * v[2] - k[2] * v[1], k[2] * v[0] - k[0] * v[2], k[0] * v[1] - k[1] * v[0]
+    kkv0, kkv1, kkv2 = k[1] * kv2 - k[2] * kv1, k[2] * kv0 - k[0] * kv2, k[0] * kv1 - k[1] * kv0
+    inv = 1.0 / theta if theta > 1e-12 else 0.0
+    for i in range(points.shape[0]):
+        a = s[i] * theta
+        a2 = a * a
+        # |a| < 0.2 rad (the caller's check): Taylor series, relative error < a^8 / 9! < 7e-12
+        sa = a * (1.0 - a2 * (1.0 / 6.0) * (1.0 - a2 * (1.0 / 20.0) * (1.0 - a2 * (1.0 / 42.0))))
+        c1 = a2 * 0.5 * (1.0 - a2 * (1.0 / 12.0) * (1.0 - a2 * (1.0 / 30.0) * (1.0 - a2 * (1.0 / 56.0))))
+        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+        kp0, kp1, kp2 = k[1] * p2 - k[2] * p1, k[2] * p0 - k[0] * p2, k[0] * p1 - k[1] * p0
+        kkp0, kkp1, kkp2 = k[1] * kp2 - k[2] * kp1, k[2] * kp0 - k[0] * kp2, k[0] * kp1 - k[1] * kp0
+        ct, st = c1 * inv, (a - sa) * inv
+        out[i, 0] = p0 + sa * kp0 + c1 * kkp0 + s[i] * v[0] + ct * kv0 + st * kkv0
+        out[i, 1] = p1 + sa * kp1 + c1 * kkp1 + s[i] * v[1] + ct * kv1 + st * kkv1
+        out[i, 2] = p2 + sa * kp2 + c1 * kkp2 + s[i] * v[2] + ct * kv2 + st * kkv2
+
+
+@functools.cache
+def _compiled() -> Callable[..., None]:
+    """:func:`_deskew_loop` compiled by numba (``CAELO_GRAPH_NUMBA`` honoured), else the Python
+    loop vectorised by :func:`_deskew_numpy`."""
+    from caelo_graph.kernels import enabled, kernel
+
+    return kernel(_deskew_loop) if enabled() else _deskew_numpy
+
+
+def _deskew_numpy(points: np.ndarray, s: np.ndarray, k: np.ndarray, v: np.ndarray, theta: float,
+                  out: np.ndarray) -> None:
+    """:func:`_deskew_loop` in numpy (~90 ms for 120k points instead of ~1)."""
+    a = s * theta
+    sa, c1 = np.sin(a), 1.0 - np.cos(a)
+    kp = np.cross(k, points)
+    kv = np.cross(k, v)
+    ct, st = (c1 / theta, (a - sa) / theta) if theta > 1e-12 else (0.0 * s, 0.0 * s)
+    out[:] = points + sa[:, None] * kp + c1[:, None] * np.cross(k, kp) + s[:, None] * v
+    out += ct[:, None] * kv + st[:, None] * np.cross(k, kv)
+
+
+def deskew_points(points: np.ndarray, time: np.ndarray, T_step: np.ndarray, dt: float,
+                  t_ref: float | None = None) -> np.ndarray:
+    """Points into the sensor frame at ``t_ref`` (default :func:`reference_time`) with the
+    constant-velocity motion ``T_step`` (``T_{j-1,j}``, 4x4) over ``dt`` seconds.
+
+    With ``xi = [w, v] = Log(T_step)``, ``theta = |w|``, ``k = w / theta`` and
+    ``s = (t - t_ref) / dt``: ``Exp(s xi) p = R(s) p + t(s)`` where
+    ``R(s) p = p + sin(s theta) k x p + (1 - cos(s theta)) k x (k x p)`` and
+    ``t(s) = s v + (1 - cos(s theta)) / theta k x v + (s theta - sin(s theta)) / theta k x (k x v)``
+    (the closed-form SE(3) exponential). points: (N, 3) float64; returns (N, 3) float64."""
+    if len(points) == 0:
+        return points
+    xi = se3.log(T_step)
+    w, v = xi[:3], xi[3:]
+    s = (time.astype(np.float64) - (reference_time(time) if t_ref is None else t_ref)) / dt
+    theta = float(np.linalg.norm(w))
+    k = w / theta if theta > 1e-12 else np.zeros(3)
+    out = np.empty((len(points), 3), np.float64)
+    small = theta * float(np.max(np.abs(s))) < 0.2  # the kernel's series holds
+    (_compiled() if small else _deskew_numpy)(np.ascontiguousarray(points, dtype=np.float64), s, k, v, theta, out)
+    return out

@@ -1,0 +1,152 @@
+"""Per-point time (units, origins, azimuth) and constant-velocity deskewing; real scans from
+``../shared/data/real_sensors`` (Ouster OS1-64, Nebula VLP-16, Luminar bag) marked ``shared``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from caelo_graph import se3
+from caelo_graph.frontend.deskew import (
+    azimuth_time,
+    deskew_points,
+    scan_time,
+    seconds_from_start,
+    split_seconds,
+)
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_sensors"
+
+
+def _real(path: str) -> Path:
+    p = REAL / path
+    if not p.exists():
+        pytest.skip(f"{p} not found (developer data)")
+    return p
+
+
+def _ring(n_beams: int = 16, n_cols: int = 900, clockwise: bool = False, start_deg: float = 0.0) -> np.ndarray:
+    """Points of a spinning ring in firing order (beam by beam), 10 m away."""
+    az = np.deg2rad(start_deg) + (-1 if clockwise else 1) * np.linspace(0, 2 * np.pi, n_cols, endpoint=False)
+    el = np.deg2rad(np.linspace(-15, 15, n_beams))
+    A, E = np.meshgrid(az, el)
+    r = 10.0 + np.zeros_like(A)
+    return np.stack([r * np.cos(E) * np.cos(A), r * np.cos(E) * np.sin(A), r * np.sin(E)], -1).reshape(-1, 3)
+
+
+# -- units and origins --------------------------------------------------------------------------
+@pytest.mark.parametrize("scale", [1.0, 1e3, 1e6, 1e9])
+def test_float_units_told_apart_by_span(scale: float) -> None:
+    t = np.linspace(0.0, 0.1, 1000)
+    np.testing.assert_allclose(seconds_from_start(t * scale), t, atol=1e-6)
+
+
+def test_integer_fields_are_nanoseconds_and_absolute_stamps_lose_nothing() -> None:
+    rel = np.arange(0, 100_000_000, 100_000, dtype=np.int64)  # 0 .. 0.1 s in ns
+    np.testing.assert_allclose(seconds_from_start(rel.astype(np.uint32)), rel * 1e-9, atol=1e-7)
+    epoch = 1_700_000_000_123_456_789 + rel  # absolute ns: float64 would lose ~256 ns
+    np.testing.assert_allclose(seconds_from_start(epoch), rel * 1e-9, atol=1e-7)
+    # a float epoch in seconds: taken from the earliest
+    np.testing.assert_allclose(seconds_from_start(1.7e9 + rel * 1e-9), rel * 1e-9, atol=1e-6)
+
+
+def test_relative_offsets_keep_their_origin_when_the_first_points_are_gone() -> None:
+    t = np.linspace(0.0, 0.1, 1000)[50:]  # a driver's offsets, the first 50 points dropped (NaN)
+    np.testing.assert_allclose(seconds_from_start(t), t, atol=1e-7)
+
+
+def test_split_seconds_and_nanoseconds() -> None:
+    sec = np.array([10, 10, 11, 11], np.uint32)
+    nsec = np.array([950_000_000, 999_999_999, 0, 40_000_000], np.uint32)
+    np.testing.assert_allclose(split_seconds(sec, nsec), [0.0, 0.049999999, 0.05, 0.09], atol=1e-7)
+
+
+# -- azimuth time -------------------------------------------------------------------------------
+@pytest.mark.parametrize("clockwise", [False, True])
+@pytest.mark.parametrize("start_deg", [0.0, 137.0, -90.0])
+def test_azimuth_time_finds_direction_and_start(clockwise: bool, start_deg: float) -> None:
+    pts = _ring(clockwise=clockwise, start_deg=start_deg)
+    t = azimuth_time(pts, 0.1)
+    expected = np.tile(np.linspace(0, 0.1, 900, endpoint=False), 16)
+    np.testing.assert_allclose(t, expected, atol=1e-6)
+
+
+def test_azimuth_time_refuses_points_out_of_firing_order() -> None:
+    pts = _ring()
+    assert azimuth_time(pts[np.random.default_rng(0).permutation(len(pts))]) is None
+    assert azimuth_time(pts[:400]) is None  # less than half a turn
+
+
+# -- deskewing ----------------------------------------------------------------------------------
+def test_deskew_matches_the_exponential_point_by_point() -> None:
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(500, 3)) * 20
+    t = rng.uniform(0, 0.1, 500).astype(np.float32)
+    T = se3.exp(np.array([0.01, -0.02, 0.12, 1.6, 0.1, -0.05]))
+    out = deskew_points(pts, t, T, 0.1, t_ref=0.05)
+    xi = se3.log(T)
+    ref = np.array([(se3.exp((float(ti) - 0.05) / 0.1 * xi) @ np.r_[p, 1.0])[:3] for p, ti in zip(pts, t)])
+    np.testing.assert_allclose(out, ref, atol=1e-9)
+
+
+def test_deskew_undoes_a_simulated_sweep() -> None:
+    """A wall seen while the sensor drives at 20 m/s and turns: each point measured from its own
+    pose; deskewed to mid-scan it lies where the mid-scan sensor sees it."""
+    rng = np.random.default_rng(2)
+    world = np.c_[rng.uniform(-20, 20, 2000), rng.uniform(-20, 20, 2000), rng.uniform(-1, 3, 2000)]
+    t = np.sort(rng.uniform(0, 0.1, 2000))
+    xi = np.array([0.0, 0.0, 0.15, 2.0, 0.0, 0.0])  # per 0.1 s: 2 m and 8.6 deg
+    measured = np.array([(se3.inverse(se3.exp((ti - 0.05) / 0.1 * xi)) @ np.r_[p, 1])[:3] for p, ti in zip(world, t)])
+    out = deskew_points(measured, t.astype(np.float32), se3.exp(xi), 0.1, t_ref=0.05)
+    assert np.abs(measured - world).max() > 0.5  # the distortion is real
+    np.testing.assert_allclose(out, world, atol=1e-5)
+
+
+# -- real sensors -------------------------------------------------------------------------------
+@pytest.mark.shared
+@pytest.mark.parametrize("n", [0, 1, 2])
+def test_ouster_azimuth_time_agrees_with_recorded_time(n: int) -> None:
+    raw = np.fromfile(_real(f"newer_college_os1/raw_0{n}.bin"), np.float32).reshape(-1, 3).astype(np.float64)
+    recorded = np.fromfile(_real(f"newer_college_os1/times_0{n}.bin"), np.float32)
+    t = azimuth_time(raw, 0.1)
+    assert t is not None
+    err = np.abs(t - recorded)
+    assert np.median(err) < 0.002 and np.mean(err < 0.005) > 0.9  # the turn read from the data
+    # the same points read backwards: the turn's direction flips, times mirror
+    back = azimuth_time(raw[::-1], 0.1)
+    assert np.median(np.abs(back - (recorded.max() - recorded[::-1]))) < 0.002
+
+
+@pytest.mark.shared
+def test_ouster_scan_time_prefers_the_recorded_field() -> None:
+    raw = np.fromfile(_real("newer_college_os1/raw_00.bin"), np.float32).reshape(-1, 3).astype(np.float64)
+    recorded = np.fromfile(_real("newer_college_os1/times_00.bin"), np.float32)
+    t, source = scan_time(raw, recorded)
+    assert source == "field" and t is recorded
+    assert scan_time(raw, None)[1] == "azimuth"
+
+
+@pytest.mark.shared
+def test_vlp16_time_stamp_read_as_nanoseconds_and_per_packet_offsets_refused() -> None:
+    from caelo_graph.io.folders import read_scan
+
+    path = _real("nebula_single_frames/vlp16.pcd")
+    scan = read_scan(path, 0, 0.0, 0.0)
+    assert scan.time is not None and len(scan.time) == len(scan.points)
+    assert scan.time.min() == pytest.approx(2303e-9) and scan.time.max() == pytest.approx(1306368e-9)
+    t, source = scan_time(scan.points, scan.time)
+    assert source == "azimuth"  # 1.3 ms of per-packet offsets for a whole turn
+    assert 0.095 < float(t.max()) <= 0.1
+
+
+@pytest.mark.shared
+def test_luminar_bag_time_from_seconds_and_nanoseconds() -> None:
+    from caelo_graph.io.bags import BagSequence
+
+    seq = BagSequence(_real("luminar_ros1/luminar.bag"))
+    for scan in seq:
+        assert scan.time is not None and scan.time.dtype == np.float32 and len(scan.time) == len(scan.points)
+        assert float(scan.time.min()) == 0.0 and 0.05 < float(scan.time.max()) < 0.1  # a 10 Hz sensor
+        assert len(np.unique(scan.time)) > 100  # the nanoseconds are read, not only the seconds
