@@ -33,10 +33,14 @@ class DataConfig:
     vertical_correction_deg: KITTI's intrinsic-calibration fix of section 4 of the paper: each point
         is rotated about the axis perpendicular to its azimuth by this angle (the paper: 0.22 deg).
         Default 0.22, as the paper and KISS-ICP do for KITTI; set 0 for other data.
+    deskew: motion compensation of each scan (:mod:`caelo_graph.frontend.deskew`): ``on``, ``off``, or
+        ``auto``: on where the points carry time (a time field, or the azimuth of a spinning ring)
+        and the input is not motion-compensated already (KITTI's odometry scans are).
     """
 
     kitti_root: str = ""
     vertical_correction_deg: float = 0.22
+    deskew: Literal["auto", "on", "off"] = "auto"
 
 
 @dataclass(frozen=True)
@@ -278,6 +282,9 @@ class SyntheticConfig:
     start_m: where along the route the drive starts (metres; a ``loop`` or ``reverse`` route).
     direction: ``forward``, or ``backward`` (the route driven the other way; not ``route: reverse``).
     drive_seed: the sensor noise's seed; -1: ``seed``. The scene is ``seed``'s either way.
+    sweep_s: the time a scan takes (s): 0 captures each scan in one instant; 0.1 takes each point
+        at its own time of a 10 Hz turn while the car moves (a motion-distorted scan).
+    speed_mps: the mean speed (m/s); 0: the route's own speed profile (3-12 m/s).
     """
 
     frames: Count = 100
@@ -287,6 +294,8 @@ class SyntheticConfig:
     start_m: NonNegativeFloat = 0.0
     direction: Literal["forward", "backward"] = "forward"
     drive_seed: Annotated[int, Range(-1)] = -1
+    sweep_s: Annotated[float, Range(0.0, 1.0)] = 0.0
+    speed_mps: Annotated[float, Range(0.0, 60.0)] = 0.0
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@
 data:
   kitti_root: ''
   vertical_correction_deg: 0.22
+  deskew: auto
 projection:
   rows: 69
   cols: 1800
@@ -85,6 +86,8 @@ synthetic:
   start_m: 0.0
   direction: forward
   drive_seed: -1
+  sweep_s: 0.0
+  speed_mps: 0.0
 loops:
   enabled: false
   context_source: eips
