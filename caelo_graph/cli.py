@@ -103,7 +103,8 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--topic", metavar="TOPIC",
                    help="the bag's sensor_msgs/PointCloud2 topic (default: the only one)")
     g.add_argument("--sensor", metavar="NAME",
-                   help="ring preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128; --set projection.* overrides it")
+                   help="ring: auto (inferred from the first scans; the default for bags and folders), or a preset: "
+                   "HDL-64E (the default for KITTI trees), HDL-32E, VLP-16, OS1-64, OS1-128; --set projection.* overrides it")
     g.add_argument("--map-voxel", type=_non_negative_float, default=0.2, metavar="M",
                    help="map.ply voxel edge in metres (default 0.2; 0: no map)")
     g.add_argument("--viz", nargs="?", const="spawn", metavar="FILE.rrd",
@@ -227,11 +228,15 @@ def _add_dump_config(sub: Any) -> None:
     p = sub.add_parser(
         "dump-config", help="print the resolved config (defaults, --config, --sensor, --set) as YAML",
         description="Print the config a run would use, validated: the defaults, then --config, then the "
-        "--sensor preset, then each --set.",
+        "--sensor preset (or the ring inferred from PATH), then each --set.",
     )
     p.add_argument("--config", type=config_argument, metavar="FILE|NAME", help=CONFIG_HELP)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
-    p.add_argument("--sensor", metavar="NAME", help="ring preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128")
+    p.add_argument("--sensor", metavar="NAME", help="ring: auto (from PATH's first scans; the default for a bag or "
+                   "a folder), or a preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128")
+    p.add_argument("path", nargs="?", metavar="PATH", help="the data odom would read: its ring is inferred and printed")
+    p.add_argument("--dataloader", choices=["kitti", "folder", "rosbag"], help="how to read PATH (default: guessed)")
+    p.add_argument("--topic", metavar="TOPIC", help="the bag's PointCloud2 topic (default: the only one)")
     p.set_defaults(func=cmd_dump_config)
 
 

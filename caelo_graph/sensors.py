@@ -11,6 +11,9 @@ Beams are modelled as evenly spaced over the field of view (as for the HDL-64E).
 are the current OS1 (rev 6/7) 45 deg uniform field of view in its default 1024 x 10 Hz mode; set
 ``--set projection.cols=2048`` for the 2048 mode, ``projection.fov_*`` for a Gen 1 unit (33.2 deg).
 
+``--sensor auto`` (the default for bags and folders of scans) infers the ring from the data
+instead (:func:`infer_ring`, :mod:`caelo_graph.io.ring_geometry`).
+
 The shipped CAE weights were trained on HDL-64E scans only (KITTI, 100 scans); other beam
 counts run (:func:`ring_warning` says so) but their accuracy is not measured by this project.
 """
@@ -20,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from caelo_graph.config import ProjectionConfig
 from caelo_graph.errors import ConfigError
@@ -53,12 +57,13 @@ DEFAULT_SENSOR = "HDL-64E"
 
 
 def sensor_model(name: str) -> SensorModel:
-    """The preset called ``name`` (case and '-'/'_' insensitive); :class:`ConfigError` listing them."""
+    """The preset called ``name`` (case and '-'/'_' insensitive); :class:`ConfigError` listing them
+    (and ``auto``, the ring from the data)."""
     wanted = name.upper().replace("_", "-")
     for key, model in SENSORS.items():
         if key.upper() == wanted or key.upper().replace("-", "") == wanted.replace("-", ""):
             return model
-    raise ConfigError(f"--sensor: unknown sensor '{name}' (known: {', '.join(SENSORS)})")
+    raise ConfigError(f"--sensor: unknown sensor '{name}' (known: auto, {', '.join(SENSORS)})")
 
 
 def sensor_projection(name: str, base: ProjectionConfig | None = None) -> ProjectionConfig:
@@ -98,3 +103,32 @@ def ring_warning(cfg: ProjectionConfig) -> str | None:
         "KITTI). Other rings run, but this project has measured no accuracy on them: check the "
         "trajectory, or train the CAEs on your data (caelo-graph train)"
     )
+
+
+AUTO = "auto"
+AUTO_KINDS = ("rosbag", "folder")  # inputs whose ring is inferred without --sensor (not KITTI, not simulated)
+
+
+def wants_inferred_ring(sensor: str | None, dataloader: str) -> bool:
+    """Whether the ring comes from the data (:mod:`caelo_graph.io.ring_geometry`): ``--sensor auto``,
+    or no ``--sensor`` for a bag or a folder of scans (KITTI trees and the simulated drive keep the
+    HDL-64E ring; a preset name keeps its preset)."""
+    if sensor:
+        return sensor.lower() == AUTO
+    return dataloader in AUTO_KINDS
+
+
+def infer_ring(seq: Any, args: Any) -> dict[str, Any] | None:
+    """Where :func:`wants_inferred_ring`: the ring geometry of ``seq``'s first scans, put into
+    ``args.ring_sets`` (the ``--set`` items of :func:`caelo_graph.commands.common.config_sets`);
+    returns its :meth:`~caelo_graph.io.ring_geometry.RingGeometry.as_dict`, else None. Raises
+    :class:`~caelo_graph.io.ring_geometry.NotARingError` for scans that are no ring."""
+    from caelo_graph.io.datasets import dataloader_name
+    from caelo_graph.io.ring_geometry import estimate_ring_geometry
+
+    if not wants_inferred_ring(getattr(args, "sensor", None), dataloader_name(seq)):
+        return None
+    geometry = estimate_ring_geometry(iter(seq), name=seq.name)
+    args.sensor = AUTO
+    args.ring_sets = geometry.projection_sets()
+    return geometry.as_dict()

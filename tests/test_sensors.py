@@ -170,3 +170,42 @@ def test_real_xt32_indoor_is_a_uniform_ring() -> None:
     assert abs(g.elevations_deg[0] - 15.0) < 0.2
     steps = -np.diff(g.elevations_deg)
     assert np.allclose(steps, 1.0, atol=0.05)
+
+
+@pytest.mark.shared
+def test_dump_config_prints_the_ring_inferred_from_a_folder(tmp_path: Path) -> None:
+    """dump-config PATH on the XT32 folder: the inferred ring in comments and in the projection."""
+    import argparse
+
+    import yaml
+
+    from caelo_graph.commands.dump_config import resolved_yaml
+
+    folder = REAL / "hilti2023_xt32" / "clouds"
+    if not folder.is_dir():
+        pytest.skip("../shared/data/real_sensors is absent")
+    text = resolved_yaml(argparse.Namespace(config=None, set=[], sensor=None, path=str(folder),
+                                            dataloader=None, topic=None))
+    assert "# ring inferred from" in text and "source: elevation histogram" in text
+    proj = yaml.safe_load(text)["projection"]
+    assert proj["cols"] == 2000 and proj["beams"] == 28 and abs(proj["fov_up_deg"] - 14.93) < 0.05
+    preset = resolved_yaml(argparse.Namespace(config=None, set=[], sensor="VLP-16", path=str(folder),
+                                              dataloader=None, topic=None))
+    assert "# ring inferred" not in preset and yaml.safe_load(preset)["projection"]["beams"] == 16
+
+
+@pytest.mark.shared
+def test_odom_refuses_a_raster_before_the_first_frame(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    bag = REAL / "luminar_ros1" / "luminar.bag"
+    if not bag.is_file():
+        pytest.skip("../shared/data/real_sensors is absent")
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "caelo_graph.cli", "odom", str(bag), "--out", str(out),
+                          "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert run.returncode != 0
+    lines = [ln for ln in run.stderr.splitlines() if "error" in ln]
+    assert len(lines) == 1 and "not a spinning LiDAR ring" in lines[0]
+    assert not out.exists()

@@ -24,9 +24,10 @@ def config_sets(
     ``--set``, then ``extra`` (flags that override ``--set``: ``--backend``, ``--loops``)."""
     preset: list[str] = []
     if getattr(args, "sensor", None):
-        from caelo_graph.sensors import projection_overrides
+        from caelo_graph.sensors import AUTO, projection_overrides
 
-        preset = projection_overrides(args.sensor)
+        auto = args.sensor.lower() == AUTO  # the ring inferred from the data (sensors.infer_ring)
+        preset = list(getattr(args, "ring_sets", [])) if auto else projection_overrides(args.sensor)
     return [*preset, *before, *(getattr(args, "set", None) or []), *extra]
 
 

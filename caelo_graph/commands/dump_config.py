@@ -20,8 +20,20 @@ DEFAULT_YAML_HEADER = (
 
 
 def resolved_yaml(args: argparse.Namespace) -> str:
-    """The YAML text of the config ``odom`` would run with these options (validated)."""
-    return config_yaml(config_from_args(args))
+    """The YAML text of the config ``odom`` would run with these options (validated); with a PATH
+    whose ring is inferred (:func:`caelo_graph.sensors.infer_ring`), what was inferred first, as
+    YAML comments."""
+    head = ""
+    if getattr(args, "path", None):
+        from caelo_graph.io.datasets import open_path
+        from caelo_graph.sensors import infer_ring
+
+        seq = open_path(args.path, config_from_args(args), getattr(args, "dataloader", None),
+                        topic=getattr(args, "topic", None))
+        ring = infer_ring(seq, args)
+        if ring is not None:
+            head = f"# ring inferred from {args.path}:\n" + "".join(f"#   {k}: {v}\n" for k, v in ring.items())
+    return head + config_yaml(config_from_args(args))
 
 
 def default_yaml() -> str:

@@ -102,7 +102,7 @@ def refuse_ambiguous_root(args: argparse.Namespace, cfg: PipelineConfig) -> None
 
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.runs.outputs import run_to_folder
-    from caelo_graph.sensors import ring_warning
+    from caelo_graph.sensors import infer_ring, ring_warning
 
     resolve_kiss_flags(args)
     seqs = args.seq if isinstance(args.seq, list) else ([args.seq] if args.seq else [])
@@ -116,6 +116,11 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         dataloader=getattr(args, "dataloader", None), topic=getattr(args, "topic", None),
         vertical_correction_deg=explicit_vertical_correction(cfg, args.set or []),
     )
+    ring = infer_ring(seq, args)
+    if ring is not None:  # the ring of the data's first scans, under the user's --set
+        cfg = config_from_args(args, backend_sets(args))
+        log.info("%s: ring inferred from the data (%s): %d beams, %.2f..%.2f deg, %d columns", seq.name,
+                 ring["source"], ring["beams"], ring["fov_up_deg"], ring["fov_down_deg"], ring["cols"])
     warning = ring_warning(cfg.projection)
     if warning:
         log.warning("%s", warning)
@@ -131,6 +136,8 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         info["topic"] = seq.topic
     if getattr(args, "sensor", None):
         info["sensor"] = args.sensor
+    if ring is not None:
+        info["ring_geometry"] = ring
     bar: Any = None
     viewer: Any = None
     last: dict[str, Any] = {}
