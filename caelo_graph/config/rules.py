@@ -165,6 +165,8 @@ def coerce(value: Any, hint: Any, where: str) -> Any:
     if hint is str or get_origin(hint) is Literal:
         if isinstance(value, (dict, list)):
             raise ConfigError(f"{where}: {value!r} is not a string")
+        if isinstance(value, bool) and {"on", "off"} <= set(get_args(hint)):
+            return "on" if value else "off"  # YAML 1.1 reads a bare on / off as a boolean
         return str(value)
     if get_origin(hint) is tuple:
         if isinstance(value, str):
