@@ -58,15 +58,15 @@ def test_icp_converges_on_synthetic_known_transform(metric):
     tgt = _scene(rng)
     T_true = se3.make_pose(se3.so3_exp([0.005, -0.004, 0.03]), [0.8, 0.15, 0.02])  # T_tgt_src
     T_init = T_true @ se3.exp(np.r_[np.radians([0.3, -0.3, 1.5]), [0.3, -0.2, 0.1]])
-    cfg = RegistrationConfig(use_ground_planes=False)
+    cfg = RegistrationConfig(use_ground_planes=False, metric=metric)
     # Same points in both clouds (exact correspondences exist): the known answer, tightly.
     src = se3.transform_points(se3.inverse(T_true), tgt)
-    res = icp_decaying(src, tgt, T_init, cfg, metric=metric)
+    res = icp_decaying(src, tgt, T_init, cfg)
     dt, dr = _pose_error(T_true, res.T)
     assert dt < 1e-3 and dr < 5e-3, (metric, dt, dr)
     # Independent samples of the same surfaces: point-to-plane stays accurate.
     src = se3.transform_points(se3.inverse(T_true), _scene(np.random.default_rng(1)))
-    res = icp_decaying(src, tgt, T_init, cfg, metric=metric)
+    res = icp_decaying(src, tgt, T_init, cfg)
     dt, dr = _pose_error(T_true, res.T)
     tol = (0.02, 0.05) if metric == "plane" else (0.05, 0.2)
     assert dt < tol[0] and dr < tol[1], (metric, dt, dr)
@@ -271,12 +271,12 @@ def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, me
     pytest.importorskip("numba")
     tgt_full, src_full, gt = kitti_pair
     tgt, src = voxel_downsample(tgt_full, 0.2), voxel_downsample(src_full, 0.2)
-    cfg = RegistrationConfig()
+    cfg = RegistrationConfig(metric=metric)
     g_src, g_tgt = extract_ground(src_full), extract_ground(tgt_full)
     T_init = gt @ se3.exp(np.r_[np.radians([0.5, 0.5, 2.0]), [0.5, -0.3, 0.2]])
     for grounds in ((g_src, g_tgt), (None, None)):
-        ref = icp_decaying(src, tgt, T_init, cfg, *grounds, metric=metric, use_numba=False)
-        new = icp_decaying(src, tgt, T_init, cfg, *grounds, metric=metric, use_numba=True)
+        ref = icp_decaying(src, tgt, T_init, cfg, *grounds, use_numba=False)
+        new = icp_decaying(src, tgt, T_init, cfg, *grounds, use_numba=True)
         assert ref.iterations > 10
         assert new.iterations == ref.iterations
         np.testing.assert_array_equal(new.thresholds, ref.thresholds)

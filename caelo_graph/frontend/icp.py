@@ -9,11 +9,11 @@ k (0-based) a correspondence is kept only when the nearest target point lies wit
 (``RegistrationConfig.initial_threshold_m``, ``decay``, ``max_iterations``). Each iteration: the
 nearest neighbours within d_k (:mod:`caelo_graph.frontend.kdtree`), then the update:
 
-- ``metric="plane"`` (default): one Gauss-Newton step on point-to-plane EIP residuals
+- ``RegistrationConfig.metric`` ``"plane"`` (default): one Gauss-Newton step on point-to-plane EIP residuals
   ``n_q . (T p - q)`` (target normals as Open3D's ``estimate_normals`` gives them, <= 20
   neighbours within 1 m; :mod:`caelo_graph.frontend.normals`): point-to-point suffers from the
   two scans sampling surfaces at different points (docs/design/icp.md);
-- ``metric="point"`` (the paper's): the closed-form rigid fit (:func:`caelo_graph.se3.kabsch`), or
+- ``"point"`` (the paper's): the closed-form rigid fit (:func:`caelo_graph.se3.kabsch`), or
   a Gauss-Newton step when ground terms are added;
 - with ground planes (``use_ground_planes`` and ground clouds given), point-to-plane ground
   residuals join the same step, gated at ``max(d_k, ground_voxel_m)`` (voxel-grid ground points
@@ -33,7 +33,6 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Literal
 
 import numpy as np
 
@@ -51,7 +50,6 @@ log = logging.getLogger(__name__)
 
 #: Ground points whose normal is tilted more than ~15 deg from vertical are dropped (curbs, walls).
 GROUND_MIN_NORMAL_Z = float(np.cos(np.radians(15.0)))
-IcpMetric = Literal["plane", "point"]
 _STOP_ROT_RAD = 1e-6
 _STOP_TRANS_M = 1e-5
 
@@ -131,7 +129,6 @@ def _solve_gn(H: np.ndarray, g: np.ndarray) -> np.ndarray:
         return -np.linalg.lstsq(H, g, rcond=None)[0]
 
 
-
 @dataclass(frozen=True)
 class _Ground:
     """The ground terms of one :func:`icp_decaying` call: source and target ground points (G, 3),
@@ -166,14 +163,14 @@ def _ground_terms(
 def _update(
     T: np.ndarray, src: np.ndarray, tgt: np.ndarray, t_normals: np.ndarray | None,
     moved_all: np.ndarray, keep: np.ndarray, idx: np.ndarray, d: float,
-    ground: _Ground | None, metric: IcpMetric, cfg: RegistrationConfig, kernels: ModuleType | None,
+    ground: _Ground | None, cfg: RegistrationConfig, kernels: ModuleType | None,
 ) -> np.ndarray:
     """One ICP update of ``T`` from the kept EIP pairs (``keep``, ``idx`` at ``moved_all = T src``)
     and the ground pairs within ``max(d, ground_voxel_m)``: the new (4, 4) ``T``.
 
     With the kernels the nearest points (-1 where not kept) go straight into the normal
     equations (:func:`caelo_graph.kernels.icp.gn_accumulate`), without gathering the pairs."""
-    n_eip = int(np.count_nonzero(keep))
+    n_eip, metric = int(np.count_nonzero(keep)), cfg.metric
     if ground is not None:
         g_moved_all = se3.transform_points(T, ground.src)
         gk, gidx = ground.index.within(g_moved_all, max(d, float(cfg.ground_voxel_m)))
@@ -213,8 +210,6 @@ def icp_decaying(
     cfg: RegistrationConfig,
     src_ground: np.ndarray | None = None,
     tgt_ground: np.ndarray | None = None,
-    min_correspondences: int = 30,
-    metric: IcpMetric = "plane",
     use_numba: bool | None = None,
 ) -> IcpResult:
     """ICP with the eq. 7 decaying rejection threshold (see the module docstring).
@@ -224,12 +219,12 @@ def icp_decaying(
         tgt: (M', 3) float64 target points (EIPs of keyframe i), target frame. Points of src, tgt
             and the ground clouds beyond ``MAX_RANGE_M`` of their sensor are dropped.
         T_init: (4, 4) initial ``T_tgt_src``.
-        cfg: thresholds, decay, iteration cap; ``use_ground_planes`` / ``ground_voxel_m``.
+        cfg: thresholds, decay, iteration cap; ``use_ground_planes`` / ``ground_voxel_m``;
+            ``metric``: "plane" (point-to-plane EIP residuals) or "point" (point-to-point);
+            ``min_correspondences``: stop when fewer EIP pairs than this survive the threshold.
         src_ground, tgt_ground: optional (G, 3) ground points (see
             :func:`~caelo_graph.frontend.voxels.extract_ground`), used when both are given and
             ``cfg.use_ground_planes``.
-        min_correspondences: stop when fewer EIP pairs than this survive the threshold.
-        metric: "plane" (point-to-plane EIP residuals, default) or "point" (point-to-point).
         use_numba: None (default): the compiled path where numba is available; False: the numpy /
             Open3D path (Open3D's kNN and :func:`_gn_step`); True: the compiled path, ConfigError
             without numba.
@@ -245,6 +240,7 @@ def icp_decaying(
     if len(tgt) == 0:
         raise GeometryError("icp: the target cloud is empty")
     T = se3.check_se3(np.array(T_init, dtype=np.float64), "icp: T_init").copy()
+    metric, min_correspondences = cfg.metric, cfg.min_correspondences
     if metric not in ("plane", "point"):
         raise GeometryError(f"icp: metric must be 'plane' or 'point', got {metric!r}")
     schedule = threshold_schedule(cfg)
@@ -258,7 +254,7 @@ def icp_decaying(
         keep, idx = index.within(moved_all, float(d))
         if int(np.count_nonzero(keep)) < min_correspondences:
             break
-        T_new = _update(T, src, tgt, t_normals, moved_all, keep, idx, float(d), ground, metric, cfg, kernels)
+        T_new = _update(T, src, tgt, t_normals, moved_all, keep, idx, float(d), ground, cfg, kernels)
         delta = se3.relative(T, T_new)
         T = T_new
         used.append(float(d))
@@ -285,8 +281,6 @@ def refine_keyframe_edge(
     *,
     i: int,
     j: int,
-    min_correspondences: int = 30,
-    metric: IcpMetric = "plane",
 ) -> Edge | None:
     """Refine the keyframe edge (i, j) by EIP ICP (section 3.4, eq. 7).
 
@@ -295,13 +289,12 @@ def refine_keyframe_edge(
         tgt_eips: (M', 3) float64 EIPs of keyframe i, keyframe i's LiDAR frame. EIPs beyond
             ``MAX_RANGE_M`` (1 km) are dropped first (M counts the rest).
         T_i_j_init: (4, 4) composed frame-to-frame estimate of keyframe j in keyframe i.
-        cfg: the registration section.
+        cfg: the registration section (``metric``: "plane", measured better on KITTI, or
+            "point", the paper's, see the module docstring; ``min_correspondences``: the fewest
+            EIP pairs for an update and for a result).
         src_ground, tgt_ground: optional (G, 3) ground points of j and i
             (:func:`~caelo_graph.frontend.voxels.extract_ground`) for point-to-plane terms (section 4.3), used when ``cfg.use_ground_planes``.
         i, j: keyframe indices stored in the edge.
-        min_correspondences: minimum EIP pairs for an update (and for a result).
-        metric: "plane" (default, measured better on KITTI) or "point" (the paper's); see the
-            module docstring.
 
     Returns:
         An :class:`Edge` of kind "icp" with the refined ``T_i_j`` and an information matrix from
@@ -323,12 +316,13 @@ def refine_keyframe_edge(
     src = drop_far(check_cloud(src_eips, "refine_keyframe_edge: src_eips"), "src_eips")
     tgt = drop_far(check_cloud(tgt_eips, "refine_keyframe_edge: tgt_eips"), "tgt_eips")
     T0 = se3.check_se3(np.array(T_i_j_init, dtype=np.float64), "refine_keyframe_edge: T_i_j_init")
+    min_correspondences = cfg.min_correspondences
     if len(src) < min_correspondences or len(tgt) < min_correspondences:
         log.warning(
             "keyframe edge (%d, %d): too few EIPs to refine (%d, %d)", i, j, len(src), len(tgt)
         )
         return None
-    res = icp_decaying(src, tgt, T0, cfg, src_ground, tgt_ground, min_correspondences, metric)
+    res = icp_decaying(src, tgt, T0, cfg, src_ground, tgt_ground)
     if res.iterations == 0 or len(res.src_corr) < max(min_correspondences, 3):
         log.warning("keyframe edge (%d, %d): too few correspondences to refine", i, j)
         return None

@@ -240,7 +240,7 @@ class Verifier:
             return None
         # Voxelised clouds are ~one voxel apart: the eq. 7 schedule stops at the voxel size.
         cfg = dataclasses.replace(rc, min_threshold_m=max(rc.min_threshold_m, self.cfg.overlap_gate_m))
-        res = icp_decaying(src, tgt, T0, cfg, None, None, rc.min_correspondences, rc.metric)
+        res = icp_decaying(src, tgt, T0, cfg)
         if res.iterations == 0:
             return None
         moved = src @ res.T[:3, :3].T + res.T[:3, 3]
