@@ -471,10 +471,13 @@ def fill(disk: Path, leave: int) -> None:
 
 
 def test_full_disk_at_trajectory_png_keeps_the_poses(small_disk) -> None:  # noqa: ANN001
+    from caelo_graph.runs.outputs import RUN_FILES
+
     disk = small_disk()
-    # poses.txt, poses_f2f.txt, poses_tum.txt, keyframes.txt, config.yaml, metrics.json and the lock
-    # take a page each; four pages more do not hold trajectory.png (~35 kB).
-    fill(disk, 11 * PAGE)
+    # The small outputs (poses.txt, metrics.json, ...) and the lock take a page each; three pages
+    # more do not hold trajectory.png (~35 kB).
+    small = RUN_FILES - {"trajectory.png", "map.ply", "loops.txt", "graph.g2o"}
+    fill(disk, (len(small) + 1 + 3) * PAGE)
     out = disk / "run"
     res = run_cli("odom", "--frames", "0:2", "--no-progress", "--map-voxel", "0", "--out", str(out))
     one_error_line(res, "trajectory.png: cannot write (No space left on device)")

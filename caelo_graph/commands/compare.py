@@ -22,9 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from caelo_graph.commands.common import command_line, config_from_args
+from caelo_graph.commands.common import command_line, config_from_args, kitti_data
 from caelo_graph.commands.match import json_target
-from caelo_graph.io.results import check_output_file
 from caelo_graph.io.kitti import has_gt_artifacts
 from caelo_graph.config import PipelineConfig
 from caelo_graph.errors import ConfigError
@@ -126,14 +125,13 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.io.files import write_text_atomic
 
     cfg = config_from_args(args)
-    from caelo_graph.runs.outputs import sequence_inputs
+    from caelo_graph.io.kitti import resolve_root
 
-    if args.json:  # the data's own folders are checked again once the sequences are open
-        check_output_file(args.json, "--json", args.overwrite)
+    names = _sequence_names(args, cfg)
+    json_path = json_target(args, cfg, kitti_data(resolve_root(args.kitti_root, cfg.data.kitti_root), names))
     frames = parse_frames(args.frames)
     # Every sequence is opened (and so checked) before the first one runs.
-    seqs = [open_sequence(name, cfg, args.kitti_root, frames) for name in _sequence_names(args, cfg)]
-    json_path = json_target(args, cfg, [p for s in seqs for p in sequence_inputs(s)])
+    seqs = [open_sequence(name, cfg, args.kitti_root, frames) for name in names]
     t_all = time.perf_counter()
     if not args.no_kiss:
         from caelo_graph.runs.baselines import require_kiss_icp

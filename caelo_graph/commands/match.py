@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from caelo_graph.commands.common import command_line, config_from_args, kitti_data
-from caelo_graph.config import PipelineConfig
+from caelo_graph.commands.common import command_line, kitti_data
+from caelo_graph.config import PipelineConfig, load_config
 from caelo_graph.errors import ConfigError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
 from caelo_graph.io.results import check_output_file
-from caelo_graph.runs.outputs import sequence_inputs
+from caelo_graph.io.kitti import resolve_root
 from caelo_graph.runs.pairs import keypoint_repeatability, pool_summaries
 
 # ``--weights authors``: the authors' Keras weights as scripts/import_keras_weights.py ports them
@@ -103,15 +103,14 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if getattr(args, "ray", None) and not getattr(args, "seqs", None):
         raise ConfigError("--ray runs the sequences of --seqs as Ray tasks: give --seqs SS ...")
     spec = getattr(args, "weights", None)
-    cfg = config_from_args(args, before=weights_overrides(spec))
-    if args.json:  # the data's own folders are checked again once known (below)
-        check_output_file(args.json, "--json", args.overwrite)
+    cfg = load_config(getattr(args, "config", None), [*weights_overrides(spec), *getattr(args, "set", [])])
+    names = list(getattr(args, "seqs", None) or [args.seq])  # 'all': the root's every sequence
+    json_path = json_target(args, cfg, kitti_data(resolve_root(args.kitti_root, cfg.data.kitti_root), names))
     weights = checked_weights(cfg, spec)
     frames = parse_frames(args.frames)
     if getattr(args, "seqs", None):
-        return _run_many(args, cfg, frames, weights, bar_cls)
+        return _run_many(args, cfg, frames, weights, json_path, bar_cls)
     seq = open_sequence(args.seq, cfg, args.kitti_root, frames)
-    json_path = json_target(args, cfg, sequence_inputs(seq))
     res = _match_one(seq, cfg, args.max_gap, bar_cls, not args.no_progress)
     if getattr(args, "repeatability", False):
         res["repeatability_pct"] = _pct(keypoint_repeatability(seq, cfg))
@@ -130,7 +129,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
 
 def json_target(args: argparse.Namespace, cfg: PipelineConfig, data: list[Path]) -> Path | None:
     """``--json``: a new file (or any with ``--overwrite``) outside the data, its weights and config
-    (:func:`caelo_graph.io.results.check_output_file`)."""
+    (:func:`caelo_graph.io.results.check_output_file`), checked before anything is read."""
     if not args.json:
         return None
     from caelo_graph.runs.outputs import resolved_weights
@@ -145,13 +144,12 @@ def _pct(share: float | None) -> float | None:
 
 
 def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | None,
-              weights: dict[str, Any], bar_cls: Any) -> int:
+              weights: dict[str, Any], json_path: Path | None, bar_cls: Any) -> int:
     """``--seqs``: each sequence one task (one after another, or one Ray task each with ``--ray``),
     the same figures either way (the runs are deterministic); a sequence that fails is reported
     and the others complete. Exit code 1 when any failed."""
     from caelo_graph.runs import batch
     from caelo_graph.io.files import write_text_atomic
-    from caelo_graph.io.kitti import resolve_root
     from caelo_graph.runs.outputs import resolved_weights
     from caelo_graph.runs.pairs import MatchResult, MatchTask, match_sequence_task
 
@@ -159,7 +157,6 @@ def _run_many(args: argparse.Namespace, cfg: PipelineConfig, frames: slice | Non
     ray_address = getattr(args, "ray", None)
     # A Ray worker runs in another folder: the root and the weights go to it as absolute paths.
     root = str(Path(resolve_root(args.kitti_root, cfg.data.kitti_root)).resolve())
-    json_path = json_target(args, cfg, kitti_data(root, list(names)))
     task_cfg = resolved_weights(cfg)[0]
     tasks = [MatchTask(name, task_cfg, root, frames, args.max_gap, args.repeatability) for name in names]
     progress = not args.no_progress
