@@ -79,12 +79,8 @@ KITTI_00_TR.flags.writeable = False
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 #: What synth writes inside ``sequences/SS`` (besides ``velodyne/``); ``--overwrite`` replaces these only.
-#: origin.txt: frame 0's pose in the scene's frame (one KITTI row, camera frame as poses/SS.txt),
-#: written for a drive that has ``origin_pose``, so that drives through one scene compare.
-SEQUENCE_FILES = ("times.txt", "calib.txt", "origin.txt", SYNTHETIC_MARKER)
-_SCAN = re.compile(r"[0-9]{6}\.(bin|pcd)")
-#: Scan file formats: KITTI's ``.bin``, or a binary ``.pcd`` with ``x y z intensity t``.
-SCAN_FORMATS = ("bin", "pcd")
+SEQUENCE_FILES = ("times.txt", "calib.txt", SYNTHETIC_MARKER)
+_SCAN = re.compile(r"[0-9]{6}\.bin")
 #: Bytes a frame costs beside its scan: its lines in times.txt and poses/SS.txt, its directory entry.
 FRAME_OVERHEAD = 512
 
@@ -195,18 +191,6 @@ def write_scan(path: Path, rec: np.ndarray) -> None:
     rec.tofile(path)
 
 
-def write_scan_pcd(path: Path, rec: np.ndarray) -> None:
-    """One scan as a binary PCD with fields ``x y z intensity t`` (float32; ``t``: each point's
-    time in seconds from the scan's start)."""
-    n = len(rec)
-    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity t\n"
-              "SIZE 4 4 4 4 4\nTYPE F F F F F\nCOUNT 1 1 1 1 1\n"
-              f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(np.ascontiguousarray(rec, dtype="<f4").tobytes())
-
-
 def calib_text(Tr: np.ndarray = KITTI_00_TR) -> str:
     """calib.txt as KITTI's: P0..P3 (sequence 00's) and ``Tr`` (3 x 4, full precision)."""
     lines = [f"{key}: " + " ".join(f"{v:.12e}" for v in vals) for key, vals in KITTI_00_P.items()]
@@ -234,7 +218,6 @@ def write_kitti_sequence(
     on_start: Callable[[], None] | None = None,
     on_frame: Callable[[int], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
-    fmt: str = "bin",
 ) -> ExportResult:
     """Write ``seq`` as ``ROOT/sequences/SS`` and ``ROOT/poses/SS.txt`` (see the module docstring).
 
@@ -245,15 +228,12 @@ def write_kitti_sequence(
     (4, 4) velodyne -> camera 0 written to calib.txt and used for the poses. on_start(): once the
     target and the free space are checked, before anything is written. on_frame(i): after
     scan i is written. should_stop(): checked between scans; when it turns true nothing is
-    written and the result says ``interrupted``. fmt: ``bin`` (``NNNNNN.bin``) or ``pcd``
-    (``NNNNNN.pcd``: x, y, z, intensity and ``t``, each point's ``Scan.time``, 0 without one).
+    written and the result says ``interrupted``.
 
     Refusals (:func:`check_target`) are one-line :class:`OutputError` / :class:`ConfigError`
     before anything is written.
     """
     t0 = time.perf_counter()
-    if fmt not in SCAN_FORMATS:
-        raise ConfigError(f"synth --format {fmt!r}: not one of {', '.join(SCAN_FORMATS)}")
     seq_dir, poses_file = check_target(root, name, overwrite)
     n = len(seq)
     if n < 1:
@@ -272,14 +252,11 @@ def write_kitti_sequence(
             p.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{name}.synth-", dir=seq_dir.parent))
         stage = staging / name  # one level down: no reader takes the staging folder for a sequence
-        size, seen = _write_scans(seq, first, stage / "velodyne", seq_dir, should_stop, on_frame, fmt)
+        size, seen = _write_scans(seq, first, stage / "velodyne", seq_dir, should_stop, on_frame)
         if len(seen) < n or (should_stop is not None and should_stop()):
             return ExportResult(None, None, len(seen), size, time.perf_counter() - t0, interrupted=True)
         write_text_atomic(stage / "times.txt", _times_text(seen if stamps is None else stamps))
         write_text_atomic(stage / "calib.txt", calib_text(Tr))
-        origin = getattr(seq, "origin_pose", None)
-        if origin is not None:
-            write_kitti_poses(stage / "origin.txt", lidar_to_camera_poses(np.asarray(origin)[None], Tr))
         marker = {"written_by": WRITER, "frames": n, "vertical_correction_deg": 0.0,
                   "calibration": "KITTI 00 (Tr's rotation orthonormalised)", **(info or {})}
         write_text_atomic(stage / SYNTHETIC_MARKER, json.dumps(marker, indent=2) + "\n")
@@ -305,7 +282,7 @@ def write_kitti_sequence(
 
 
 def _write_scans(seq: Any, first: Any, velo: Path, seq_dir: Path, should_stop: Callable[[], bool] | None,
-                 on_frame: Callable[[int], None] | None, fmt: str = "bin") -> tuple[int, list[float]]:
+                 on_frame: Callable[[int], None] | None) -> tuple[int, list[float]]:
     """Write the scans into ``velo`` (made here) until done or ``should_stop()``: (bytes, stamps
     of the scans written). A failed write is a one-line :class:`OutputError` naming the scan."""
     velo.mkdir(parents=True)
@@ -315,16 +292,11 @@ def _write_scans(seq: Any, first: Any, velo: Path, seq_dir: Path, should_stop: C
         if should_stop is not None and should_stop():
             break
         scan = first if i == 0 else seq[i]
-        rec = np.empty((len(scan.points), 5 if fmt == "pcd" else 4), dtype=np.float32)
+        rec = np.empty((len(scan.points), 4), dtype=np.float32)
         rec[:, :3] = scan.points
         rec[:, 3] = scan.intensity
-        if fmt == "pcd":
-            rec[:, 4] = 0.0 if scan.time is None else scan.time
         try:
-            if fmt == "pcd":
-                write_scan_pcd(velo / f"{i:06d}.pcd", rec)
-            else:
-                write_scan(velo / f"{i:06d}.bin", rec)
+            write_scan(velo / f"{i:06d}.bin", rec)
         except OSError as err:
             raise OutputError(f"{seq_dir}: scan {i}: cannot write ({err.strerror or err}); nothing written") from None
         size += rec.nbytes
@@ -366,9 +338,8 @@ def _swap(stage: Path, seq_dir: Path, old: Path) -> None:
                 os.rename(seq_dir / e, old / e)
                 moved.append(e)
         for e in entries:
-            if (stage / e).exists():  # origin.txt only for a drive that has one
-                os.rename(stage / e, seq_dir / e)
-                placed.append(e)
+            os.rename(stage / e, seq_dir / e)
+            placed.append(e)
     except BaseException:
         for e in placed:
             os.rename(seq_dir / e, stage / e)
