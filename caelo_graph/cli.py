@@ -220,6 +220,9 @@ def _add_odom(sub: Any) -> None:
         help="replace the earlier caelo-graph result in --out (only the files that run wrote; others stay), "
         "and an existing --viz FILE.rrd",
     )
+    p.add_argument("--save-map", type=Path, metavar="DIR",
+                   help="also save the run as a session in DIR (the keyframe database at the final poses, "
+                   "what made it, poses.txt, map.ply, graph.g2o); needs --loops")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_odom)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from caelo_graph import se3
-from caelo_graph.errors import ConfigError
+from caelo_graph.errors import ConfigError, OutputError
 from caelo_graph.sim.synthetic import SyntheticSequence
 
 
@@ -78,3 +78,141 @@ def test_synth_writes_the_origin_of_a_drive_that_starts_elsewhere(tmp_path) -> N
     want = KITTI_00_TR @ seq.origin_pose @ np.linalg.inv(KITTI_00_TR)
     np.testing.assert_allclose(row, want[:3], rtol=0, atol=1e-9)
     assert np.linalg.norm(seq.origin_pose[:3, 3]) > 5.0  # not the identity: it starts elsewhere
+
+
+# ------------------------------------------------------------------ saved sessions and relocalisation
+
+MAP_FRAMES = list(range(0, 40, 8))  # drive A's keyframes: 5 keyframes over ~30 m
+
+
+@pytest.fixture(scope="module")
+def prior_map():
+    """Drive A (the reverse route, seed 0): keyframes every 8 frames in the loop database, at
+    their true poses; the session's entries at those poses (the map frame is A's frame 0)."""
+    from caelo_graph.config import load_config
+    from caelo_graph.loops.detector import LoopDetector
+    from caelo_graph.loops.session import Session, entries_in_map
+    from caelo_graph.pipeline import Odometry
+
+    cfg = load_config(None, [])
+    odo = Odometry(cfg)
+    a = SyntheticSequence(frames=MAP_FRAMES[-1] + 1, seed=0, route="reverse")
+    det = LoopDetector(cfg.loops, cfg.matching, cfg.registration, odo.describer)
+    gt = a.gt_poses
+    for k in MAP_FRAMES:
+        fe = odo.front_end(a[k])
+        det.add_keyframe(k, a[k], fe.keypoints, fe.descriptors, fe.eips, gt[k][:3, 3], 0.0, pose=gt[k])
+    return cfg, odo, a, Session(entries_in_map(det.database, gt), {})
+
+
+def _meta(cfg, sha: str = "a" * 64):
+    from caelo_graph.loops.session import session_meta
+
+    return session_meta(cfg, {"cae2d": sha, "cae3d": "b" * 64})
+
+
+def test_a_saved_session_loads_back_entry_for_entry(prior_map, tmp_path) -> None:
+    from caelo_graph.io.results import read_marker
+    from caelo_graph.loops.session import load_session, save_session
+
+    cfg, _, _, session = prior_map
+    (tmp_path / "map.ply").write_text("ply\n")
+    out = save_session(tmp_path / "s", session.entries, _meta(cfg), copies=[tmp_path / "map.ply", tmp_path / "no.g2o"])
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["database.npz", "map.ply",
+                                                                                     "session.json"]
+    assert read_marker(out)["state"] == "complete"
+    back = load_session(out, _meta(cfg))
+    assert len(back.entries) == len(session.entries) == len(MAP_FRAMES)
+    for e, f in zip(session.entries, back.entries):
+        assert e.index == f.index and e.stamp == f.stamp
+        for name in ("keypoints", "descriptors", "eips", "context", "key", "pose", "position"):
+            a, b = getattr(e, name), getattr(f, name)
+            assert a.dtype == b.dtype and np.array_equal(a, b), name
+    with pytest.raises(OutputError, match="--overwrite"):  # the results-folder rules: none unasked
+        save_session(tmp_path / "s", session.entries, _meta(cfg))
+    assert save_session(tmp_path / "s", session.entries[:2], _meta(cfg), overwrite=True) == out
+    assert len(load_session(out).entries) == 2
+
+
+def test_sessions_made_otherwise_are_refused_in_one_line(prior_map, tmp_path) -> None:
+    import dataclasses as dc
+    import json
+
+    from caelo_graph.loops.session import SessionError, load_session, save_session
+
+    cfg, _, _, session = prior_map
+    out = save_session(tmp_path / "s", session.entries[:1], _meta(cfg))
+    other_geometry = dc.replace(cfg, projection=dc.replace(cfg.projection, beams=32))
+    other_context = dc.replace(cfg, loops=dc.replace(cfg.loops, sectors=30))
+    for now, words in ((_meta(cfg, "c" * 64), "other cae2d weights"),
+                       (_meta(other_geometry), "sensor geometry \\(projection.beams"),
+                       (_meta(other_context), "sensor context \\(sectors")):
+        with pytest.raises(SessionError, match=words) as err:
+            load_session(out, now)
+        assert "\n" not in str(err.value)
+    meta = json.loads((out / "session.json").read_text())
+    (out / "session.json").write_text(json.dumps({**meta, "version": 99}))
+    with pytest.raises(SessionError, match="version 99"):
+        load_session(out)
+    (out / "session.json").write_text(json.dumps(meta))
+    np.savez(out / "database.npz", index=np.array([object()], dtype=object))  # a pickle inside
+    with pytest.raises(SessionError, match="cannot be read"):
+        load_session(out)
+    with pytest.raises(SessionError, match="no session.json"):
+        load_session(tmp_path)
+
+
+def _relocalise(prior_map, drive: SyntheticSequence, frames: list[int]):
+    from caelo_graph.loops.session import Relocaliser
+
+    cfg, odo, _, session = prior_map
+    rel = Relocaliser(session, cfg.loops, cfg.matching, cfg.registration, odo.describer)
+    for f in frames:
+        fe = odo.front_end(drive[f])
+        rel.query(f, drive[f], fe.keypoints, fe.descriptors, fe.eips, drive.gt_poses[f])
+        if rel.first_fix is not None:
+            break
+    return rel
+
+
+@pytest.mark.parametrize("start_m, direction", [(13.0, "forward"), (22.0, "backward")])
+def test_a_drive_through_the_mapped_scene_is_fixed_in_the_map_frame(prior_map, start_m, direction) -> None:
+    """Drive B starts between A's keyframes (other noise), either way round: its first keyframe
+    is fixed, with B's frame in A's frame within 5 cm and 0.5 deg of the truth (the origins);
+    the poses in the map frame follow."""
+    from caelo_graph.loops.session import poses_in_map
+
+    _, _, a, session = prior_map
+    b = SyntheticSequence(frames=9, seed=0, route="reverse", start_m=start_m, direction=direction, drive_seed=5)
+    rel = _relocalise(prior_map, b, [0, 8])
+    assert rel.first_fix == 0, rel.summary()
+    truth = se3.inverse(a.origin_pose) @ b.origin_pose  # B's frame 0 in A's frame
+    err = se3.relative(truth, rel.T_map_o)
+    assert np.linalg.norm(err[:3, 3]) < 0.05 and np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5
+    s = rel.summary()
+    assert s["fixed"] and s["inter_session_loops"] == 1 and s["first_fix_frame"] == 0
+    mapped = poses_in_map(session, b.gt_poses, [0, 8], rel.loops)
+    np.testing.assert_allclose(mapped[:, :3, 3], (truth @ b.gt_poses)[:, :3, 3], atol=0.05)
+
+
+def test_a_drive_through_another_scene_is_never_fixed(prior_map) -> None:
+    from caelo_graph.loops.session import poses_in_map
+
+    _, _, _, session = prior_map
+    b = SyntheticSequence(frames=9, seed=1, route="reverse")
+    rel = _relocalise(prior_map, b, [0, 8])
+    s = rel.summary()
+    assert not s["fixed"] and s["first_fix_frame"] is None and s["queries"] == 2
+    assert sum(s["rejected_by"].values()) > 0  # candidates were verified, and refused
+    assert poses_in_map(session, b.gt_poses, [0, 8], rel.loops) is None
+
+
+def test_save_map_without_the_loop_database_is_one_line(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "caelo_graph.cli", "odom", "--frames", "0:2", "--out",
+                        str(tmp_path / "o"), "--save-map", str(tmp_path / "s"), "--no-progress"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and "add --loops" in r.stderr
+    assert not (tmp_path / "o").exists() and not (tmp_path / "s").exists()  # refused before the run

@@ -109,6 +109,10 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if len(seqs) > 1 or getattr(args, "ray", None) or getattr(args, "resume", False):
         return run_batch_command(args, bar_cls, seqs)
     cfg = config_from_args(args, backend_sets(args))
+    if getattr(args, "save_map", None) and not cfg.loops.enabled:
+        from caelo_graph.errors import ConfigError
+
+        raise ConfigError("--save-map keeps the loop database: add --loops")
     refuse_ambiguous_root(args, cfg)
     path = getattr(args, "path", None)
     seq = open_sequence(
@@ -160,6 +164,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         bar = bar_cls(len(seq), "odom", "frame", not args.no_progress)
 
     def on_frame(index: int, state: dict[str, Any]) -> None:
+        last["run"] = state["odometry"]  # the loop database --save-map keeps
         loops = getattr(state["odometry"], "loops", None)
         extra = {"loops": len(loops.accepted)} if loops is not None else {}
         bar.update(1, kf=state["keyframes"], failed=state["failed"], **extra)
@@ -184,6 +189,13 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
             if viewer is not None:
                 viewer.close(last.get("odometry"))
     result, metrics = run.result, run.metrics
+    if getattr(args, "save_map", None) and not result.error and not run.interrupted:
+        from caelo_graph.loops.session import save_run_session
+        from caelo_graph.runs.outputs import sequence_inputs
+
+        saved = save_run_session(args.save_map, last.get("run"), result.poses, cfg, run.folder,
+                                 args.overwrite, sequence_inputs(seq))
+        print(f"session: {len(last['run'].loops.database)} keyframes -> {saved}", file=sys.stderr)
     if viewer is not None and viewer.target != "spawn":
         print(f"viewer recording: {viewer.target} (open it with: rerun {viewer.target})", file=sys.stderr)
     if result.error:  # an unexpected error ended the run: the frames before it are written

@@ -14,6 +14,8 @@ counter-clockwise about z.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 
@@ -102,4 +104,18 @@ def yaw_pose(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     T[:2, :2] = [[c, -s], [s, c]]
     return T
+
+
+def best_by_context(ctx: np.ndarray, contexts: list[np.ndarray], order: Iterable[int], max_distance: float,
+                    keep: int) -> list[tuple[int, float, int]]:
+    """Of the candidates ``order`` (indices into ``contexts``), the ``keep`` nearest to ``ctx`` by
+    context distance (:func:`align_contexts`) below ``max_distance``: ``(index, distance, shift)``,
+    nearest first."""
+    scored = []
+    for n in order:
+        dist, shift = align_contexts(ctx, contexts[n])
+        if dist <= max_distance:
+            scored.append((int(n), dist, shift))
+    scored.sort(key=lambda t: t[1])
+    return scored[:keep]
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from caelo_graph import se3
 from caelo_graph.config import LoopConfig, MatchingConfig, RegistrationConfig
-from caelo_graph.loops.context import align_contexts, polar_context, ring_key
+from caelo_graph.loops.context import best_by_context, polar_context, ring_key
 from caelo_graph.loops.database import (
     KeyframeEntry,
     Satellite,
@@ -242,13 +242,9 @@ class LoopDetector:
             return []
         keys = np.stack([e.key for e in eligible])
         order = np.argsort(np.linalg.norm(keys - key, axis=1), kind="stable")[: c.retrieval_candidates]
-        scored = []
-        for n in order:
-            dist, shift = align_contexts(ctx, eligible[n].context)
-            if dist <= c.max_context_distance:
-                scored.append((eligible[n], dist, shift))
-        scored.sort(key=lambda t: t[1])
-        return scored[: c.verify_candidates]
+        best = best_by_context(ctx, [e.context for e in eligible], order, c.max_context_distance,
+                               c.verify_candidates)
+        return [(eligible[n], dist, shift) for n, dist, shift in best]
 
     # -- re-anchoring (steps 5-6) -------------------------------------------------------------
     def _anchor(
