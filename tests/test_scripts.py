@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-STAYING = ["bench", "bench_backend", "bench_description", "bench_icp", "bench_io", "eval_loops", "import_keras_weights",
+STAYING = ["bench", "bench_backend", "bench_description", "bench_icp", "bench_io", "eval_loops", "eval_reloc", "import_keras_weights",
            "make_sample", "memory_scale", "speed_accuracy"]
 
 
