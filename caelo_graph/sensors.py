@@ -21,6 +21,7 @@ counts run (:func:`ring_warning` says so) but their accuracy is not measured by 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,7 @@ from caelo_graph.config import ProjectionConfig
 from caelo_graph.errors import ConfigError
 
 TRAINED_BEAMS = 64
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -126,9 +128,50 @@ def infer_ring(seq: Any, args: Any) -> dict[str, Any] | None:
     from caelo_graph.io.datasets import dataloader_name
     from caelo_graph.io.ring_geometry import estimate_ring_geometry
 
+    from caelo_graph.io.ring_geometry import NotARingError
+
     if not wants_inferred_ring(getattr(args, "sensor", None), dataloader_name(seq)):
         return None
-    geometry = estimate_ring_geometry(iter(seq), name=seq.name)
+    try:
+        geometry = estimate_ring_geometry(iter(seq), name=seq.name)
+    except NotARingError:
+        if azimuth_coverage(seq) < FULL_TURN_COVERAGE:
+            raise
+        # A full turn of azimuth whose rows are not sharp (unordered points of a sensor with
+        # per-laser calibration, as the HDL-64E): a spinning ring all the same; the default ring.
+        logger.warning("%s: no sharp beam rows found; using the %s ring (pass --sensor NAME to choose)",
+                       seq.name, DEFAULT_SENSOR)
+        args.sensor = DEFAULT_SENSOR
+        return {"preset": DEFAULT_SENSOR, "source": "default (no sharp rows in a full turn)"}
     args.sensor = AUTO
-    args.ring_sets = geometry.projection_sets()
-    return geometry.as_dict()
+    preset = matching_preset(geometry.beams, geometry.elevations_deg[0], geometry.elevations_deg[-1])
+    args.ring_sets = projection_overrides(preset) if preset else geometry.projection_sets()
+    return {**geometry.as_dict(), "preset": preset}
+
+
+PRESET_FOV_TOLERANCE_DEG = 2.0  # an inferred ring within this of a preset's field of view is that preset
+
+
+def matching_preset(beams: int, up_deg: float, down_deg: float) -> str | None:
+    """The preset with ``beams`` beams whose field of view edges lie within
+    :data:`PRESET_FOV_TOLERANCE_DEG` of ``up_deg`` / ``down_deg``, else None: a known sensor keeps
+    its preset ring (the one its weights and defaults were made for), columns included."""
+    for name, m in SENSORS.items():
+        if (m.beams == beams and abs(m.fov_up_deg - up_deg) <= PRESET_FOV_TOLERANCE_DEG
+                and abs(m.fov_down_deg - down_deg) <= PRESET_FOV_TOLERANCE_DEG):
+            return name
+    return None
+
+
+FULL_TURN_COVERAGE = 0.8  # share of 1-degree azimuth bins a spinning ring's first scan fills at least
+
+
+def azimuth_coverage(seq: Any) -> float:
+    """The share of the 360 one-degree azimuth bins that hold points in ``seq``'s first non-empty scan."""
+    import numpy as np
+
+    for scan in seq:
+        if len(scan.points):
+            az = np.degrees(np.arctan2(scan.points[:, 1], scan.points[:, 0]))
+            return float(len(np.unique(np.floor(az[np.isfinite(az)]).astype(int) % 360)) / 360.0)
+    return 0.0
