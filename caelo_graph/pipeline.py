@@ -106,6 +106,18 @@ _NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
 MAX_REFUSED_IN_A_ROW = 10
 
 
+def step_gate_scale(dt_s: float, period_s: float) -> float:
+    """The motion gate's factor for a step over ``dt_s`` seconds, the gate being stated for
+    ``period_s`` (``matching.step_change_period_s``): ``dt / period_s``, ``dt`` the stamps' interval
+    snapped to a whole rate in Hz (a spinning LiDAR turns at 5, 10, 20 Hz: KITTI's stamps, 0.1036 s
+    apart, give 0.1 s; a frame dropped at 10 Hz 0.2 s; 2 Hz 0.5 s), or ``dt_s`` itself below 1 Hz.
+    1 where ``period_s`` is 0 (a gate per frame) or the stamps give no interval (``dt_s <= 0``)."""
+    if period_s <= 0 or not np.isfinite(dt_s) or dt_s <= 0:
+        return 1.0
+    hz = round(1.0 / dt_s)
+    return (1.0 / hz if hz >= 1 else dt_s) / period_s
+
+
 def scan_digest(points: np.ndarray) -> tuple[int, float]:
     """A cheap fingerprint of a scan, (N, sum of every ~N/97-th point), to flag duplicated scans."""
     if len(points) == 0:
@@ -203,6 +215,7 @@ class Odometry:
         self.last_motion = np.eye(4)
         self._plausible_steps = 0  # RANSAC steps accepted so far
         self._refused_in_a_row = 0  # consecutive steps refused by _implausible_step
+        self._prev_stamp = 0.0  # the stamp (s) of frame len(self.poses) - 1
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
         self.travelled_m: list[float] = []  # odometry path length up to each frame
@@ -345,6 +358,7 @@ class Odometry:
                 if k > self.keyframes[-1]:
                     self._close_keyframe(k)
         self.prev = fe
+        self._prev_stamp = float(scan.stamp)
         return self.poses[-1]
 
     def _match_previous(self, j: int, scan: Scan, fe: FrontEnd) -> Edge:
@@ -360,7 +374,8 @@ class Odometry:
             self.cfg.matching, self.rng,
         )
         self.timer.add("match_ransac", t)
-        if edge.success and self._refused_in_a_row < MAX_REFUSED_IN_A_ROW and self._implausible_step(edge.T_i_j, j):
+        dt_s = float(scan.stamp) - self._prev_stamp
+        if edge.success and self._refused_in_a_row < MAX_REFUSED_IN_A_ROW and self._implausible_step(edge.T_i_j, j, dt_s):
             self._refused_in_a_row += 1
             self.marks.failed.append(j)
             self.marks.mark(j, "implausible_step")
@@ -375,19 +390,22 @@ class Odometry:
         log.warning("frame %d: RANSAC failed, constant-velocity prediction", j)
         return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
 
-    def _implausible_step(self, T: np.ndarray, j: int) -> bool:
-        """``matching.max_step_change_m`` / ``_deg`` (0: off): a RANSAC step that differs from the
-        last accepted one (the constant-velocity prediction) by more than this is refused, once
-        a step has been accepted. A vehicle's step changes by ~0.1 m a frame at 1 g and 10 Hz; a
-        step far off is a match to similar-looking structure (a scene symmetric about an axis,
-        such as a circular turnaround, gives a near-identity step while the car moves)."""
+    def _implausible_step(self, T: np.ndarray, j: int, dt_s: float) -> bool:
+        """``matching.max_step_change_m`` / ``_deg`` (0: off) per ``step_change_period_s`` of the
+        step's ``dt_s`` (:func:`step_gate_scale`; 0.3 m / 2 deg per 0.1 s: 3 m/s, 20 deg/s): a
+        RANSAC step that differs from the last accepted one (the constant-velocity prediction) by
+        more than this is refused, once a step has been accepted. The difference of two steps over
+        ``dt`` is the change of velocity times ``dt``: a vehicle's step changes by ~0.1 m a frame at
+        1 g and 10 Hz; a step far off is a match to similar-looking structure (a scene symmetric
+        about an axis, such as a circular turnaround, gives a near-identity step while the car moves)."""
         mc = self.cfg.matching
         if self._plausible_steps == 0 or (mc.max_step_change_m <= 0 and mc.max_step_change_deg <= 0):
             return False
         d = se3.relative(self.last_motion, T)
         moved = float(np.linalg.norm(d[:3, 3]))
         turned = float(np.degrees(se3.rotation_angle(d[:3, :3])))
-        if (0 < mc.max_step_change_m < moved) or (0 < mc.max_step_change_deg < turned):
+        scale = step_gate_scale(dt_s, mc.step_change_period_s)
+        if (0 < mc.max_step_change_m * scale < moved) or (0 < mc.max_step_change_deg * scale < turned):
             log.warning("frame %d: RANSAC step %.2f m / %.2f deg off the prediction; constant-velocity "
                         "prediction instead", j, moved, turned)
             return True

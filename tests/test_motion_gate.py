@@ -1,5 +1,6 @@
 """The constant-velocity plausibility gate on RANSAC steps (matching.max_step_change_m / _deg):
-translation and rotation each refuse a step, and refusals in a row are capped."""
+translation and rotation each refuse a step, refusals in a row are capped, and the gate is stated
+per matching.step_change_period_s of the scans' stamps (a 2 Hz input gets five times 10 Hz's)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 
 from caelo_graph import se3
 from caelo_graph.config import load_config
-from caelo_graph.pipeline import MAX_REFUSED_IN_A_ROW, Odometry, run
+from caelo_graph.pipeline import MAX_REFUSED_IN_A_ROW, Odometry, run, step_gate_scale
 from caelo_graph.types import Scan
 
 #: Without keyframe ICP the prediction is the last accepted RANSAC step alone.
@@ -52,6 +53,15 @@ def front_ends(sample_scans):
     return scans, [odo.front_end(s) for s in scans], turned, odo.front_end(turned)
 
 
+@pytest.fixture(scope="module")
+def turned_12(sample_scans):
+    """Scan 5 turned by 12 deg about the sensor's z axis, and its front end."""
+    R = se3.so3_exp([0.0, 0.0, np.radians(12.0)])
+    s5 = sample_scans[5]
+    scan = Scan(5, s5.stamp, s5.points @ R.T, s5.intensity, s5.flags)
+    return scan, Odometry(load_config(None, NO_ICP)).front_end(scan)
+
+
 def _register(cfg_sets: list[str], pairs) -> Odometry:
     odo = Odometry(load_config(None, NO_ICP + cfg_sets))
     for scan, fe in pairs:
@@ -85,3 +95,34 @@ def test_refusals_in_a_row_are_capped(front_ends) -> None:
     for j in (first_taken, first_taken + 1):
         assert odo.edges[j - 1].kind == "ransac" and np.linalg.norm(odo.edges[j - 1].T_i_j[:3, 3]) < 0.01
     assert len(odo.poses) == 18
+
+
+def test_gate_scale_follows_the_stamps_snapped_to_whole_hz() -> None:
+    """KITTI's stamps (0.1036 s apart) give exactly today's per-frame gate; a dropped frame at
+    10 Hz twice it, 2 Hz five times; no interval or a per-frame gate: 1."""
+    assert step_gate_scale(0.103614, 0.1) == 1.0 and step_gate_scale(0.0995, 0.1) == 1.0
+    assert step_gate_scale(0.2072, 0.1) == pytest.approx(2.0)
+    assert step_gate_scale(0.5, 0.1) == pytest.approx(5.0)
+    assert step_gate_scale(2.5, 0.1) == pytest.approx(25.0)  # below 1 Hz: the interval itself
+    assert step_gate_scale(0.0, 0.1) == 1.0 and step_gate_scale(-0.1, 0.1) == 1.0
+    assert step_gate_scale(0.5, 0.0) == 1.0
+
+
+def _at_rate(pairs, hz: float):
+    """The same scans and front ends, stamped ``hz`` apart."""
+    return [(dataclasses.replace(scan, stamp=n / hz), fe) for n, (scan, fe) in enumerate(pairs)]
+
+
+def test_the_gate_is_per_second_at_2_hz(front_ends, turned_12) -> None:
+    """The 5 deg turn refused at 10 Hz (2 deg a frame) passes at 2 Hz (10 deg a frame); a 12 deg
+    turn is still refused at 2 Hz; a per-frame gate (period 0) refuses the 5 deg turn at 2 Hz."""
+    scans, fes, turned, fe_turned = front_ends
+    head = list(zip(scans[:5], fes[:5]))
+    at_10 = _register([], _at_rate(head + [(turned, fe_turned)], 10.0))
+    assert "implausible_step" in at_10.flags[5]
+    at_2 = _register([], _at_rate(head + [(turned, fe_turned)], 2.0))
+    assert at_2.edges[4].kind == "ransac" and "implausible_step" not in at_2.flags.get(5, [])
+    far = _register([], _at_rate(head + [turned_12], 2.0))
+    assert "implausible_step" in far.flags[5] and far.edges[4].kind == "prediction"
+    per_frame = _register(["matching.step_change_period_s=0"], _at_rate(head + [(turned, fe_turned)], 2.0))
+    assert "implausible_step" in per_frame.flags[5]

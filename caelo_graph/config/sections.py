@@ -22,6 +22,7 @@ from caelo_graph.config.rules import (
     PositiveInt,
     Range,
 )
+from caelo_graph.config.train import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,10 @@ class MatchingConfig:
     point_sigma_floor_m: floor (metres) of the per-coordinate point sigma behind a RANSAC edge's
         information (the RMS of its inlier residuals): a handful of lucky inliers never claims
         centimetre accuracy (the HDL-64E's range noise is ~2 cm; see matching.match_frames).
+    max_step_change_m, max_step_change_deg: the motion gate (pipeline): a RANSAC step this far off
+        the constant-velocity prediction is refused, per ``step_change_period_s`` of the scans'
+        stamps (0.3 m / 2 deg per 0.1 s: 3 m/s and 20 deg/s of change in velocity; a 2 Hz input's
+        gate is 1.5 m / 10 deg a frame); ``step_change_period_s`` 0: the gate per frame.
     """
 
     mutual: bool = False
@@ -110,6 +115,7 @@ class MatchingConfig:
     point_sigma_floor_m: PositiveFloat = 0.05  # a zero sigma is an infinite information
     max_step_change_m: NonNegativeFloat = 0.3  # refuse a RANSAC step this far off the prediction (0: off; pipeline)
     max_step_change_deg: NonNegativeFloat = 2.0
+    step_change_period_s: NonNegativeFloat = 0.1  # the max_step_change_* gate per this much of the stamps
 
 
 @dataclass(frozen=True)
@@ -311,3 +317,4 @@ class PipelineConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
