@@ -101,9 +101,7 @@ def refuse_ambiguous_root(args: argparse.Namespace, cfg: PipelineConfig) -> None
 
 
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
-    from caelo_graph.runs.outputs import run_to_folder
-    from caelo_graph.sensors import infer_ring, ring_warning
-
+    """``caelo-graph odom``: one sequence into its results folder, or several (:func:`run_batch_command`)."""
     resolve_kiss_flags(args)
     seqs = args.seq if isinstance(args.seq, list) else ([args.seq] if args.seq else [])
     if len(seqs) > 1 or getattr(args, "ray", None) or getattr(args, "resume", False):
@@ -114,14 +112,42 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
 
         raise ConfigError("--save-map keeps the loop database: add --loops")
     refuse_ambiguous_root(args, cfg)
+    seq, cfg, info = open_input(args, cfg, seqs[0] if seqs else None)
+    progress = _Progress(args, bar_cls, seq, cfg)
+    if getattr(args, "viz", None):  # checked now; the viewer starts once the results folder is open
+        from caelo_graph.runs.outputs import sequence_inputs
+        from caelo_graph.viz.live import check_viz_target
+
+        check_viz_target(args.viz, args.overwrite, sequence_inputs(seq))
+    with StopSignals() as stop:
+        run = progress.run(info, stop)
+    if getattr(args, "save_map", None) and not run.result.error and not run.interrupted:
+        from caelo_graph.loops.session import save_run_session
+        from caelo_graph.runs.outputs import sequence_inputs
+
+        saved = save_run_session(args.save_map, progress.last_run, run.result.poses, cfg, run.folder,
+                                 args.overwrite, sequence_inputs(seq))
+        print(f"session: {len(progress.last_run.loops.database)} keyframes -> {saved}", file=sys.stderr)
+    viewer = progress.viewer
+    if viewer is not None and viewer.target != "spawn":
+        print(f"viewer recording: {viewer.target} (open it with: rerun {viewer.target})", file=sys.stderr)
+    return report(seq, run, stop)
+
+
+def open_input(args: argparse.Namespace, cfg: PipelineConfig, name: str | None) -> tuple[Any, PipelineConfig, dict]:
+    """The sequence to run (``name``, or PATH), the config again with the ring inferred from its
+    first scans (``--sensor auto``) under the user's ``--set``, and what metrics.json records of
+    the input. Warns when the ring and the data disagree."""
+    from caelo_graph.sensors import infer_ring, ring_warning
+
     path = getattr(args, "path", None)
     seq = open_sequence(
-        seqs[0] if seqs else None, cfg, args.kitti_root, parse_frames(args.frames), path=path,
+        name, cfg, args.kitti_root, parse_frames(args.frames), path=path,
         dataloader=getattr(args, "dataloader", None), topic=getattr(args, "topic", None),
         vertical_correction_deg=explicit_vertical_correction(cfg, args.set or []),
     )
     ring = infer_ring(seq, args)
-    if ring is not None:  # the ring of the data's first scans, under the user's --set
+    if ring is not None:
         cfg = config_from_args(args, backend_sets(args))
         log.info("%s: ring inferred from the data (%s): %d beams, %.2f..%.2f deg, %d columns", seq.name,
                  ring["source"], ring["beams"], ring["fov_up_deg"], ring["fov_down_deg"], ring["cols"])
@@ -142,62 +168,69 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         info["sensor"] = args.sensor
     if ring is not None:
         info["ring_geometry"] = ring
-    bar: Any = None
-    viewer: Any = None
-    last: dict[str, Any] = {}
-    if getattr(args, "viz", None):  # checked now; the viewer starts once the results folder is open
-        from caelo_graph.runs.outputs import sequence_inputs
-        from caelo_graph.viz.live import RerunViewer, check_viz_target
+    return seq, cfg, info
 
-        check_viz_target(args.viz, args.overwrite, sequence_inputs(seq))
 
-    def on_start(folder: Path) -> None:
-        nonlocal bar, viewer
-        if getattr(args, "viz", None):
-            viewer = RerunViewer(args.viz, f"caelo-graph {seq.name}", overwrite=args.overwrite)
+class _Progress:
+    """One sequence's run with its progress bar and, with ``--viz``, the live viewer; keeps the
+    last frame's odometry (the loop database ``--save-map`` saves, the viewer's last picture)."""
+
+    def __init__(self, args: argparse.Namespace, bar_cls: Any, seq: Any, cfg: PipelineConfig) -> None:
+        self.args, self.bar_cls, self.seq, self.cfg = args, bar_cls, seq, cfg
+        self.bar: Any = None
+        self.viewer: Any = None
+        self.last_run: Any = None
+        self.last_viewed: Any = None
+
+    def on_start(self, folder: Path) -> None:
+        if getattr(self.args, "viz", None):
+            from caelo_graph.viz.live import RerunViewer
+
+            self.viewer = RerunViewer(self.args.viz, f"caelo-graph {self.seq.name}", overwrite=self.args.overwrite)
         # Start-up is over (torch, the models, the data): those objects live as long as the run.
-        # Out of the collector's sight from here on, then collection resumes (see gc.disable below).
+        # Out of the collector's sight from here on, then collection resumes (see gc.disable in run).
         gc.freeze()
         gc.enable()
-        print(f"caelo-graph odom: sequence {seq.name}, {len(seq)} scans, back end {cfg.backend.kind} "
-              f"-> {folder}", file=sys.stderr)
-        bar = bar_cls(len(seq), "odom", "frame", not args.no_progress)
+        print(f"caelo-graph odom: sequence {self.seq.name}, {len(self.seq)} scans, back end "
+              f"{self.cfg.backend.kind} -> {folder}", file=sys.stderr)
+        self.bar = self.bar_cls(len(self.seq), "odom", "frame", not self.args.no_progress)
 
-    def on_frame(index: int, state: dict[str, Any]) -> None:
-        last["run"] = state["odometry"]  # the loop database --save-map keeps
+    def on_frame(self, index: int, state: dict[str, Any]) -> None:
+        self.last_run = state["odometry"]
         loops = getattr(state["odometry"], "loops", None)
         extra = {"loops": len(loops.accepted)} if loops is not None else {}
-        bar.update(1, kf=state["keyframes"], failed=state["failed"], **extra)
-        if viewer is not None:
-            viewer.log_frame(index, state["odometry"], state.get("scan"))
-            last["odometry"] = state["odometry"]
+        self.bar.update(1, kf=state["keyframes"], failed=state["failed"], **extra)
+        if self.viewer is not None:
+            self.viewer.log_frame(index, state["odometry"], state.get("scan"))
+            self.last_viewed = state["odometry"]
 
-    # No collection during the start-up's imports (~1M long-lived objects: three full collections,
-    # ~0.3 s of a one-frame run, issue 11); on_start freezes them and turns it back on.
-    gc.disable()
-    with StopSignals() as stop:
+    def run(self, info: dict[str, Any], stop: StopSignals) -> Any:
+        """:func:`caelo_graph.runs.outputs.run_to_folder` with these callbacks; the bar and the
+        viewer are closed whatever happens."""
+        from caelo_graph.runs.outputs import run_to_folder
+
+        args = self.args
+        # No collection during the start-up's imports (~1M long-lived objects: three full
+        # collections, ~0.3 s of a one-frame run); on_start freezes them and turns it back on.
+        gc.disable()
         try:
-            run = run_to_folder(
-                seq, cfg, args.out, overwrite=args.overwrite, config_file=getattr(args, "config", None),
+            return run_to_folder(
+                self.seq, self.cfg, args.out, overwrite=args.overwrite, config_file=getattr(args, "config", None),
                 map_voxel=getattr(args, "map_voxel", 0.2), info=info, command=command_line(),
-                on_start=on_start, on_frame=on_frame, should_stop=lambda: stop.requested,
+                on_start=self.on_start, on_frame=self.on_frame, should_stop=lambda: stop.requested,
             )
         finally:
             gc.enable()
-            if bar is not None:
-                bar.close()
-            if viewer is not None:
-                viewer.close(last.get("odometry"))
-    result, metrics = run.result, run.metrics
-    if getattr(args, "save_map", None) and not result.error and not run.interrupted:
-        from caelo_graph.loops.session import save_run_session
-        from caelo_graph.runs.outputs import sequence_inputs
+            if self.bar is not None:
+                self.bar.close()
+            if self.viewer is not None:
+                self.viewer.close(self.last_viewed)
 
-        saved = save_run_session(args.save_map, last.get("run"), result.poses, cfg, run.folder,
-                                 args.overwrite, sequence_inputs(seq))
-        print(f"session: {len(last['run'].loops.database)} keyframes -> {saved}", file=sys.stderr)
-    if viewer is not None and viewer.target != "spawn":
-        print(f"viewer recording: {viewer.target} (open it with: rerun {viewer.target})", file=sys.stderr)
+
+def report(seq: Any, run: Any, stop: StopSignals) -> int:
+    """Print what the run did (and why it stopped early) and return the exit code: 1 after an
+    unexpected error, 128 + the signal after a stop, else 0."""
+    result, metrics = run.result, run.metrics
     if result.error:  # an unexpected error ended the run: the frames before it are written
         print(f"caelo-graph odom: error: {result.error}; wrote the {len(result.poses)} frames before it "
               f"to {run.folder}", file=sys.stderr)

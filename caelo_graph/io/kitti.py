@@ -7,29 +7,16 @@ Layout::
     <root>/sequences/SS/times.txt             optional, one stamp (s) per scan
     <root>/poses/SS.txt                       optional ground truth, camera-0 frame, 12 numbers a line
 
-Scans are taken in natural (numeric) file-name order (:func:`natural_key`: ``2.bin`` before
-``10.bin``), which for KITTI's zero-padded ``NNNNNN.bin`` names is the plain sorted order; names
-that are not zero-padded are logged once per sequence. Pose line i belongs to the i-th scan. A
-snippet may start at any frame, so its first pose need not be the identity. Scans load lazily, one
-at a time. A scan file that cannot be read (permissions, a size that is not a multiple of 16 bytes,
-a truncated ``.xz``) does not stop a run: ``seq[i]`` logs a warning and returns an empty scan
-flagged ``"unreadable"``; :func:`read_velodyne` itself raises :class:`DatasetError`.
+Scans load lazily, one at a time, in natural file-name order (:func:`natural_key`); pose line i
+belongs to the i-th scan, and a snippet's first pose need not be the identity. The bundled sample
+stores scans as ``NNNNNN.xz`` (:func:`pack_scan`), ``caelo-graph synth --format pcd`` as
+``NNNNNN.pcd`` with per-point times; :class:`KittiSequence` reads every form, and a file that
+cannot be read becomes an empty scan flagged ``"unreadable"`` instead of ending the run.
 
 Ground truth is converted between the camera and the LiDAR frame here and only here
 (:func:`camera_to_lidar_poses` / :func:`lidar_to_camera_poses`): ``T_lidar = inv(Tr) @ P @ Tr``.
-
-The bundled sample stores scans as ``NNNNNN.xz`` (millimetre-quantised, lzma-packed; see
-:func:`pack_scan`); the reader takes either form.
-
-Scans may also be ``NNNNNN.pcd`` (``caelo-graph synth --format pcd``: fields ``x y z intensity
-t``), read by :func:`caelo_graph.io.folders.read_scan` with their per-point time (``Scan.time``).
-``motion_compensated`` says whether the scans are already deskewed: KITTI's odometry scans are
-(its readme), a ``.pcd`` tree or a synthetic one written with a sweep (``sweep_s`` > 0) is not.
-
-Vertical correction: KITTI's scans need a 0.22 deg fix (:func:`correct_vertical_angle`), which
-:class:`KittiSequence` applies by default. A sequence folder holding :data:`SYNTHETIC_MARKER`
-was written by ``caelo-graph synth`` (:mod:`caelo_graph.io.kitti_export`): simulated scans that
-need none, so the default there is 0. A value passed explicitly wins in both cases.
+KITTI's scans get a 0.22 deg vertical correction (:func:`correct_vertical_angle`) by default; a
+folder written by ``caelo-graph synth`` (:data:`SYNTHETIC_MARKER`) none. See docs/design/io.md.
 """
 
 from __future__ import annotations
@@ -315,8 +302,16 @@ class KittiSequence:
 
     Scan files (``.bin`` or ``.xz``) are taken in :func:`natural_key` order of their names; a
     warning is logged once when that differs from the plain text order (names not zero-padded).
-    ``seq[i]`` of a file that cannot be read logs a warning and returns an empty :class:`Scan`
-    (0 points) flagged ``("unreadable",)``, so one bad file does not end a run.
+    ``.pcd`` scans (``synth --format pcd``: ``x y z intensity t``, read only where there are no
+    ``.bin``/``.xz``) go through :func:`caelo_graph.io.folders.read_scan` and keep their per-point
+    time (``Scan.time``). ``seq[i]`` of a file that cannot be read (permissions, a size that is not a
+    multiple of 16 bytes, a truncated ``.xz``) logs a warning and returns an empty :class:`Scan`
+    (0 points) flagged ``("unreadable",)``, so one bad file does not end a run;
+    :func:`read_velodyne` itself raises :class:`DatasetError`.
+
+    ``motion_compensated``: whether the scans are already deskewed: KITTI's odometry scans are
+    (its readme); a ``.pcd`` tree, or a synthetic one written with a sweep (``sweep_s`` > 0), is not.
+    Vertical correction: a value passed explicitly wins over both defaults.
 
     ``gt_poses`` (N, 4, 4) float64 is the LiDAR pose T_w_lidar_i in the LiDAR frame of the
     world where the KITTI world is camera 0 of the sequence's first frame; ``gt_poses_camera``

@@ -9,25 +9,14 @@ Layout (``caelo-graph synth``; read back by :class:`caelo_graph.io.kitti.KittiSe
     ROOT/poses/SS.txt                        ground truth in the camera-0 frame, 12 numbers a line
 
 Poses: ``P_i = Tr @ T_lidar_i @ inv(Tr)`` (:func:`caelo_graph.io.kitti.lidar_to_camera_poses`)
-at full precision (``repr``), so the reader gives the LiDAR poses back to ~1e-13 m. ``Tr`` is
-sequence 00's with its rotation made orthonormal (it differs from KITTI's by 5e-8; KITTI's own
-is orthonormal only to 1e-7, which would cost 1e-7 x the distance on the way back) and is written
-at full precision too.
+at full precision (``repr``), so the reader gives the LiDAR poses back to ~1e-13 m, with
+:data:`KITTI_00_TR` as ``Tr``. The marker makes our reader default the vertical correction to 0
+for this folder (simulated scans need no KITTI fix; a value the user sets still wins); what
+KISS-ICP's own loader does with these trees is in docs/design/io.md.
 
-Vertical correction: the marker file makes our reader default ``data.vertical_correction_deg``
-to 0 for this folder (simulated scans need no KITTI fix); a value the user sets still wins.
-KISS-ICP and KISS-SLAM read these trees with their own KITTI loaders, which apply their own
-vertical fix (0.205 deg, ``kiss_icp_pybind._correct_kitti_scan``) to every KITTI scan: on these
-simulated scans, which need none, that tilts their points by 0.205 deg (the same for both tools).
-``caelo_graph.runs.baselines.kiss_icp_odometry`` (``correction="ours"``) feeds KISS-ICP our scans,
-uncorrected here.
-
-Safety: the free space is checked first; the sequence is staged beside it (``ROOT/sequences/
-.SS.synth-*``, the scans one level deeper so that no reader lists it) and moved into place when
-complete; an error (a full disk: one line naming the scan) or a stop leaves ROOT as it was. A
-non-empty ``sequences/SS`` needs ``overwrite`` and the marker (written here); ``overwrite`` then
-replaces only what synth wrote (``velodyne/``, :data:`SEQUENCE_FILES`), refused when ``velodyne/``
-holds other files. An existing ``poses/SS.txt`` is refused on the same terms.
+Safety: the free space is checked first; the sequence is staged beside its target and moved into
+place when complete, so an error (a full disk: one line naming the scan) or a stop leaves ROOT as
+it was; only what synth wrote is ever replaced (:func:`check_target`).
 """
 
 from __future__ import annotations
@@ -71,7 +60,9 @@ _KITTI_00_TR_RAW = np.array([
     [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
     [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
 ])
-#: (4, 4) velodyne -> camera 0 of KITTI's sequence 00, the rotation projected onto SO(3).
+#: (4, 4) velodyne -> camera 0 of KITTI's sequence 00, the rotation projected onto SO(3): it
+#: differs from KITTI's by 5e-8, and KITTI's own is orthonormal only to 1e-7, which would cost
+#: 1e-7 x the distance on the way back to LiDAR poses. Written at full precision.
 KITTI_00_TR = np.eye(4)
 KITTI_00_TR[:3, :3] = project_to_so3(_KITTI_00_TR_RAW[:, :3])
 KITTI_00_TR[:3, 3] = _KITTI_00_TR_RAW[:, 3]
@@ -119,7 +110,12 @@ def _is_ours(seq_dir: Path) -> bool:
 
 def check_target(root: str | os.PathLike, name: str, overwrite: bool = False) -> tuple[Path, Path]:
     """``(ROOT/sequences/SS, ROOT/poses/SS.txt)`` when the sequence may be written there; else a
-    one-line :class:`OutputError`, with nothing written. See the module docstring for the rules."""
+    one-line :class:`OutputError`, with nothing written.
+
+    A non-empty ``sequences/SS`` needs ``overwrite`` and the marker (written by synth); ``overwrite``
+    then replaces only what synth wrote (``velodyne/``, :data:`SEQUENCE_FILES`), refused when
+    ``velodyne/`` holds other files. An existing ``poses/SS.txt`` is refused on the same terms.
+    """
     name = check_name(name)
     try:
         return _check_target(Path(root).expanduser(), name, overwrite)

@@ -1,35 +1,15 @@
 """Fast numpy readers of ``.pcd`` and ``.ply`` scan files, with Open3D's readers as the fallback.
 
 :func:`read_point_cloud` reads one file into :class:`PointColumns`: x, y, z and, where present,
-intensity and ring. The numpy fast path (:func:`read_pcd_fast`, :func:`read_ply_fast`) covers:
-
-- PCD (v0.5-0.7): ``DATA binary`` (little-endian, packed records), ``DATA ascii`` and
-  ``DATA binary_compressed`` (LZF, decoded by a numba kernel; without numba, or with a ``_``
-  padding field, Open3D reads it); fields of TYPE F (4, 8 bytes), I and U (1, 2, 4, 8 bytes),
-  any COUNT, ``_`` padding fields; VIEWPOINT is ignored (as Open3D does);
-- PLY: ``binary_little_endian``, ``binary_big_endian`` and ``ascii`` vertex elements with scalar
-  properties of any PLY type (``char`` .. ``double`` and ``int8`` .. ``float64``); elements after
-  the vertices are ignored, fixed-size elements before them are skipped.
+intensity, ring and per-point time. The numpy fast path (:func:`read_pcd_fast`,
+:func:`read_ply_fast`) covers binary, ascii and LZF-compressed PCD and binary and ascii PLY;
+what it leaves (a vertex list property, odd ascii text) goes to Open3D (:func:`read_open3d`).
+Both paths give the same numbers on Open3D's files (tests/test_pointclouds.py).
 
 On either path the header is checked first: a malformed one, or one claiming more points than
 the file's size holds (binary: the records; ascii: two bytes a value; LZF: 1/88 of the records),
-is a one-line :class:`DatasetError` before anything is allocated. What the fast path leaves (a
-vertex list property, odd ascii text) goes to Open3D (``open3d.t.io.read_point_cloud``), which
-reads it or raises :func:`read_open3d`'s one-line :class:`DatasetError`. Both paths give the same
-numbers on Open3D's files (tests/test_pointclouds.py). On a KITTI-size scan (~124k points) the
-fast path reads a binary PCD in 1.5 ms, a binary PLY in 1.7 ms (Open3D 24, 12 ms); binary_compressed
-7 ms (30), ascii 40-60 ms (85-120; ``python scripts/bench_io.py``).
-
-Columns, in either path:
-
-- x, y, z: the fields ``x``, ``y``, ``z`` (first element where COUNT > 1), as stored (ascii text
-  rounded to the field's declared type, as Open3D does);
-- intensity: the first of :data:`INTENSITY_FIELDS` present, first element, **as recorded** (an
-  integer field is not rescaled: a ``uint8`` 255 reads 255.0); 0 where there is none;
-- ring: the first of :data:`RING_FIELDS` present, as int32 (the driver's beam id, not a ring
-  row: :func:`caelo_graph.frontend.projection.pixel_of` maps it), or None;
-- time: a per-point time field (:func:`caelo_graph.frontend.deskew.time_from_fields`) as float32
-  seconds from the earliest point, or None.
+is a one-line :class:`DatasetError` before anything is allocated. Speed against Open3D:
+docs/design/io.md.
 """
 
 from __future__ import annotations
@@ -65,16 +45,21 @@ _MAX_HEADER = 1 << 16  # bytes; a longer "header" is not one
 
 @dataclass(frozen=True)
 class PointColumns:
-    """One scan file's points.
+    """One scan file's points, the same from either reader.
 
-    xyzi: (N, 4): x, y, z (metres, sensor frame) and intensity as recorded (0 without an
-        intensity field); rows as stored, non-finite ones included (the caller drops them).
+    xyzi: (N, 4): x, y, z (metres, sensor frame) and intensity; rows as stored, non-finite ones
+        included (the caller drops them). x, y, z: the fields ``x``, ``y``, ``z`` (first element
+        where COUNT > 1), as stored (ascii text rounded to the field's declared type, as Open3D
+        does). Intensity: the first of :data:`INTENSITY_FIELDS` present, first element, **as
+        recorded** (an integer field is not rescaled: a ``uint8`` 255 reads 255.0); 0 without one.
         float32 where all four are float32 or 8-/16-bit integer fields (exact: half the bytes to
         write and read again), else float64.
-    ring: (N,) int32 beam id per point, or None without a ring field.
+    ring: (N,) int32, the first of :data:`RING_FIELDS` present (the driver's beam id, not a ring
+        row: :func:`caelo_graph.frontend.projection.pixel_of` maps it), or None without one.
     has_intensity: whether the file has an intensity field.
     reader: ``"numpy"`` (the fast path) or ``"open3d"`` (the fallback).
-    time: (N,) float32 seconds from the earliest point, or None without a time field.
+    time: (N,) float32 seconds from the earliest point, or None without a time field
+        (:func:`caelo_graph.frontend.deskew.time_from_fields`).
     """
 
     xyzi: np.ndarray
@@ -257,9 +242,15 @@ def _check_claim(path: str | os.PathLike, n: int, needed: int, available: int) -
 
 
 def read_pcd_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
-    """A ``.pcd`` file through numpy (see the module docstring); raises ``_Unsupported`` for what
-    it leaves to Open3D and :class:`DatasetError` for a malformed header or one that claims more
-    points than the file holds. ``blob``: the file's bytes, if already read."""
+    """A ``.pcd`` file through numpy; raises ``_Unsupported`` for what it leaves to Open3D and
+    :class:`DatasetError` for a malformed header or one that claims more points than the file
+    holds. ``blob``: the file's bytes, if already read.
+
+    Covers PCD v0.5-0.7: ``DATA binary`` (little-endian, packed records), ``DATA ascii`` and
+    ``DATA binary_compressed`` (LZF, decoded by a numba kernel; without numba, or with a ``_``
+    padding field, Open3D reads it); fields of TYPE F (4, 8 bytes), I and U (1, 2, 4, 8 bytes),
+    any COUNT, ``_`` padding fields. VIEWPOINT is ignored, as Open3D does.
+    """
     blob = _nonempty_bytes(path, blob)
     layout = _pcd_layout(path, blob)
     n, mode, data_at = layout.n, layout.mode, layout.data_at
@@ -419,7 +410,12 @@ def _ply_layout(path: str | os.PathLike, blob: bytes, size: int | None = None) -
 
 
 def read_ply_fast(path: str | os.PathLike, blob: bytes | None = None) -> PointColumns:
-    """A ``.ply`` file through numpy, as :func:`read_pcd_fast` reads a ``.pcd`` one."""
+    """A ``.ply`` file through numpy, as :func:`read_pcd_fast` reads a ``.pcd`` one.
+
+    Covers ``binary_little_endian``, ``binary_big_endian`` and ``ascii`` vertex elements with
+    scalar properties of any PLY type (``char`` .. ``double`` and ``int8`` .. ``float64``);
+    elements after the vertices are ignored, fixed-size elements before them are skipped.
+    """
     blob = _nonempty_bytes(path, blob)
     fmt, elements, data_at = _ply_layout(path, blob)
     order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "="}[fmt]
