@@ -17,7 +17,9 @@ the refined keyframe edges into the final trajectory.
 
 Steps 1-2 depend on the scan alone (:meth:`Odometry.front_end`), so :meth:`Odometry.register_frames`
 runs them for the next frames in worker threads (:mod:`caelo_graph.frontend.parallel`) while the
-main thread does steps 3-4 in order.
+main thread does steps 3-4 in order. With deskewing (``data.deskew``, :mod:`caelo_graph.frontend.deskew`)
+each scan is first motion-compensated with the last step's motion, so the front ends then run one
+at a time, and the keyframe's EIPs and ground again with its own step before the ICP.
 
 Memory is bounded: only the frames since the last keyframe keep their front ends and their edges'
 inlier pairs; every earlier frame keeps only its pose and its edge (transform, information).
@@ -39,6 +41,7 @@ from caelo_graph import se3
 from caelo_graph.backend.trajectory import apply_backend
 from caelo_graph.config import PipelineConfig
 from caelo_graph.errors import GeometryError
+from caelo_graph.frontend.deskew import Deskewer
 from caelo_graph.frontend.parallel import FrontEnd, frame_workers, parallel_front_ends, torch_threads
 from caelo_graph.types import Edge, Scan
 
@@ -70,6 +73,7 @@ class RunResult:
     loops: list[Any] = field(default_factory=list)  # loops.LoopClosure, accepted or not (--loops)
     loop_stats: dict[str, Any] | None = None  # None without --loops
     error: str | None = None
+    deskew: dict[str, Any] = field(default_factory=dict)  # Deskewer.summary()
 
     @property
     def loop_edges(self) -> list[Edge]:
@@ -186,10 +190,13 @@ class Odometry:
 
     Only the frames since the last keyframe keep their :class:`FrontEnd` (:attr:`window`); every
     earlier frame keeps its pose and its edge, whose inlier pairs are dropped once the keyframe
-    selector has used them.
+    selector has used them. motion_compensated: whether the scans are deskewed already (None:
+    the sequence given to :meth:`register_frames` says, else unknown; see
+    :class:`~caelo_graph.frontend.deskew.Deskewer`).
     """
 
-    def __init__(self, cfg: PipelineConfig, detector: Any = None, describer: Any = None) -> None:
+    def __init__(self, cfg: PipelineConfig, detector: Any = None, describer: Any = None,
+                 motion_compensated: bool | None = None) -> None:
         from caelo_graph.frontend.keyframes import KeyframeSelector
         from caelo_graph.frontend.stages import build_describer, build_detector
 
@@ -204,6 +211,7 @@ class Odometry:
         self.describer = describer if describer is not None else build_describer(cfg)
         self.rng = np.random.default_rng(cfg.matching.seed)
         self.selector = KeyframeSelector(cfg.keyframes)
+        self.deskewer = Deskewer(getattr(cfg.data, "deskew", "auto"), motion_compensated)
         self.marks = FrameMarks()
         self.poses: list[np.ndarray] = []  # T_w_j, frame to frame
         self.edges: list[Edge] = []  # edges[j - 1] = (j - 1, j)
@@ -218,6 +226,7 @@ class Odometry:
         self._prev_stamp = 0.0  # the stamp (s) of frame len(self.poses) - 1
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
+        self._redeskewed: set[int] = set()  # frames whose EIPs the refined motion deskewed
         self.travelled_m: list[float] = []  # odometry path length up to each frame
         self.loops = None  # loops.LoopDetector with cfg.loops.enabled
         self.scans: dict[int, Scan] = {}  # with loops: the window's scans (a second description)
@@ -285,14 +294,17 @@ class Odometry:
 
         frame: a :class:`Scan`, or as KISS-ICP's ``register_frame`` takes it an (N, 3) ``x, y, z``
             or (N, 4) ``x, y, z, intensity`` array, metres, LiDAR frame (:func:`scan_from_points`).
-        timestamps: (N,) per-point times, as KISS-ICP takes them to deskew a scan. Checked and
-            not used: scans are registered as they are, without deskewing.
+        timestamps: (N,) per-point times (s from the scan start), as KISS-ICP takes them to deskew
+            a scan: they replace ``Scan.time``.
         """
         if not isinstance(frame, Scan):
             frame = scan_from_points(frame, len(self.poses))
         if timestamps is not None and np.shape(timestamps) != (len(frame.points),):
             raise GeometryError(f"register_frame: timestamps must be ({len(frame.points)},), one per "
                                 f"point, got shape {np.shape(timestamps)}")
+        if timestamps is not None:
+            frame = dataclasses.replace(frame, time=np.asarray(timestamps, dtype=np.float32))
+        frame = self.deskewer.first_pass(len(self.poses), frame, self.last_motion)
         return self.register_front_end(frame, self.front_end(frame))
 
     def register_frames(self, scans: Iterable[Scan], workers: int | None = None) -> Iterator[np.ndarray]:
@@ -312,6 +324,10 @@ class Odometry:
         from threadpoolctl import threadpool_limits
 
         n_workers = frame_workers(self.cfg) if workers is None else int(workers)
+        self.deskewer.adopt(scans)  # a sequence says whether its scans are deskewed already
+        if self.deskewer.enabled:  # scan j is deskewed with the motion up to j - 1: in order
+            n_workers = min(n_workers, 1)
+            scans = (self.deskewer.first_pass(len(self.poses), s, self.last_motion) for s in scans)
         if self.t_start is None:
             self.t_start = time.perf_counter()
         with threadpool_limits(limits=1, user_api="blas"):
@@ -466,6 +482,10 @@ class Odometry:
 
         t = time.perf_counter()
         a, b = self.window[k0], self.window[k]
+        if self.deskewer.enabled and k not in self._redeskewed:
+            b.eips = self.deskewer.second_pass(k, b.eips, self.edges[k - 1].T_i_j)
+            b.ground = self.deskewer.second_pass(k, b.ground, self.edges[k - 1].T_i_j)
+            self._redeskewed.add(k)
         rc = self.cfg.registration
         try:
             edge = refine_keyframe_edge(
@@ -494,6 +514,8 @@ class Odometry:
             del self.window[f]
         for f in [f for f in self.scans if f < k]:
             del self.scans[f]
+        self.deskewer.forget_before(k)
+        self._redeskewed = {f for f in self._redeskewed if f >= k}
         for m in range(self._edges_stripped, min(k, len(self.edges))):
             e = self.edges[m]
             if len(e.inlier_pairs):
@@ -549,6 +571,7 @@ class Odometry:
             loops=[c for c in closures if c.query < n],
             loop_stats=None if self.loops is None else self.loops.summary(n),
             error=error,
+            deskew=self.deskewer.summary(),
         )
 
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -150,3 +151,50 @@ def test_luminar_bag_time_from_seconds_and_nanoseconds() -> None:
         assert scan.time is not None and scan.time.dtype == np.float32 and len(scan.time) == len(scan.points)
         assert float(scan.time.min()) == 0.0 and 0.05 < float(scan.time.max()) < 0.1  # a 10 Hz sensor
         assert len(np.unique(scan.time)) > 100  # the nanoseconds are read, not only the seconds
+
+
+# -- the odometry's deskewer --------------------------------------------------------------------
+def _swept_ring_scan(index: int, xi: np.ndarray):
+    """A ring of walls measured over a 0.1 s turn while moving by ``Exp(xi)`` a scan."""
+    from caelo_graph.types import Scan
+
+    world = _ring(16, 900) * np.array([1.0, 1.5, 1.0])
+    t = np.tile(np.linspace(0, 0.1, 900, endpoint=False), 16)
+    pts = np.array([(se3.inverse(se3.exp((ti - 0.05) / 0.1 * xi)) @ np.r_[p, 1])[:3] for p, ti in zip(world, t)])
+    return Scan(index, index / 10, pts, np.zeros(len(pts), np.float32), time=t.astype(np.float32)), world
+
+
+def test_deskewer_modes_and_compensated_input() -> None:
+    from caelo_graph.frontend.deskew import Deskewer
+
+    xi = np.array([0, 0, 0.1, 1.5, 0, 0])
+    scan, world = _swept_ring_scan(1, xi)
+    assert Deskewer("auto", compensated=True).first_pass(1, scan, se3.exp(xi)) is scan
+    assert Deskewer("off").first_pass(1, scan, se3.exp(xi)) is scan
+    forced = Deskewer("on", compensated=True)
+    forced.first_pass(0, scan, np.eye(4))
+    out = forced.first_pass(1, scan, se3.exp(xi))  # "on" deskews KITTI-like input too
+    assert forced.sources["field"] == 2 and forced.summary()["deskewed"]
+    np.testing.assert_allclose(out.points, world, atol=2e-3)  # t_ref: the span's middle, 0.04994 s
+    timeless = Deskewer("on")
+    timeless.first_pass(1, dataclasses.replace(scan, time=None), se3.exp(xi))
+    timeless.first_pass(2, dataclasses.replace(scan, time=None, points=scan.points[::-3][::-1][:5]), se3.exp(xi))
+    assert timeless.sources == {"field": 0, "azimuth": 1, "none": 1}
+
+
+def test_second_pass_swaps_the_motion_on_a_subset() -> None:
+    """EIP-like subsets deskewed with a wrong motion first are redone with the right one."""
+    from caelo_graph.frontend.deskew import Deskewer
+
+    xi = np.array([0, 0, 0.12, 2.0, 0, 0])
+    scan, world = _swept_ring_scan(1, xi)
+    dsk = Deskewer("on")
+    dsk.first_pass(0, scan, np.eye(4))
+    first = dsk.first_pass(1, scan, se3.exp(0.5 * xi))  # a poor prediction
+    subset = first.points[::7]
+    assert np.abs(subset - world[::7]).max() > 0.2
+    redone = dsk.second_pass(1, subset, se3.exp(xi))
+    np.testing.assert_allclose(redone, world[::7], atol=5e-3)
+    np.testing.assert_allclose(dsk.second_pass(1, subset, se3.exp(0.5 * xi)), subset, atol=1e-9)
+    dsk.forget_before(2)
+    assert dsk.second_pass(1, subset, se3.exp(xi)) is subset

@@ -27,6 +27,7 @@ from typing import Literal
 import numpy as np
 
 from caelo_graph import se3
+from caelo_graph.types import Scan
 
 #: Per-point time field names, in order of preference (drivers' spellings: Ouster ``t``, Velodyne
 #: ``time``, Hesai ``timestamp``, Nebula ``time_stamp``, Livox ``offset_time``).
@@ -192,3 +193,106 @@ def deskew_points(points: np.ndarray, time: np.ndarray, T_step: np.ndarray, dt: 
     small = theta * float(np.max(np.abs(s))) < 0.2  # the kernel's series holds
     (_compiled() if small else _deskew_numpy)(np.ascontiguousarray(points, dtype=np.float64), s, k, v, theta, out)
     return out
+
+
+def _direction_grid(points: np.ndarray, bins: tuple[int, int] = (720, 64)) -> np.ndarray:
+    """(M,) int64 cell of each point's direction on an azimuth x elevation grid (0.5 x ~2.8 deg)."""
+    az = np.arctan2(points[:, 1], points[:, 0])
+    el = np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1]))
+    a = np.clip(((az + np.pi) / (2 * np.pi) * bins[0]).astype(np.int64), 0, bins[0] - 1)
+    e = np.clip(((el + np.pi / 2) / np.pi * bins[1]).astype(np.int64), 0, bins[1] - 1)
+    return a * bins[1] + e
+
+
+def time_by_direction(points: np.ndarray, time: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(Q,) float64 time of each query point: the mean time of the scan's points in the same
+    direction cell (:func:`_direction_grid`; a spinning ring and a raster scan alike sweep each
+    direction at one time), the scan's reference time where the cell is empty."""
+    cells, q = _direction_grid(points), _direction_grid(queries)
+    n = 720 * 64
+    count = np.bincount(cells, minlength=n)
+    mean = np.bincount(cells, weights=time.astype(np.float64), minlength=n) / np.maximum(count, 1)
+    return np.where(count[q] > 0, mean[q], reference_time(time))
+
+
+class Deskewer:
+    """The odometry's deskewing (``data.deskew``): one per run, frames in order.
+
+    :meth:`first_pass` deskews scan j with the constant-velocity motion (the last step,
+    ``T_{j-2,j-1}``) before its front end; :meth:`second_pass` redoes it on the frame's EIPs and
+    ground points with the refined motion ``T_{j-1,j}`` before the keyframe ICP (undo ``Exp(s xi)``,
+    apply ``Exp(s xi')``). Poses then refer to each scan's :data:`REFERENCE` time.
+    mode: ``on``, ``off`` or ``auto``: on unless ``compensated`` (the input is deskewed already);
+    with ``compensated`` None (not known) only scans with a time field are deskewed, not those
+    whose time would come from the azimuth.
+    """
+
+    def __init__(self, mode: str = "auto", compensated: bool | None = False,
+                 period_s: float = DEFAULT_PERIOD_S) -> None:
+        self.mode, self.period_s = mode, float(period_s)
+        self.compensated = None if compensated is None else bool(compensated)
+        self.sources: dict[str, int] = {"field": 0, "azimuth": 0, "none": 0}
+        self.frames = 0
+        self.ms: list[float] = []
+        self._prev_stamp: float | None = None
+        self._kept: dict[int, tuple[np.ndarray, np.ndarray, float, float, np.ndarray]] = {}
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode == "on" or (self.mode == "auto" and self.compensated is not True)
+
+    def adopt(self, scans: object) -> None:
+        """Take ``scans.motion_compensated`` (a sequence's) where this deskewer does not know it."""
+        if self.compensated is None and hasattr(scans, "motion_compensated"):
+            self.compensated = bool(getattr(scans, "motion_compensated"))
+
+    def _dt(self, stamp: float) -> float:
+        prev, self._prev_stamp = self._prev_stamp, float(stamp)
+        dt = float(stamp) - prev if prev is not None else self.period_s
+        return dt if 0 < dt <= 10 * self.period_s else self.period_s
+
+    def first_pass(self, j: int, scan: Scan, T_step: np.ndarray) -> Scan:
+        """Scan j deskewed with ``T_step`` (the motion over one scan period); as it is where
+        deskewing is off, its points carry no time, or no motion is known (frame 0)."""
+        import dataclasses
+        import time as clock
+
+        if not self.enabled or scan.is_empty:
+            return scan
+        t0 = clock.perf_counter()
+        dt = self._dt(scan.stamp)
+        if self.mode == "auto" and self.compensated is None and scan.time is None:
+            time, source = None, "none"  # not known to be distorted: no azimuth time
+        else:
+            time, source = scan_time(scan.points, scan.time, self.period_s)
+        self.sources[source] += 1
+        if time is None:
+            return scan
+        t_ref = reference_time(time)
+        points = deskew_points(scan.points, time, T_step, dt, t_ref) if j > 0 else scan.points
+        self._kept[j] = (points, time, t_ref, dt, T_step)
+        self.frames += j > 0
+        self.ms.append((clock.perf_counter() - t0) * 1e3)
+        return dataclasses.replace(scan, points=points, time=time)
+
+    def second_pass(self, j: int, points: np.ndarray | None, T_step: np.ndarray) -> np.ndarray | None:
+        """Frame j's points (its EIPs or ground, deskewed by :meth:`first_pass`) deskewed again with
+        the refined motion ``T_step``; None and frames without a first pass as they are."""
+        kept = self._kept.get(j)
+        if kept is None or points is None or len(points) == 0 or j == 0:
+            return points
+        scan_pts, time, t_ref, dt, T_used = kept
+        t = time_by_direction(scan_pts, time, points).astype(np.float32)
+        undone = deskew_points(points, t, se3.inverse(T_used), dt, t_ref)
+        return deskew_points(undone, t, T_step, dt, t_ref)
+
+    def forget_before(self, k: int) -> None:
+        for f in [f for f in self._kept if f < k]:
+            del self._kept[f]
+
+    def summary(self) -> dict:
+        """For metrics.json: the mode, whether it ran, the time sources, the cost."""
+        return {"mode": self.mode, "input_motion_compensated": self.compensated, "deskewed": self.frames > 0,
+                "frames_deskewed": self.frames, "time_source": dict(self.sources), "pose_time": REFERENCE
+                if self.frames else "scan (no per-point time used)",
+                "ms_per_frame_median": float(np.median(self.ms)) if self.ms else 0.0}

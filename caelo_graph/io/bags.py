@@ -226,6 +226,7 @@ class BagSequence:
     stamp_source = "header"
     pose_frame = "lidar"
     dataloader = "rosbag"
+    motion_compensated = False
 
     def __init__(
         self,

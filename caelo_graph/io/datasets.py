@@ -266,6 +266,7 @@ class _Sliced:
             raise DatasetError(f"{base.name}: --frames {format_frames(frames)} selects no scans of {len(base)}")
         gt = base.gt_poses
         self.gt_poses = None if gt is None else gt[self.positions]
+        self.motion_compensated = bool(getattr(base, "motion_compensated", False))
 
     def __len__(self) -> int:
         return len(self.positions)

@@ -160,6 +160,7 @@ class FolderSequence:
     stamp_source = "index"
     pose_frame = "lidar"
     dataloader = "folder"
+    motion_compensated = False  # scans as a sensor wrote them (KITTI's odometry tree: KittiSequence)
 
     def __init__(
         self, folder: str | os.PathLike, frames: slice | None = None, vertical_correction_deg: float = 0.0

@@ -303,6 +303,8 @@ def write_run_outputs(
     else:
         metrics["note"] = "no ground truth for this sequence"
     metrics["frame_to_frame"] = result.f2f_stats()
+    if getattr(result, "deskew", None):
+        metrics["deskew"] = result.deskew
     if result.loop_stats is not None:
         gt_lidar = seq.gt_poses[: len(result.poses)] if seq.gt_poses is not None else None
         metrics["loops"] = loop_metrics(result, gt_lidar)
@@ -381,7 +383,7 @@ def run_to_folder(
                                 writes=RUN_FILES)
     info = dict(info or {})
     try:
-        odo = Odometry(cfg)
+        odo = Odometry(cfg, motion_compensated=bool(getattr(seq, "motion_compensated", False)))
         if on_start is not None:
             on_start(folder.path)
         if should_stop():
