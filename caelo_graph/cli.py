@@ -354,6 +354,9 @@ def _add_synth(sub: Any) -> None:
                    "(repeatable)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace sequences/SS and poses/SS.txt when synth wrote them earlier (never other data)")
+    p.add_argument("--format", choices=("bin", "pcd"), default="bin",
+                   help="scan files: bin (KITTI's float32 x y z reflectance) or pcd (x y z intensity t: each "
+                   "point's time, for synthetic.sweep_s > 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)
 

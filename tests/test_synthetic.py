@@ -371,3 +371,74 @@ def test_build_path_and_sequence_unchanged_by_the_grid(monkeypatch: pytest.Monke
     assert scan.points.shape == (125052, 3)
     np.testing.assert_allclose(scan.points.sum(axis=0),
                                [-11671.43586662768, 29665.20816142394, -168083.80095638635], rtol=1e-12)
+
+
+# -- motion-distorted drives (synthetic.sweep_s, synthetic.speed_mps) ---------------------------
+@pytest.fixture(scope="module")
+def swept() -> tuple[SyntheticSequence, SyntheticSequence]:
+    """The same fast drive (20 m/s), its scans taken over a 0.1 s turn and in one instant."""
+    kw = dict(frames=40, seed=4, range_noise_m=0.0, speed_mps=20.0)
+    return SyntheticSequence(sweep_s=0.1, **kw), SyntheticSequence(**kw)
+
+
+def test_instantaneous_drive_has_no_time_and_is_compensated() -> None:
+    seq = SyntheticSequence(frames=3, seed=1)
+    assert seq.motion_compensated and seq[1].time is None
+
+
+def test_speed_mps_sets_the_speed_through_the_curves(swept) -> None:
+    d, u = swept
+    step = np.linalg.norm(np.diff(u.gt_poses[:, :3, 3], axis=0), axis=1) * 10.0
+    assert 17.0 < step.min() and step.max() < 23.0  # 20 m/s +- 15 %
+    np.testing.assert_array_equal(d.gt_poses, u.gt_poses)  # the sweep changes the scans only
+
+
+def test_swept_scan_times_and_deskew_with_the_true_motion(swept) -> None:
+    """Each point carries its column group's time; deskewed to mid-scan with the true step the
+    scan matches the instantaneous one taken at the same (mid-scan) pose, the raw one does not."""
+    from caelo_graph.frontend.deskew import deskew_points
+
+    d, u = swept
+    assert not d.motion_compensated
+    yaw_rate = [abs(np.arctan2(r[1, 0], r[0, 0])) for r in (relative(d.gt_poses[i - 1], d.gt_poses[i])[:3, :3]
+                                                             for i in range(1, 40))]
+    i = 1 + int(np.argmax(yaw_rate))  # the sharpest turn
+    scan, still = d[i], u[i]
+    assert scan.time is not None and scan.time.dtype == np.float32
+    np.testing.assert_allclose(np.unique(scan.time), (np.arange(10) + 0.5) / 100, atol=1e-7)
+    T = relative(d.gt_poses[i - 1], d.gt_poses[i])
+    fixed = deskew_points(scan.points, scan.time, T, 0.1, t_ref=0.05)
+    tree = cKDTree(still.points)
+    above = scan.points[:, 2] > -1.2  # off the ground, which hides a shift along itself
+    raw_err = np.percentile(tree.query(scan.points[above])[0], 90)
+    fixed_err = np.percentile(tree.query(fixed[above])[0], 90)
+    assert raw_err > 0.3 and fixed_err < 0.2 * raw_err, (raw_err, fixed_err)
+
+
+def test_pcd_tree_of_a_swept_drive_reads_back_with_its_time(tmp_path, swept) -> None:
+    from caelo_graph.io.kitti import KittiSequence
+    from caelo_graph.io.kitti_export import write_kitti_sequence
+
+    d, _ = swept
+    short = [d[k] for k in range(3)]
+
+    class Three:
+        gt_poses = d.gt_poses[:3]
+        stamps = d.stamps[:3]
+
+        def __len__(self) -> int:
+            return 3
+
+        def __getitem__(self, k: int):
+            return short[k]
+
+    write_kitti_sequence(Three(), tmp_path, "93", info={"sweep_s": 0.1}, fmt="pcd")
+    assert sorted(p.name for p in (tmp_path / "sequences/93/velodyne").iterdir()) == [
+        "000000.pcd", "000001.pcd", "000002.pcd"]
+    seq = KittiSequence(tmp_path, "93")
+    assert not seq.motion_compensated and seq.vertical_correction_deg == 0.0
+    for k in range(3):
+        got = seq[k]
+        np.testing.assert_allclose(got.points, short[k].points.astype(np.float32), atol=0)
+        np.testing.assert_array_equal(got.time, short[k].time)
+    np.testing.assert_allclose(seq.gt_poses, d.gt_poses[:3], atol=1e-9)

@@ -55,6 +55,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     seq_dir, poses_file = check_target(args.out, name, args.overwrite)  # before the work
     seq = from_config(syn)
     info = {"route": syn.route, "seed": syn.seed, "range_noise_m": syn.range_noise_m,
+            "sweep_s": syn.sweep_s, "speed_mps": syn.speed_mps, "format": getattr(args, "format", "bin"),
             "start_m": syn.start_m, "direction": syn.direction, "drive_seed": seq.drive_seed,
             "lap_length_m": seq.lap_length_m, "path_length_m": seq.path_length_m,
             "version": __version__, "command": command_line()}
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         with _Stop() as stop:
             res = write_kitti_sequence(seq, args.out, name, overwrite=args.overwrite, info=info,
                                        on_start=on_start, on_frame=lambda i: bars[0].update(1),
-                                       should_stop=lambda: stop.requested)
+                                       should_stop=lambda: stop.requested, fmt=getattr(args, "format", "bin"))
     finally:
         for bar in bars:
             bar.close()

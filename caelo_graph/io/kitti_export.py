@@ -71,7 +71,9 @@ KITTI_00_TR.flags.writeable = False
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 #: What synth writes inside ``sequences/SS`` (besides ``velodyne/``); ``--overwrite`` replaces these only.
 SEQUENCE_FILES = ("times.txt", "calib.txt", SYNTHETIC_MARKER)
-_SCAN = re.compile(r"[0-9]{6}\.bin")
+_SCAN = re.compile(r"[0-9]{6}\.(bin|pcd)")
+#: Scan file formats: KITTI's ``.bin``, or a binary ``.pcd`` with ``x y z intensity t``.
+SCAN_FORMATS = ("bin", "pcd")
 #: Bytes a frame costs beside its scan: its lines in times.txt and poses/SS.txt, its directory entry.
 FRAME_OVERHEAD = 512
 
@@ -187,6 +189,18 @@ def write_scan(path: Path, rec: np.ndarray) -> None:
     rec.tofile(path)
 
 
+def write_scan_pcd(path: Path, rec: np.ndarray) -> None:
+    """One scan as a binary PCD with fields ``x y z intensity t`` (float32; ``t``: each point's
+    time in seconds from the scan's start)."""
+    n = len(rec)
+    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity t\n"
+              "SIZE 4 4 4 4 4\nTYPE F F F F F\nCOUNT 1 1 1 1 1\n"
+              f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(np.ascontiguousarray(rec, dtype="<f4").tobytes())
+
+
 def calib_text(Tr: np.ndarray = KITTI_00_TR) -> str:
     """calib.txt as KITTI's: P0..P3 (sequence 00's) and ``Tr`` (3 x 4, full precision)."""
     lines = [f"{key}: " + " ".join(f"{v:.12e}" for v in vals) for key, vals in KITTI_00_P.items()]
@@ -214,6 +228,7 @@ def write_kitti_sequence(
     on_start: Callable[[], None] | None = None,
     on_frame: Callable[[int], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    fmt: str = "bin",
 ) -> ExportResult:
     """Write ``seq`` as ``ROOT/sequences/SS`` and ``ROOT/poses/SS.txt`` (see the module docstring).
 
@@ -224,18 +239,21 @@ def write_kitti_sequence(
     (4, 4) velodyne -> camera 0 written to calib.txt and used for the poses. on_start(): once the
     target and the free space are checked, before anything is written. on_frame(i): after
     scan i is written. should_stop(): checked between scans; when it turns true nothing is
-    written and the result says ``interrupted``.
+    written and the result says ``interrupted``. fmt: ``bin`` (``NNNNNN.bin``) or ``pcd``
+    (``NNNNNN.pcd``: x, y, z, intensity and ``t``, each point's ``Scan.time``, 0 without one).
 
     Refusals (:func:`check_target`) are one-line :class:`OutputError` / :class:`ConfigError`
     before anything is written.
     """
     t0 = time.perf_counter()
+    if fmt not in SCAN_FORMATS:
+        raise ConfigError(f"synth --format {fmt!r}: not one of {', '.join(SCAN_FORMATS)}")
     seq_dir, poses_file = check_target(root, name, overwrite)
     n = len(seq)
     if n < 1:
         raise ConfigError("synth: the drive has no frames")
     first = seq[0]
-    check_free_space(Path(root).expanduser(), n, 16 * len(first.points))
+    check_free_space(Path(root).expanduser(), n, (20 if fmt == "pcd" else 16) * len(first.points))
     if on_start is not None:
         on_start()
     gt = getattr(seq, "gt_poses", None)
@@ -248,7 +266,7 @@ def write_kitti_sequence(
             p.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{name}.synth-", dir=seq_dir.parent))
         stage = staging / name  # one level down: no reader takes the staging folder for a sequence
-        size, seen = _write_scans(seq, first, stage / "velodyne", seq_dir, should_stop, on_frame)
+        size, seen = _write_scans(seq, first, stage / "velodyne", seq_dir, should_stop, on_frame, fmt)
         if len(seen) < n or (should_stop is not None and should_stop()):
             return ExportResult(None, None, len(seen), size, time.perf_counter() - t0, interrupted=True)
         write_text_atomic(stage / "times.txt", _times_text(seen if stamps is None else stamps))
@@ -278,7 +296,7 @@ def write_kitti_sequence(
 
 
 def _write_scans(seq: Any, first: Any, velo: Path, seq_dir: Path, should_stop: Callable[[], bool] | None,
-                 on_frame: Callable[[int], None] | None) -> tuple[int, list[float]]:
+                 on_frame: Callable[[int], None] | None, fmt: str = "bin") -> tuple[int, list[float]]:
     """Write the scans into ``velo`` (made here) until done or ``should_stop()``: (bytes, stamps
     of the scans written). A failed write is a one-line :class:`OutputError` naming the scan."""
     velo.mkdir(parents=True)
@@ -288,11 +306,16 @@ def _write_scans(seq: Any, first: Any, velo: Path, seq_dir: Path, should_stop: C
         if should_stop is not None and should_stop():
             break
         scan = first if i == 0 else seq[i]
-        rec = np.empty((len(scan.points), 4), dtype=np.float32)
+        rec = np.empty((len(scan.points), 5 if fmt == "pcd" else 4), dtype=np.float32)
         rec[:, :3] = scan.points
         rec[:, 3] = scan.intensity
+        if fmt == "pcd":
+            rec[:, 4] = 0.0 if scan.time is None else scan.time
         try:
-            write_scan(velo / f"{i:06d}.bin", rec)
+            if fmt == "pcd":
+                write_scan_pcd(velo / f"{i:06d}.pcd", rec)
+            else:
+                write_scan(velo / f"{i:06d}.bin", rec)
         except OSError as err:
             raise OutputError(f"{seq_dir}: scan {i}: cannot write ({err.strerror or err}); nothing written") from None
         size += rec.nbytes

@@ -213,9 +213,11 @@ def build_path(rng: np.random.Generator, length_m: float) -> Path2D:
 
 def speed_profile(
     rng: np.random.Generator, path: Path2D, frames: int, dt: float, *, start_m: float = 0.0,
-    sign: float = 1.0,
+    sign: float = 1.0, speed_mps: float = 0.0,
 ) -> np.ndarray:
-    """Arc length (frames,) of every frame: smooth speed in [3, 12] m/s, slower in tight curves.
+    """Arc length (frames,) of every frame: smooth speed in [3, 12] m/s, slower in tight curves;
+    with ``speed_mps`` > 0 a speed of ``speed_mps`` +- 15 % instead, through the curves too (a fast
+    drive whose turns distort its scans).
 
     The drive starts at ``start_m`` along ``path`` and runs towards larger arc lengths
     (``sign = 1``) or smaller ones (``sign = -1``, the route driven the other way)."""
@@ -230,6 +232,9 @@ def speed_profile(
     for k in range(1, frames):
         t = (k - 1) * dt
         wave = 0.6 * np.sin(2 * np.pi * t / t1 + p1) + 0.4 * np.sin(2 * np.pi * t / t2 + p2)
+        if speed_mps > 0:
+            s[k] = s[k - 1] + sign * speed_mps * (1.0 + 0.15 * wave) * dt
+            continue
         v = 8.0 + 4.0 * wave
         v = min(v, float(np.interp(s[k - 1], path.s, v_lim)))
         s[k] = s[k - 1] + sign * float(np.clip(v, 3.0, 12.0)) * dt

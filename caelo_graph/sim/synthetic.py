@@ -16,7 +16,8 @@ Frames
 Noise: range ``N(0, range_noise_m)`` along the ray, returns kept in [2, 80] m; reflectance a
 value per surface (kind plus a per-object offset) plus ``N(0, reflectance_noise)``, float32 in
 [0, 1]; a smooth pitch and roll of ``tilt_deg`` amplitude. Each scan is taken at
-``gt_poses[i]`` (no motion distortion).
+``gt_poses[i]`` (no motion distortion), or with ``sweep_s`` > 0 over a turn of the sensor while
+the car moves (each point at its own time, ``Scan.time``; ``gt_poses[i]`` at mid-scan).
 
 Drives that come back: ``start_m`` (where along the route frame 0 is), ``direction``
 (``backward`` drives the route the other way) and ``drive_seed`` (the sensor noise) change the
@@ -36,7 +37,9 @@ import numpy as np
 
 from caelo_graph.errors import ConfigError
 from caelo_graph.se3 import inverse, matrix_from_euler_xyz
-from caelo_graph.sim.raycast import FRAME_RATE_HZ, MAX_RANGE_M, MIN_RANGE_M, SENSOR_HEIGHT_M, RayCaster
+from caelo_graph.sim.raycast import (
+    FRAME_RATE_HZ, MAX_RANGE_M, MIN_RANGE_M, N_BEAMS, N_COLUMNS, SENSOR_HEIGHT_M, RayCaster,
+)
 from caelo_graph.sim.routes import (
     LEAD_IN_M, ROUTES, Route, RoutePlan, build_path, build_route, speed_profile,
 )
@@ -47,6 +50,10 @@ if TYPE_CHECKING:
     from caelo_graph.config import SyntheticConfig
 
 logger = logging.getLogger(__name__)
+
+#: A swept scan (``sweep_s`` > 0) is cast in this many groups of azimuth columns, each from its own
+#: pose (200 columns, 36 deg and 10 ms of a 0.1 s turn each).
+SWEEP_STEPS = 10
 
 
 class SyntheticSequence:
@@ -60,6 +67,12 @@ class SyntheticSequence:
     start_m: arc length (metres) along the route of frame 0 (a ``loop`` or ``reverse`` route).
     direction: ``forward`` or ``backward`` (the route driven the other way, heading turned by pi).
     drive_seed: the sensor noise's seed (default ``seed``); the scene stays ``seed``'s.
+    sweep_s: 0 (default): each scan taken in one instant at ``gt_poses[i]``; > 0: the turn takes
+        ``sweep_s`` seconds, centred on the frame's time, in :data:`SWEEP_STEPS` steps of the
+        azimuth columns, each cast from the sensor pose at its own time (the drive's continuous
+        path); ``Scan.time`` holds each point's time from the scan's start, and ``gt_poses[i]`` is
+        the pose at mid-scan (the reference time of :mod:`caelo_graph.frontend.deskew`).
+    speed_mps: 0 (default): the route's speed profile (3-12 m/s); > 0: this speed +- 15 %.
 
     The trajectory and scene are built at construction, in time linear in ``frames``; scans are
     ray cast on access, frame ``i`` with noise from ``np.random.default_rng([seed, i])``, so
@@ -80,6 +93,8 @@ class SyntheticSequence:
         start_m: float = 0.0,
         direction: Literal["forward", "backward"] = "forward",
         drive_seed: int | None = None,
+        sweep_s: float = 0.0,
+        speed_mps: float = 0.0,
     ) -> None:
         if route not in ROUTES:
             raise ConfigError(f"synthetic.route: {route!r} is not one of {', '.join(ROUTES)}")
@@ -92,6 +107,13 @@ class SyntheticSequence:
         if not np.isfinite(tilt_deg) or abs(tilt_deg) > 10:
             raise ConfigError(f"synthetic tilt_deg must be within [-10, 10], got {tilt_deg!r}")
         _check_drive(route, start_m, direction, drive_seed)
+        if not np.isfinite(sweep_s) or not 0 <= sweep_s <= 1:
+            raise ConfigError(f"synthetic.sweep_s must be within [0, 1] s, got {sweep_s!r}")
+        if not np.isfinite(speed_mps) or not 0 <= speed_mps <= 60:
+            raise ConfigError(f"synthetic.speed_mps must be within [0, 60], got {speed_mps!r}")
+        self.sweep_s, self.speed_mps = float(sweep_s), float(speed_mps)
+        #: Whether the scans are free of motion distortion (each taken in one instant).
+        self.motion_compensated = self.sweep_s == 0
         self.frames = int(frames)
         self.seed = int(seed)
         self.drive_seed = self.seed if drive_seed is None else int(drive_seed)
@@ -103,7 +125,7 @@ class SyntheticSequence:
         dt = 1.0 / FRAME_RATE_HZ
         rng = np.random.default_rng([self.seed, 0x5CE2E])
         plan = None
-        reach = self.frames * dt * 12.0 + 10.0
+        reach = self.frames * dt * max(12.0, 1.2 * self.speed_mps) + 10.0
         s0 = 0.0
         if route == "open":
             self.path = build_path(rng, length_m=reach)
@@ -113,20 +135,11 @@ class SyntheticSequence:
         #: Length of one lap (metres) of a closed route; None for the open one.
         self.lap_length_m: float | None = None if plan is None else plan.lap_m
         sign = -1.0 if direction == "backward" else 1.0
-        self._s = speed_profile(rng, self.path, self.frames, dt, start_m=s0, sign=sign)
-        xy, yaw = self.path.at(self._s)
-        if direction == "backward":
-            yaw = yaw + np.pi
-        t = np.arange(self.frames) * dt
-        w = rng.uniform(0.3, 1.2, size=4)  # rad/s; zero phase so frame 0 is level
-        tilt = np.deg2rad(tilt_deg)
-        pitch = tilt * (0.7 * np.sin(w[0] * t) + 0.3 * np.sin(w[1] * t))
-        roll = 0.8 * tilt * (0.6 * np.sin(w[2] * t) + 0.4 * np.sin(w[3] * t))
-        T = np.tile(np.eye(4), (self.frames, 1, 1))
-        for k in range(self.frames):
-            T[k, :3, :3] = matrix_from_euler_xyz(np.array([roll[k], pitch[k], yaw[k]]))
-        T[:, :2, 3] = xy
-        T[:, 2, 3] = SENSOR_HEIGHT_M
+        self._s = speed_profile(rng, self.path, self.frames, dt, start_m=s0, sign=sign,
+                                speed_mps=self.speed_mps)
+        self._w = rng.uniform(0.3, 1.2, size=4)  # rad/s; zero phase so frame 0 is level
+        self._tilt = np.deg2rad(tilt_deg)
+        T = self._poses_at(np.arange(self.frames) * dt)
         self._T_map_lidar = T
         level = np.eye(4)
         level[2, 3] = SENSOR_HEIGHT_M  # the default drive's frame 0: s = 0, heading +x, level
@@ -142,6 +155,44 @@ class SyntheticSequence:
             "synthetic route=%s seed=%d frames=%d path=%.1f m objects=%s",
             self.route, self.seed, self.frames, self.path_length_m, self.scene.counts,
         )
+
+    def _poses_at(self, t: np.ndarray) -> np.ndarray:
+        """(len(t), 4, 4) T_map_lidar at times ``t`` (s; frame i at ``i / 10``): the arc length
+        linear between frames (extended at the ends), the pitch and roll waves at ``t``."""
+        dt = 1.0 / FRAME_RATE_HZ
+        frame_t = np.arange(self.frames) * dt
+        s = np.interp(t, frame_t, self._s)
+        if self.frames > 1:
+            v0, v1 = (self._s[1] - self._s[0]) / dt, (self._s[-1] - self._s[-2]) / dt
+            s = np.where(t < 0, self._s[0] + v0 * t, np.where(t > frame_t[-1], self._s[-1] + v1 * (t - frame_t[-1]), s))
+        xy, yaw = self.path.at(s)
+        if self.direction == "backward":
+            yaw = yaw + np.pi
+        w, tilt = self._w, self._tilt
+        pitch = tilt * (0.7 * np.sin(w[0] * t) + 0.3 * np.sin(w[1] * t))
+        roll = 0.8 * tilt * (0.6 * np.sin(w[2] * t) + 0.4 * np.sin(w[3] * t))
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        for k in range(len(t)):
+            T[k, :3, :3] = matrix_from_euler_xyz(np.array([roll[k], pitch[k], yaw[k]]))
+        T[:, :2, 3] = xy
+        T[:, 2, 3] = SENSOR_HEIGHT_M
+        return T
+
+    def _cast_swept(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ranges and surface ids (64, 2000) of scan i taken over ``sweep_s``, and the (2000,) time
+        of each column from the scan's start: columns in :data:`SWEEP_STEPS` groups (the turn runs
+        with the column index, azimuth -pi to pi), each group cast from the pose at its mid-time."""
+        edges = np.linspace(0, N_COLUMNS, SWEEP_STEPS + 1).astype(int)
+        mid = (np.arange(SWEEP_STEPS) + 0.5) / SWEEP_STEPS * self.sweep_s
+        poses = self._poses_at(i / FRAME_RATE_HZ - 0.5 * self.sweep_s + mid)
+        ranges = np.full((N_BEAMS, N_COLUMNS), np.inf)
+        sid = np.zeros((N_BEAMS, N_COLUMNS), np.int64)
+        col_time = np.zeros(N_COLUMNS)
+        for g in range(SWEEP_STEPS):
+            r, s = self._caster.cast(poses[g])
+            cols = slice(edges[g], edges[g + 1])
+            ranges[:, cols], sid[:, cols], col_time[cols] = r[:, cols], s[:, cols], mid[g]
+        return ranges, sid, col_time
 
     def __len__(self) -> int:
         return self.frames
@@ -195,17 +246,23 @@ class SyntheticSequence:
         """Scan ``i`` and the (N,) int64 surface kind of every point (index into ``KINDS``)."""
         i = self._index(i)
         rng = np.random.default_rng([self.drive_seed, i])
-        t, sid = self._caster.cast(self._T_map_lidar[i])
+        if self.sweep_s > 0:
+            t, sid, col_time = self._cast_swept(i)
+        else:
+            t, sid = self._caster.cast(self._T_map_lidar[i])
         noise = rng.standard_normal(t.shape) * self.range_noise_m
         r = t + noise
         valid = np.isfinite(t) & (r >= MIN_RANGE_M) & (r <= MAX_RANGE_M)
         pts = self._caster.dirs[valid] * r[valid][:, None]
+        point_time = None
+        if self.sweep_s > 0:
+            point_time = np.broadcast_to(col_time, t.shape)[valid].astype(np.float32)
         surf = sid[valid]
         refl = self._caster.surface_refl[surf]
         refl = refl + rng.standard_normal(len(refl)) * self.reflectance_noise
         intensity = np.clip(refl, 0.0, 1.0).astype(np.float32)
         scan = Scan(index=i, stamp=i / FRAME_RATE_HZ, points=pts.astype(np.float64),
-                    intensity=intensity)
+                    intensity=intensity, time=point_time)
         return scan, self._caster.surface_kind[surf]
 
     def __getitem__(self, i: int) -> Scan:
@@ -219,6 +276,7 @@ def from_config(syn: "SyntheticConfig") -> SyntheticSequence:
         frames=syn.frames, seed=syn.seed, range_noise_m=syn.range_noise_m, route=syn.route,
         start_m=syn.start_m, direction=syn.direction,
         drive_seed=None if syn.drive_seed < 0 else syn.drive_seed,
+        sweep_s=getattr(syn, "sweep_s", 0.0), speed_mps=getattr(syn, "speed_mps", 0.0),
     )
 
 
