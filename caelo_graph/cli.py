@@ -9,9 +9,13 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from caelo_graph import __version__
+from caelo_graph.commands.options import (  # noqa: F401  (add_data_args: scripts/ use it from here)
+    CONFIG_HELP, add_data_args, config_argument, non_negative_float, non_negative_int, positive_float,
+    positive_int,
+)
 from caelo_graph.errors import CaeloError
 
 log = logging.getLogger("caelo_graph")
@@ -35,61 +39,6 @@ config; with none of them the bundled sample is used.
 """
 
 
-#: The configs that ship inside the package; ``--config NAME`` finds ``NAME.yaml`` here.
-CONFIGS_DIR = Path(__file__).resolve().parent / "configs"
-CONFIG_HELP = "YAML config overriding the defaults: a file, or a bundled one by name (default, fast)"
-
-
-def bundled_configs() -> list[str]:
-    """The names of the configs shipped in :data:`CONFIGS_DIR` (``fast`` for ``fast.yaml``)."""
-    return sorted(p.stem for p in CONFIGS_DIR.glob("*.yaml"))
-
-
-def config_argument(text: str) -> str:
-    """``--config``: an existing file as given, else a bundled config by name (``fast`` or
-    ``fast.yaml``: ``caelo_graph/configs/fast.yaml``). A bare name that is neither is refused with
-    the bundled names; anything with a folder in it goes to the config reader unchanged (which
-    names a missing file)."""
-    if not text or Path(text).expanduser().exists() or "/" in text or "\\" in text:
-        return text
-    stem = text.removesuffix(".yaml").removesuffix(".yml")
-    if (CONFIGS_DIR / f"{stem}.yaml").is_file():
-        return str(CONFIGS_DIR / f"{stem}.yaml")
-    raise argparse.ArgumentTypeError(
-        f"no file '{text}' and no bundled config of that name (bundled: {', '.join(bundled_configs())})")
-
-
-def add_data_args(
-    p: argparse.ArgumentParser, seq_default: str | None = None, seq: bool = True, seqs: str = "",
-    many: bool = False,
-) -> None:
-    """The data options: ``--kitti-root``, ``--seq`` (unless ``seq`` is false), ``--seqs`` (when
-    ``seqs`` is given: the end of its help text), ``--frames``, ``--config``, ``--set``. ``--seq``
-    and ``--seqs`` exclude each other; ``many``: ``--seq`` (alias ``-s``/``--sequence``, as
-    KISS-ICP's) takes one or more sequences. The scripts in ``scripts/`` take the same options."""
-    g = p.add_argument_group("data")
-    g.add_argument("--kitti-root", metavar="PATH", help="KITTI odometry root (sequences/, poses/)")
-    which = g.add_mutually_exclusive_group() if seq and seqs else g
-    if seq:
-        which.add_argument(
-            "--seq", *(("-s", "--sequence") if many else ()), default=seq_default, metavar="SS",
-            nargs="+" if many else None,
-            help="sequence: 00-21, or 'synthetic' for the simulated HDL-64E drive (default: the bundled sample)"
-            + ("; several: one results folder each under --out, and --out/summary.json" if many else ""),
-        )
-    if seqs:
-        which.add_argument(
-            "--seqs", nargs="+", metavar="SS",
-            help=f"several sequences (00-21, 'synthetic'; 'all': every one under the root){seqs}",
-        )
-    g.add_argument("--frames", metavar="A:B", help="scans by position, as a Python slice (e.g. 0:100); every sequence")
-    g.add_argument("--config", type=config_argument, metavar="FILE|NAME", help=CONFIG_HELP)
-    g.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="override one config value, e.g. --set matching.seed=3 (repeatable)",
-    )
-
-
 def _add_input_args(p: argparse.ArgumentParser) -> None:
     """odom's PATH and the options of the non-KITTI inputs and outputs."""
     p.add_argument(
@@ -105,7 +54,7 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sensor", metavar="NAME",
                    help="ring: auto (inferred from the first scans; the default for bags and folders), or a preset: "
                    "HDL-64E (the default for KITTI trees), HDL-32E, VLP-16, OS1-64, OS1-128; --set projection.* overrides it")
-    g.add_argument("--map-voxel", type=_non_negative_float, default=0.2, metavar="M",
+    g.add_argument("--map-voxel", type=non_negative_float, default=0.2, metavar="M",
                    help="map.ply voxel edge in metres (default 0.2; 0: no map)")
     g.add_argument("--viz", nargs="?", const="spawn", metavar="FILE.rrd",
                    help="live viewer (Rerun, pip install 'caelo-graph[viz]'): scan, keypoints, matches, trajectory, "
@@ -113,57 +62,36 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("-v", "--visualize", dest="viz", action="store_const", const="spawn",
                    help="the live viewer, as --viz with no FILE (KISS-ICP's flag)")
     g = p.add_argument_group("KISS-ICP's scan selection (instead of --frames)")
-    g.add_argument("-n", "--n-scans", type=_positive_int, metavar="N",
+    g.add_argument("-n", "--n-scans", type=positive_int, metavar="N",
                    help="run N scans (from --jump on): --frames J:J+N")
-    g.add_argument("-j", "--jump", type=_non_negative_int, metavar="J",
+    g.add_argument("-j", "--jump", type=non_negative_int, metavar="J",
                    help="start at scan position J: --frames J:")
 
 
-def _non_negative_float(text: str) -> float:
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got '{text}'")
-    return v
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
+#: The commands, in the order ``--help`` lists them: name -> (its module in :mod:`caelo_graph.commands`,
+#: the one-line help). Each module has ``add_parser(sub, name, summary)`` and ``run(args, bar_cls)``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "odom": ("odom", "run the odometry on a sequence and write poses, metrics and plots"),
+    "dump-config": ("dump_config", "print the resolved config (defaults, --config, --sensor, --set) as YAML"),
+    "eval": ("evaluate", "KITTI devkit drift, ATE, RTE/RRE of estimated poses against ground truth"),
+    "match": ("match", "the paper's Table 3 protocol: frame pairs (i, i+k), k = 1..K, one or several sequences"),
+    "compare": ("compare", "every back end and KISS-ICP on the same scans: ATE and drift, per sequence and pooled"),
+    "synth": ("synth", "write the simulated HDL-64E drive as a KITTI odometry tree (scans, calib, times, poses)"),
+    "train": ("train", "train the 2D or 3D CAE without labels"),
+}
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
+def command_module(name: str) -> Any:
+    """The module of command ``name`` (imported now: the commands' imports wait until one is named)."""
+    from importlib import import_module
+
+    return import_module(f"caelo_graph.commands.{COMMANDS[name][0]}")
 
 
-def _positive_float(text: str) -> float:
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got '{text}'")
-    return v
-
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``caelo-graph`` parser. ``command``: build only that command's options and list the
+    others by name and help (what :func:`main` does, so that ``--help`` imports no command);
+    None: every command's."""
     ap = argparse.ArgumentParser(
         prog="caelo-graph",
         description="CAE-LO LiDAR odometry (Yin et al., 2020) with a GTSAM factor-graph back end.",
@@ -173,13 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"caelo-graph {__version__}")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
-    _add_odom(sub)
-    _add_dump_config(sub)
-    _add_eval(sub)
-    _add_match(sub)
-    _add_compare(sub)
-    _add_synth(sub)
-    _add_train(sub)
+    for name, (_, summary) in COMMANDS.items():
+        if command is not None and command != name:
+            sub.add_parser(name, help=summary)
+        elif name in _IN_CLI:
+            _IN_CLI[name](sub)
+        else:
+            command_module(name).add_parser(sub, name, summary)
     return ap
 
 
@@ -224,7 +152,6 @@ def _add_odom(sub: Any) -> None:
                    help="also save the run as a session in DIR (the keyframe database at the final poses, "
                    "what made it, poses.txt, map.ply, graph.g2o); needs --loops")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_odom)
 
 
 def _add_dump_config(sub: Any) -> None:
@@ -240,7 +167,6 @@ def _add_dump_config(sub: Any) -> None:
     p.add_argument("path", nargs="?", metavar="PATH", help="the data odom would read: its ring is inferred and printed")
     p.add_argument("--dataloader", choices=["kitti", "folder", "rosbag"], help="how to read PATH (default: guessed)")
     p.add_argument("--topic", metavar="TOPIC", help="the bag's PointCloud2 topic (default: the only one)")
-    p.set_defaults(func=cmd_dump_config)
 
 
 def _add_eval(sub: Any) -> None:
@@ -258,14 +184,13 @@ def _add_eval(sub: Any) -> None:
     p.add_argument("--align", choices=["se3", "sim3", "none"], default="se3",
                    help="the ATE's alignment of EST onto GT: se3 (rigid, default; evo_ape -a), sim3 (with "
                    "scale; evo_ape -as) or none (as written; evo_ape without -a)")
-    p.add_argument("--max-diff", type=_non_negative_float, default=0.01, metavar="S",
+    p.add_argument("--max-diff", type=non_negative_float, default=0.01, metavar="S",
                    help="two TUM files: pair poses whose stamps differ by at most S seconds (default 0.01, "
                    "as evo's --t_max_diff); KITTI files pair line by line")
     p.add_argument("--plot", type=Path, metavar="FILE.png",
                    help="draw both trajectories (EST aligned) and the position error along them (first pair)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    p.set_defaults(func=cmd_eval)
 
 
 def _add_match(sub: Any) -> None:
@@ -284,7 +209,7 @@ def _add_match(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_data_args(p, seqs=", each and pooled")
-    p.add_argument("--max-gap", type=_positive_int, default=1, metavar="K", help="largest frame gap (default 1)")
+    p.add_argument("--max-gap", type=positive_int, default=1, metavar="K", help="largest frame gap (default 1)")
     p.add_argument(
         "--weights", metavar="ours|authors|PATH2D,PATH3D",
         help="the CAE weights: ours (shipped), authors (the ported Keras weights in ./anchors_ported, "
@@ -300,7 +225,6 @@ def _add_match(sub: Any) -> None:
     p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file (never an input)")
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=cmd_match)
 
 
 def _add_compare(sub: Any) -> None:
@@ -323,7 +247,6 @@ def _add_compare(sub: Any) -> None:
     p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file (never an input)")
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=cmd_compare)
 
 
 def _add_synth(sub: Any) -> None:
@@ -358,7 +281,6 @@ def _add_synth(sub: Any) -> None:
                    help="scan files: bin (KITTI's float32 x y z reflectance) or pcd (x y z intensity t: each "
                    "point's time, for synthetic.sweep_s > 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_synth)
 
 
 def _add_train(sub: Any) -> None:
@@ -377,9 +299,9 @@ def _add_train(sub: Any) -> None:
     p.add_argument("--config", type=config_argument, metavar="FILE|NAME",
                    help="YAML config, a file or a bundled name (projection, detection, description sections)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
-    p.add_argument("--epochs", type=_positive_int, default=10)
-    p.add_argument("--batch-size", type=_positive_int, help="patches or crops per step (default: the net's)")
-    p.add_argument("--lr", type=_positive_float, default=1e-3, help="Adam learning rate (> 0, default 1e-3)")
+    p.add_argument("--epochs", type=positive_int, default=10)
+    p.add_argument("--batch-size", type=positive_int, help="patches or crops per step (default: the net's)")
+    p.add_argument("--lr", type=positive_float, default=1e-3, help="Adam learning rate (> 0, default 1e-3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
     p.add_argument("--cae2d", default="cae2d.pt",
@@ -395,11 +317,10 @@ def _add_train(sub: Any) -> None:
         help="extract the samples with Ray Data and train with Ray Train (DDP): a local Ray sized to the "
         "machine, or the cluster at ADDRESS ('auto', 'ray://host:10001'); the same files as without it",
     )
-    g.add_argument("--workers", type=_positive_int, metavar="N",
+    g.add_argument("--workers", type=positive_int, metavar="N",
                    help="training workers (default 1: the single-process result); --batch-size is per worker")
-    g.add_argument("--cpus-per-worker", type=_positive_int, metavar="C", help="CPUs (torch threads) per worker (default 1)")
+    g.add_argument("--cpus-per-worker", type=positive_int, metavar="C", help="CPUs (torch threads) per worker (default 1)")
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=cmd_train)
 
 
 class _Bar:
@@ -419,50 +340,15 @@ class _Bar:
         self.bar.close()
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from caelo_graph.commands import evaluate
-
-    return evaluate.run(args)
-
-
-def cmd_dump_config(args: argparse.Namespace) -> int:
-    from caelo_graph.commands import dump_config
-
-    return dump_config.run(args)
-
-
-def cmd_odom(args: argparse.Namespace) -> int:
-    from caelo_graph.commands import odom
-
-    return odom.run(args, _Bar)
-
-
-def cmd_match(args: argparse.Namespace) -> int:
-    from caelo_graph.commands import match
-
-    return match.run(args, _Bar)
-
-
-def cmd_compare(args: argparse.Namespace) -> int:
-    from caelo_graph.commands import compare
-
-    return compare.run(args, _Bar)
-
-
-def cmd_synth(args: argparse.Namespace) -> int:
-    from caelo_graph.commands import synth
-
-    return synth.run(args, _Bar)
-
-
-def cmd_train(args: argparse.Namespace) -> int:
-    from caelo_graph.commands import train
-
-    return train.run(args, _Bar)
+#: The parsers not yet in their command's module.
+_IN_CLI = {"odom": _add_odom, "dump-config": _add_dump_config, "eval": _add_eval, "match": _add_match,
+           "compare": _add_compare, "synth": _add_synth, "train": _add_train}
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    named = next((a for a in argv if not a.startswith("-")), "")  # the command; "": none
+    parser = build_parser(named if named in COMMANDS else "")
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
@@ -472,9 +358,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    func: Callable[[argparse.Namespace], int] = args.func
     try:
-        return func(args)
+        return int(command_module(args.command).run(args, _Bar))
     except CaeloError as err:
         print(f"caelo-graph {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 from caelo_graph.commands.common import config_from_args
 from caelo_graph.config import config_yaml
@@ -41,7 +42,7 @@ def default_yaml() -> str:
     return DEFAULT_YAML_HEADER + resolved_yaml(argparse.Namespace(config=None, set=[], sensor=None))
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, bar_cls: Any = None) -> int:
     sys.stdout.write(resolved_yaml(args))
     return 0
 

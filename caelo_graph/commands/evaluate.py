@@ -19,7 +19,7 @@ from caelo_graph.commands.common import format_metrics
 from caelo_graph.errors import OutputError
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, bar_cls: Any = None) -> int:
     from caelo_graph.evaluation import evaluate, read_pose_pair
 
     gts = [args.gt] + [p[0] for p in args.pair]

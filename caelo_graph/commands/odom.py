@@ -22,6 +22,7 @@ from typing import Any
 from caelo_graph.commands.common import (
     StopSignals, command_line, config_from_args, config_sets, format_metrics,
 )
+from caelo_graph.commands.options import resolve_dataloader
 from caelo_graph.config import PipelineConfig, explicit_vertical_correction, load_config
 from caelo_graph.io.datasets import open_sequence, parse_frames
 
@@ -42,10 +43,6 @@ def backend_sets(args: argparse.Namespace) -> list[str]:
     return [f"backend.kind={backend}"] if backend else []
 
 
-#: KISS-ICP's ``--dataloader`` names and the dataloaders that read the same inputs here.
-DATALOADER_ALIASES = {"generic": "folder", "mcap": "rosbag"}
-
-
 def resolve_kiss_flags(args: argparse.Namespace) -> None:
     """KISS-ICP's flags in place, as this command's own: ``--dataloader generic``/``mcap`` ->
     ``folder``/``rosbag``; ``-j J`` / ``-n N`` -> ``--frames J:J+N`` (``J:`` without ``-n``, ``:N``
@@ -53,9 +50,7 @@ def resolve_kiss_flags(args: argparse.Namespace) -> None:
     several sequences) taken back as the PATH."""
     from caelo_graph.errors import ConfigError
 
-    dl = getattr(args, "dataloader", None)
-    if dl in DATALOADER_ALIASES:
-        args.dataloader = DATALOADER_ALIASES[dl]
+    resolve_dataloader(args)
     jump, count = getattr(args, "jump", None), getattr(args, "n_scans", None)
     if jump is not None or count is not None:
         if args.frames:
