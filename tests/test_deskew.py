@@ -198,3 +198,31 @@ def test_second_pass_swaps_the_motion_on_a_subset() -> None:
     np.testing.assert_allclose(dsk.second_pass(1, subset, se3.exp(0.5 * xi)), subset, atol=1e-9)
     dsk.forget_before(2)
     assert dsk.second_pass(1, subset, se3.exp(xi)) is subset
+
+
+# -- the map from deskewed scans ----------------------------------------------------------------
+def test_map_of_a_distorted_drive_is_built_from_deskewed_scans() -> None:
+    """Fused with their true poses, swept scans give a map off the instantaneous drive's map;
+    deskewed with their steps (what a deskewed run passes), the map lies on it."""
+    from types import SimpleNamespace
+
+    from scipy.spatial import cKDTree
+
+    from caelo_graph.runs.outputs import build_map, map_steps
+    from caelo_graph.sim.synthetic import SyntheticSequence
+
+    kw = dict(frames=4, seed=2, range_noise_m=0.0, speed_mps=20.0)
+    swept, still = SyntheticSequence(sweep_s=0.1, **kw), SyntheticSequence(**kw)
+    gt = swept.gt_poses
+    assert map_steps(SimpleNamespace(poses=gt, deskew={"deskewed": False})) is None
+    steps = map_steps(SimpleNamespace(poses=gt, deskew={"deskewed": True}))
+    np.testing.assert_allclose(steps[2], se3.inverse(gt[1]) @ gt[2], atol=1e-12)
+    np.testing.assert_allclose(steps[0], steps[1])
+
+    def centroids(seq, steps=None) -> np.ndarray:
+        return build_map(seq, gt, 0.1, 80.0, steps=steps).centroids()[0]
+
+    ref = cKDTree(centroids(still))
+    raw = np.percentile(ref.query(centroids(swept))[0], 90)
+    fixed = np.percentile(ref.query(centroids(swept, steps))[0], 90)
+    assert fixed < 0.6 * raw, (raw, fixed)

@@ -24,6 +24,7 @@ import numpy as np
 from caelo_graph import se3
 from caelo_graph.config import PipelineConfig, dump_config
 from caelo_graph.errors import CaeloError, OutputError
+from caelo_graph.frontend.deskew import Deskewer
 from caelo_graph.io.datasets import Sequence, dataloader_name, pose_frame, stamp_source
 from caelo_graph.io.files import write_text_atomic
 from caelo_graph.io.results import ResultsFolder
@@ -156,6 +157,7 @@ MAP_SCANS_AHEAD = 3
 def build_map(
     seq: Sequence, poses_lidar: np.ndarray, voxel_m: float, max_range_m: float,
     should_stop: Callable[[], bool] = lambda: False, use_numba: bool | None = None,
+    steps: np.ndarray | None = None,
 ) -> Any:
     """Fuse the first ``len(poses_lidar)`` scans with their poses (T_w_lidar, world = the first
     scan's LiDAR frame) into a :class:`caelo_graph.io.maps.VoxelMap`; reads the scans again, one
@@ -167,7 +169,9 @@ def build_map(
     compiled path), at most :data:`MAP_SCANS_AHEAD` scans ahead: the map does not depend on the
     threads' timing. use_numba: the map's path (:class:`~caelo_graph.io.maps.VoxelMap`); None
     takes the compiled path only where the front end has loaded the kernels already, so that a
-    one-frame run does not pay numba's import (~0.3 s) for its map.
+    one-frame run does not pay numba's import (~0.3 s) for its map. steps: (N, 4, 4) each scan's
+    motion ``T_{k-1,k}`` (LiDAR frame) to deskew the scans with before they are fused
+    (:class:`~caelo_graph.frontend.deskew.Deskewer`, the run's final poses); None: as read.
     """
     from collections import deque
     from concurrent.futures import Future, ThreadPoolExecutor
@@ -177,6 +181,7 @@ def build_map(
     if use_numba is None and "caelo_graph.kernels" not in sys.modules:
         use_numba = False
     vmap = VoxelMap(voxel_m, use_numba=use_numba)
+    deskewer = None if steps is None else Deskewer("on")
     pending: deque[Future[ReducedScan]] = deque()
     with ThreadPoolExecutor(MAP_WORKERS, thread_name_prefix="map") as pool:
         try:
@@ -185,6 +190,9 @@ def build_map(
                     break
                 if should_stop():
                     return None
+                if deskewer is not None:
+                    scan = deskewer.first_pass(1, scan, steps[k])  # frame 0 too, with frame 1's step
+                    deskewer.forget_before(2)
                 pending.append(pool.submit(vmap.reduce_scan, scan.points, scan.intensity, poses_lidar[k], max_range_m))
                 while pending and (len(pending) > MAP_SCANS_AHEAD or pending[0].done()):
                     vmap.add_reduced(pending.popleft().result())  # a worker's error is raised here
@@ -194,6 +202,15 @@ def build_map(
             for fut in pending:
                 fut.cancel()
     return vmap
+
+
+def map_steps(result: Any) -> np.ndarray | None:
+    """(N, 4, 4) each frame's step ``T_{k-1,k}`` of the run's poses (frame 0: frame 1's) to deskew
+    the map's scans with, where the run deskewed its scans; else None."""
+    if not (getattr(result, "deskew", None) or {}).get("deskewed") or len(result.poses) < 2:
+        return None
+    steps = se3.inverse(result.poses[:-1]) @ result.poses[1:]
+    return np.concatenate([steps[:1], steps])
 
 
 def resolved_weights(cfg: PipelineConfig) -> tuple[PipelineConfig, dict[str, Any]]:
@@ -291,6 +308,7 @@ def write_run_outputs(
             "file": "map.ply", "voxel_m": vmap.voxel_m, "points": points, "scans": vmap.scans_added,
             "points_fused": vmap.points_added, "bytes": vmap.nbytes,
             "frame": map_frame(seq),
+            "deskewed_scans": bool((getattr(result, "deskew", None) or {}).get("deskewed")),
         }
     if weights:
         metrics["weights"] = weights
@@ -407,7 +425,7 @@ def run_to_folder(
         if map_voxel and len(result.poses):
             asked = should_stop()
             vmap = build_map(seq, map_poses(seq, result.poses), map_voxel, cfg.projection.max_range_m,
-                             should_stop=lambda: should_stop() and not asked)
+                             should_stop=lambda: should_stop() and not asked, steps=map_steps(result))
             if vmap is None:
                 info["map"] = "left out: stopped while fusing the map"
         info["keypoints_per_frame"] = keypoints.summary()
