@@ -39,35 +39,6 @@ config; with none of them the bundled sample is used.
 """
 
 
-def _add_input_args(p: argparse.ArgumentParser) -> None:
-    """odom's PATH and the options of the non-KITTI inputs and outputs."""
-    p.add_argument(
-        "path", nargs="?", metavar="PATH",
-        help="the data: a KITTI root or sequence folder, a ROS 1 .bag, a ROS 2 bag folder (metadata.yaml) "
-        "or .db3/.mcap file, or a folder of .bin/.pcd/.ply/.npy scans (default: --kitti-root/--seq)",
-    )
-    g = p.add_argument_group("input and output")
-    g.add_argument("--dataloader", choices=["kitti", "folder", "rosbag", "generic", "mcap"],
-                   help="how to read PATH (default: guessed); KISS-ICP's names: generic = folder, mcap = rosbag")
-    g.add_argument("--topic", metavar="TOPIC",
-                   help="the bag's sensor_msgs/PointCloud2 topic (default: the only one)")
-    g.add_argument("--sensor", metavar="NAME",
-                   help="ring: auto (inferred from the first scans; the default for bags and folders), or a preset: "
-                   "HDL-64E (the default for KITTI trees), HDL-32E, VLP-16, OS1-64, OS1-128; --set projection.* overrides it")
-    g.add_argument("--map-voxel", type=non_negative_float, default=0.2, metavar="M",
-                   help="map.ply voxel edge in metres (default 0.2; 0: no map)")
-    g.add_argument("--viz", nargs="?", const="spawn", metavar="FILE.rrd",
-                   help="live viewer (Rerun, pip install 'caelo-graph[viz]'): scan, keypoints, matches, trajectory, "
-                   "keyframes; with FILE.rrd, saved as a recording instead (no display needed)")
-    g.add_argument("-v", "--visualize", dest="viz", action="store_const", const="spawn",
-                   help="the live viewer, as --viz with no FILE (KISS-ICP's flag)")
-    g = p.add_argument_group("KISS-ICP's scan selection (instead of --frames)")
-    g.add_argument("-n", "--n-scans", type=positive_int, metavar="N",
-                   help="run N scans (from --jump on): --frames J:J+N")
-    g.add_argument("-j", "--jump", type=non_negative_int, metavar="J",
-                   help="start at scan position J: --frames J:")
-
-
 #: The commands, in the order ``--help`` lists them: name -> (its module in :mod:`caelo_graph.commands`,
 #: the one-line help). Each module has ``add_parser(sub, name, summary)`` and ``run(args, bar_cls)``.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -109,49 +80,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         else:
             command_module(name).add_parser(sub, name, summary)
     return ap
-
-
-def _add_odom(sub: Any) -> None:
-    p = sub.add_parser(
-        "odom", help="run the odometry on a sequence and write poses, metrics and plots",
-        description="Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair "
-        "transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI format; camera frame "
-        "when a KITTI calibration is known, else the sensor's), poses_f2f.txt, poses_tum.txt (TUM, the "
-        "scans' stamps), map.ply (voxel map), keyframes.txt, config.yaml, metrics.json and trajectory.png "
-        "into --out.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_data_args(p, many=True)
-    _add_input_args(p)
-    g = p.add_argument_group("several sequences")
-    g.add_argument(
-        "--ray", nargs="?", const="local", metavar="ADDRESS",
-        help="run the sequences as Ray tasks: a local Ray sized to the machine, or join the cluster at "
-        "ADDRESS ('auto', 'ray://host:10001'); needs pip install 'caelo-graph[ray]'",
-    )
-    g.add_argument("--resume", action="store_true",
-                   help="skip the sequences whose results under --out are complete; run the rest again")
-    p.add_argument("--backend", choices=["backward", "graph", "none"], help="back end (default: config's backend.kind)")
-    p.add_argument(
-        "--loops", action="store_true",
-        help="loop closure: search earlier keyframes for revisits, verify them by matching + RANSAC and EIP "
-        "ICP, add them as robust factors to the GTSAM graph (implies --backend graph); writes loops.txt and "
-        "graph.g2o too",
-    )
-    p.add_argument(
-        "--out", type=Path, metavar="DIR",
-        help="output folder: a new or empty one, or an earlier caelo-graph result with --overwrite; never "
-        "the data or a folder above it (default results/<seq>_<timestamp>, with a 'results/latest' link)",
-    )
-    p.add_argument(
-        "--overwrite", action="store_true",
-        help="replace the earlier caelo-graph result in --out (only the files that run wrote; others stay), "
-        "and an existing --viz FILE.rrd",
-    )
-    p.add_argument("--save-map", type=Path, metavar="DIR",
-                   help="also save the run as a session in DIR (the keyframe database at the final poses, "
-                   "what made it, poses.txt, map.ply, graph.g2o); needs --loops")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _add_dump_config(sub: Any) -> None:
@@ -341,7 +269,7 @@ class _Bar:
 
 
 #: The parsers not yet in their command's module.
-_IN_CLI = {"odom": _add_odom, "dump-config": _add_dump_config, "eval": _add_eval, "match": _add_match,
+_IN_CLI = {"dump-config": _add_dump_config, "eval": _add_eval, "match": _add_match,
            "compare": _add_compare, "synth": _add_synth, "train": _add_train}
 
 

@@ -22,11 +22,75 @@ from typing import Any
 from caelo_graph.commands.common import (
     StopSignals, command_line, config_from_args, config_sets, format_metrics,
 )
-from caelo_graph.commands.options import resolve_dataloader
+from caelo_graph.commands.options import (
+    add_data_args, add_source_args, non_negative_float, non_negative_int, positive_int, resolve_dataloader,
+)
 from caelo_graph.config import PipelineConfig, explicit_vertical_correction, load_config
 from caelo_graph.io.datasets import open_sequence, parse_frames
 
 log = logging.getLogger(__name__)
+
+
+def add_parser(sub: Any, name: str, summary: str) -> None:
+    """``caelo-graph odom``'s options: the data (a KITTI sequence or PATH), the outputs, several
+    sequences, the back end."""
+    p = sub.add_parser(
+        name, help=summary,
+        description="Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair "
+        "transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI format; camera frame "
+        "when a KITTI calibration is known, else the sensor's), poses_f2f.txt, poses_tum.txt (TUM, the "
+        "scans' stamps), map.ply (voxel map), keyframes.txt, config.yaml, metrics.json and trajectory.png "
+        "into --out.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_data_args(p, many=True)
+    g = add_source_args(
+        p, "the data: a KITTI root or sequence folder, a ROS 1 .bag, a ROS 2 bag folder (metadata.yaml) "
+        "or .db3/.mcap file, or a folder of .bin/.pcd/.ply/.npy scans (default: --kitti-root/--seq)",
+        "input and output",
+    )
+    g.add_argument("--map-voxel", type=non_negative_float, default=0.2, metavar="M",
+                   help="map.ply voxel edge in metres (default 0.2; 0: no map)")
+    g.add_argument("--viz", nargs="?", const="spawn", metavar="FILE.rrd",
+                   help="live viewer (Rerun, pip install 'caelo-graph[viz]'): scan, keypoints, matches, trajectory, "
+                   "keyframes; with FILE.rrd, saved as a recording instead (no display needed)")
+    g.add_argument("-v", "--visualize", dest="viz", action="store_const", const="spawn",
+                   help="the live viewer, as --viz with no FILE (KISS-ICP's flag)")
+    g = p.add_argument_group("KISS-ICP's scan selection (instead of --frames)")
+    g.add_argument("-n", "--n-scans", type=positive_int, metavar="N",
+                   help="run N scans (from --jump on): --frames J:J+N")
+    g.add_argument("-j", "--jump", type=non_negative_int, metavar="J",
+                   help="start at scan position J: --frames J:")
+    g = p.add_argument_group("several sequences")
+    g.add_argument(
+        "--ray", nargs="?", const="local", metavar="ADDRESS",
+        help="run the sequences as Ray tasks: a local Ray sized to the machine, or join the cluster at "
+        "ADDRESS ('auto', 'ray://host:10001'); needs pip install 'caelo-graph[ray]'",
+    )
+    g.add_argument("--resume", action="store_true",
+                   help="skip the sequences whose results under --out are complete; run the rest again")
+    p.add_argument("--backend", choices=["backward", "graph", "none"], help="back end (default: config's backend.kind)")
+    p.add_argument(
+        "--loops", action="store_true",
+        help="loop closure: search earlier keyframes for revisits, verify them by matching + RANSAC and EIP "
+        "ICP, add them as robust factors to the GTSAM graph (implies --backend graph); writes loops.txt and "
+        "graph.g2o too",
+    )
+    p.add_argument(
+        "--out", type=Path, metavar="DIR",
+        help="output folder: a new or empty one, or an earlier caelo-graph result with --overwrite; never "
+        "the data or a folder above it (default results/<seq>_<timestamp>, with a 'results/latest' link)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true",
+        help="replace the earlier caelo-graph result in --out (only the files that run wrote; others stay), "
+        "and an existing --viz FILE.rrd",
+    )
+    p.add_argument("--save-map", type=Path, metavar="DIR",
+                   help="also save the run as a session in DIR (the keyframe database at the final poses, "
+                   "what made it, poses.txt, map.ply, graph.g2o); needs --loops")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
 
 def backend_sets(args: argparse.Namespace) -> list[str]:
     """The ``--set`` items that ``--backend`` and ``--loops`` stand for. ``--loops`` turns the loop
