@@ -110,18 +110,6 @@ _NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
 MAX_REFUSED_IN_A_ROW = 10
 
 
-def step_gate_scale(dt_s: float, period_s: float) -> float:
-    """The motion gate's factor for a step over ``dt_s`` seconds, the gate being stated for
-    ``period_s`` (``matching.step_change_period_s``): ``dt / period_s``, ``dt`` the stamps' interval
-    snapped to a whole rate in Hz (a spinning LiDAR turns at 5, 10, 20 Hz: KITTI's stamps, 0.1036 s
-    apart, give 0.1 s; a frame dropped at 10 Hz 0.2 s; 2 Hz 0.5 s), or ``dt_s`` itself below 1 Hz.
-    1 where ``period_s`` is 0 (a gate per frame) or the stamps give no interval (``dt_s <= 0``)."""
-    if period_s <= 0 or not np.isfinite(dt_s) or dt_s <= 0:
-        return 1.0
-    hz = round(1.0 / dt_s)
-    return (1.0 / hz if hz >= 1 else dt_s) / period_s
-
-
 def scan_digest(points: np.ndarray) -> tuple[int, float]:
     """A cheap fingerprint of a scan, (N, sum of every ~N/97-th point), to flag duplicated scans."""
     if len(points) == 0:
@@ -408,12 +396,13 @@ class Odometry:
 
     def _implausible_step(self, T: np.ndarray, j: int, dt_s: float) -> bool:
         """``matching.max_step_change_m`` / ``_deg`` (0: off) per ``step_change_period_s`` of the
-        step's ``dt_s`` (:func:`step_gate_scale`; 0.3 m / 2 deg per 0.1 s: 3 m/s, 20 deg/s): a
-        RANSAC step that differs from the last accepted one (the constant-velocity prediction) by
-        more than this is refused, once a step has been accepted. The difference of two steps over
-        ``dt`` is the change of velocity times ``dt``: a vehicle's step changes by ~0.1 m a frame at
-        1 g and 10 Hz; a step far off is a match to similar-looking structure (a scene symmetric
-        about an axis, such as a circular turnaround, gives a near-identity step while the car moves)."""
+        step's ``dt_s`` (``matching.step_gate_scale``): a RANSAC step that far off the last accepted
+        one (the constant-velocity prediction) is refused, once a step has been accepted. Two steps
+        over ``dt`` differ by the change of velocity times ``dt`` (~0.1 m at 1 g and 10 Hz); a step
+        far off is a match to similar-looking structure (a scene symmetric about an axis, such as a
+        circular turnaround, gives a near-identity step while the car moves)."""
+        from caelo_graph.frontend.matching import step_gate_scale
+
         mc = self.cfg.matching
         if self._plausible_steps == 0 or (mc.max_step_change_m <= 0 and mc.max_step_change_deg <= 0):
             return False

@@ -145,7 +145,8 @@ def infer_ring(seq: Any, args: Any) -> dict[str, Any] | None:
         return {"preset": DEFAULT_SENSOR, "source": "default (no sharp rows in a full turn)"}
     args.sensor = AUTO
     preset = matching_preset(geometry.beams, geometry.elevations_deg[0], geometry.elevations_deg[-1])
-    args.ring_sets = projection_overrides(preset) if preset else geometry.projection_sets()
+    ring = projection_overrides(preset) if preset else geometry.projection_sets()
+    args.ring_sets = ring + geometry.scale_sets()  # the thresholds follow the scene's range
     return {**geometry.as_dict(), "preset": preset}
 
 

@@ -11,7 +11,8 @@ import pytest
 
 from caelo_graph import se3
 from caelo_graph.config import load_config
-from caelo_graph.pipeline import MAX_REFUSED_IN_A_ROW, Odometry, run, step_gate_scale
+from caelo_graph.frontend.matching import step_gate_scale
+from caelo_graph.pipeline import MAX_REFUSED_IN_A_ROW, Odometry, run
 from caelo_graph.types import Scan
 
 #: Without keyframe ICP the prediction is the last accepted RANSAC step alone.

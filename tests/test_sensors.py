@@ -209,3 +209,31 @@ def test_odom_refuses_a_raster_before_the_first_frame(tmp_path: Path) -> None:
     lines = [ln for ln in run.stderr.splitlines() if "error" in ln]
     assert len(lines) == 1 and "not a spinning LiDAR ring" in lines[0]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("every", [1, 2, 4])
+def test_street_scans_keep_the_street_thresholds(every: int) -> None:
+    """The KITTI sample at 64/32/16 beams is a street (90% range > 18 m): no threshold is scaled,
+    so --sensor auto on KITTI-like scans keeps the HDL-64E defaults."""
+    g = estimate_ring_geometry(_sample_scans(every))
+    assert g.scene_range_m > 18.0
+    assert g.scene_scale == 1.0 and g.scale_sets() == []
+
+
+def test_a_small_scene_scales_every_metric_threshold() -> None:
+    """The sample shrunk 4x about the sensor (a street made a room): the scene range is a quarter,
+    and the minimum keypoint range, the RANSAC and ICP thresholds are scaled by it; the sets are a
+    valid config."""
+    from caelo_graph.config import load_config
+
+    street = estimate_ring_geometry(_sample_scans(1))
+    room = estimate_ring_geometry([_scan(s.points / 4.0) for s in _sample_scans(1)])
+    assert room.scene_range_m == pytest.approx(street.scene_range_m / 4.0, rel=1e-6)
+    s = room.scene_scale
+    assert 0.1 < s < 0.5
+    cfg = load_config(None, room.scale_sets())
+    assert cfg.detection.min_range_m == pytest.approx(10.0 * s, rel=1e-3)
+    assert cfg.matching.inlier_threshold_m == pytest.approx(1.0 * s, rel=1e-3)
+    assert cfg.registration.initial_threshold_m == pytest.approx(1.0 * s, rel=1e-3)
+    assert cfg.registration.min_threshold_m == pytest.approx(0.1 * s, rel=1e-3)
+    assert room.as_dict()["scale_sets"] == room.scale_sets()

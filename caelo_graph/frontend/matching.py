@@ -537,3 +537,15 @@ def match_frames(
         log.warning("edge (%d, %d): %d matches < %d", i, j, len(pairs), need)
         return _failed_edge(i, j, 0.0, 0)
     return _fit_edge(i, j, kp_i, kp_j, pairs, cfg, rng)
+
+
+def step_gate_scale(dt_s: float, period_s: float) -> float:
+    """The motion gate's factor for a step over ``dt_s`` seconds, the gate being stated for
+    ``period_s`` (``matching.step_change_period_s``): ``dt / period_s``, ``dt`` the stamps' interval
+    snapped to a whole rate in Hz (a spinning LiDAR turns at 5, 10, 20 Hz: KITTI's stamps, 0.1036 s
+    apart, give 0.1 s; a frame dropped at 10 Hz 0.2 s; 2 Hz 0.5 s), or ``dt_s`` itself below 1 Hz.
+    1 where ``period_s`` is 0 (a gate per frame) or the stamps give no interval (``dt_s <= 0``)."""
+    if period_s <= 0 or not np.isfinite(dt_s) or dt_s <= 0:
+        return 1.0
+    hz = round(1.0 / dt_s)
+    return (1.0 / hz if hz >= 1 else dt_s) / period_s

@@ -20,14 +20,15 @@ closer to their row's centre than :data:`MAX_ROW_SPREAD` of a row spacing; :clas
 
 The result, :class:`RingGeometry`, gives the projection section (:meth:`RingGeometry.projection_sets`):
 beams, the field of view from the top beam to the bottom one, columns; the ring's rows are eq. 1's
-even rows, so non-uniform elevation tables (``uniform`` False) are only approximated.
+even rows, so non-uniform elevation tables (``uniform`` False) are only approximated. Its
+:meth:`RingGeometry.scale_sets` scale the metric thresholds to the scene (``scene_range_m``).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -42,6 +43,11 @@ MAX_ROW_SPREAD = 0.5  # 90% of a ring's points lie within this share of a row sp
 UNIFORM_TOLERANCE = 0.1  # beam spacings within this share of the mean are even (eq. 1's rows)
 MIN_TURNS = 4  # whole azimuth turns along a file stored beam by beam
 MAX_POINTS = 400_000  # points of the first scans used at most (a stride keeps every part of a scan)
+SCENE_QUANTILE = 0.9  # the scene's range: this quantile of the first scans' point ranges
+#: The scene range at and beyond which the HDL-64E street defaults hold (KITTI's developer scans:
+#: 19.5-43 m; the indoor XT32 scans: 7.5-9.8 m).
+STREET_RANGE_M = 18.0
+MIN_SCENE_SCALE = 0.1
 
 
 class NotARingError(DatasetError):
@@ -67,6 +73,30 @@ class RingGeometry:
     points: int = 0
     ring_fraction: float = 1.0
     extra: dict[str, Any] = field(default_factory=dict)
+    scene_range_m: float = STREET_RANGE_M
+
+    @property
+    def scene_scale(self) -> float:
+        """``s = clip(scene_range_m / STREET_RANGE_M, MIN_SCENE_SCALE, 1)``: 1 in a street, < 1
+        indoors (the thresholds shrink with the scene, as KISS-ICP's voxel follows its range)."""
+        return float(np.clip(self.scene_range_m / STREET_RANGE_M, MIN_SCENE_SCALE, 1.0))
+
+    def scale_sets(self) -> list[str]:
+        """The metric defaults times :attr:`scene_scale` as ``--set`` items (none when it is 1): the
+        minimum keypoint range (sigma of eq. 5), the RANSAC inlier threshold and the eq. 7 ICP
+        threshold schedule (its start and floor)."""
+        from caelo_graph.config import DetectionConfig, MatchingConfig, RegistrationConfig
+
+        s = self.scene_scale
+        if s >= 1.0:
+            return []
+        det, mat, reg = DetectionConfig(), MatchingConfig(), RegistrationConfig()
+        return [
+            f"detection.min_range_m={det.min_range_m * s:.4g}",
+            f"matching.inlier_threshold_m={mat.inlier_threshold_m * s:.4g}",
+            f"registration.initial_threshold_m={reg.initial_threshold_m * s:.4g}",
+            f"registration.min_threshold_m={reg.min_threshold_m * s:.4g}",
+        ]
 
     @property
     def uniform(self) -> bool:
@@ -94,6 +124,8 @@ class RingGeometry:
             "fov_up_deg": round(self.elevations_deg[0], 4), "fov_down_deg": round(self.elevations_deg[-1], 4),
             "elevations_deg": [round(e, 4) for e in self.elevations_deg], "filled_beams": self.filled,
             "scans": self.scans, "points": self.points, "ring_fraction": round(self.ring_fraction, 4),
+            "scene_range_m": round(self.scene_range_m, 3), "scene_scale": round(self.scene_scale, 4),
+            "scale_sets": self.scale_sets(),
         }
 
 
@@ -204,11 +236,12 @@ def estimate_ring_geometry(scans: Iterable[Scan], max_scans: int = 3, name: str 
     ids = np.concatenate([i for i, _ in labelled])[::stride] if "" not in sources else None
     keep = np.isfinite(cloud).all(axis=1) & (np.abs(cloud).sum(axis=1) > 0)
     elev, azim = _angles(cloud[keep])
+    scene = {"scene_range_m": float(np.quantile(np.linalg.norm(cloud[keep], axis=1), SCENE_QUANTILE))}
     lo, hi, fraction = histogram_rows(elev)
     first = int(keep[: -(-len(taken[0].points) // stride)].sum())  # the first scan's points
     if ids is not None:
         source = sources.pop() if len(sources) == 1 else "ring field"
-        return _from_ids(elev, azim, ids[keep], source, len(taken), len(elev), first)
+        return replace(_from_ids(elev, azim, ids[keep], source, len(taken), len(elev), first), **scene)
     row = np.clip(np.searchsorted(hi, elev), 0, max(0, len(lo) - 1))
     centres = np.array([np.median(elev[row == r]) if np.any(row == r) else np.nan for r in range(len(lo))])
     spread = _row_spread(elev, row, centres)
@@ -223,7 +256,7 @@ def estimate_ring_geometry(scans: Iterable[Scan], max_scans: int = 3, name: str 
     filled, inserted = fill_gaps(centres)
     cols = azimuth_columns(azim[:first], row[:first])
     return RingGeometry(len(filled), tuple(float(x) for x in filled[::-1]), cols, "elevation histogram",
-                        inserted, len(taken), len(elev), fraction)
+                        inserted, len(taken), len(elev), fraction, **scene)
 
 
 def _from_ids(elev: np.ndarray, azim: np.ndarray, ids: np.ndarray, source: str, n_scans: int,
