@@ -225,13 +225,14 @@ def _add_train(sub: Any) -> None:
     p.add_argument("--kitti-root", metavar="PATH")
     p.add_argument("--seqs", nargs="+", metavar="SS", help="sequences (default: all under the root)")
     p.add_argument("--config", type=config_argument, metavar="FILE|NAME",
-                   help="YAML config, a file or a bundled name (projection, detection, description sections)")
+                   help="YAML config, a file or a bundled name (train, projection, detection, description sections)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
-    p.add_argument("--epochs", type=positive_int, default=10)
-    p.add_argument("--batch-size", type=positive_int, help="patches or crops per step (default: the net's)")
-    p.add_argument("--lr", type=positive_float, default=1e-3, help="Adam learning rate (> 0, default 1e-3)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
+    p.add_argument("--epochs", type=positive_int, help="passes over the training set (train.epochs, default 10)")
+    p.add_argument("--batch-size", type=positive_int,
+                   help="patches or crops per step (train.<net>.batch_size, default 4 crops, 256 patches)")
+    p.add_argument("--lr", type=positive_float, help="Adam learning rate (> 0; train.lr, default 1e-3)")
+    p.add_argument("--seed", type=int, help="weights, shuffling and patch draws (train.seed, default 0)")
+    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (train.device, default cpu)")
     p.add_argument("--cae2d", default="cae2d.pt",
                    help="cae2d weights for cae3d's interest points: the shipped 'cae2d.pt' or a path")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",

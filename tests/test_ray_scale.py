@@ -1,4 +1,4 @@
-"""Scaling out with Ray (issue 14): ``match --seqs --ray`` gives the serial figures and survives a
+"""Scaling out with Ray: ``match --seqs --ray`` gives the serial figures and survives a
 broken sequence; ``train --ray`` (Ray Data extraction, Ray Train DDP) learns with 2 workers, resumes
 from its checkpoint, and with 1 worker gives the single-process weights bit for bit.
 
@@ -21,7 +21,7 @@ pytest.importorskip("ray.data")
 
 from caelo_graph.train import local as training  # noqa: E402
 from caelo_graph.cli import main  # noqa: E402
-from caelo_graph.config import load_config  # noqa: E402
+from caelo_graph.config import load_config, train_config  # noqa: E402
 from caelo_graph.io.datasets import open_sequence  # noqa: E402
 from caelo_graph.io.kitti import SAMPLE_ROOT  # noqa: E402
 from caelo_graph.models.loading import load_cae2d, weights_meta  # noqa: E402
@@ -29,7 +29,7 @@ from caelo_graph.runs.pairs import pool_summaries  # noqa: E402
 
 SCANS = 6  # per sequence of the tree
 # Ray Data copies its context with deprecated fields; not ours to fix.
-pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning:ray.data")
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::DeprecationWarning:ray.data")]
 
 
 @pytest.fixture(scope="module")
@@ -148,22 +148,22 @@ def test_two_workers_learn_and_a_resumed_run_continues(tree: Path, local_ray, tm
 def test_one_worker_gives_the_single_process_result(tree: Path, local_ray, tmp_path: Path) -> None:
     """Bit for bit: the same crops in the same order, and DDP over one process all-reduces each
     gradient with itself (and divides it by 1). Both with 1 torch thread."""
-    from caelo_graph.train.ray import train_on_ray
+    from caelo_graph.train.ray import RayWorkers, train_on_ray
 
     seq = open_sequence("00", load_config(), tree, slice(0, 4))
-    kw = dict(epochs=2, batch_size=2, lr=3e-3, seed=3)
+    cfg = train_config("cae2d", epochs=2, batch_size=2, lr=3e-3, seed=3)
     prev = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        single = training.train_cae2d([seq[i] for i in range(len(seq))], tmp_path / "single", **kw)
+        single = training.train_cae2d([seq[i] for i in range(len(seq))], tmp_path / "single", cfg)
     finally:
         torch.set_num_threads(prev)
-    on_ray = train_on_ray("cae2d", [seq], tmp_path / "ray", workers=1, cpus_per_worker=1, progress=False, **kw)
+    on_ray = train_on_ray("cae2d", [seq], tmp_path / "ray", cfg, RayWorkers(workers=1, cpus_per_worker=1, progress=False))
     assert on_ray.steps == single.steps == 4
     assert on_ray.step_losses == single.step_losses
     a, b = load_cae2d(single.weights).state_dict(), load_cae2d(on_ray.weights).state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     # The one-worker checkpoint is a single-process one: a single process resumes it.
-    more = training.train_cae2d([seq[i] for i in range(len(seq))], tmp_path / "ray", resume=True,
-                                **{**kw, "epochs": 3})
+    more = training.train_cae2d([seq[i] for i in range(len(seq))], tmp_path / "ray",
+                                cfg.with_options("cae2d", epochs=3), resume=True)
     assert more.steps == 6 and more.step_losses[:4] == single.step_losses

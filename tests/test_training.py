@@ -1,16 +1,19 @@
 """Unsupervised CAE training: loss goes down, resume continues exactly, runs are deterministic,
-an empty training set is a one-line error. Real KITTI scans from the bundled sample (conftest)."""
+an empty training set is a one-line error, the ``train`` config section reaches the loop (file,
+``--set``, then the flags). Real KITTI scans from the bundled sample (conftest)."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from caelo_graph.config import TrainConfig, load_config, train_config
 from caelo_graph.train import local as T
-from caelo_graph.errors import DatasetError
+from caelo_graph.errors import ConfigError, DatasetError
 from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.models.loading import load_cae2d, load_cae3d, weights_meta
 
@@ -62,7 +65,7 @@ def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
 
 def test_train_cae2d_on_real_scans_writes_everything(scans, tmp_path):
     hooks = Recorder()
-    res = T.train_cae2d(scans[:2], tmp_path, epochs=1, batch_size=2, max_steps=1, hooks=hooks,
+    res = T.train_cae2d(scans[:2], tmp_path, train_config("cae2d", epochs=1, batch_size=2, max_steps=1), hooks=hooks,
                         data="kitti 00 frames 16-17", command="caelo-graph train cae2d")
     assert res.steps == 1 and res.samples == 2 and hooks.steps[0][:2] == (1, 1)
     assert res.weights.is_file() and res.checkpoint.is_file() and res.curve and res.curve.is_file()
@@ -77,7 +80,7 @@ def test_train_cae2d_on_real_scans_writes_everything(scans, tmp_path):
 def test_cae2d_loss_goes_down(small_crops, tmp_path):
     crops, masks = small_crops
     hooks = Recorder()
-    res = T.fit_cae2d(crops, masks, tmp_path, epochs=8, batch_size=3, lr=3e-3, hooks=hooks)
+    res = T.fit_cae2d(crops, masks, tmp_path, train_config("cae2d", epochs=8, batch_size=3, lr=3e-3), hooks=hooks)
     assert res.steps == 16 and res.epochs == 8 and len(hooks.epochs) == 8
     assert [s for s, _, _ in hooks.steps] == list(range(1, 17)) and hooks.steps[0][1] == 16
     assert res.epoch_losses[-1] < 0.5 * res.epoch_losses[0]
@@ -96,16 +99,16 @@ def test_masked_mse_ignores_empty_pixels():
 
 def test_resume_after_a_kill_mid_epoch_equals_an_uninterrupted_run(small_crops, tmp_path):
     crops, masks = small_crops[0][:4], small_crops[1][:4]
-    kw = {"epochs": 3, "batch_size": 1, "checkpoint_every": 2}  # 4 steps per epoch, 12 in all
-    full = T.fit_cae2d(crops, masks, tmp_path / "full", **kw)
+    cfg = train_config("cae2d", epochs=3, batch_size=1, checkpoint_every=2)  # 4 steps per epoch, 12 in all
+    full = T.fit_cae2d(crops, masks, tmp_path / "full", cfg)
 
     with pytest.raises(KeyboardInterrupt):  # killed at step 7, after the checkpoint of step 6
-        T.fit_cae2d(crops, masks, tmp_path / "part", hooks=Recorder(stop_at=7), **kw)
+        T.fit_cae2d(crops, masks, tmp_path / "part", cfg, hooks=Recorder(stop_at=7))
     ck = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)
     assert ck["step"] == 6 and ck["epoch"] == 1 and ck["step_in_epoch"] == 2 and len(ck["step_losses"]) == 6
 
     hooks = Recorder()
-    resumed = T.fit_cae2d(crops, masks, tmp_path / "part", resume=True, hooks=hooks, **kw)
+    resumed = T.fit_cae2d(crops, masks, tmp_path / "part", cfg, resume=True, hooks=hooks)
     assert [s for s, _, _ in hooks.steps] == list(range(7, 13))  # continues the step count
     assert resumed.steps == 12 and len(resumed.step_losses) == 12
     assert resumed.step_losses == full.step_losses  # loss history carried over, identical
@@ -113,13 +116,14 @@ def test_resume_after_a_kill_mid_epoch_equals_an_uninterrupted_run(small_crops, 
     assert _same_weights(load_cae2d(resumed.weights), load_cae2d(full.weights))
 
     # resume from an epoch-end checkpoint with more epochs extends the run
-    more = T.fit_cae2d(crops, masks, tmp_path / "part", resume=True, **{**kw, "epochs": 4})
+    more = T.fit_cae2d(crops, masks, tmp_path / "part", cfg.with_options("cae2d", epochs=4), resume=True)
     assert more.steps == 16 and more.step_losses[:12] == full.step_losses
 
 
 def test_same_seed_same_weights_other_seed_differs(small_crops, tmp_path):
     crops, masks = small_crops
-    runs = [T.fit_cae2d(crops, masks, tmp_path / str(i), epochs=1, batch_size=2, max_steps=3, seed=s)
+    runs = [T.fit_cae2d(crops, masks, tmp_path / str(i),
+                        train_config("cae2d", epochs=1, batch_size=2, max_steps=3, seed=s))
             for i, s in enumerate((5, 5, 6))]
     a, b, c = (load_cae2d(r.weights) for r in runs)
     assert _same_weights(a, b) and runs[0].step_losses == runs[1].step_losses
@@ -128,11 +132,11 @@ def test_same_seed_same_weights_other_seed_differs(small_crops, tmp_path):
 
 def test_empty_training_set_is_a_one_line_error(tmp_path):
     for call in (
-        lambda: T.train_cae2d([], tmp_path, epochs=1),
-        lambda: T.train_cae3d([], CAE2D(), tmp_path, epochs=1),
-        lambda: T.fit_cae2d(np.zeros((0, 3, 64, 128), np.float32), None, tmp_path, epochs=1),
+        lambda: T.train_cae2d([], tmp_path),
+        lambda: T.train_cae3d([], CAE2D(), tmp_path),
+        lambda: T.fit_cae2d(np.zeros((0, 3, 64, 128), np.float32), None, tmp_path),
         lambda: T.fit_cae3d(T.PatchSet(np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)),
-                            tmp_path, epochs=1),
+                            tmp_path),
     ):
         with pytest.raises(DatasetError) as err:
             call()
@@ -167,14 +171,14 @@ def test_training_patches_are_detected_multiscale_and_sparse(scans, patch_set):
 
 def test_train_cae3d_end_to_end_and_loss_goes_down(scans, patch_set, tmp_path):
     torch.manual_seed(0)
-    res = T.train_cae3d(scans[:1], CAE2D(), tmp_path / "e2e", epochs=1, batch_size=16, max_steps=1,
-                        patches_per_scan=8)
+    res = T.train_cae3d(scans[:1], CAE2D(), tmp_path / "e2e",
+                        train_config("cae3d", epochs=1, batch_size=16, max_steps=1, patches_per_scan=8))
     assert res.samples == 24 and res.weights.is_file() and res.curve and res.curve.is_file()
     assert load_cae3d(res.weights).encoder.activation == "relu"
     meta = weights_meta(res.weights)
     assert meta["pos_weight"] > 1 and meta["patches_per_scan"] == 8
 
-    fit = T.fit_cae3d(patch_set, tmp_path / "fit", epochs=3, batch_size=32, max_steps=20)
+    fit = T.fit_cae3d(patch_set, tmp_path / "fit", train_config("cae3d", epochs=3, batch_size=32, max_steps=20))
     first, last = np.mean(fit.step_losses[:2]), np.mean(fit.step_losses[-4:])
     assert last < 0.8 * first
     # "auto" is sqrt(empty / occupied) over the training cells, counted here on the dense patches
@@ -189,7 +193,81 @@ def test_auto_pos_weight_known_answer(tmp_path):
     assert ps.dense(np.arange(2)).sum() == 16
     want = math.sqrt((2 * 4096 - 16) / 16)
     assert T.auto_pos_weight(ps) == pytest.approx(want, rel=1e-12)
-    fit = T.fit_cae3d(ps, tmp_path / "auto", epochs=1, batch_size=2, max_steps=1)
+    one_step = train_config("cae3d", epochs=1, batch_size=2, max_steps=1)
+    fit = T.fit_cae3d(ps, tmp_path / "auto", one_step)
     assert fit.meta["pos_weight"] == pytest.approx(want, rel=1e-12)
-    fixed = T.fit_cae3d(ps, tmp_path / "fixed", epochs=1, batch_size=2, max_steps=1, pos_weight=2.0)
+    fixed = T.fit_cae3d(ps, tmp_path / "fixed", one_step.with_options("cae3d", pos_weight=2.0))
     assert fixed.meta["pos_weight"] == 2.0
+
+
+# ---------------------------------------------------------------- the train section
+
+
+def test_max_steps_zero_runs_every_epoch_and_a_cap_stops_mid_epoch(small_crops, tmp_path):
+    crops, masks = small_crops  # 6 crops, 2 a step: 3 steps an epoch
+    every = T.fit_cae2d(crops, masks, tmp_path / "all", train_config("cae2d", epochs=2, batch_size=2, max_steps=0))
+    capped = T.fit_cae2d(crops, masks, tmp_path / "cap", train_config("cae2d", epochs=2, batch_size=2, max_steps=4))
+    assert (every.steps, every.epochs) == (6, 2) and (capped.steps, capped.epochs) == (4, 1)
+    assert capped.step_losses == every.step_losses[:4]
+
+
+def test_bad_training_options_are_refused_in_one_line():
+    for items, words in (
+        (["train.epochs=0"], "train.epochs: 0 must be >= 1"),
+        (["train.seed=-1"], "train.seed: -1 must be >= 0"),
+        (["train.cae2d.batch_size=0"], "train.cae2d.batch_size: 0 must be >= 1"),
+        (["train.cae3d.pos_weight=heavy"], "train.cae3d.pos_weight: 'heavy' must be auto, a positive number"),
+        (["train.cae3d.pos_weight=0"], "train.cae3d.pos_weight: 0 must be auto"),
+        (["train.batch_size=8"], "unknown config key 'train.batch_size'"),
+    ):
+        with pytest.raises(ConfigError) as err:
+            load_config(None, items)
+        assert words in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(ConfigError, match="unknown training option"):
+        train_config("cae2d", patches_per_scan=8)  # a cae3d option
+    assert load_config(None, ["train.cae3d.pos_weight=null"]).train.cae3d.pos_weight is None
+    assert load_config(None, ["train.cae3d.pos_weight=2"]).train.cae3d.pos_weight == 2.0
+
+
+def _train_args(*argv: str):
+    from caelo_graph.cli import build_parser
+    from caelo_graph.commands.common import config_from_args
+    from caelo_graph.commands.train import train_sets
+
+    args = build_parser().parse_args(["train", *argv])
+    return config_from_args(args, train_sets(args)).train
+
+
+def test_train_options_come_from_the_file_then_set_then_the_flags(tmp_path):
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("train:\n  epochs: 5\n  lr: 0.002\n  seed: 4\n  cae2d:\n    batch_size: 3\n")
+    assert _train_args("cae2d") == TrainConfig()
+    from_file = _train_args("cae2d", "--config", str(cfg))  # no flag given: nothing overrides the file
+    assert (from_file.epochs, from_file.lr, from_file.seed, from_file.cae2d.batch_size) == (5, 0.002, 4, 3)
+    got = _train_args("cae2d", "--config", str(cfg), "--set", "train.epochs=3", "--set", "train.lr=0.5",
+                      "--lr", "0.003", "--batch-size", "7")
+    assert (got.epochs, got.lr, got.seed, got.cae2d.batch_size, got.cae3d.batch_size) == (3, 0.003, 4, 7, 256)
+    assert _train_args("cae3d", "--batch-size", "64", "--device", "auto").cae3d.batch_size == 64
+
+
+def test_cli_train_runs_with_the_configured_options(tmp_path: Path):
+    from caelo_graph.cli import main
+
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("train:\n  epochs: 1\n  seed: 4\n  lr: 0.002\n  cae2d:\n    batch_size: 1\n    masked: false\n")
+    out = tmp_path / "run"
+    assert main(["train", "cae2d", "--seqs", "00", "--config", str(cfg), "--set", "train.max_steps=2",
+                 "--out", str(out), "--no-progress"]) == 0
+    meta = weights_meta(out / "cae2d.pt")
+    assert (meta["steps"], meta["batch_size"], meta["lr"], meta["seed"]) == (2, 1, 0.002, 4)
+    assert meta["loss"] == "MSE (all pixels)" and meta["samples"] == 20
+
+
+def test_patch_set_from_rows_is_the_patch_set(patch_set):
+    """A Ray worker rebuilds its PatchSet from one row of cells per patch: the same patches."""
+    rows = [patch_set.flat[patch_set.offsets[k]:patch_set.offsets[k + 1]].astype(np.int16)
+            for k in range(len(patch_set))]
+    again = T.PatchSet.from_rows(rows, patch_set.scale)
+    assert np.array_equal(again.flat, patch_set.flat) and np.array_equal(again.offsets, patch_set.offsets)
+    assert np.array_equal(again.scale, patch_set.scale) and again.flat.dtype == np.int64
+    assert len(T.PatchSet.from_rows([], np.zeros(0, np.int64))) == 0

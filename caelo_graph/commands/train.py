@@ -5,13 +5,14 @@ in one process (:mod:`caelo_graph.train.local`) or, with ``--ray``, data-paralle
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
 from typing import Any
 
 from caelo_graph.commands.common import command_line, config_from_args
-from caelo_graph.config import PipelineConfig
+from caelo_graph.config import PipelineConfig, TrainConfig
 from caelo_graph.errors import ConfigError, DatasetError, OutputError
 from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
 
@@ -73,7 +74,7 @@ class _TrainBar:
 
 def training_files(net: str) -> list[str]:
     """The files a training run of ``net`` writes into its folder."""
-    from caelo_graph.train.local import CHECKPOINT_NAME
+    from caelo_graph.train.loop import CHECKPOINT_NAME
 
     return [CHECKPOINT_NAME, f"{net}.pt", f"loss_{net}.png"]
 
@@ -95,7 +96,7 @@ def open_training_folder(args: argparse.Namespace, out: Path, inputs: list[Path]
     outright can be resumed."""
     from caelo_graph.io.results import ResultsFolder, read_marker
     from caelo_graph.runs.batch import mark_folder
-    from caelo_graph.train.local import CHECKPOINT_NAME, read_checkpoint
+    from caelo_graph.train.loop import CHECKPOINT_NAME, read_checkpoint
 
     if read_marker(out) is not None and not (args.resume or args.overwrite):
         raise OutputError(f"--out {out}: holds an earlier training run; pass --resume to continue it, --overwrite "
@@ -114,33 +115,50 @@ def open_training_folder(args: argparse.Namespace, out: Path, inputs: list[Path]
     return folder, files
 
 
-def run(args: argparse.Namespace, bar_cls: Any) -> int:
+def train_sets(args: argparse.Namespace) -> list[str]:
+    """The training flags given, as the ``--set`` items they stand for; they apply after ``--set``
+    (``--epochs 3`` is ``train.epochs=3``, ``--batch-size 8`` is ``train.<net>.batch_size=8``)."""
+    flags = {"epochs": args.epochs, "lr": args.lr, "seed": args.seed, "device": args.device,
+             f"{args.net}.batch_size": args.batch_size}
+    return [f"train.{key}={value}" for key, value in flags.items() if value is not None]
+
+
+def _train_config(args: argparse.Namespace, cfg: PipelineConfig) -> TrainConfig:
+    """``cfg.train`` with its device checked: resolved here, or, with ``--ray``, against the cluster
+    later (the GPUs are the workers', which this machine need not have)."""
     from caelo_graph.config import check_device
+
+    train = cfg.train
+    where = "--device" if args.device is not None else "config train.device"
+    if args.ray is not None:
+        if train.device not in ("cpu", "cuda", "auto"):
+            raise ConfigError(f"{where} {train.device}: with --ray, cpu, cuda or auto (one GPU per worker)")
+        return train
+    return dataclasses.replace(train, device=check_device(train.device, where))
+
+
+def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph.models.loading import resolve_weights
     from caelo_graph.runs.batch import abandon_marked, mark_folder
 
-    cfg = config_from_args(args)
-    ray_address = getattr(args, "ray", None)
-    if ray_address is None and (getattr(args, "workers", None) or getattr(args, "cpus_per_worker", None)):
+    cfg = config_from_args(args, train_sets(args))
+    args.ray = getattr(args, "ray", None)
+    if args.ray is None and (getattr(args, "workers", None) or getattr(args, "cpus_per_worker", None)):
         raise ConfigError("--workers and --cpus-per-worker need --ray")
     if args.resume and getattr(args, "overwrite", False):
         raise ConfigError("--resume continues the run in --out, --overwrite starts it afresh: give one")
     args.overwrite = getattr(args, "overwrite", False)
-    if ray_address is not None:
+    if args.ray is not None:
         args.workers, args.cpus_per_worker = args.workers or 1, args.cpus_per_worker or 1
-        # The GPUs are the workers', which this machine need not have: checked against the cluster.
-        device = args.device
-        if device not in ("cpu", "cuda", "auto"):
-            raise ConfigError(f"--device {device}: with --ray, cpu, cuda or auto (one GPU per worker)")
-    else:
-        device = check_device(args.device, "--device")
+    train = _train_config(args, cfg)
     out = Path(args.out or Path("runs") / args.net)
     scans, data = training_scans(args.kitti_root, args.seqs, cfg)
     weights = str(resolve_weights(args.cae2d)) if args.net == "cae3d" else None
-    folder, files = open_training_folder(args, out, training_inputs(scans.seqs, [weights, getattr(args, "config", None)]))
+    inputs = training_inputs(scans.seqs, [weights, getattr(args, "config", None)])
+    folder, files = open_training_folder(args, out, inputs)
     out = folder.path
     try:
-        res = _train(args, bar_cls, cfg, scans, data, out, device, weights)
+        res = _train(args, bar_cls, cfg, train, scans, data, out, weights)
     except BaseException:
         abandon_marked(folder)
         raise
@@ -153,31 +171,28 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     return 0
 
 
-def _train(args: argparse.Namespace, bar_cls: Any, cfg: PipelineConfig, scans: _ConcatScans, data: str,
-           out: Path, device: str, weights: str | None) -> Any:
+def _train(args: argparse.Namespace, bar_cls: Any, cfg: PipelineConfig, train: TrainConfig, scans: _ConcatScans,
+           data: str, out: Path, weights: str | None) -> Any:
     """One training run into ``out`` (already opened and marked), in one process or on Ray."""
     from caelo_graph.models.loading import load_cae2d
     from caelo_graph.train import local as training
 
     hooks = _TrainBar(bar_cls, not args.no_progress)
-    kw: dict[str, Any] = dict(epochs=args.epochs, lr=args.lr, seed=args.seed, device=device,
-                              resume=args.resume, hooks=hooks, data=data, command=command_line())
-    if args.batch_size is not None:
-        kw["batch_size"] = args.batch_size
+    kw: dict[str, Any] = dict(resume=args.resume, hooks=hooks, data=data, command=command_line())
     try:
         if args.ray is not None:
-            from caelo_graph.train.ray import train_on_ray
+            from caelo_graph.train.ray import RayWorkers, train_on_ray
 
             print(f"caelo-graph train {args.net}: Ray ({args.ray}), {args.workers} worker(s) x "
-                  f"{args.cpus_per_worker} CPU, device {device}, {data} -> {out}", file=sys.stderr)
-            return train_on_ray(args.net, scans.seqs, out, address=args.ray, workers=args.workers,
-                                cpus_per_worker=args.cpus_per_worker, progress=not args.no_progress,
+                  f"{args.cpus_per_worker} CPU, device {train.device}, {data} -> {out}", file=sys.stderr)
+            cluster = RayWorkers(args.ray, args.workers, args.cpus_per_worker, progress=not args.no_progress)
+            return train_on_ray(args.net, scans.seqs, out, train, cluster,
                                 cae2d=load_cae2d(weights, "cpu") if args.net == "cae3d" else None,
                                 detection=cfg.detection, description=cfg.description,
                                 projection=cfg.projection, **kw)
         if args.net == "cae2d":
-            return training.train_cae2d(scans, out, projection=cfg.projection, **kw)
-        return training.train_cae3d(scans, load_cae2d(weights, device), out, detection=cfg.detection,
+            return training.train_cae2d(scans, out, train, projection=cfg.projection, **kw)
+        return training.train_cae3d(scans, load_cae2d(weights, train.device), out, train, detection=cfg.detection,
                                     description=cfg.description, projection=cfg.projection, **kw)
     finally:
         hooks.close()

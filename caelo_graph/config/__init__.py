@@ -38,11 +38,12 @@ from caelo_graph.config.sections import (
     RegistrationConfig,
     SyntheticConfig,
 )
+from caelo_graph.config.train import Cae2dTraining, Cae3dTraining, TrainConfig, train_config
 
 __all__ = [
-    "BackendConfig", "DataConfig", "DescriptionConfig", "DetectionConfig", "KeyframeConfig", "LoopConfig",
-    "MatchingConfig", "ModelConfig", "Ordered", "PipelineConfig", "ProjectionConfig", "Range",
-    "RegistrationConfig", "SyntheticConfig", "check_device", "check_positive_float", "check_positive_int",
-    "config_to_dict", "config_yaml", "dump_config", "explicit_vertical_correction", "load_config", "parse_set",
-    "split_hint", "validate_config",
+    "BackendConfig", "Cae2dTraining", "Cae3dTraining", "DataConfig", "DescriptionConfig", "DetectionConfig",
+    "KeyframeConfig", "LoopConfig", "MatchingConfig", "ModelConfig", "Ordered", "PipelineConfig",
+    "ProjectionConfig", "Range", "RegistrationConfig", "SyntheticConfig", "TrainConfig", "check_device",
+    "check_positive_float", "check_positive_int", "config_to_dict", "config_yaml", "dump_config",
+    "explicit_vertical_correction", "load_config", "parse_set", "split_hint", "train_config", "validate_config",
 ]

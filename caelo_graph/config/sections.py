@@ -22,6 +22,7 @@ from caelo_graph.config.rules import (
     PositiveInt,
     Range,
 )
+from caelo_graph.config.train import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -316,3 +317,4 @@ class PipelineConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)

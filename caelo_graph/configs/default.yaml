@@ -118,3 +118,18 @@ loops:
   database_keypoints: 448
   database_voxel_m: 0.5
   database_budget_bytes: 100000
+train:
+  epochs: 10
+  lr: 0.001
+  seed: 0
+  device: cpu
+  max_steps: 0
+  cae2d:
+    batch_size: 4
+    checkpoint_every: 10
+    masked: true
+  cae3d:
+    batch_size: 256
+    checkpoint_every: 50
+    patches_per_scan: 64
+    pos_weight: auto

@@ -1,60 +1,65 @@
 """``caelo-graph train cae2d|cae3d --ray [ADDRESS] --workers N``: the CAEs trained data-parallel on
 Ray (a local Ray sized to the machine, or a cluster; ``pip install 'caelo-graph[ray]'``).
 
-Two steps, both on Ray:
-
-1. **Data**, a Ray Data pipeline over the scan files: ``ray.data.from_items`` (one item per scan:
-   its file and its index in the training set) then ``map_batches`` extracting each scan's samples:
-
-   - cae2d: its ring crop and valid-pixel mask (:func:`caelo_graph.train.local.ring_crops`);
-   - cae3d: its interest points (:func:`caelo_graph.train.local.scan_keypoints`, the 2D CAE sent with
-     the tasks); then the subset drawn in scan order on the driver, the same draws as a single
-     process (:func:`caelo_graph.train.local.pick_centers`); then a second pass cutting the voxel
-     patches (:func:`caelo_graph.train.local.scan_patches`), one row per patch.
-
-   Every row carries its index in the single-process training set. The materialised set is split
-   into ``N`` equal contiguous parts (``Dataset.split(equal=True)``: at most ``N - 1`` samples are
-   left out), and each worker's dataset shard is its part, sorted by that index.
-2. **Training**, Ray Train's ``TorchTrainer``: one DDP replica per worker (CPU workers; GPU workers,
-   ``use_gpu``, when the device is cuda) running the single-process loop
-   (:func:`caelo_graph.train.local.fit_cae2d` / ``fit_cae3d`` with a :class:`caelo_graph.train.local.Replica`):
-   ``batch_size`` samples per worker and step (a step sees ``N * batch_size``), each worker shuffles
-   its part (rank 0 with the single-process seed), DDP averages the gradients, the logged loss is
-   the mean over the workers. Rank 0 writes ``checkpoint.pt``, the weights and the loss curve into
-   ``out_dir`` atomically, in the single-process formats: a Ray-trained model loads everywhere, and
-   a one-worker checkpoint resumes as a single-process run and vice versa. ``resume``: the driver
-   reads ``out_dir/checkpoint.pt`` and hands it to every worker.
-
-One worker gives the single-process result: the same samples in the same order, and DDP over one
-process all-reduces each gradient with itself and divides it by 1, which leaves every bit as it was;
-equal on the same device and thread count (a worker runs ``cpus_per_worker`` torch threads).
-
-Ray Train's own storage (``RunConfig.storage_path``) is a temporary folder, removed afterwards;
-nothing goes to ``~/ray_results``. ``out_dir`` must be reachable by the rank-0 worker at the same
-path: on one machine it is; on a cluster it is on a shared filesystem, like the KITTI tree.
+Two steps, both on Ray: a Ray Data pipeline over the scan files extracts the training samples
+(:func:`crops_dataset`, :func:`patches_dataset`: the single-process samples, in the same order),
+split into ``N`` equal contiguous parts; then Ray Train's ``TorchTrainer`` runs one DDP replica of
+the single-process loop (:func:`caelo_graph.train.loop.fit`) per worker, ``batch_size`` samples
+per worker and step. Rank 0 writes the single-process files into ``out_dir``: a Ray-trained model
+loads everywhere, and a one-worker checkpoint resumes as a single-process run and vice versa. One
+worker gives the single-process weights bit for bit (same device and thread count). Ray Train's
+own storage is a temporary folder, removed afterwards. ``out_dir`` must be reachable by the rank-0
+worker at the same path (on a cluster, a shared filesystem). See ``docs/design/training.md``.
 """
 
 from __future__ import annotations
 
-import inspect
+import dataclasses
 import logging
 import shutil
 import tempfile
 import threading
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from caelo_graph.train import local as training
 from caelo_graph.config import DescriptionConfig, DetectionConfig, ProjectionConfig
+from caelo_graph.config.train import TrainConfig
 from caelo_graph.errors import CaeloError, ConfigError, DatasetError
+from caelo_graph.train import data as train_data
+from caelo_graph.train.local import fit_cae2d, fit_cae3d, pos_weight_from_counts
+from caelo_graph.train.loop import (
+    CHECKPOINT_NAME,
+    Replica,
+    TrainHooks,
+    TrainResult,
+    checkpoint_identity,
+    read_checkpoint,
+)
 
 log = logging.getLogger(__name__)
 
 SHARD = "train_{rank}"  # each worker's dataset: its part of the training set
+
+
+@dataclass(frozen=True)
+class RayWorkers:
+    """Where and on how many workers ``train --ray`` trains.
+
+    address: ``local`` (a local Ray sized to the machine, bound to 127.0.0.1, shut down at the end),
+        ``auto`` or ``ray://host:10001`` (a running cluster).
+    workers: Ray Train workers (DDP replicas); cpus_per_worker: CPUs, and torch threads, of each.
+    progress: Ray Data's progress bars.
+    """
+
+    address: str = "local"
+    workers: int = 1
+    cpus_per_worker: int = 1
+    progress: bool = True
 
 
 def scan_items(sequences: Iterable[Any]) -> list[dict[str, Any]]:
@@ -89,13 +94,13 @@ def _ragged(arrays: list[np.ndarray]) -> np.ndarray:
 
 
 def _crops_batch(batch: dict[str, np.ndarray], projection: ProjectionConfig) -> dict[str, np.ndarray]:
-    crops, masks = training.ring_crops(_read_scans(batch), projection)
+    crops, masks = train_data.ring_crops(_read_scans(batch), projection)
     return {"index": np.asarray(batch["index"], dtype=np.int64), "crop": crops, "mask": masks}
 
 
 def _keypoints_batch(batch: dict[str, np.ndarray], cae2d: Any, detection: DetectionConfig,
                      projection: ProjectionConfig) -> dict[str, np.ndarray]:
-    xyz = training.scan_keypoints(_read_scans(batch), cae2d, "cpu", detection, projection)
+    xyz = train_data.scan_keypoints(_read_scans(batch), cae2d, "cpu", detection, projection)
     return {"index": np.asarray(batch["index"], dtype=np.int64), "xyz": _ragged(xyz)}
 
 
@@ -107,7 +112,7 @@ def _patches_batch(batch: dict[str, np.ndarray], voxel_sizes: tuple[float, ...],
     index, cells, scale = [], [], []
     for scan, centers, first in zip(_read_scans(batch), batch["centers"], batch["first"]):
         centers = np.asarray(centers)
-        for si, part in enumerate(training.scan_patches(scan.points, centers, voxel_sizes, patch_size)):
+        for si, part in enumerate(train_data.scan_patches(scan.points, centers, voxel_sizes, patch_size)):
             bounds = np.concatenate([[0], np.cumsum(np.bincount(part.patch, minlength=part.count))])
             flat = part.flat
             for k in range(part.count):
@@ -139,13 +144,13 @@ def patches_dataset(ray_data: Any, items: list[dict[str, Any]], cae2d: Any, patc
                     detection: DetectionConfig, description: DescriptionConfig,
                     projection: ProjectionConfig) -> tuple[Any, int]:
     """The cae3d training set as a Ray Dataset (rows of :func:`_patches_batch`) and its number of
-    keypoints; the same patches, in the same order, as :func:`caelo_graph.train.local.training_patches`."""
+    keypoints; the same patches, in the same order, as :func:`caelo_graph.train.data.training_patches`."""
     cae2d = cae2d.to("cpu").eval()
     kp = ray_data.from_items(items).map_batches(
         _keypoints_batch, fn_kwargs={"cae2d": cae2d, "detection": detection, "projection": projection},
         batch_size=4, batch_format="numpy")
     found = _columns(kp.iter_batches(batch_size=None, batch_format="numpy"))
-    centers = training.pick_centers(list(found["xyz"]), patches_per_scan, seed)
+    centers = train_data.pick_centers(list(found["xyz"]), patches_per_scan, seed)
     scales = len(description.voxel_sizes_m)
     jobs, first = [], 0
     for item, c in zip(items, centers):
@@ -204,21 +209,16 @@ def _worker_loop(config: dict[str, Any]) -> None:
         dist.all_reduce(total)
         return float(total.item()) / world
 
-    replica = training.Replica(rank, world, config["samples"], wrap, mean, config["checkpoint"])
-    hooks = _QueueHooks(config["queue"]) if rank == 0 else None
-    kw = dict(epochs=config["epochs"], batch_size=config["batch_size"], lr=config["lr"], seed=config["seed"],
-              device=device, resume=config["resume"], hooks=hooks, max_steps=config["max_steps"],
-              checkpoint_every=config["checkpoint_every"], meta=config["meta"], replica=replica)
+    replica = Replica(rank, world, config["samples"], wrap, mean, config["checkpoint"])
+    cfg = dataclasses.replace(config["train"], device=device)
+    kw = dict(resume=config["resume"], hooks=_QueueHooks(config["queue"]) if rank == 0 else None,
+              meta=config["meta"], replica=replica)
     out = Path(config["out_dir"])
     if config["kind"] == "cae2d":
-        masks = cols["mask"] if config["masked"] else None
-        res = training.fit_cae2d(cols["crop"], masks, out, **kw)
+        res = fit_cae2d(cols["crop"], cols["mask"] if cfg.cae2d.masked else None, out, cfg, **kw)
     else:
-        cells = [np.asarray(c, dtype=np.int64) for c in cols["cells"]]
-        offsets = np.concatenate([[0], np.cumsum([len(c) for c in cells])]).astype(np.int64)
-        flat = np.concatenate(cells) if cells else np.zeros(0, np.int64)
-        patches = training.PatchSet(flat, offsets, np.asarray(cols["scale"], dtype=np.int64), config["patch_size"])
-        res = training.fit_cae3d(patches, out, pos_weight=config["pos_weight"], **kw)
+        patches = train_data.PatchSet.from_rows(list(cols["cells"]), cols["scale"], config["patch_size"])
+        res = fit_cae3d(patches, out, cfg, **kw)
     if rank == 0:
         config["queue"].put(("result", {
             "epochs": res.epochs, "steps": res.steps, "final_loss": res.final_loss,
@@ -249,10 +249,6 @@ def _relay(queue: Any, hooks: Any, done: threading.Event, result: dict[str, Any]
             result.update(event[1])
 
 
-def _default(fn: Any, name: str) -> Any:
-    return inspect.signature(fn).parameters[name].default
-
-
 def _failure(err: BaseException) -> CaeloError:
     """A Ray Train failure as one line; a caelo-graph error raised in a worker keeps its class."""
     seen: list[BaseException] = []
@@ -269,95 +265,68 @@ def _failure(err: BaseException) -> CaeloError:
     return CaeloError(f"training on Ray failed: {type(err).__name__}: {text}")
 
 
-def train_on_ray(
-    kind: Literal["cae2d", "cae3d"],
-    sequences: Iterable[Any],
-    out_dir: Path,
-    epochs: int,
-    address: str = "local",
-    workers: int = 1,
-    cpus_per_worker: int = 1,
-    batch_size: int | None = None,
-    lr: float = 1e-3,
-    seed: int = 0,
-    device: str = "cpu",
-    resume: bool = False,
-    hooks: training.TrainHooks | None = None,
-    max_steps: int | None = None,
-    checkpoint_every: int | None = None,
-    masked: bool = True,
-    cae2d: Any = None,
-    patches_per_scan: int = 64,
-    pos_weight: float | Literal["auto"] | None = "auto",
-    detection: DetectionConfig = training._DETECTION,
-    description: DescriptionConfig = training._DESCRIPTION,
-    projection: ProjectionConfig = training._PROJECTION,
-    data: str = "",
-    command: str = "",
-    progress: bool = True,
-) -> training.TrainResult:
-    """Train ``kind`` on the scans of ``sequences`` (KITTI sequences) with ``workers`` Ray Train
-    workers; the arguments and the files written are those of :func:`caelo_graph.train.local.train_cae2d`
-    / ``train_cae3d`` (``batch_size``: per worker). ``cae2d``: the trained 2D CAE (cae3d only).
-    ``device``: ``cpu``, ``cuda`` (one GPU per worker) or ``auto`` (cuda where the cluster has a GPU
-    for every worker). A local Ray started here is shut down at the end, however it ends
-    (:func:`caelo_graph.runs.ray_session.ray_session`). See the module docstring."""
-    if workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {workers}")
-    if cpus_per_worker < 1:
-        raise ConfigError(f"--cpus-per-worker must be >= 1, got {cpus_per_worker}")
+def _check_request(kind: str, cluster: RayWorkers, device: str, cae2d: Any) -> None:
+    if cluster.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {cluster.workers}")
+    if cluster.cpus_per_worker < 1:
+        raise ConfigError(f"--cpus-per-worker must be >= 1, got {cluster.cpus_per_worker}")
     if kind == "cae3d" and cae2d is None:
         raise ConfigError("train cae3d --ray: the trained 2D CAE is needed for the interest points")
     if device not in ("cpu", "cuda", "auto"):
         raise ConfigError(f"--device {device}: with --ray, cpu, cuda or auto (one GPU per worker)")
-    fit = training.fit_cae2d if kind == "cae2d" else training.fit_cae3d
-    batch_size = batch_size or _default(fit, "batch_size")
-    checkpoint_every = checkpoint_every or _default(fit, "checkpoint_every")
+
+
+def train_on_ray(
+    kind: Literal["cae2d", "cae3d"],
+    sequences: Iterable[Any],
+    out_dir: Path,
+    cfg: TrainConfig = TrainConfig(),
+    cluster: RayWorkers = RayWorkers(),
+    *,
+    resume: bool = False,
+    hooks: TrainHooks | None = None,
+    cae2d: Any = None,
+    detection: DetectionConfig = train_data.DETECTION,
+    description: DescriptionConfig = train_data.DESCRIPTION,
+    projection: ProjectionConfig = train_data.PROJECTION,
+    data: str = "",
+    command: str = "",
+) -> TrainResult:
+    """Train ``kind`` on the scans of ``sequences`` (KITTI sequences) on ``cluster.workers`` Ray
+    Train workers; the options and the files written are those of
+    :func:`caelo_graph.train.local.train_cae2d` / ``train_cae3d`` (the batch size is per worker).
+    ``cae2d``: the trained 2D CAE (cae3d only). ``cfg.device``: ``cpu``, ``cuda`` (one GPU per
+    worker) or ``auto`` (cuda where the cluster has a GPU for every worker). A local Ray started
+    here is shut down at the end, however it ends (:func:`caelo_graph.runs.ray_session.ray_session`)."""
+    _check_request(kind, cluster, cfg.device, cae2d)
     out_dir = Path(out_dir).expanduser().resolve()  # a worker runs in another folder
     items = scan_items(sequences)
     if not items:
         raise DatasetError("training set is empty: no scans given")
-    ckpt = training.read_checkpoint(out_dir / training.CHECKPOINT_NAME) if resume else None
+    ckpt = read_checkpoint(out_dir / CHECKPOINT_NAME) if resume else None
 
     from caelo_graph.runs.ray_session import ray_session
 
-    with ray_session(address) as ray:
-        ray_data = _ray_data(progress)
-        use_gpu = _use_gpu(ray, device, workers, cpus_per_worker)
-        t0 = time.perf_counter()
-        ds, extra = _training_set(ray_data, kind, items, cae2d, patches_per_scan, seed, detection, description,
-                                  projection)
-        samples = ds.count()
-        if kind == "cae3d":
-            occupied = int(ds.sum("occupied"))
-            size = description.patch_size
-            if pos_weight == "auto":
-                pos_weight = training.pos_weight_from_counts(samples, occupied, size)
-            extra["occupied_fraction"] = occupied / max(1, samples * size**3)
-        log.info("train_%s: %d samples on Ray in %.1f s", kind, samples, time.perf_counter() - t0)
-        if samples < workers:
-            raise DatasetError(f"{samples} training samples for {workers} workers")
-        if samples % workers:
-            log.info("%d of the %d samples left out: %d for each of the %d workers", samples % workers, samples,
-                     samples // workers, workers)
-        identity = training.checkpoint_identity(kind, samples, batch_size, seed, workers)
-        if ckpt is not None and ckpt.get("identity") != identity:
-            raise ConfigError(f"{out_dir / training.CHECKPOINT_NAME}: checkpoint of a different run "
-                              f"{ckpt.get('identity')}, this is {identity}")
+    with ray_session(cluster.address) as ray:
+        ray_data = _ray_data(cluster.progress)
+        use_gpu = _use_gpu(ray, cfg.device, cluster.workers, cluster.cpus_per_worker)
+        ds, samples, extra, cfg = _training_set(ray_data, kind, items, cae2d, cfg, detection, description,
+                                                projection)
+        _check_split(kind, samples, cfg, cluster.workers, ckpt, out_dir)
+        workers, batch_size = cluster.workers, cfg.net(kind).batch_size
         meta = {"data": data or f"{len(items)} scans", "command": command, **extra,
-                "ray": {"address": address, "workers": workers, "cpus_per_worker": cpus_per_worker,
+                "ray": {"address": cluster.address, "workers": workers, "cpus_per_worker": cluster.cpus_per_worker,
                         "samples_per_worker": samples // workers, "global_batch": workers * batch_size}}
         config = {
-            "kind": kind, "out_dir": str(out_dir), "epochs": epochs, "batch_size": batch_size, "lr": lr,
-            "seed": seed, "resume": resume, "max_steps": max_steps, "checkpoint_every": checkpoint_every,
-            "masked": masked, "pos_weight": pos_weight, "patch_size": description.patch_size,
-            "samples": samples, "checkpoint": ckpt, "meta": meta, "threads": cpus_per_worker, "use_gpu": use_gpu,
+            "kind": kind, "out_dir": str(out_dir), "train": cfg, "resume": resume,
+            "patch_size": description.patch_size, "samples": samples, "checkpoint": ckpt, "meta": meta,
+            "threads": cluster.cpus_per_worker, "use_gpu": use_gpu,
         }
-        result = _run_trainer(ray, kind, config, ds.split(workers, equal=True), workers, cpus_per_worker, use_gpu,
-                              hooks)
-    return training.TrainResult(
+        result = _run_trainer(ray, kind, config, ds.split(workers, equal=True), workers, cluster.cpus_per_worker,
+                              use_gpu, hooks)
+    return TrainResult(
         weights=out_dir / f"{kind}.pt",
-        checkpoint=out_dir / training.CHECKPOINT_NAME,
+        checkpoint=out_dir / CHECKPOINT_NAME,
         curve=None if result["curve"] is None else Path(result["curve"]),
         epochs=result["epochs"],
         steps=result["steps"],
@@ -368,6 +337,20 @@ def train_on_ray(
         seconds_per_step=result["seconds_per_step"],
         meta=result["meta"],
     )
+
+
+def _check_split(kind: str, samples: int, cfg: TrainConfig, workers: int, ckpt: dict[str, Any] | None,
+                 out_dir: Path) -> None:
+    """Enough samples for the workers, and a checkpoint to resume of this very run."""
+    if samples < workers:
+        raise DatasetError(f"{samples} training samples for {workers} workers")
+    if samples % workers:
+        log.info("%d of the %d samples left out: %d for each of the %d workers", samples % workers, samples,
+                 samples // workers, workers)
+    identity = checkpoint_identity(kind, samples, cfg.net(kind).batch_size, cfg.seed, workers)
+    if ckpt is not None and ckpt.get("identity") != identity:
+        raise ConfigError(f"{out_dir / CHECKPOINT_NAME}: checkpoint of a different run "
+                          f"{ckpt.get('identity')}, this is {identity}")
 
 
 def _ray_data(progress: bool) -> Any:
@@ -398,16 +381,28 @@ def _use_gpu(ray: Any, device: str, workers: int, cpus_per_worker: int) -> bool:
     return use_gpu
 
 
-def _training_set(ray_data: Any, kind: str, items: list[dict[str, Any]], cae2d: Any, patches_per_scan: int,
-                  seed: int, detection: DetectionConfig, description: DescriptionConfig,
-                  projection: ProjectionConfig) -> tuple[Any, dict[str, Any]]:
-    """The materialised training set and the meta it adds."""
+def _training_set(ray_data: Any, kind: str, items: list[dict[str, Any]], cae2d: Any, cfg: TrainConfig,
+                  detection: DetectionConfig, description: DescriptionConfig,
+                  projection: ProjectionConfig) -> tuple[Any, int, dict[str, Any], TrainConfig]:
+    """The materialised training set, its size, the meta it adds, and ``cfg`` with the 3D CAE's
+    ``auto`` pos_weight counted over all the patches."""
+    t0 = time.perf_counter()
     if kind == "cae2d":
-        return crops_dataset(ray_data, items, projection).materialize(), {}
-    ds, n_kp = patches_dataset(ray_data, items, cae2d, patches_per_scan, seed, detection, description, projection)
-    log.info("train_cae3d: %d keypoints", n_kp)
-    return ds.materialize(), {"patches_per_scan": patches_per_scan,
-                              "voxel_sizes_m": list(description.voxel_sizes_m)}
+        ds, extra = crops_dataset(ray_data, items, projection).materialize(), {}
+    else:
+        per_scan = cfg.cae3d.patches_per_scan
+        ds, n_kp = patches_dataset(ray_data, items, cae2d, per_scan, cfg.seed, detection, description, projection)
+        log.info("train_cae3d: %d keypoints", n_kp)
+        ds, extra = ds.materialize(), {"patches_per_scan": per_scan,
+                                       "voxel_sizes_m": list(description.voxel_sizes_m)}
+    samples = ds.count()
+    if kind == "cae3d":
+        occupied, size = int(ds.sum("occupied")), description.patch_size
+        if cfg.cae3d.pos_weight == "auto":
+            cfg = cfg.with_options("cae3d", pos_weight=pos_weight_from_counts(samples, occupied, size))
+        extra["occupied_fraction"] = occupied / max(1, samples * size**3)
+    log.info("train_%s: %d samples on Ray in %.1f s", kind, samples, time.perf_counter() - t0)
+    return ds, samples, extra, cfg
 
 
 def _run_trainer(ray: Any, kind: str, config: dict[str, Any], parts: list[Any], workers: int,
