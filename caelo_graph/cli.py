@@ -82,21 +82,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return ap
 
 
-def _add_dump_config(sub: Any) -> None:
-    p = sub.add_parser(
-        "dump-config", help="print the resolved config (defaults, --config, --sensor, --set) as YAML",
-        description="Print the config a run would use, validated: the defaults, then --config, then the "
-        "--sensor preset (or the ring inferred from PATH), then each --set.",
-    )
-    p.add_argument("--config", type=config_argument, metavar="FILE|NAME", help=CONFIG_HELP)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
-    p.add_argument("--sensor", metavar="NAME", help="ring: auto (from PATH's first scans; the default for a bag or "
-                   "a folder), or a preset: HDL-64E (default), HDL-32E, VLP-16, OS1-64, OS1-128")
-    p.add_argument("path", nargs="?", metavar="PATH", help="the data odom would read: its ring is inferred and printed")
-    p.add_argument("--dataloader", choices=["kitti", "folder", "rosbag"], help="how to read PATH (default: guessed)")
-    p.add_argument("--topic", metavar="TOPIC", help="the bag's PointCloud2 topic (default: the only one)")
-
-
 def _add_eval(sub: Any) -> None:
     p = sub.add_parser(
         "eval", help="KITTI devkit drift, ATE, RTE/RRE of estimated poses against ground truth",
@@ -270,7 +255,7 @@ class _Bar:
 
 
 #: The parsers not yet in their command's module.
-_IN_CLI = {"dump-config": _add_dump_config, "eval": _add_eval, "match": _add_match,
+_IN_CLI = {"eval": _add_eval, "match": _add_match,
            "compare": _add_compare, "synth": _add_synth, "train": _add_train}
 
 

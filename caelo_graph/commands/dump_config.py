@@ -12,12 +12,28 @@ import sys
 from typing import Any
 
 from caelo_graph.commands.common import config_from_args
+from caelo_graph.commands.options import add_config_args, add_source_args, resolve_dataloader
 from caelo_graph.config import config_yaml
 
 DEFAULT_YAML_HEADER = (
     "# caelo-graph defaults: what `caelo-graph dump-config` prints; do not edit (a test checks it).\n"
     "# Regenerate: python -m caelo_graph.commands.dump_config > caelo_graph/configs/default.yaml\n"
 )
+
+
+def add_parser(sub: Any, name: str, summary: str) -> None:
+    """``caelo-graph dump-config``'s options: the config's and odom's input options."""
+    p = sub.add_parser(
+        name, help=summary,
+        description="Print the config a run would use, validated: the defaults, then --config, then\n"
+        "the --sensor preset (or the ring inferred from PATH), then each --set.",
+        epilog="examples:\n"
+        "  caelo-graph dump-config --config fast --set matching.seed=3\n"
+        "  caelo-graph dump-config drive.bag --sensor auto   # the ring inferred from the bag's first scans",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_config_args(p)
+    add_source_args(p, "the data odom would read: its ring is inferred and printed", "input")
 
 
 def resolved_yaml(args: argparse.Namespace) -> str:
@@ -43,6 +59,8 @@ def default_yaml() -> str:
 
 
 def run(args: argparse.Namespace, bar_cls: Any = None) -> int:
+    """Print :func:`resolved_yaml` (``bar_cls``: unused, no progress to show)."""
+    resolve_dataloader(args)
     sys.stdout.write(resolved_yaml(args))
     return 0
 
