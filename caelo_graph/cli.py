@@ -82,30 +82,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return ap
 
 
-def _add_eval(sub: Any) -> None:
-    p = sub.add_parser(
-        "eval", help="KITTI devkit drift, ATE, RTE/RRE of estimated poses against ground truth",
-        description="Evaluate estimated poses against ground truth. GT and EST may be repeated in pairs "
-        "(--pair GT EST) to pool the devkit metric over several sequences. Files are KITTI (12 numbers "
-        "a line) or TUM (8 columns). Two TUM files are paired by stamp (within --max-diff, as evo "
-        "does: EST may have fewer poses or other stamps); any other two line by line. Rotations off "
-        "orthonormal by up to 1e-4 (files written with 6-7 digits) are re-orthonormalised with a warning.",
-    )
-    p.add_argument("gt", type=Path, help="ground-truth pose file")
-    p.add_argument("est", type=Path, help="estimated pose file")
-    p.add_argument("--pair", nargs=2, action="append", default=[], type=Path, metavar=("GT", "EST"), help="another sequence to pool")
-    p.add_argument("--align", choices=["se3", "sim3", "none"], default="se3",
-                   help="the ATE's alignment of EST onto GT: se3 (rigid, default; evo_ape -a), sim3 (with "
-                   "scale; evo_ape -as) or none (as written; evo_ape without -a)")
-    p.add_argument("--max-diff", type=non_negative_float, default=0.01, metavar="S",
-                   help="two TUM files: pair poses whose stamps differ by at most S seconds (default 0.01, "
-                   "as evo's --t_max_diff); KITTI files pair line by line")
-    p.add_argument("--plot", type=Path, metavar="FILE.png",
-                   help="draw both trajectories (EST aligned) and the position error along them (first pair)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-
-
 def _add_match(sub: Any) -> None:
     p = sub.add_parser(
         "match", help="the paper's Table 3 protocol: frame pairs (i, i+k), k = 1..K, one or several sequences",
@@ -255,7 +231,7 @@ class _Bar:
 
 
 #: The parsers not yet in their command's module.
-_IN_CLI = {"eval": _add_eval, "match": _add_match,
+_IN_CLI = {"match": _add_match,
            "compare": _add_compare, "synth": _add_synth, "train": _add_train}
 
 

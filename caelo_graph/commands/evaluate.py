@@ -16,10 +16,42 @@ from typing import Any
 import numpy as np
 
 from caelo_graph.commands.common import format_metrics
+from caelo_graph.commands.options import non_negative_float
 from caelo_graph.errors import OutputError
 
 
+def add_parser(sub: Any, name: str, summary: str) -> None:
+    """``caelo-graph eval``'s options: the pose files, the alignment, the outputs."""
+    p = sub.add_parser(
+        name, help=summary,
+        description="Evaluate estimated poses against ground truth. GT and EST may be repeated in pairs\n"
+        "(--pair GT EST) to pool the devkit metric over several sequences. Files are KITTI (12 numbers\n"
+        "a line) or TUM (8 columns). Two TUM files are paired by stamp (within --max-diff, as evo does:\n"
+        "EST may have fewer poses or other stamps); any other two line by line. Rotations off\n"
+        "orthonormal by up to 1e-4 (files written with 6-7 digits) are re-orthonormalised with a warning.",
+        epilog="examples:\n"
+        "  caelo-graph eval poses/00.txt results/latest/poses.txt --json\n"
+        "  caelo-graph eval gt_tum.txt est_tum.txt --align sim3 --plot ate.png\n"
+        "  caelo-graph eval poses/00.txt run00/poses.txt --pair poses/05.txt run05/poses.txt",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("gt", type=Path, help="ground-truth pose file")
+    p.add_argument("est", type=Path, help="estimated pose file")
+    p.add_argument("--pair", nargs=2, action="append", default=[], type=Path, metavar=("GT", "EST"), help="another sequence to pool")
+    p.add_argument("--align", choices=["se3", "sim3", "none"], default="se3",
+                   help="the ATE's alignment of EST onto GT: se3 (rigid, default; evo_ape -a), sim3 (with "
+                   "scale; evo_ape -as) or none (as written; evo_ape without -a)")
+    p.add_argument("--max-diff", type=non_negative_float, default=0.01, metavar="S",
+                   help="two TUM files: pair poses whose stamps differ by at most S seconds (default 0.01, "
+                   "as evo's --t_max_diff); KITTI files pair line by line")
+    p.add_argument("--plot", type=Path, metavar="FILE.png",
+                   help="draw both trajectories (EST aligned) and the position error along them (first pair)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+
+
 def run(args: argparse.Namespace, bar_cls: Any = None) -> int:
+    """Evaluate and print (a table, or ``--json``); ``bar_cls``: unused, no progress to show."""
     from caelo_graph.evaluation import evaluate, read_pose_pair
 
     gts = [args.gt] + [p[0] for p in args.pair]
