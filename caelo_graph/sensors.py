@@ -126,9 +126,7 @@ def infer_ring(seq: Any, args: Any) -> dict[str, Any] | None:
     returns its :meth:`~caelo_graph.io.ring_geometry.RingGeometry.as_dict`, else None. Raises
     :class:`~caelo_graph.io.ring_geometry.NotARingError` for scans that are no ring."""
     from caelo_graph.io.datasets import dataloader_name
-    from caelo_graph.io.ring_geometry import estimate_ring_geometry
-
-    from caelo_graph.io.ring_geometry import NotARingError
+    from caelo_graph.io.ring_geometry import NotARingError, estimate_ring_geometry
 
     if not wants_inferred_ring(getattr(args, "sensor", None), dataloader_name(seq)):
         return None

@@ -237,3 +237,50 @@ def test_a_small_scene_scales_every_metric_threshold() -> None:
     assert cfg.registration.initial_threshold_m == pytest.approx(1.0 * s, rel=1e-3)
     assert cfg.registration.min_threshold_m == pytest.approx(0.1 * s, rel=1e-3)
     assert room.as_dict()["scale_sets"] == room.scale_sets()
+
+
+class _Frames(list):
+    """A list of scans with the attributes :func:`caelo_graph.sensors.infer_ring` reads."""
+
+    name = "frames"
+
+
+def _infer(scans: list[Scan], sensor: str | None = "auto") -> tuple[dict, object]:
+    from types import SimpleNamespace
+
+    from caelo_graph.sensors import infer_ring
+
+    args = SimpleNamespace(sensor=sensor)
+    return infer_ring(_Frames(scans), args), args
+
+
+def test_a_ring_that_matches_a_preset_keeps_the_preset() -> None:
+    """The sample's 64 lasers (fov 2.8..-23.6 deg measured) are the HDL-64E: its 69 x 1800 ring,
+    not the ~2013 columns the azimuth steps give; 32 of them match no preset and keep what was
+    inferred."""
+    from caelo_graph.sensors import matching_preset, projection_overrides
+
+    ring, args = _infer(_sample_scans(1))
+    assert ring["preset"] == "HDL-64E"
+    assert args.ring_sets[: len(projection_overrides("HDL-64E"))] == projection_overrides("HDL-64E")
+    ring32, args32 = _infer(_sample_scans(2))
+    assert ring32["preset"] is None and "projection.beams=32" in args32.ring_sets
+    assert matching_preset(16, 15.0, -15.0) == "VLP-16"
+    assert matching_preset(16, 15.0, -18.5) is None
+    assert matching_preset(64, 22.5, -22.5) == "OS1-64"
+
+
+def test_unordered_points_of_a_full_turn_fall_back_to_the_default_ring() -> None:
+    """The sample's points shuffled (no file order, no sharp rows: the HDL-64E's per-laser
+    calibration) still cover a full turn: the default ring with a warning, not a refusal; the
+    same points cut to a third of a turn (a raster's field of view) are refused."""
+    rng = np.random.default_rng(0)
+    shuffled = [_scan(s.points[rng.permutation(len(s.points))]) for s in _sample_scans(1)]
+    ring, args = _infer(shuffled)
+    assert ring["preset"] == "HDL-64E" and args.sensor == "HDL-64E"
+
+    def third(p: np.ndarray) -> np.ndarray:
+        return p[np.abs(np.arctan2(p[:, 1], p[:, 0])) < np.pi / 3]
+
+    with pytest.raises(NotARingError):
+        _infer([_scan(third(s.points)) for s in shuffled])
