@@ -14,6 +14,7 @@ import numpy as np
 
 from caelo_graph.commands.common import command_line, kitti_data
 from caelo_graph.config import PipelineConfig, load_config
+from caelo_graph.commands.options import add_data_args, positive_int
 from caelo_graph.errors import ConfigError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
 from caelo_graph.io.results import check_output_file
@@ -24,6 +25,41 @@ from caelo_graph.runs.pairs import keypoint_repeatability, pool_summaries
 # (into anchors_ported/ of the working folder), with the patch layout their 3D CAE was trained on.
 AUTHORS_DIR = Path("anchors_ported")
 AUTHORS_SETTINGS = ("description.patch_layout=wrapped", "description.max_voxels=496")
+
+def add_parser(sub: Any, name: str, summary: str) -> None:
+    """``caelo-graph match``'s options: the data, the gaps, the weights, Ray, the outputs."""
+    p = sub.add_parser(
+        name, help=summary,
+        description="Match frame pairs (i, i+k) for k = 1..K with descriptors + RANSAC and report RTE,\n"
+        "RRE, success rate, inlier ratio and RANSAC iterations per gap and overall. With --seqs: per\n"
+        "sequence and pooled (RTE/RRE: means over the successful pairs of all the sequences), the clean\n"
+        "sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames 0-9).\n"
+        "A sequence that fails is reported and the others complete (exit code 1).",
+        epilog="examples:\n"
+        "  caelo-graph match --kitti-root ~/kitti --seq 00 --max-gap 9 --json match.json\n"
+        "  caelo-graph match --kitti-root ~/kitti --seqs 00 01 02 03 05 08 09 --max-gap 9 --repeatability\n"
+        "  caelo-graph match --kitti-root ~/kitti --seqs all --weights authors   # from the repository root\n"
+        "  caelo-graph match --kitti-root /data/kitti --seqs all --max-gap 9 --ray auto   # a Ray cluster",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_data_args(p, seqs=", each and pooled")
+    p.add_argument("--max-gap", type=positive_int, default=1, metavar="K", help="largest frame gap (default 1)")
+    p.add_argument(
+        "--weights", metavar="ours|authors|PATH2D,PATH3D",
+        help="the CAE weights: ours (shipped), authors (the ported Keras weights in ./anchors_ported, "
+        "from scripts/import_keras_weights.py, with their patch layout) or two files (default: the config's)",
+    )
+    p.add_argument("--repeatability", action="store_true",
+                   help="also the keypoint repeatability (share of frame i's keypoints within 0.5 m of frame i+1's)")
+    p.add_argument(
+        "--ray", nargs="?", const="local", metavar="ADDRESS",
+        help="with --seqs: each sequence one Ray task, a local Ray sized to the machine, or the cluster at "
+        "ADDRESS ('auto', 'ray://host:10001'); the same figures; needs pip install 'caelo-graph[ray]'",
+    )
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file (never an input)")
+    p.add_argument("--no-progress", action="store_true")
+
 
 def weights_overrides(spec: str | None) -> list[str]:
     """``--weights``: ``ours`` (the shipped), ``authors`` (the ported Keras weights and their patch
