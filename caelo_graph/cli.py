@@ -82,28 +82,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return ap
 
 
-def _add_compare(sub: Any) -> None:
-    p = sub.add_parser(
-        "compare", help="every back end and KISS-ICP on the same scans: ATE and drift, per sequence and pooled",
-        description="For each sequence: the front end once, every back end on its output (f2f: the\n"
-        "frame-to-frame chain; none: refined keyframes; backward: eq. 9-14; graph_batch, graph_isam2:\n"
-        "the factor graph), and KISS-ICP (default config; pip install caelo-graph[peers]) on the same\n"
-        "scans. Prints ATE, end-point drift and KITTI devkit drift per sequence and pooled: the clean\n"
-        "KITTI sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames\n"
-        "0-9). KITTI figures are in the camera frame, as the devkit's.",
-        epilog="examples:\n"
-        "  caelo-graph compare                                       # the bundled sample\n"
-        "  caelo-graph compare --kitti-root ~/kitti --seqs 01 02 --json compare.json\n"
-        "  caelo-graph compare --seqs synthetic --set synthetic.frames=500   # the long drive",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_data_args(p, seq=False, seqs="; default: all (the bundled sample without a root)")
-    p.add_argument("--no-kiss", action="store_true", help="without KISS-ICP")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file (never an input)")
-    p.add_argument("--no-progress", action="store_true")
-
-
 def _add_synth(sub: Any) -> None:
     p = sub.add_parser(
         "synth", help="write the simulated HDL-64E drive as a KITTI odometry tree (scans, calib, times, poses)",
@@ -197,7 +175,7 @@ class _Bar:
 
 
 #: The parsers not yet in their command's module.
-_IN_CLI = {"compare": _add_compare, "synth": _add_synth, "train": _add_train}
+_IN_CLI = {"synth": _add_synth, "train": _add_train}
 
 
 def main(argv: list[str] | None = None) -> int:
