@@ -82,40 +82,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return ap
 
 
-def _add_synth(sub: Any) -> None:
-    p = sub.add_parser(
-        "synth", help="write the simulated HDL-64E drive as a KITTI odometry tree (scans, calib, times, poses)",
-        description="Simulate a drive (synthetic.route: open, loop or reverse; see caelo_graph.sim.synthetic) and\n"
-        "write it in the KITTI odometry layout: ROOT/sequences/SS/velodyne/NNNNNN.bin (float32 x, y, z,\n"
-        "reflectance; about 2 MB a scan), calib.txt (KITTI 00's P0-P3 and Tr), times.txt, a marker\n"
-        "caelo-synthetic.json (the settings; it makes our reader skip KITTI's vertical correction), and\n"
-        "ROOT/poses/SS.txt (ground truth in the camera frame, as KITTI's). Every tool (ours, KISS-ICP,\n"
-        "KISS-SLAM) then reads the same scans. The sequence is staged and moved in when complete, so a\n"
-        "failure or Ctrl-C writes nothing.",
-        epilog="examples:\n"
-        "  caelo-graph synth --out ~/synth --set synthetic.route=loop --frames 900   # -> sequences/91\n"
-        "  caelo-graph synth --out ~/synth --set synthetic.route=reverse --set synthetic.seed=3 --name 95\n"
-        "  caelo-graph odom --kitti-root ~/synth --seq 91",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--out", type=Path, required=True, metavar="ROOT",
-                   help="KITTI root to write into (made if missing; other sequences in it are left alone)")
-    p.add_argument("--name", metavar="SS",
-                   help="sequence name (default by route: open 90, loop 91, reverse 92, outside KITTI's 00-21)")
-    p.add_argument("--frames", metavar="N", help="number of scans, 10 Hz (default: the config's synthetic.frames, 100)")
-    p.add_argument("--config", type=config_argument, metavar="FILE|NAME",
-                   help="YAML config (a file or a bundled name); only its synthetic section is used")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a synthetic.* value: route (open|loop|reverse), seed, frames, range_noise_m "
-                   "(repeatable)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace sequences/SS and poses/SS.txt when synth wrote them earlier (never other data)")
-    p.add_argument("--format", choices=("bin", "pcd"), default="bin",
-                   help="scan files: bin (KITTI's float32 x y z reflectance) or pcd (x y z intensity t: each "
-                   "point's time, for synthetic.sweep_s > 0)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
 def _add_train(sub: Any) -> None:
     p = sub.add_parser(
         "train", help="train the 2D or 3D CAE without labels",
@@ -175,7 +141,7 @@ class _Bar:
 
 
 #: The parsers not yet in their command's module.
-_IN_CLI = {"synth": _add_synth, "train": _add_train}
+_IN_CLI = {"train": _add_train}
 
 
 def main(argv: list[str] | None = None) -> int:
