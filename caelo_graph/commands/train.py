@@ -12,11 +12,52 @@ from pathlib import Path
 from typing import Any
 
 from caelo_graph.commands.common import command_line, config_from_args
+from caelo_graph.commands.options import add_config_args, positive_float, positive_int
 from caelo_graph.config import PipelineConfig, TrainConfig
 from caelo_graph.errors import ConfigError, DatasetError, OutputError
 from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
 
 log = logging.getLogger(__name__)
+
+
+def add_parser(sub: Any, name: str, summary: str) -> None:
+    """``caelo-graph train``'s options: the net, the data, the training settings, the run folder, Ray."""
+    p = sub.add_parser(
+        name, help=summary,
+        description="Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE "
+        "reconstruction of voxel patches around interest points detected by the trained cae2d.",
+        epilog="examples:\n"
+        "  caelo-graph train cae2d --kitti-root ~/kitti --epochs 10 --out runs/cae2d\n"
+        "  caelo-graph train cae3d --kitti-root /data/kitti --ray auto --workers 8 --out /shared/runs/cae3d",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("net", choices=["cae2d", "cae3d"])
+    p.add_argument("--kitti-root", metavar="PATH")
+    p.add_argument("--seqs", nargs="+", metavar="SS", help="sequences (default: all under the root)")
+    add_config_args(p, "YAML config, a file or a bundled name (train, projection, detection, description sections)")
+    p.add_argument("--epochs", type=positive_int, help="passes over the training set (train.epochs, default 10)")
+    p.add_argument("--batch-size", type=positive_int,
+                   help="patches or crops per step (train.<net>.batch_size, default 4 crops, 256 patches)")
+    p.add_argument("--lr", type=positive_float, help="Adam learning rate (> 0; train.lr, default 1e-3)")
+    p.add_argument("--seed", type=int, help="weights, shuffling and patch draws (train.seed, default 0)")
+    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (train.device, default cpu)")
+    p.add_argument("--cae2d", default="cae2d.pt",
+                   help="cae2d weights for cae3d's interest points: the shipped 'cae2d.pt' or a path")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="run folder (default runs/<net>): a new or empty one, or an earlier run's with --resume or --overwrite")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in an earlier training run's folder (only the files training writes are replaced)")
+    g = p.add_argument_group("data-parallel on Ray (pip install 'caelo-graph[ray]')")
+    g.add_argument(
+        "--ray", nargs="?", const="local", metavar="ADDRESS",
+        help="extract the samples with Ray Data and train with Ray Train (DDP): a local Ray sized to the "
+        "machine, or the cluster at ADDRESS ('auto', 'ray://host:10001'); the same files as without it",
+    )
+    g.add_argument("--workers", type=positive_int, metavar="N",
+                   help="training workers (default 1: the single-process result); --batch-size is per worker")
+    g.add_argument("--cpus-per-worker", type=positive_int, metavar="C", help="CPUs (torch threads) per worker (default 1)")
+    p.add_argument("--no-progress", action="store_true")
 
 
 class _ConcatScans:
