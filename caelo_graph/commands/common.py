@@ -11,9 +11,10 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from caelo_graph.config import PipelineConfig, load_config
+if TYPE_CHECKING:  # the config (numpy, yaml) loads when a command runs, not for --help
+    from caelo_graph.config import PipelineConfig
 
 
 def config_sets(
@@ -36,6 +37,8 @@ def config_from_args(
 ) -> PipelineConfig:
     """``--config``, then :func:`config_sets`: the one config of every command, validated before
     anything runs."""
+    from caelo_graph.config import load_config
+
     return load_config(getattr(args, "config", None), config_sets(args, extra, before))
 
 

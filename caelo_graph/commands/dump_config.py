@@ -13,7 +13,6 @@ from typing import Any
 
 from caelo_graph.commands.common import config_from_args
 from caelo_graph.commands.options import add_config_args, add_source_args, resolve_dataloader
-from caelo_graph.config import config_yaml
 
 DEFAULT_YAML_HEADER = (
     "# caelo-graph defaults: what `caelo-graph dump-config` prints; do not edit (a test checks it).\n"
@@ -40,6 +39,8 @@ def resolved_yaml(args: argparse.Namespace) -> str:
     """The YAML text of the config ``odom`` would run with these options (validated); with a PATH
     whose ring is inferred (:func:`caelo_graph.sensors.infer_ring`), what was inferred first, as
     YAML comments."""
+    from caelo_graph.config import config_yaml
+
     head = ""
     if getattr(args, "path", None):
         from caelo_graph.io.datasets import open_path

@@ -13,8 +13,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from caelo_graph.commands.common import format_metrics
 from caelo_graph.commands.options import non_negative_float
 from caelo_graph.errors import OutputError
@@ -100,6 +98,7 @@ def plot_errors(path: Path, pair: Any, align: str, title: str) -> None:
     aligned (``align``) and coloured by its position error, and the error along the trajectory
     (by stamp, or by pose for files paired line by line). Written atomically."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

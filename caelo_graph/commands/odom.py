@@ -17,7 +17,7 @@ import gc
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from caelo_graph.commands.common import (
     StopSignals, command_line, config_from_args, config_sets, format_metrics,
@@ -25,8 +25,9 @@ from caelo_graph.commands.common import (
 from caelo_graph.commands.options import (
     add_data_args, add_source_args, non_negative_float, non_negative_int, positive_int, resolve_dataloader,
 )
-from caelo_graph.config import PipelineConfig, explicit_vertical_correction, load_config
-from caelo_graph.io.datasets import open_sequence, parse_frames
+
+if TYPE_CHECKING:
+    from caelo_graph.config import PipelineConfig
 
 log = logging.getLogger(__name__)
 
@@ -197,6 +198,8 @@ def open_input(args: argparse.Namespace, cfg: PipelineConfig, name: str | None) 
     """The sequence to run (``name``, or PATH), the config again with the ring inferred from its
     first scans (``--sensor auto``) under the user's ``--set``, and what metrics.json records of
     the input. Warns when the ring and the data disagree."""
+    from caelo_graph.config import explicit_vertical_correction
+    from caelo_graph.io.datasets import open_sequence, parse_frames
     from caelo_graph.sensors import infer_ring, ring_warning
 
     path = getattr(args, "path", None)
@@ -327,8 +330,9 @@ def keypoints_line(kp: dict[str, Any] | None) -> str:
 def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -> int:
     """Several sequences: one results folder each under ``--out``, then ``--out/summary.json``.
     Exit code 1 when any sequence failed (each failure is in the summary with its error)."""
-    from caelo_graph.runs import batch
+    from caelo_graph.config import load_config
     from caelo_graph.errors import ConfigError
+    from caelo_graph.runs import batch
 
     if getattr(args, "path", None):
         raise ConfigError("several sequences come from --kitti-root/--seq, not PATH")

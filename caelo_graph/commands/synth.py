@@ -17,7 +17,6 @@ from typing import Any
 
 from caelo_graph.commands.common import StopSignals, command_line, config_from_args
 from caelo_graph.commands.options import add_config_args
-from caelo_graph.config import check_positive_int
 from caelo_graph.errors import ConfigError
 
 #: The most frames synth writes: 100,000 scans are 2.8 hours of a 10 Hz drive and about 200 GB
@@ -74,6 +73,7 @@ class _Stop(StopSignals):
 
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
     from caelo_graph import __version__
+    from caelo_graph.config import check_positive_int
     from caelo_graph.io.kitti_export import DEFAULT_NAMES, check_target, write_kitti_sequence
     from caelo_graph.sim.synthetic import from_config
 
