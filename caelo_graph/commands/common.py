@@ -42,6 +42,20 @@ def config_from_args(
     return load_config(getattr(args, "config", None), config_sets(args, extra, before))
 
 
+def json_target(args: argparse.Namespace, cfg: PipelineConfig, data: list[Path]) -> Path | None:
+    """``--json`` (match, compare): a new file (or any with ``--overwrite``) outside the data, its
+    weights and config (:func:`caelo_graph.io.results.check_output_file`), checked before anything
+    is read."""
+    if not args.json:
+        return None
+    from caelo_graph.io.results import check_output_file
+    from caelo_graph.runs.outputs import resolved_weights
+
+    model = resolved_weights(cfg)[0].model
+    others = [model.cae2d, model.cae3d, *([args.config] if getattr(args, "config", None) else [])]
+    return check_output_file(args.json, "--json", args.overwrite, data, others)
+
+
 def kitti_data(root: str | Path, names: list[str | None]) -> list[Path]:
     """What a run over the KITTI sequences ``names`` under ``root`` reads (``sequences/SS``,
     ``poses/SS.txt``), for :func:`caelo_graph.io.results.check_outside_data`; the synthetic drive

@@ -23,8 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from caelo_graph.commands.common import command_line, config_from_args, kitti_data
-from caelo_graph.commands.match import json_target
+from caelo_graph.commands.common import command_line, config_from_args, json_target, kitti_data
 from caelo_graph.commands.options import add_data_args
 from caelo_graph.io.kitti import has_gt_artifacts
 from caelo_graph.config import PipelineConfig
@@ -40,7 +39,7 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
         name, help=summary,
         description="For each sequence: the front end once, every back end on its output (f2f: the\n"
         "frame-to-frame chain; none: refined keyframes; backward: eq. 9-14; graph_batch, graph_isam2:\n"
-        "the factor graph), and KISS-ICP (default config; pip install caelo-graph[peers]) on the same\n"
+        "the factor graph), and KISS-ICP (default config; pip install '.[peers]') on the same\n"
         "scans. Prints ATE, end-point drift and KITTI devkit drift per sequence and pooled: the clean\n"
         "KITTI sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames\n"
         "0-9). KITTI figures are in the camera frame, as the devkit's.",

@@ -12,12 +12,11 @@ from typing import Any
 
 import numpy as np
 
-from caelo_graph.commands.common import command_line, kitti_data
+from caelo_graph.commands.common import command_line, json_target, kitti_data
 from caelo_graph.config import PipelineConfig, load_config
-from caelo_graph.commands.options import add_data_args, positive_int
+from caelo_graph.commands.options import add_data_args, add_ray_arg, positive_int
 from caelo_graph.errors import ConfigError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
-from caelo_graph.io.results import check_output_file
 from caelo_graph.io.kitti import resolve_root
 from caelo_graph.runs.pairs import keypoint_repeatability, pool_summaries
 
@@ -51,11 +50,8 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     )
     p.add_argument("--repeatability", action="store_true",
                    help="also the keypoint repeatability (share of frame i's keypoints within 0.5 m of frame i+1's)")
-    p.add_argument(
-        "--ray", nargs="?", const="local", metavar="ADDRESS",
-        help="with --seqs: each sequence one Ray task, a local Ray sized to the machine, or the cluster at "
-        "ADDRESS ('auto', 'ray://host:10001'); the same figures; needs pip install 'caelo-graph[ray]'",
-    )
+    add_ray_arg(p, "with --seqs: each sequence one Ray task, a local Ray sized to the machine, or the cluster at "
+                "ADDRESS ('auto', 'ray://host:10001'); the same figures; needs pip install '.[ray]' in the checkout")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file (never an input)")
     p.add_argument("--no-progress", action="store_true")
@@ -161,18 +157,6 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         write_text_atomic(json_path, json.dumps(res, indent=2) + "\n", replace=args.overwrite)
         print(f"wrote {json_path}")
     return 0
-
-
-def json_target(args: argparse.Namespace, cfg: PipelineConfig, data: list[Path]) -> Path | None:
-    """``--json``: a new file (or any with ``--overwrite``) outside the data, its weights and config
-    (:func:`caelo_graph.io.results.check_output_file`), checked before anything is read."""
-    if not args.json:
-        return None
-    from caelo_graph.runs.outputs import resolved_weights
-
-    model = resolved_weights(cfg)[0].model
-    others = [model.cae2d, model.cae3d, *([args.config] if getattr(args, "config", None) else [])]
-    return check_output_file(args.json, "--json", args.overwrite, data, others)
 
 
 def _pct(share: float | None) -> float | None:

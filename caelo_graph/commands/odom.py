@@ -23,7 +23,7 @@ from caelo_graph.commands.common import (
     StopSignals, command_line, config_from_args, config_sets, format_metrics,
 )
 from caelo_graph.commands.options import (
-    add_data_args, add_source_args, non_negative_float, non_negative_int, positive_int, resolve_dataloader,
+    add_data_args, add_ray_arg, add_source_args, non_negative_float, non_negative_int, positive_int, resolve_dataloader,
 )
 
 if TYPE_CHECKING:
@@ -53,7 +53,7 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     g.add_argument("--map-voxel", type=non_negative_float, default=0.2, metavar="M",
                    help="map.ply voxel edge in metres (default 0.2; 0: no map)")
     g.add_argument("--viz", nargs="?", const="spawn", metavar="FILE.rrd",
-                   help="live viewer (Rerun, pip install 'caelo-graph[viz]'): scan, keypoints, matches, trajectory, "
+                   help="live viewer (Rerun: pip install '.[viz]' in the checkout): scan, keypoints, matches, trajectory, "
                    "keyframes; with FILE.rrd, saved as a recording instead (no display needed)")
     g.add_argument("-v", "--visualize", dest="viz", action="store_const", const="spawn",
                    help="the live viewer, as --viz with no FILE (KISS-ICP's flag)")
@@ -63,11 +63,8 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     g.add_argument("-j", "--jump", type=non_negative_int, metavar="J",
                    help="start at scan position J: --frames J:")
     g = p.add_argument_group("several sequences")
-    g.add_argument(
-        "--ray", nargs="?", const="local", metavar="ADDRESS",
-        help="run the sequences as Ray tasks: a local Ray sized to the machine, or join the cluster at "
-        "ADDRESS ('auto', 'ray://host:10001'); needs pip install 'caelo-graph[ray]'",
-    )
+    add_ray_arg(g, "run the sequences as Ray tasks: a local Ray sized to the machine, or join the cluster at "
+                "ADDRESS ('auto', 'ray://host:10001'); needs pip install '.[ray]' in the checkout")
     g.add_argument("--resume", action="store_true",
                    help="skip the sequences whose results under --out are complete; run the rest again")
     p.add_argument("--backend", choices=["backward", "graph", "none"], help="back end (default: config's backend.kind)")

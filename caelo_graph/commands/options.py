@@ -45,6 +45,12 @@ def add_config_args(p: Any, config_help: str = CONFIG_HELP, set_help: str = "ove
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
 
 
+def add_ray_arg(p: Any, help: str) -> None:
+    """``--ray [ADDRESS]``: a local Ray sized to the machine (no ADDRESS: ``local``), or the cluster at
+    ADDRESS; None without the flag."""
+    p.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS", help=help)
+
+
 def add_data_args(
     p: argparse.ArgumentParser, seq_default: str | None = None, seq: bool = True, seqs: str = "",
     many: bool = False,

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from caelo_graph.commands.common import command_line, config_from_args
-from caelo_graph.commands.options import add_config_args, positive_float, positive_int
+from caelo_graph.commands.options import add_config_args, add_ray_arg, positive_float, positive_int
 from caelo_graph.config import PipelineConfig, TrainConfig
 from caelo_graph.errors import ConfigError, DatasetError, OutputError
 from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
@@ -48,12 +48,9 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in an earlier training run's folder (only the files training writes are replaced)")
-    g = p.add_argument_group("data-parallel on Ray (pip install 'caelo-graph[ray]')")
-    g.add_argument(
-        "--ray", nargs="?", const="local", metavar="ADDRESS",
-        help="extract the samples with Ray Data and train with Ray Train (DDP): a local Ray sized to the "
-        "machine, or the cluster at ADDRESS ('auto', 'ray://host:10001'); the same files as without it",
-    )
+    g = p.add_argument_group("data-parallel on Ray (pip install '.[ray]' in the checkout)")
+    add_ray_arg(g, "extract the samples with Ray Data and train with Ray Train (DDP): a local Ray sized to the "
+                "machine, or the cluster at ADDRESS ('auto', 'ray://host:10001'); the same files as without it")
     g.add_argument("--workers", type=positive_int, metavar="N",
                    help="training workers (default 1: the single-process result); --batch-size is per worker")
     g.add_argument("--cpus-per-worker", type=positive_int, metavar="C", help="CPUs (torch threads) per worker (default 1)")
