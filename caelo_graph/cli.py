@@ -1,6 +1,10 @@
-"""``caelo-graph``: the command line. The only module that touches argv, progress bars and exit codes.
+"""``caelo-graph``: the command line, a registry of the commands in :mod:`caelo_graph.commands`.
 
-Heavy imports (torch, open3d, gtsam, matplotlib) happen inside the commands, so ``--help`` is instant.
+Each command's module owns its parser (``add_parser``) and its ``run``; the options several share
+are defined once in :mod:`caelo_graph.commands.options`. This module lists the commands, builds the
+parser of the one named (the others are only listed, so ``caelo-graph --help`` imports none), and is
+the only one that touches argv, progress bars and exit codes. Heavy imports (torch, open3d, gtsam,
+matplotlib) happen inside the commands' ``run``.
 """
 
 from __future__ import annotations
@@ -94,6 +98,8 @@ class _Bar:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` (default ``sys.argv[1:]``), run the command; its exit code, 2 after a
+    :class:`CaeloError` (printed as one line), 130 after Ctrl-C outside a command's own handling."""
     argv = sys.argv[1:] if argv is None else list(argv)
     named = next((a for a in argv if not a.startswith("-")), "")  # the command; "": none
     parser = build_parser(named if named in COMMANDS else "")

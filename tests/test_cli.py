@@ -1,4 +1,5 @@
-"""The command line: instant --help, eval on files, one-line errors with a non-zero exit code."""
+"""The command line: instant --help, each command's own parser, eval on files, one-line errors
+with a non-zero exit code."""
 
 from __future__ import annotations
 
@@ -31,6 +32,68 @@ def test_help_imports_nothing_heavy() -> None:
     assert out.stdout.strip() == "[]"
     res = run_cli("--help")
     assert res.returncode == 0 and "odom" in res.stdout and "examples:" in res.stdout
+
+
+def test_top_level_help_builds_no_command() -> None:
+    # `caelo-graph --help` lists the commands from the registry: no command module (nor numpy,
+    # nor the config) is imported for it; naming a command imports that one only.
+    code = (
+        "import sys; from caelo_graph import cli\n"
+        "for argv in (['--help'], ['eval', '--help']):\n"
+        "    try:\n"
+        "        cli.main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "    print(sorted(m for m in sys.modules if m.startswith('caelo_graph.commands.') or m in ('numpy', 'yaml')),"
+        " file=sys.stderr)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    top, named = res.stderr.strip().splitlines()[-2:]
+    assert top == "['caelo_graph.commands.options']"
+    assert named == "['caelo_graph.commands.common', 'caelo_graph.commands.evaluate', 'caelo_graph.commands.options']"
+    assert "odom" in res.stdout and "examples:" in res.stdout
+
+
+@pytest.mark.parametrize("name", ["odom", "dump-config", "eval", "match", "compare", "synth", "train"])
+def test_each_command_owns_its_parser_and_shows_examples(name: str, capsys: pytest.CaptureFixture) -> None:
+    from caelo_graph import cli
+
+    assert list(cli.COMMANDS) == ["odom", "dump-config", "eval", "match", "compare", "synth", "train"]
+    module = cli.command_module(name)
+    assert callable(module.add_parser) and callable(module.run)
+    with pytest.raises(SystemExit) as done:
+        cli.main([name, "--help"])
+    out = capsys.readouterr().out
+    assert done.value.code == 0 and out.startswith(f"usage: caelo-graph {name} ")
+    assert f"\nexamples:\n  caelo-graph {name} " in out
+    assert "caelo-graph[" not in out  # the extras install from the checkout: pip install '.[ray]'
+
+
+def test_the_shared_options_are_the_same_in_every_command() -> None:
+    from caelo_graph import cli
+    from caelo_graph.commands.options import config_argument
+
+    def option(name: str, flag: str):
+        sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
+        return next(a for a in sub.choices[name]._actions if flag in a.option_strings)
+
+    for flag, kind in (("--config", "_StoreAction"), ("--set", "_AppendAction")):
+        got = {(a.type, a.metavar, repr(a.default), type(a).__name__)
+               for a in (option(name, flag) for name in ("odom", "dump-config", "match", "compare", "synth", "train"))}
+        assert len(got) == 1 and next(iter(got))[3] == kind, got
+    assert option("train", "--config").type is config_argument
+    for flag in ("--dataloader", "--topic", "--sensor"):  # odom's input options, as dump-config's
+        a, b = option("odom", flag), option("dump-config", flag)
+        assert (a.choices, a.help) == (b.choices, b.help)
+    ray = {name: option(name, "--ray") for name in ("odom", "match", "train")}
+    assert {(a.nargs, a.const, a.metavar) for a in ray.values()} == {("?", "local", "ADDRESS")}
+
+
+def test_dump_config_takes_kiss_icps_dataloader_names(tmp_path: Path) -> None:
+    # generic = folder, as in odom: an empty folder read as a folder of scans is refused so.
+    res = run_cli("dump-config", str(tmp_path), "--dataloader", "generic")
+    assert res.returncode == 2 and res.stderr.count("\n") == 1
+    assert "scan files" in res.stderr and "invalid choice" not in res.stderr
 
 
 def test_eval_json_on_sample_ground_truth(tmp_path: Path) -> None:

@@ -37,11 +37,18 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     sequences, the back end."""
     p = sub.add_parser(
         name, help=summary,
-        description="Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair "
-        "transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI format; camera frame "
-        "when a KITTI calibration is known, else the sensor's), poses_f2f.txt, poses_tum.txt (TUM, the "
-        "scans' stamps), map.ply (voxel map), keyframes.txt, config.yaml, metrics.json and trajectory.png "
-        "into --out.",
+        description="Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair\n"
+        "transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI format; camera\n"
+        "frame when a KITTI calibration is known, else the sensor's), poses_f2f.txt, poses_tum.txt (TUM,\n"
+        "the scans' stamps), map.ply (voxel map), keyframes.txt, config.yaml, metrics.json and\n"
+        "trajectory.png into --out.",
+        epilog="examples:\n"
+        "  caelo-graph odom                                  # the bundled KITTI sample (00, frames 16-35)\n"
+        "  caelo-graph odom --kitti-root ~/kitti --seq 07    # a full KITTI sequence\n"
+        "  caelo-graph odom --kitti-root ~/kitti -s 00 05 07 --out runs/kitti   # one folder each\n"
+        "  caelo-graph odom drive.bag --sensor VLP-16        # a ROS 1 bag (ROS 2: the bag folder, .db3, .mcap)\n"
+        "  caelo-graph odom ~/scans/ --map-voxel 0.1         # a folder of .bin/.pcd/.ply/.npy scans\n"
+        "  caelo-graph odom --seq synthetic --loops --save-map session/   # loops, then the session kept",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_data_args(p, many=True)
