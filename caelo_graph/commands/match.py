@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from caelo_graph.commands.common import command_line, json_target, kitti_data
-from caelo_graph.config import PipelineConfig, load_config
+from caelo_graph.commands.common import command_line, config_from_args, json_target, kitti_data
+from caelo_graph.config import PipelineConfig
 from caelo_graph.commands.options import add_data_args, add_ray_arg, positive_int
 from caelo_graph.errors import ConfigError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
@@ -135,7 +135,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     if getattr(args, "ray", None) and not getattr(args, "seqs", None):
         raise ConfigError("--ray runs the sequences of --seqs as Ray tasks: give --seqs SS ...")
     spec = getattr(args, "weights", None)
-    cfg = load_config(getattr(args, "config", None), [*weights_overrides(spec), *getattr(args, "set", [])])
+    cfg = config_from_args(args, before=weights_overrides(spec))
     names = list(getattr(args, "seqs", None) or [args.seq])  # 'all': the root's every sequence
     json_path = json_target(args, cfg, kitti_data(resolve_root(args.kitti_root, cfg.data.kitti_root), names))
     weights = checked_weights(cfg, spec)
