@@ -17,9 +17,8 @@ the refined keyframe edges into the final trajectory.
 
 Steps 1-2 depend on the scan alone (:meth:`Odometry.front_end`), so :meth:`Odometry.register_frames`
 runs them for the next frames in worker threads (:mod:`caelo_graph.frontend.parallel`) while the
-main thread does steps 3-4 in order. With deskewing (``data.deskew``, :mod:`caelo_graph.frontend.deskew`)
-each scan is first motion-compensated with the last step's motion, so the front ends then run one
-at a time, and the keyframe's EIPs and ground again with its own step before the ICP.
+main thread does steps 3-4 in order. Deskewing (:mod:`caelo_graph.frontend.deskew`) compensates
+each scan with the last step's motion (front ends then one at a time), keyframes' EIPs and ground again.
 
 Memory is bounded: only the frames since the last keyframe keep their front ends and their edges'
 inlier pairs; every earlier frame keeps only its pose and its edge (transform, information).
@@ -214,7 +213,6 @@ class Odometry:
         self._prev_stamp = 0.0  # the stamp (s) of frame len(self.poses) - 1
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
-        self._redeskewed: set[int] = set()  # frames whose EIPs the refined motion deskewed
         self.travelled_m: list[float] = []  # odometry path length up to each frame
         self.loops = None  # loops.LoopDetector with cfg.loops.enabled
         self.scans: dict[int, Scan] = {}  # with loops: the window's scans (a second description)
@@ -471,10 +469,8 @@ class Odometry:
 
         t = time.perf_counter()
         a, b = self.window[k0], self.window[k]
-        if self.deskewer.enabled and k not in self._redeskewed:
-            b.eips = self.deskewer.second_pass(k, b.eips, self.edges[k - 1].T_i_j)
-            b.ground = self.deskewer.second_pass(k, b.ground, self.edges[k - 1].T_i_j)
-            self._redeskewed.add(k)
+        for f, fe in ((k0, a), (k, b))[k0 == 0:] if self.deskewer.enabled else ():  # refined motions
+            fe.eips, fe.ground = self.deskewer.redo(f, [fe.eips, fe.ground], self._scan_motion(f))
         rc = self.cfg.registration
         try:
             edge = refine_keyframe_edge(
@@ -496,6 +492,12 @@ class Odometry:
                 self.last_motion = edge.T_i_j
         self.timer.add("keyframe_icp", t)
 
+    def _scan_motion(self, f: int) -> np.ndarray:
+        """Frame f's motion over a scan: ``Exp(Log(T_{f-1,f+1}) / 2)`` once f + 1 is registered, else ``T_{f-1,f}``."""
+        if f + 1 < len(self.poses):
+            return se3.exp(0.5 * se3.log(se3.relative(self.poses[f - 1], self.poses[f + 1])))
+        return se3.relative(self.poses[f - 1], self.poses[f])
+
     def _forget_before(self, k: int) -> None:
         """Drop the front ends before keyframe k and the inlier pairs (~10 KB a frame) of the edges
         the selector has consumed: memory then grows only by poses and edge transforms."""
@@ -504,7 +506,6 @@ class Odometry:
         for f in [f for f in self.scans if f < k]:
             del self.scans[f]
         self.deskewer.forget_before(k)
-        self._redeskewed = {f for f in self._redeskewed if f >= k}
         for m in range(self._edges_stripped, min(k, len(self.edges))):
             e = self.edges[m]
             if len(e.inlier_pairs):

@@ -276,3 +276,21 @@ def test_a_field_claiming_2_31_values_is_one_unreadable_scan(tmp_path: Path, sca
     for k in set(range(3)) - {bad_at}:
         np.testing.assert_array_equal(read[k].points, scans[k].points.astype(np.float32).astype(np.float64))
     assert read[bad_at].points.shape == (0, 3)
+
+
+@pytest.mark.parametrize("name,datatype,scale", [("t", 6, 1e9), ("offset_time", 6, 1e9), ("timestamp", 8, 1.0)])
+def test_time_fields_of_any_name_and_unit_reach_the_scan(scans: list, name: str, datatype: int, scale: float) -> None:
+    """Ouster's uint32 ``t`` and Livox's ``offset_time`` (ns) and an absolute float64 ``timestamp``
+    (epoch seconds) all decode to float32 seconds from the cloud's start."""
+    pts = scans[0].points[:2000].astype(np.float32)
+    layout = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 16, 7), ("time", 24, datatype)]
+    msg = cloud_msg(TS2, pts, scans[0].intensity[:2000], 1.0, layout=layout)
+    rec = np.frombuffer(bytes(msg.data), np.uint8).reshape(2000, 32).copy()
+    t = np.linspace(0, 0.1, 2000)
+    raw = (np.round(t * scale).astype("<u4") if datatype == 6 else (EPOCH + t).astype("<f8"))
+    rec[:, 24 : 24 + raw.itemsize] = raw.view(np.uint8).reshape(2000, -1)
+    msg.fields[-1].name = name
+    msg.data = rec.reshape(-1)
+    cloud = decode_pointcloud2(roundtrip(msg))
+    assert cloud.time.dtype == np.float32
+    np.testing.assert_allclose(cloud.time, t, atol=2e-6)

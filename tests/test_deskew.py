@@ -216,8 +216,9 @@ def test_map_of_a_distorted_drive_is_built_from_deskewed_scans() -> None:
     gt = swept.gt_poses
     assert map_steps(SimpleNamespace(poses=gt, deskew={"deskewed": False})) is None
     steps = map_steps(SimpleNamespace(poses=gt, deskew={"deskewed": True}))
-    np.testing.assert_allclose(steps[2], se3.inverse(gt[1]) @ gt[2], atol=1e-12)
-    np.testing.assert_allclose(steps[0], steps[1])
+    np.testing.assert_allclose(steps[2], se3.exp(0.5 * se3.log(se3.inverse(gt[1]) @ gt[3])), atol=1e-12)
+    np.testing.assert_allclose(steps[0], se3.inverse(gt[0]) @ gt[1], atol=1e-12)
+    np.testing.assert_allclose(steps[3], se3.inverse(gt[2]) @ gt[3], atol=1e-12)
 
     def centroids(seq, steps=None) -> np.ndarray:
         return build_map(seq, gt, 0.1, 80.0, steps=steps).centroids()[0]

@@ -219,9 +219,9 @@ class Deskewer:
     """The odometry's deskewing (``data.deskew``): one per run, frames in order.
 
     :meth:`first_pass` deskews scan j with the constant-velocity motion (the last step,
-    ``T_{j-2,j-1}``) before its front end; :meth:`second_pass` redoes it on the frame's EIPs and
-    ground points with the refined motion ``T_{j-1,j}`` before the keyframe ICP (undo ``Exp(s xi)``,
-    apply ``Exp(s xi')``). Poses then refer to each scan's :data:`REFERENCE` time.
+    ``T_{j-2,j-1}``) before its front end; :meth:`second_pass` / :meth:`redo` redo it on the frame's
+    EIPs and ground points with a refined motion before the keyframe ICP (undo ``Exp(s xi)``, apply
+    ``Exp(s xi')``). Poses then refer to each scan's :data:`REFERENCE` time.
     mode: ``on``, ``off`` or ``auto``: on unless ``compensated`` (the input is deskewed already);
     with ``compensated`` None (not known) only scans with a time field are deskewed, not those
     whose time would come from the azimuth.
@@ -285,6 +285,14 @@ class Deskewer:
         t = time_by_direction(scan_pts, time, points).astype(np.float32)
         undone = deskew_points(points, t, se3.inverse(T_used), dt, t_ref)
         return deskew_points(undone, t, T_step, dt, t_ref)
+
+    def redo(self, j: int, arrays: list[np.ndarray | None], T_step: np.ndarray) -> list[np.ndarray | None]:
+        """:meth:`second_pass` of each of frame j's arrays (EIPs, ground); ``T_step`` then counts as
+        the motion they carry, so that a later call with a better motion replaces it."""
+        out = [self.second_pass(j, a, T_step) for a in arrays]
+        if j in self._kept:
+            self._kept[j] = (*self._kept[j][:4], T_step)
+        return out
 
     def forget_before(self, k: int) -> None:
         for f in [f for f in self._kept if f < k]:

@@ -205,12 +205,15 @@ def build_map(
 
 
 def map_steps(result: Any) -> np.ndarray | None:
-    """(N, 4, 4) each frame's step ``T_{k-1,k}`` of the run's poses (frame 0: frame 1's) to deskew
-    the map's scans with, where the run deskewed its scans; else None."""
+    """(N, 4, 4) each frame's motion over a scan, centred on it (``Exp(Log(T_{k-1,k+1}) / 2)``; the
+    first and last frames: their one step), from the run's poses, to deskew the map's scans with
+    where the run deskewed its scans; else None."""
     if not (getattr(result, "deskew", None) or {}).get("deskewed") or len(result.poses) < 2:
         return None
-    steps = se3.inverse(result.poses[:-1]) @ result.poses[1:]
-    return np.concatenate([steps[:1], steps])
+    poses = result.poses
+    steps = se3.inverse(poses[:-1]) @ poses[1:]
+    centred = [se3.exp(0.5 * se3.log(se3.inverse(poses[k - 1]) @ poses[k + 1])) for k in range(1, len(poses) - 1)]
+    return np.stack([steps[0], *centred, steps[-1]])
 
 
 def resolved_weights(cfg: PipelineConfig) -> tuple[PipelineConfig, dict[str, Any]]:
