@@ -70,7 +70,9 @@ KITTI_00_TR.flags.writeable = False
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 #: What synth writes inside ``sequences/SS`` (besides ``velodyne/``); ``--overwrite`` replaces these only.
-SEQUENCE_FILES = ("times.txt", "calib.txt", SYNTHETIC_MARKER)
+#: origin.txt: frame 0's pose in the scene's frame (one KITTI row, camera frame as poses/SS.txt),
+#: written for a drive that has ``origin_pose``, so that drives through one scene compare.
+SEQUENCE_FILES = ("times.txt", "calib.txt", "origin.txt", SYNTHETIC_MARKER)
 _SCAN = re.compile(r"[0-9]{6}\.(bin|pcd)")
 #: Scan file formats: KITTI's ``.bin``, or a binary ``.pcd`` with ``x y z intensity t``.
 SCAN_FORMATS = ("bin", "pcd")
@@ -271,6 +273,9 @@ def write_kitti_sequence(
             return ExportResult(None, None, len(seen), size, time.perf_counter() - t0, interrupted=True)
         write_text_atomic(stage / "times.txt", _times_text(seen if stamps is None else stamps))
         write_text_atomic(stage / "calib.txt", calib_text(Tr))
+        origin = getattr(seq, "origin_pose", None)
+        if origin is not None:
+            write_kitti_poses(stage / "origin.txt", lidar_to_camera_poses(np.asarray(origin)[None], Tr))
         marker = {"written_by": WRITER, "frames": n, "vertical_correction_deg": 0.0,
                   "calibration": "KITTI 00 (Tr's rotation orthonormalised)", **(info or {})}
         write_text_atomic(stage / SYNTHETIC_MARKER, json.dumps(marker, indent=2) + "\n")
@@ -357,8 +362,9 @@ def _swap(stage: Path, seq_dir: Path, old: Path) -> None:
                 os.rename(seq_dir / e, old / e)
                 moved.append(e)
         for e in entries:
-            os.rename(stage / e, seq_dir / e)
-            placed.append(e)
+            if (stage / e).exists():  # origin.txt only for a drive that has one
+                os.rename(stage / e, seq_dir / e)
+                placed.append(e)
     except BaseException:
         for e in placed:
             os.rename(seq_dir / e, stage / e)
