@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from caelo_graph import se3
-from caelo_graph.errors import GeometryError, PoseFileError
+from caelo_graph.errors import GeometryError, OutputError, PoseFileError
 from caelo_graph.io import poses as pio
 from caelo_graph.io.poses import (
     detect_pose_format,
@@ -207,7 +207,7 @@ def test_writer_rejects_bad_poses_and_writes_nothing(tmp_path: Path) -> None:
 
 def test_writer_missing_folder(tmp_path: Path) -> None:
     f = tmp_path / "no" / "such" / "dir" / "p.txt"
-    with pytest.raises(PoseFileError, match=r"p\.txt: cannot write pose file"):
+    with pytest.raises(OutputError, match=r"p\.txt: cannot write pose file"):
         write_kitti_poses(f, _random_poses(4, 2))
     assert list(tmp_path.iterdir()) == []
 
@@ -222,7 +222,7 @@ def test_writer_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(pio.os, "replace", boom)
-    with pytest.raises(PoseFileError, match=r"p\.txt: cannot write pose file \(No space left"):
+    with pytest.raises(OutputError, match=r"p\.txt: cannot write pose file \(No space left"):
         write_kitti_poses(f, _random_poses(6, 1000))
     monkeypatch.undo()
     assert f.read_bytes() == before  # the old file is untouched

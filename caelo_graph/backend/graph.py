@@ -559,10 +559,8 @@ class PoseGraph:
             raise GeometryError("PoseGraph.write_g2o: the graph has no poses")
         values = self._latest_values()
         try:
-            with atomic_path(path, suffix=".g2o") as tmp:
+            with atomic_path(path, suffix=".g2o", what="the graph") as tmp:
                 gtsam.writeG2o(self._plain_between, values, str(tmp))
-        except OSError as err:
-            raise OutputError(f"{path}: cannot write the graph ({err.strerror or err})") from None
         except RuntimeError as err:
             raise OutputError(f"{path}: gtsam.writeG2o failed: {_first_line(err)}") from None
         return Path(path)

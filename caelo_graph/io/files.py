@@ -36,13 +36,15 @@ def file_mode() -> int:
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str = ".tmp", replace: bool = True) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, suffix: str = ".tmp", replace: bool = True, what: str = ""
+                ) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; when the block ends without error, the file there
     gets the umask's mode and replaces ``path`` (``replace`` false: becomes ``path``, which must
     not exist by then). On any exception (KeyboardInterrupt too) the temporary file is removed
     and ``path`` is untouched; an ``OSError`` becomes an :class:`OutputError` naming ``path``.
 
-    ``suffix`` lets writers that pick a format by extension (matplotlib) see the right one.
+    ``suffix`` lets writers that pick a format by extension (matplotlib) see the right one;
+    ``what`` names the file in the error ("cannot write the graph").
     """
     path = Path(path)
     tmp: Path | None = None
@@ -60,15 +62,15 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp", replace: bool = T
     except FileExistsError:
         raise OutputError(f"{path}: exists now (made while this ran); not replaced") from None
     except OSError as err:
-        raise OutputError(f"{path}: cannot write ({err.strerror or err})") from None
+        raise OutputError(f"{path}: cannot write{' ' + what if what else ''} ({err.strerror or err})") from None
     finally:
         if tmp is not None and (tmp.exists() or tmp.is_symlink()):
             tmp.unlink()
 
 
-def write_text_atomic(path: str | os.PathLike, text: str, replace: bool = True) -> Path:
+def write_text_atomic(path: str | os.PathLike, text: str, replace: bool = True, what: str = "") -> Path:
     """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_path`)."""
-    with atomic_path(path, replace=replace) as tmp:
+    with atomic_path(path, replace=replace, what=what) as tmp:
         with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(text)
             fh.flush()

@@ -329,11 +329,9 @@ def _check_stack(poses: np.ndarray) -> np.ndarray:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically with the user's umask (:func:`write_text_atomic`)."""
-    try:
-        write_text_atomic(path, text)
-    except OSError as err:
-        raise PoseFileError(f"{path}: cannot write pose file ({err.strerror or err})") from None
+    """Write ``text`` to ``path`` atomically with the user's umask (:func:`write_text_atomic`);
+    :class:`~caelo_graph.errors.OutputError` where it cannot."""
+    write_text_atomic(path, text, what="pose file")
     log.debug("wrote %s", path)
 
 
