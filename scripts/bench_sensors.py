@@ -37,16 +37,15 @@ from typing import Any
 
 import numpy as np
 
+from caelo_graph.evaluation import ate
+from caelo_graph.io.datasets import open_path
+from caelo_graph.io.kitti import KittiSequence, camera_to_lidar_poses, read_velodyne
+from caelo_graph.io.poses import read_kitti_poses
+from caelo_graph.io.ring_geometry import kitti_laser_ids
+from caelo_graph.runs.baselines import kiss_icp_odometry
+
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared" / "data"
-sys.path.insert(0, str(ROOT))
-
-from caelo_graph.evaluation import ate  # noqa: E402
-from caelo_graph.io.datasets import open_path  # noqa: E402
-from caelo_graph.io.kitti import KittiSequence, camera_to_lidar_poses, read_velodyne  # noqa: E402
-from caelo_graph.io.poses import read_kitti_poses  # noqa: E402
-from caelo_graph.io.ring_geometry import kitti_laser_ids  # noqa: E402
-from caelo_graph.runs.baselines import kiss_icp_odometry  # noqa: E402
 
 KITTI_LASERS = 64
 TREE_FILES = ("calib.txt", "times.txt", "frames.txt")

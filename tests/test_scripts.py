@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-STAYING = ["bench", "bench_backend", "bench_description", "bench_icp", "bench_io", "eval_loops", "eval_reloc", "import_keras_weights",
-           "make_sample", "memory_scale", "speed_accuracy"]
+STAYING = ["bench", "bench_backend", "bench_description", "bench_deskew", "bench_icp", "bench_io", "bench_sensors",
+           "eval_loops", "eval_reloc", "import_keras_weights", "make_sample", "memory_scale", "speed_accuracy"]
 
 
 def run_script(name: str, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
