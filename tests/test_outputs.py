@@ -54,11 +54,27 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory, inputs: dict[str, Path]) -> dict[str, Path]:
+    """Each input read as it is, but not deskewed: KITTI odometry scans are motion-compensated
+    already, which a bag or a folder cannot say (``data.deskew: auto`` deskews them, see
+    :func:`test_auto_deskews_bags_and_folders`)."""
     outs = {}
     for kind, path in inputs.items():
         outs[kind] = tmp_path_factory.mktemp(kind) / "run"
-        odom(str(path), "--out", str(outs[kind]))
+        odom(str(path), "--set", "data.deskew=off", "--out", str(outs[kind]))
     return outs
+
+
+@pytest.mark.parametrize("kind", ["ros1", "pcd"])
+def test_auto_deskews_bags_and_folders(tmp_path: Path, inputs: dict[str, Path], kind: str) -> None:
+    """By default a bag (per-point time from its field) and a folder of scans (time from the
+    azimuth) are deskewed, and the ring is the HDL-64E preset the scans fit."""
+    out = tmp_path / "run"
+    odom(str(inputs[kind]), "--out", str(out))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["deskew"]["mode"] == "auto" and m["deskew"]["deskewed"] is True
+    source = m["deskew"]["time_source"]
+    assert source["field" if kind == "ros1" else "azimuth"] == 3
+    assert m["ring_geometry"]["preset"] == "HDL-64E"
 
 
 def lidar_poses_of_kitti_run(run: Path) -> np.ndarray:
