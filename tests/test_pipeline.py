@@ -422,3 +422,22 @@ def test_the_front_ends_ground_comes_from_the_config(sample_scans) -> None:
     high = Odometry(load_config(None, ["registration.ground_z_max_m=-0.5"])).front_end(scan).ground
     assert len(low) > 100 and low[:, 2].max() < -1.2
     assert len(high) > len(low) and high[:, 2].max() > -1.2
+
+
+GOLDEN = Path(__file__).parent / "data"
+
+
+def test_the_sample_gives_the_poses_it_gave_before_the_package_was_regrouped(tmp_path: Path) -> None:
+    """``odom --frames 0:20`` on the bundled sample, default config: the poses and keyframes the
+    package wrote before its modules were regrouped into wings and split (files written then by
+    the same command). Regrouping, splitting and new features off by default must leave them as
+    they were; a change that moves them on purpose regenerates the files and says why."""
+    from caelo_graph import cli
+
+    out = tmp_path / "run"
+    assert cli.main(["odom", "--no-progress", "--frames", "0:20", "--map-voxel", "0", "--out", str(out)]) == 0
+    want = read_kitti_poses(GOLDEN / "sample_00_frames_0_20_poses.txt")
+    got = read_kitti_poses(out / "poses.txt")
+    assert got.shape == want.shape == (20, 4, 4)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    assert (out / "keyframes.txt").read_text() == (GOLDEN / "sample_00_frames_0_20_keyframes.txt").read_text()
