@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark the odometry stage by stage and against the peers on the same scans (issue 6).
+"""Benchmark the odometry stage by stage and against the peers on the same scans.
 
     python scripts/bench.py                                  # bundled sample + 60-frame synthetic drive
     python scripts/bench.py --json bench.json

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark the factor-graph back end on a KITTI-00-sized chain (issue 5, "Figures to report").
+"""Benchmark the factor-graph back end on a KITTI-00-sized chain.
 
 A synthetic drive of ``--frames`` poses (4,541 = sequence 00) gets noisy frame-to-frame odometry
 edges (kind "ransac", robust kernel) and accurate keyframe edges every ``--keyframe-every`` frames

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark reading scans and the streamed map (issue 13, targets "reading adds <= 5 ms per frame"
+"""Benchmark reading scans and the streamed map (targets: "reading adds <= 5 ms per frame"
 and "the map of a 1,000-frame drive fits in <= 200 MB").
 
 Reading: ``--scans`` scans of the bundled KITTI sample (or of ``--kitti-root``/``--seq``) are

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Port the CAE-LO authors' released Keras weights into this project's torch modules (issue 3, item 7).
+"""Port the CAE-LO authors' released Keras weights into this project's torch modules.
 
     python scripts/import_keras_weights.py [--src ../shared/anchors/cae-lo-trained] [--out anchors_ported]
 

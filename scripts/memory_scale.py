@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Memory against sequence length (issue 6, "Scale"): peak RSS after 200 frames and at the end.
+"""Memory against sequence length: peak RSS after 200 frames and at the end.
 
     python scripts/memory_scale.py                          # 2,000-frame synthetic drive (long)
     python scripts/memory_scale.py --frames 300 --every 50 --set detection.max_keypoints=256

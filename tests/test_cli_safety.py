@@ -1,5 +1,5 @@
 """The command line never deletes or overwrites what it did not create, keeps finished work on
-signals, and refuses bad values before the first frame (issue 10's table, row by row)."""
+signals, and refuses bad values before the first frame."""
 
 from __future__ import annotations
 
@@ -257,7 +257,7 @@ def test_results_folder_refuses_inputs_even_through_links(tmp_path: Path) -> Non
     assert np.array_equal(sorted(p.name for p in tmp_path.iterdir()), ["alias", "data"])
 
 
-# -- every writer: --json, --viz, markers, the data's folders (issue 21) --------------------------
+# -- every writer: --json, --viz, markers, the data's folders --------------------------
 MATCH = ["match", "--frames", "0:2", "--no-progress"]
 
 

@@ -222,7 +222,7 @@ def test_compute_response_shape_and_values(model, dev_scans):
 
 
 def check_detection(scan: Scan, kps: Keypoints, eips, model: CAE2D) -> None:
-    """The acceptance checks of issue 3, against an independent count of the candidates."""
+    """The detector's contract (eq. 3-5: count, border, range, neighbours), against an independent count of the candidates."""
     ring = project_scan(scan.points)
     score = score_map(compute_response(model, cae_inputs([ring]))[0], ring.mask[:64, :1792], CFG)
     rng = np.linalg.norm(ring.xyz[:64, :1792], axis=2)

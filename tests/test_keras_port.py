@@ -3,7 +3,7 @@
 The reference reads the .h5 arrays with h5py and evaluates the layers channels-last, as Keras does
 (cross-correlation, 'same' padding, max pooling, nearest upsampling, channels-last flatten), on real
 inputs: a KITTI scan's spherical ring crop for the 2D CAE and voxel patches cut from the same scan for
-the 3D encoder. Issue 3 acceptance: the port matches to 1e-5.
+the 3D encoder. The port matches to 1e-5.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Start-up of a one-frame run (issue 11): imports stay lazy.
+"""Start-up of a one-frame run: imports stay lazy.
 
 A one-frame ``caelo-graph odom`` needs torch (the CAEs) and matplotlib (trajectory.png). It must
 not load Open3D (only the keyframe ICP uses it; the ground extraction is numpy), numba (the kernels
