@@ -66,6 +66,7 @@ def test_missing_kiss_icp_is_one_line_error(monkeypatch: pytest.MonkeyPatch, sam
     assert "\n" not in text and "pip install caelo-graph[peers]" in text and "pip install kiss-icp" in text
 
 
+@pytest.mark.slow
 def test_fpfh_ransac_on_three_frames(sample3) -> None:
     pairs = baselines.consecutive_pairs(len(sample3), 1)
     res = baselines.run_fpfh_ransac(sample3, pairs)

@@ -36,6 +36,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=900)
 
 
+@pytest.mark.slow
 def test_batch_with_a_broken_sequence_completes_the_others(two_plus_broken: Path, tmp_path: Path) -> None:
     out = tmp_path / "batch"
     res = run_cli("odom", "--kitti-root", str(two_plus_broken), "--seq", "00", "05", "02",
@@ -88,6 +89,7 @@ def test_pooled_summary_matches_evaluate_on_known_trajectories() -> None:
     assert s["failed"] == [{"sequence": "c", "error": "broken"}]
 
 
+@pytest.mark.slow
 def test_ray_gives_the_serial_results(two_plus_broken: Path, tmp_path: Path) -> None:
     pytest.importorskip("ray")  # the dev extra installs it; the runtime does not need it
     tasks = [SequenceTask(s, str(tmp_path / "ray" / s), str(two_plus_broken), "0:2") for s in ("00", "05", "02")]

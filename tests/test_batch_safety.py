@@ -80,6 +80,7 @@ def trained(small_tree: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_a_checkpoint_whose_pickle_runs_code_is_refused_unread(trained: Path, small_tree: Path, tmp_path: Path,
                                                                capsys: pytest.CaptureFixture) -> None:
     ck = torch.load(trained / "checkpoint.pt", weights_only=True)  # ours: plain tensors and numbers
@@ -133,6 +134,7 @@ def _odom(tree: Path, out: Path, *extra: str, seqs: tuple[str, ...] = ("00", "02
     return [*CLI, "odom", "--kitti-root", str(tree), "--seq", *seqs, "--no-progress", "--out", str(out), *extra]
 
 
+@pytest.mark.slow
 def test_a_batch_killed_outright_is_finished_by_resume(batch_tree: Path, tmp_path: Path) -> None:
     out = tmp_path / "batch"
     proc = subprocess.Popen(_odom(batch_tree, out, "--frames", "0:4"), stdout=subprocess.DEVNULL,
@@ -166,6 +168,7 @@ def test_a_batch_killed_outright_is_finished_by_resume(batch_tree: Path, tmp_pat
     assert json.loads((out / "summary.json").read_text())["pooled"]["frames"] == 6
 
 
+@pytest.mark.slow
 def test_resume_runs_an_interrupted_sequence_and_a_stop_reports_the_rest_not_run(batch_tree: Path,
                                                                                 tmp_path: Path) -> None:
     tasks = [batch.SequenceTask(s, str(tmp_path / s), str(batch_tree), "0:6", overwrite=True)

@@ -134,6 +134,7 @@ def test_bad_odom_input_is_one_line_error(tmp_path: Path, args: list[str], words
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("root, words", [("/nonexistent", "KITTI root not found"), (None, "no sequences to train on")])
 def test_train_without_scans_is_one_line_error(tmp_path: Path, root: str | None, words: str) -> None:
     res = run_cli("train", "cae2d", "--kitti-root", root or str(tmp_path), "--out", str(tmp_path / "run"))
@@ -212,6 +213,7 @@ def sample_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subproce
     return out, res
 
 
+@pytest.mark.slow
 def test_ground_truth_of_the_frames_run_in_the_frame_of_the_poses(sample_run) -> None:
     from caelo_graph.io.poses import read_kitti_poses, read_tum_poses
 
@@ -234,6 +236,7 @@ def test_ground_truth_of_the_frames_run_in_the_frame_of_the_poses(sample_run) ->
     assert abs(json.loads(res.stdout)["ate_m"] - m["ate_m"]) < 1e-6
 
 
+@pytest.mark.slow
 def test_map_is_in_the_frame_of_the_poses(sample_run) -> None:
     from scipy.spatial import cKDTree
 

@@ -62,6 +62,7 @@ def test_existing_folder_with_user_files_is_refused_and_kept(tmp_path: Path) -> 
     assert snapshot(out) == before and sorted(p.name for p in out.iterdir()) == ["sub", "thesis.tex"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["root", "sequences", "parent"])
 def test_out_at_or_above_the_data_is_refused(kitti_copy: Path, where: str) -> None:
     out = {"root": kitti_copy, "sequences": kitti_copy / "sequences", "parent": kitti_copy.parent}[where]
@@ -71,6 +72,7 @@ def test_out_at_or_above_the_data_is_refused(kitti_copy: Path, where: str) -> No
     assert snapshot(kitti_copy) == before
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["file", "dot", "unwritable"])
 def test_bad_output_places_fail_before_the_first_frame(tmp_path: Path, kind: str) -> None:
     cwd = tmp_path / "work"
@@ -90,6 +92,7 @@ def test_bad_output_places_fail_before_the_first_frame(tmp_path: Path, kind: str
     assert time.perf_counter() - t0 < 60
 
 
+@pytest.mark.slow
 def test_link_out_writes_into_its_target(tmp_path: Path) -> None:
     target = tmp_path / "target"
     target.mkdir()
@@ -101,6 +104,7 @@ def test_link_out_writes_into_its_target(tmp_path: Path) -> None:
 
 
 # -- the normal run: marker, umask, weights, overwrite, latest --------------------------------------
+@pytest.mark.slow
 def test_default_run_marks_its_folder_uses_the_umask_and_the_shipped_weights(tmp_path: Path) -> None:
     (tmp_path / "cae2d.pt").write_bytes(b"not weights")  # row 10: must not replace the shipped file
     res = run_cli("odom", *FAST, cwd=tmp_path, umask=0o002)
@@ -122,6 +126,7 @@ def test_default_run_marks_its_folder_uses_the_umask_and_the_shipped_weights(tmp
     assert metrics["weights"]["cae3d"]["sha256"] == hashlib.sha256((WEIGHTS_DIR / "cae3d.pt").read_bytes()).hexdigest()
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_only_its_own_result(tmp_path: Path) -> None:
     out = tmp_path / "run"
     assert run_cli("odom", *FAST, "--out", str(out)).returncode == 0
@@ -136,6 +141,7 @@ def test_overwrite_replaces_only_its_own_result(tmp_path: Path) -> None:
     assert poses != first and len(poses.splitlines()) == 4
 
 
+@pytest.mark.slow
 def test_latest_is_replaced_only_when_it_is_our_link(tmp_path: Path) -> None:
     base = tmp_path / "results"
     base.mkdir()
@@ -182,6 +188,7 @@ def test_a_killed_runs_leftovers_do_not_block_the_folder(tmp_path: Path) -> None
 
 
 # -- row 7: signals keep the work done -------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("signals", [[signal.SIGTERM], [signal.SIGINT, signal.SIGINT]])
 def test_signals_write_the_frames_done_so_far(tmp_path: Path, signals: list[int]) -> None:
     # A drive far longer than the 3 s before the signal (the 20-frame sample can finish by then).
@@ -261,6 +268,7 @@ def test_results_folder_refuses_inputs_even_through_links(tmp_path: Path) -> Non
 MATCH = ["match", "--frames", "0:2", "--no-progress"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["poses/00.txt", "sequences/00/velodyne/000009.bin"])
 @pytest.mark.parametrize("overwrite", [False, True])
 def test_json_never_replaces_an_input(kitti_copy: Path, target: str, overwrite: bool) -> None:
@@ -271,6 +279,7 @@ def test_json_never_replaces_an_input(kitti_copy: Path, target: str, overwrite: 
     assert snapshot(kitti_copy) == before
 
 
+@pytest.mark.slow
 def test_json_replaces_an_existing_file_only_with_overwrite(tmp_path: Path) -> None:
     notes = tmp_path / "notes.txt"
     notes.write_text("my notes")
@@ -283,6 +292,7 @@ def test_json_replaces_an_existing_file_only_with_overwrite(tmp_path: Path) -> N
     assert json.loads(notes.read_text())["pairs"] == 1
 
 
+@pytest.mark.slow
 def test_viz_file_is_new_or_replaced_only_with_overwrite(tmp_path: Path) -> None:
     pytest.importorskip("rerun")
     rrd = tmp_path / "important.rrd"
@@ -346,6 +356,7 @@ def test_a_hand_edited_marker_is_refused_by_the_command(tmp_path: Path) -> None:
     ("--out", "poses/run2"),
     ("--viz", "sequences/00/velodyne/x.rrd"),
 ])
+@pytest.mark.slow
 def test_no_output_inside_the_data(kitti_copy: Path, tmp_path: Path, option: str, target: str) -> None:
     if option == "--viz":
         pytest.importorskip("rerun")
@@ -418,6 +429,7 @@ def test_concurrent_opens_of_one_new_folder_have_one_winner(tmp_path: Path, monk
             assert json.loads((out / MARKER).read_text())["files"] == [f"run{k}.txt"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["loop", "long name", "long json", "long viz", "json loop"])
 def test_odd_places_are_one_line_errors(tmp_path: Path, kind: str) -> None:
     loop = tmp_path / "loop"
@@ -470,6 +482,7 @@ def fill(disk: Path, leave: int) -> None:
     (disk / "ballast").write_bytes(b"\0" * (st.f_bavail * st.f_frsize - leave))
 
 
+@pytest.mark.slow
 def test_full_disk_at_trajectory_png_keeps_the_poses(small_disk) -> None:  # noqa: ANN001
     from caelo_graph.runs.outputs import RUN_FILES
 
@@ -488,6 +501,7 @@ def test_full_disk_at_trajectory_png_keeps_the_poses(small_disk) -> None:  # noq
     assert [p.name for p in out.iterdir() if p.name.startswith(".caelo-graph-partial")] == []
 
 
+@pytest.mark.slow
 def test_full_disk_while_staging_is_one_line(small_disk) -> None:  # noqa: ANN001
     disk = small_disk(inodes=4)  # the mount's root, the folder, its lock: no inode for the staging folder
     out = disk / "run"

@@ -35,6 +35,7 @@ def one_error_line(res: subprocess.CompletedProcess, words: str) -> str:
 
 
 # -- compare ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_compare_on_sample_gives_every_back_end_and_kiss_icp(tmp_path: Path) -> None:
     out = tmp_path / "compare.json"
     res = run_cli("compare", "--frames", "0:3", "--no-progress", "--json", str(out))
@@ -55,6 +56,7 @@ def test_compare_on_sample_gives_every_back_end_and_kiss_icp(tmp_path: Path) -> 
         assert d["pooled"]["clean"][name]["ate_m"] == pytest.approx(seq["methods"][name]["ate_m"])
 
 
+@pytest.mark.slow
 def test_compare_several_sequences_without_kiss(tmp_path: Path) -> None:
     out = tmp_path / "compare.json"
     res = run_cli("compare", "--seqs", "00", "synthetic", "--set", "synthetic.frames=3", "--frames", "0:3",
@@ -91,6 +93,7 @@ def test_compare_without_kiss_icp_says_how_to_install_it() -> None:
 
 
 # -- match ------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_match_one_sequence_with_repeatability(tmp_path: Path) -> None:
     out = tmp_path / "match.json"
     res = run_cli("match", "--seq", "00", "--frames", "0:3", "--max-gap", "2", "--repeatability",
@@ -103,6 +106,7 @@ def test_match_one_sequence_with_repeatability(tmp_path: Path) -> None:
     assert "keypoint repeatability" in res.stdout and "geo deg" in res.stdout
 
 
+@pytest.mark.slow
 def test_match_seqs_on_sample_pools_to_the_sequence(tmp_path: Path) -> None:
     """One sequence pooled is that sequence; explicit weight files give the shipped weights' figures."""
     from caelo_graph.models.loading import WEIGHTS_DIR
@@ -122,6 +126,7 @@ def test_match_seqs_on_sample_pools_to_the_sequence(tmp_path: Path) -> None:
     assert "pooled, clean sequences (00)" in res.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_match_seqs_on_the_developer_set(shared_kitti_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "match.json"

@@ -294,6 +294,7 @@ def test_bf16_copy_follows_weight_updates(sample_scan: Scan) -> None:
     np.testing.assert_allclose(b - a, 1.0, atol=2e-2)
 
 
+@pytest.mark.slow
 def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
     """Shipped weights, two consecutive real scans: bf16 codes stay close to float32 and pick the
     same nearest-neighbour matches (what the odometry uses) for almost every keypoint."""

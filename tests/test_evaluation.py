@@ -145,6 +145,7 @@ def test_pooled_sequences_concatenate_segments() -> None:
     assert m1.segments < m.segments
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_reference_devkit_agrees_on_full_kitti_sequences() -> None:
     files = [GT_DIR / f"{s:02d}.txt" for s in range(11)]

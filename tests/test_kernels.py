@@ -264,6 +264,7 @@ def test_pool_relu_bits_matches_torch() -> None:
         assert torch.equal(got, want)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("activation", ["relu", "tanh"])
 def test_encode_patches_compiled_matches_torch_and_dense(patches: SparsePatches, activation: str) -> None:
     enc = _encoder(activation, seed=5)
@@ -281,6 +282,7 @@ def test_encode_patches_compiled_matches_torch_and_dense(patches: SparsePatches,
     np.testing.assert_allclose(b, dense, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_shipped_encoder_compiled_exact(patches: SparsePatches) -> None:
     """The shipped weights: float32 within 1e-5 of the dense encoder, both dtypes equal to the
     torch path (layers 1-2 and the pooling give the same bits)."""

@@ -268,6 +268,7 @@ def test_a_pair_a_few_metres_apart_is_re_anchored_on_the_nearest_scans(front_end
     assert len(found) == 1 and not found[0].accepted and found[0].reason == "distance"
 
 
+@pytest.mark.slow
 def test_satellites_reach_the_frames_between_keyframes(front_ends, sample_scans, sample_seq) -> None:
     """First pass: keyframes 0 and 8, frames 1-7 between them; keyframe 8's entry keeps one
     satellite (frame 4, its EIPs and pose) and stays within the size bound. Second pass: keyframe
@@ -322,6 +323,7 @@ def _check_pose(c, gt, offset: int = 200) -> None:
     assert np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5 and np.linalg.norm(err[:3, 3]) < 0.1
 
 
+@pytest.mark.slow
 def test_re_anchoring_reaches_the_neighbouring_entries(front_ends, sample_scans, sample_seq) -> None:
     """Second pass: keyframe scan 1 with scan 7 in its window; one candidate is verified. Its
     pair joins scan 1 to keyframe 0; scan 7 lies 0.9 m from the database's keyframe 8, placed by the
@@ -342,6 +344,7 @@ def test_re_anchoring_reaches_the_neighbouring_entries(front_ends, sample_scans,
             _check_pose(c, gt)
 
 
+@pytest.mark.slow
 def test_a_revisit_is_followed_to_the_next_keyframe(front_ends, sample_scans, sample_seq) -> None:
     """Second pass, same direction: keyframe scan 2 (window: scan 1) verifies against keyframe 0;
     the next keyframe, scan 7 (window: scan 6), gets no candidate from retrieval (its prior is
@@ -365,6 +368,7 @@ def test_a_revisit_is_followed_to_the_next_keyframe(front_ends, sample_scans, sa
         _check_pose(accepted[0], gt)
 
 
+@pytest.mark.slow
 def test_satellites_are_thinned_to_the_budget(front_ends, sample_scans, sample_seq) -> None:
     """A tight budget: the keyframe's own part stays whole, the satellite is voxelised coarser
     until the entry fits; a budget with no room left drops it."""
@@ -414,6 +418,7 @@ def test_loop_information_has_the_floor() -> None:
     assert np.allclose(info, info.T)
 
 
+@pytest.mark.slow
 def test_revisits_in_a_real_drive_become_graph_loops(sample_scans, sample_seq) -> None:
     """KITTI 00 frames 16-35 driven forward on the even scans, then backward on the odd ones:
     every place is seen twice, never from the same scan. Accepted loops join the graph; each
@@ -454,6 +459,7 @@ def test_odom_loops_with_the_backward_back_end_is_a_clear_error(tmp_path: Path) 
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_odom_loops_writes_loops_graph_and_counts(tmp_path: Path) -> None:
     import gtsam
 

@@ -319,6 +319,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_weights_are_hashed_in_a_stream_and_huge_files_refused(tmp_path: Path):
     """A 512 MiB weights file is hashed without holding it (peak growth < 300 MB, the SHA-256 of
     its bytes); a 6 GiB one (``model.cae2d=`` a wrong file) is refused before it is hashed or

@@ -19,6 +19,7 @@ from caelo_graph.types import Scan
 NO_ICP = ["registration.enabled=false"]
 
 
+@pytest.mark.slow
 def test_real_drive_passes_the_gate(sample_scans) -> None:
     """KITTI 00 frames 16-35: no step is refused (the GT step changes by <= 0.03 m a frame)."""
     result = run(sample_scans[:8], load_config(None, []))
@@ -26,6 +27,7 @@ def test_real_drive_passes_the_gate(sample_scans) -> None:
     assert result.failed_frames == []
 
 
+@pytest.mark.slow
 def test_a_step_to_the_same_place_is_refused_and_predicted(sample_scans, sample_seq) -> None:
     """Scan 5 fed twice: RANSAC finds the identity step while the car moved ~1 m a frame before.
     With the gate the repeated frame takes the constant-velocity prediction; without, the identity."""

@@ -11,6 +11,7 @@ import pytest
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "backward_vs_smoothing.ipynb"
 
 
+@pytest.mark.slow
 def test_notebook_executes_without_error(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     # the dev extra (pyproject) installs these with pytest: missing is a failure, not a skip
     import ipykernel  # noqa: F401

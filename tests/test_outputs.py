@@ -64,6 +64,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory, inputs: dict[str, Path]) -> d
     return outs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["ros1", "pcd"])
 def test_auto_deskews_bags_and_folders(tmp_path: Path, inputs: dict[str, Path], kind: str) -> None:
     """By default a bag (per-point time from its field) and a folder of scans (time from the
@@ -81,6 +82,7 @@ def lidar_poses_of_kitti_run(run: Path) -> np.ndarray:
     return camera_to_lidar_poses(read_kitti_poses(run / "poses.txt"), TR)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["sqlite3", "mcap", "ros1", "pcd", "ply"])
 def test_every_input_gives_the_kitti_readers_trajectory(kitti_run: Path, runs: dict[str, Path], kind: str) -> None:
     ref = lidar_poses_of_kitti_run(kitti_run)  # the KITTI run writes the camera frame: back with Tr
@@ -119,6 +121,7 @@ def test_evo_reads_the_pose_files(kitti_run: Path, runs: dict[str, Path]) -> Non
         np.testing.assert_allclose(np.array(kitti.poses_se3), read_kitti_poses(run / "poses.txt"), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_map_ply(kitti_run: Path, runs: dict[str, Path]) -> None:
     import open3d as o3d
 
@@ -197,6 +200,7 @@ class _CountingSequence:
             yield scan
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("use_numba", [False, True])
 def test_build_map_is_the_map_of_the_scans(sample_seq, sample_scans: list, tmp_path: Path, use_numba: bool) -> None:  # noqa: ANN001
     """build_map (scans read here, fused in a worker thread) gives the map of fusing the 20 sample

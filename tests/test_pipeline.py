@@ -40,6 +40,7 @@ def sample_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_odom_on_bundled_sample_writes_everything(sample_run: Path) -> None:
     for name in OUTPUTS:
         assert (sample_run / name).is_file(), name
@@ -73,6 +74,7 @@ def test_default_backend_refines_the_sample(sample_run: Path) -> None:
     assert not np.allclose(read_kitti_poses(sample_run / "poses.txt"), read_kitti_poses(sample_run / "poses_f2f.txt"))
 
 
+@pytest.mark.slow
 def test_graph_backend_and_frames_slice(tmp_path: Path) -> None:
     """The default run above uses the backward update; this one the factor graph."""
     out = tmp_path / "graph"
@@ -99,6 +101,7 @@ def _tree_with_empty_and_duplicate(tmp_path: Path) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_empty_and_duplicated_scans_are_marked(tmp_path: Path) -> None:
     root = _tree_with_empty_and_duplicate(tmp_path)
     out = tmp_path / "run"
@@ -151,6 +154,7 @@ def synthetic_drive():
     return seq, res, graph
 
 
+@pytest.mark.slow
 def test_synthetic_drive_known_answer(synthetic_drive) -> None:
     """On the simulated HDL-64E the ground truth is exact: the chain must follow it."""
     seq, res, graph = synthetic_drive
@@ -171,6 +175,7 @@ def test_synthetic_drive_backends_beat_the_chain(synthetic_drive) -> None:
     assert backward < 0.8 * chain and smoothed < 0.8 * chain, (backward, smoothed, chain)
 
 
+@pytest.mark.slow
 def test_match_command_writes_table3_json(tmp_path: Path) -> None:
     out = tmp_path / "match.json"
     res = subprocess.run([sys.executable, "-m", "caelo_graph.cli", "match", "--frames", "0:4", "--max-gap", "2",
@@ -195,6 +200,7 @@ def test_consumed_edges_drop_their_inlier_pairs() -> None:
     assert res.f2f_stats()["inlier_ratio_pct"] > 20
 
 
+@pytest.mark.slow
 def test_frame_workers_give_the_serial_poses() -> None:
     """Front ends of two frames at once (threads) register exactly what the serial loop does,
     given the same torch thread count; the thread count is restored afterwards."""
@@ -393,6 +399,7 @@ def test_odom_writes_the_frames_before_an_unexpected_error(tmp_path: Path, monke
 
 
 # ---------------------------------------------------------------- the library API
+@pytest.mark.slow
 def test_register_frame_takes_numpy_arrays_as_kiss_icp_does(sample_scans) -> None:
     """(N, 4) x, y, z, intensity and (N, 3) arrays give the poses a Scan gives, bit for bit;
     per-point timestamps are taken (and not used); a wrong shape is a GeometryError."""

@@ -86,6 +86,7 @@ def match_runs(tree: Path, local_ray, tmp_path_factory: pytest.TempPathFactory) 
     return runs
 
 
+@pytest.mark.slow
 def test_match_over_ray_equals_serial(match_runs: dict[str, tuple[int, dict]]) -> None:
     (_, serial), (_, on_ray) = match_runs["serial"], match_runs["ray"]
     assert list(on_ray["sequences"]) == list(serial["sequences"]) == ["00", "02"]
@@ -105,6 +106,7 @@ def test_a_broken_sequence_in_a_match_batch_is_reported_and_the_others_complete(
         assert sorted(d["sequences"]) == ["00", "02"] and d["sequences"]["02"]["pairs"] == 3
 
 
+@pytest.mark.slow
 def test_ray_data_patches_are_the_single_process_patches(tree: Path, local_ray) -> None:
     import ray.data
 
@@ -122,6 +124,7 @@ def test_ray_data_patches_are_the_single_process_patches(tree: Path, local_ray) 
     assert np.array_equal(got["scale"], want.scale)
 
 
+@pytest.mark.slow
 def test_two_workers_learn_and_a_resumed_run_continues(tree: Path, local_ray, tmp_path: Path) -> None:
     out = tmp_path / "cae2d"
     args = ["train", "cae2d", "--kitti-root", str(tree), "--seqs", "00", "02", "--ray", "--workers", "2",
@@ -145,6 +148,7 @@ def test_two_workers_learn_and_a_resumed_run_continues(tree: Path, local_ray, tm
     assert weights_meta(out / "cae2d.pt")["epochs"] == 3
 
 
+@pytest.mark.slow
 def test_one_worker_gives_the_single_process_result(tree: Path, local_ray, tmp_path: Path) -> None:
     """Bit for bit: the same crops in the same order, and DDP over one process all-reduces each
     gradient with itself (and divides it by 1). Both with 1 torch thread."""

@@ -263,6 +263,7 @@ def test_kd_tracker_is_the_bounded_nearest_neighbour():
         tracker.within(moved[:10], 0.5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("metric", ["plane", "point"])
 def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, metric):
     """icp_decaying's compiled path (default) against the numpy / Open3D path it replaces

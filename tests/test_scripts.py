@@ -38,6 +38,7 @@ def test_no_script_edits_sys_path() -> None:
         assert "sys.path" not in p.read_text(), p.name
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", STAYING)
 def test_help(script: str) -> None:
     out = run_script(script, "--help")
@@ -50,6 +51,7 @@ def test_help_shares_the_data_options(script: str) -> None:
     assert "--set" in out.stdout and "--frames" in out.stdout and "--seq" in out.stdout
 
 
+@pytest.mark.slow
 def test_bench_on_three_frames(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     res = run_script("bench", "--frames", "0:3", "--synthetic-frames", "0", "--max-gap", "1",
@@ -64,6 +66,7 @@ def test_bench_on_three_frames(tmp_path: Path) -> None:
     assert "KISS-ICP" in res.stdout and "FPFH+RANSAC" in res.stdout
 
 
+@pytest.mark.slow
 def test_memory_scale_on_three_frames(tmp_path: Path) -> None:
     out = tmp_path / "mem.json"
     res = run_script("memory_scale", "--frames", "3", "--every", "1", "--mark", "2", "--json", str(out))
@@ -82,6 +85,7 @@ def test_bench_backend_on_a_short_chain(tmp_path: Path) -> None:
     assert d["isam2_vs_batch_max_m"] < 0.05
 
 
+@pytest.mark.slow
 def test_bench_io_on_two_scans_and_a_three_frame_map(tmp_path: Path) -> None:
     out = tmp_path / "io.json"
     res = run_script("bench_io", "--scans", "2", "--repeats", "1", "--map-frames", "3", "--json", str(out))
@@ -114,12 +118,14 @@ def bin_tree(tmp_path_factory: pytest.TempPathFactory, sample_root: Path) -> Pat
     return root
 
 
+@pytest.mark.slow
 def test_bench_description_on_one_scan(bin_tree: Path) -> None:
     res = run_script("bench_description", "--kitti-root", str(bin_tree), "--seq", "00",
                      "--frame", "0", "--keypoints", "64", "--threads", "1", "--repeats", "1", "--skip-dense")
     assert "64 keypoints" in res.stdout and "patches" in res.stdout
 
 
+@pytest.mark.slow
 def test_make_sample_on_three_frames(bin_tree: Path, tmp_path: Path) -> None:
     from caelo_graph.io.kitti import KittiSequence
 
@@ -131,6 +137,7 @@ def test_make_sample_on_three_frames(bin_tree: Path, tmp_path: Path) -> None:
     assert len(seq[2].points) > 1000
 
 
+@pytest.mark.slow
 def test_speed_accuracy_script_runs_on_two_frames(tmp_path: Path, sample_root: Path) -> None:
     out = tmp_path / "curve.png"
     res = subprocess.run(
@@ -143,6 +150,7 @@ def test_speed_accuracy_script_runs_on_two_frames(tmp_path: Path, sample_root: P
     assert len(row) == 1 and float(row[0][1]) > 0 and out.stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_eval_loops_on_a_short_loop_drive(tmp_path: Path) -> None:
     """30 frames of the loop route (no revisit yet) and the bundled sample: the table, the JSON and
     the figure; KISS-SLAM reported as not run when its executable is absent."""

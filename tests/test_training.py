@@ -169,6 +169,7 @@ def test_training_patches_are_detected_multiscale_and_sparse(scans, patch_set):
     np.testing.assert_array_equal(both.dense(np.array([1, 0]))[:, 0], np.concatenate([sp.to_dense(np.float32)] * 2))
 
 
+@pytest.mark.slow
 def test_train_cae3d_end_to_end_and_loss_goes_down(scans, patch_set, tmp_path):
     torch.manual_seed(0)
     res = T.train_cae3d(scans[:1], CAE2D(), tmp_path / "e2e",

@@ -11,6 +11,7 @@ import pytest
 CLI = [sys.executable, "-m", "caelo_graph.cli"]
 
 
+@pytest.mark.slow
 def test_viz_saves_a_recording_with_every_entity(tmp_path: Path) -> None:
     pytest.importorskip("rerun")  # the dev extra installs rerun-sdk; the runtime does not need it
     rec = tmp_path / "run.rrd"
