@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from caelo_graph.commands.common import command_line, config_from_args, json_target, kitti_data
-from caelo_graph.commands.options import add_data_args
+from caelo_graph.commands.options import add_data_args, command_parser
 from caelo_graph.io.kitti import has_gt_artifacts
 from caelo_graph.config import PipelineConfig
 from caelo_graph.errors import ConfigError
@@ -33,22 +33,22 @@ from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence, parse_fr
 KISS = "kiss_icp"
 
 
+DESCRIPTION = """\
+For each sequence: the front end once, every back end on its output (f2f: the
+frame-to-frame chain; none: refined keyframes; backward: eq. 9-14; graph_batch, graph_isam2:
+the factor graph), and KISS-ICP (default config; pip install '.[peers]') on the same
+scans. Prints ATE, end-point drift and KITTI devkit drift per sequence and pooled: the clean
+KITTI sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames
+0-9). KITTI figures are in the camera frame, as the devkit's."""
+EXAMPLES = """\
+caelo-graph compare                                       # the bundled sample
+caelo-graph compare --kitti-root ~/kitti --seqs 01 02 --json compare.json
+caelo-graph compare --seqs synthetic --set synthetic.frames=500   # the long drive"""
+
+
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph compare``'s options: the data, KISS-ICP or not, the outputs."""
-    p = sub.add_parser(
-        name, help=summary,
-        description="For each sequence: the front end once, every back end on its output (f2f: the\n"
-        "frame-to-frame chain; none: refined keyframes; backward: eq. 9-14; graph_batch, graph_isam2:\n"
-        "the factor graph), and KISS-ICP (default config; pip install '.[peers]') on the same\n"
-        "scans. Prints ATE, end-point drift and KITTI devkit drift per sequence and pooled: the clean\n"
-        "KITTI sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames\n"
-        "0-9). KITTI figures are in the camera frame, as the devkit's.",
-        epilog="examples:\n"
-        "  caelo-graph compare                                       # the bundled sample\n"
-        "  caelo-graph compare --kitti-root ~/kitti --seqs 01 02 --json compare.json\n"
-        "  caelo-graph compare --seqs synthetic --set synthetic.frames=500   # the long drive",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     add_data_args(p, seq=False, seqs="; default: all (the bundled sample without a root)")
     p.add_argument("--no-kiss", action="store_true", help="without KISS-ICP")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON (a new file)")

@@ -12,7 +12,7 @@ import sys
 from typing import Any
 
 from caelo_graph.commands.common import config_from_args
-from caelo_graph.commands.options import add_config_args, add_source_args, resolve_dataloader
+from caelo_graph.commands.options import add_config_args, add_source_args, command_parser, resolve_dataloader
 
 DEFAULT_YAML_HEADER = (
     "# caelo-graph defaults: what `caelo-graph dump-config` prints; do not edit (a test checks it).\n"
@@ -20,17 +20,17 @@ DEFAULT_YAML_HEADER = (
 )
 
 
+DESCRIPTION = """\
+Print the config a run would use, validated: the defaults, then --config, then
+the --sensor preset (or the ring inferred from PATH), then each --set."""
+EXAMPLES = """\
+caelo-graph dump-config --config fast --set matching.seed=3
+caelo-graph dump-config drive.bag --sensor auto   # the ring inferred from the bag's first scans"""
+
+
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph dump-config``'s options: the config's and odom's input options."""
-    p = sub.add_parser(
-        name, help=summary,
-        description="Print the config a run would use, validated: the defaults, then --config, then\n"
-        "the --sensor preset (or the ring inferred from PATH), then each --set.",
-        epilog="examples:\n"
-        "  caelo-graph dump-config --config fast --set matching.seed=3\n"
-        "  caelo-graph dump-config drive.bag --sensor auto   # the ring inferred from the bag's first scans",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     add_config_args(p)
     add_source_args(p, "the data odom would read: its ring is inferred and printed", "input")
 

@@ -14,25 +14,25 @@ from pathlib import Path
 from typing import Any
 
 from caelo_graph.commands.common import format_metrics
-from caelo_graph.commands.options import non_negative_float
+from caelo_graph.commands.options import command_parser, non_negative_float
 from caelo_graph.errors import OutputError
+
+
+DESCRIPTION = """\
+Evaluate estimated poses against ground truth. GT and EST may be repeated in pairs
+(--pair GT EST) to pool the devkit metric over several sequences. Files are KITTI (12 numbers
+a line) or TUM (8 columns). Two TUM files are paired by stamp (within --max-diff, as evo does:
+EST may have fewer poses or other stamps); any other two line by line. Rotations off
+orthonormal by up to 1e-4 (files written with 6-7 digits) are re-orthonormalised with a warning."""
+EXAMPLES = """\
+caelo-graph eval poses/00.txt results/latest/poses.txt --json
+caelo-graph eval gt_tum.txt est_tum.txt --align sim3 --plot ate.png
+caelo-graph eval poses/00.txt run00/poses.txt --pair poses/05.txt run05/poses.txt"""
 
 
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph eval``'s options: the pose files, the alignment, the outputs."""
-    p = sub.add_parser(
-        name, help=summary,
-        description="Evaluate estimated poses against ground truth. GT and EST may be repeated in pairs\n"
-        "(--pair GT EST) to pool the devkit metric over several sequences. Files are KITTI (12 numbers\n"
-        "a line) or TUM (8 columns). Two TUM files are paired by stamp (within --max-diff, as evo does:\n"
-        "EST may have fewer poses or other stamps); any other two line by line. Rotations off\n"
-        "orthonormal by up to 1e-4 (files written with 6-7 digits) are re-orthonormalised with a warning.",
-        epilog="examples:\n"
-        "  caelo-graph eval poses/00.txt results/latest/poses.txt --json\n"
-        "  caelo-graph eval gt_tum.txt est_tum.txt --align sim3 --plot ate.png\n"
-        "  caelo-graph eval poses/00.txt run00/poses.txt --pair poses/05.txt run05/poses.txt",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     p.add_argument("gt", type=Path, help="ground-truth pose file")
     p.add_argument("est", type=Path, help="estimated pose file")
     p.add_argument("--pair", nargs=2, action="append", default=[], type=Path, metavar=("GT", "EST"), help="another sequence to pool")

@@ -14,7 +14,7 @@ import numpy as np
 
 from caelo_graph.commands.common import command_line, config_from_args, json_target, kitti_data
 from caelo_graph.config import PipelineConfig
-from caelo_graph.commands.options import add_data_args, add_ray_arg, positive_int
+from caelo_graph.commands.options import add_data_args, add_ray_arg, command_parser, positive_int
 from caelo_graph.errors import ConfigError, WeightsError
 from caelo_graph.io.datasets import Sequence, open_sequence, parse_frames
 from caelo_graph.io.kitti import resolve_root
@@ -25,22 +25,22 @@ from caelo_graph.runs.pairs import keypoint_repeatability, pool_summaries
 AUTHORS_DIR = Path("anchors_ported")
 AUTHORS_SETTINGS = ("description.patch_layout=wrapped", "description.max_voxels=496")
 
+DESCRIPTION = """\
+Match frame pairs (i, i+k) for k = 1..K with descriptors + RANSAC and report RTE,
+RRE, success rate, inlier ratio and RANSAC iterations per gap and overall. With --seqs: per
+sequence and pooled (RTE/RRE: means over the successful pairs of all the sequences), the clean
+sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames 0-9).
+A sequence that fails is reported and the others complete (exit code 1)."""
+EXAMPLES = """\
+caelo-graph match --kitti-root ~/kitti --seq 00 --max-gap 9 --json match.json
+caelo-graph match --kitti-root ~/kitti --seqs 00 01 02 03 05 08 09 --max-gap 9 --repeatability
+caelo-graph match --kitti-root ~/kitti --seqs all --weights authors   # from the repository root
+caelo-graph match --kitti-root /data/kitti --seqs all --max-gap 9 --ray auto   # a Ray cluster"""
+
+
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph match``'s options: the data, the gaps, the weights, Ray, the outputs."""
-    p = sub.add_parser(
-        name, help=summary,
-        description="Match frame pairs (i, i+k) for k = 1..K with descriptors + RANSAC and report RTE,\n"
-        "RRE, success rate, inlier ratio and RANSAC iterations per gap and overall. With --seqs: per\n"
-        "sequence and pooled (RTE/RRE: means over the successful pairs of all the sequences), the clean\n"
-        "sequences apart from those with known ground-truth artifacts (00 frames 0-15, 08 frames 0-9).\n"
-        "A sequence that fails is reported and the others complete (exit code 1).",
-        epilog="examples:\n"
-        "  caelo-graph match --kitti-root ~/kitti --seq 00 --max-gap 9 --json match.json\n"
-        "  caelo-graph match --kitti-root ~/kitti --seqs 00 01 02 03 05 08 09 --max-gap 9 --repeatability\n"
-        "  caelo-graph match --kitti-root ~/kitti --seqs all --weights authors   # from the repository root\n"
-        "  caelo-graph match --kitti-root /data/kitti --seqs all --max-gap 9 --ray auto   # a Ray cluster",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     add_data_args(p, seqs=", each and pooled")
     p.add_argument("--max-gap", type=positive_int, default=1, metavar="K", help="largest frame gap (default 1)")
     p.add_argument(

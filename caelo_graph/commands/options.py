@@ -38,6 +38,17 @@ def config_argument(text: str) -> str:
         f"no file '{text}' and no bundled config of that name (bundled: {', '.join(bundled_configs())})")
 
 
+def command_parser(sub: Any, name: str, summary: str, description: str, examples: str) -> Any:
+    """The parser of command ``name`` under ``sub``: ``summary`` its one-line help, ``description``
+    printed with its own line breaks, and ``examples`` (command lines, one a line, each with an
+    optional ``# comment``) listed after the options under 'examples:'."""
+    return sub.add_parser(
+        name, help=summary, description=description,
+        epilog="examples:\n" + "\n".join(f"  {line}" for line in examples.splitlines()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
 def add_config_args(p: Any, config_help: str = CONFIG_HELP, set_help: str = "override one config value") -> None:
     """``--config FILE|NAME`` (:func:`config_argument`) and ``--set KEY=VALUE`` (repeatable), on a
     parser or an argument group; read by :func:`caelo_graph.commands.common.config_from_args`."""

@@ -16,7 +16,7 @@ from types import FrameType
 from typing import Any
 
 from caelo_graph.commands.common import StopSignals, command_line, config_from_args
-from caelo_graph.commands.options import add_config_args
+from caelo_graph.commands.options import add_config_args, command_parser
 from caelo_graph.errors import ConfigError
 
 #: The most frames synth writes: 100,000 scans are 2.8 hours of a 10 Hz drive and about 200 GB
@@ -25,23 +25,23 @@ from caelo_graph.errors import ConfigError
 MAX_FRAMES = 100_000
 
 
+DESCRIPTION = """\
+Simulate a drive (synthetic.route: open, loop or reverse; see caelo_graph.sim.synthetic) and
+write it in the KITTI odometry layout: ROOT/sequences/SS/velodyne/NNNNNN.bin (float32 x, y, z,
+reflectance; about 2 MB a scan), calib.txt (KITTI 00's P0-P3 and Tr), times.txt, a marker
+caelo-synthetic.json (the settings; it makes our reader skip KITTI's vertical correction), and
+ROOT/poses/SS.txt (ground truth in the camera frame, as KITTI's). Every tool (ours, KISS-ICP,
+KISS-SLAM) then reads the same scans. The sequence is staged and moved in when complete, so a
+failure or Ctrl-C writes nothing."""
+EXAMPLES = """\
+caelo-graph synth --out ~/synth --set synthetic.route=loop --frames 900   # -> sequences/91
+caelo-graph synth --out ~/synth --set synthetic.route=reverse --set synthetic.seed=3 --name 95
+caelo-graph odom --kitti-root ~/synth --seq 91"""
+
+
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph synth``'s options: where, what to call it, how long, the synthetic config."""
-    p = sub.add_parser(
-        name, help=summary,
-        description="Simulate a drive (synthetic.route: open, loop or reverse; see caelo_graph.sim.synthetic) and\n"
-        "write it in the KITTI odometry layout: ROOT/sequences/SS/velodyne/NNNNNN.bin (float32 x, y, z,\n"
-        "reflectance; about 2 MB a scan), calib.txt (KITTI 00's P0-P3 and Tr), times.txt, a marker\n"
-        "caelo-synthetic.json (the settings; it makes our reader skip KITTI's vertical correction), and\n"
-        "ROOT/poses/SS.txt (ground truth in the camera frame, as KITTI's). Every tool (ours, KISS-ICP,\n"
-        "KISS-SLAM) then reads the same scans. The sequence is staged and moved in when complete, so a\n"
-        "failure or Ctrl-C writes nothing.",
-        epilog="examples:\n"
-        "  caelo-graph synth --out ~/synth --set synthetic.route=loop --frames 900   # -> sequences/91\n"
-        "  caelo-graph synth --out ~/synth --set synthetic.route=reverse --set synthetic.seed=3 --name 95\n"
-        "  caelo-graph odom --kitti-root ~/synth --seq 91",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     p.add_argument("--out", type=Path, required=True, metavar="ROOT",
                    help="KITTI root to write into (made if missing; other sequences in it are left alone)")
     p.add_argument("--name", metavar="SS",

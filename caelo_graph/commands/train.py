@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from caelo_graph.commands.common import command_line, config_from_args
-from caelo_graph.commands.options import add_config_args, add_ray_arg, positive_float, positive_int
+from caelo_graph.commands.options import add_config_args, add_ray_arg, command_parser, positive_float, positive_int
 from caelo_graph.config import PipelineConfig, TrainConfig
 from caelo_graph.errors import ConfigError, DatasetError, OutputError
 from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
@@ -20,17 +20,16 @@ from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
 log = logging.getLogger(__name__)
 
 
+DESCRIPTION = """\
+Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE reconstruction of voxel patches around interest points detected by the trained cae2d."""
+EXAMPLES = """\
+caelo-graph train cae2d --kitti-root ~/kitti --epochs 10 --out runs/cae2d
+caelo-graph train cae3d --kitti-root /data/kitti --ray auto --workers 8 --out /shared/runs/cae3d"""
+
+
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph train``'s options: the net, the data, the training settings, the run folder, Ray."""
-    p = sub.add_parser(
-        name, help=summary,
-        description="Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE "
-        "reconstruction of voxel patches around interest points detected by the trained cae2d.",
-        epilog="examples:\n"
-        "  caelo-graph train cae2d --kitti-root ~/kitti --epochs 10 --out runs/cae2d\n"
-        "  caelo-graph train cae3d --kitti-root /data/kitti --ray auto --workers 8 --out /shared/runs/cae3d",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     p.add_argument("net", choices=["cae2d", "cae3d"])
     p.add_argument("--kitti-root", metavar="PATH")
     p.add_argument("--seqs", nargs="+", metavar="SS", help="sequences (default: all under the root)")
