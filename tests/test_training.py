@@ -60,6 +60,16 @@ def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
     return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
+def fit2d(crops, masks, out: Path, cfg: TrainConfig, **run):
+    """The 2D CAE's task on precomputed crops through the training loop (``run``: resume, hooks)."""
+    return T.fit(T.cae2d_task(crops, masks, cfg), out, cfg, **run)
+
+
+def fit3d(patches, out: Path, cfg: TrainConfig):
+    """The 3D CAE's task on precomputed patches through the training loop."""
+    return T.fit(T.cae3d_task(patches, cfg), out, cfg)
+
+
 # ---------------------------------------------------------------- 2D CAE
 
 
@@ -80,7 +90,7 @@ def test_train_cae2d_on_real_scans_writes_everything(scans, tmp_path):
 def test_cae2d_loss_goes_down(small_crops, tmp_path):
     crops, masks = small_crops
     hooks = Recorder()
-    res = T.fit_cae2d(crops, masks, tmp_path, train_config("cae2d", epochs=8, batch_size=3, lr=3e-3), hooks=hooks)
+    res = fit2d(crops, masks, tmp_path, train_config("cae2d", epochs=8, batch_size=3, lr=3e-3), hooks=hooks)
     assert res.steps == 16 and res.epochs == 8 and len(hooks.epochs) == 8
     assert [s for s, _, _ in hooks.steps] == list(range(1, 17)) and hooks.steps[0][1] == 16
     assert res.epoch_losses[-1] < 0.5 * res.epoch_losses[0]
@@ -100,15 +110,15 @@ def test_masked_mse_ignores_empty_pixels():
 def test_resume_after_a_kill_mid_epoch_equals_an_uninterrupted_run(small_crops, tmp_path):
     crops, masks = small_crops[0][:4], small_crops[1][:4]
     cfg = train_config("cae2d", epochs=3, batch_size=1, checkpoint_every=2)  # 4 steps per epoch, 12 in all
-    full = T.fit_cae2d(crops, masks, tmp_path / "full", cfg)
+    full = fit2d(crops, masks, tmp_path / "full", cfg)
 
     with pytest.raises(KeyboardInterrupt):  # killed at step 7, after the checkpoint of step 6
-        T.fit_cae2d(crops, masks, tmp_path / "part", cfg, hooks=Recorder(stop_at=7))
+        fit2d(crops, masks, tmp_path / "part", cfg, hooks=Recorder(stop_at=7))
     ck = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)
     assert ck["step"] == 6 and ck["epoch"] == 1 and ck["step_in_epoch"] == 2 and len(ck["step_losses"]) == 6
 
     hooks = Recorder()
-    resumed = T.fit_cae2d(crops, masks, tmp_path / "part", cfg, resume=True, hooks=hooks)
+    resumed = fit2d(crops, masks, tmp_path / "part", cfg, resume=True, hooks=hooks)
     assert [s for s, _, _ in hooks.steps] == list(range(7, 13))  # continues the step count
     assert resumed.steps == 12 and len(resumed.step_losses) == 12
     assert resumed.step_losses == full.step_losses  # loss history carried over, identical
@@ -116,14 +126,14 @@ def test_resume_after_a_kill_mid_epoch_equals_an_uninterrupted_run(small_crops, 
     assert _same_weights(load_cae2d(resumed.weights), load_cae2d(full.weights))
 
     # resume from an epoch-end checkpoint with more epochs extends the run
-    more = T.fit_cae2d(crops, masks, tmp_path / "part", cfg.with_options("cae2d", epochs=4), resume=True)
+    more = fit2d(crops, masks, tmp_path / "part", cfg.with_options("cae2d", epochs=4), resume=True)
     assert more.steps == 16 and more.step_losses[:12] == full.step_losses
 
 
 def test_same_seed_same_weights_other_seed_differs(small_crops, tmp_path):
     crops, masks = small_crops
-    runs = [T.fit_cae2d(crops, masks, tmp_path / str(i),
-                        train_config("cae2d", epochs=1, batch_size=2, max_steps=3, seed=s))
+    runs = [fit2d(crops, masks, tmp_path / str(i),
+                   train_config("cae2d", epochs=1, batch_size=2, max_steps=3, seed=s))
             for i, s in enumerate((5, 5, 6))]
     a, b, c = (load_cae2d(r.weights) for r in runs)
     assert _same_weights(a, b) and runs[0].step_losses == runs[1].step_losses
@@ -134,9 +144,8 @@ def test_empty_training_set_is_a_one_line_error(tmp_path):
     for call in (
         lambda: T.train_cae2d([], tmp_path),
         lambda: T.train_cae3d([], CAE2D(), tmp_path),
-        lambda: T.fit_cae2d(np.zeros((0, 3, 64, 128), np.float32), None, tmp_path),
-        lambda: T.fit_cae3d(T.PatchSet(np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)),
-                            tmp_path),
+        lambda: T.cae2d_task(np.zeros((0, 3, 64, 128), np.float32), None),
+        lambda: T.cae3d_task(T.PatchSet(np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64))),
     ):
         with pytest.raises(DatasetError) as err:
             call()
@@ -179,7 +188,7 @@ def test_train_cae3d_end_to_end_and_loss_goes_down(scans, patch_set, tmp_path):
     meta = weights_meta(res.weights)
     assert meta["pos_weight"] > 1 and meta["patches_per_scan"] == 8
 
-    fit = T.fit_cae3d(patch_set, tmp_path / "fit", train_config("cae3d", epochs=3, batch_size=32, max_steps=20))
+    fit = fit3d(patch_set, tmp_path / "fit", train_config("cae3d", epochs=3, batch_size=32, max_steps=20))
     first, last = np.mean(fit.step_losses[:2]), np.mean(fit.step_losses[-4:])
     assert last < 0.8 * first
     # "auto" is sqrt(empty / occupied) over the training cells, counted here on the dense patches
@@ -195,9 +204,9 @@ def test_auto_pos_weight_known_answer(tmp_path):
     want = math.sqrt((2 * 4096 - 16) / 16)
     assert T.auto_pos_weight(ps) == pytest.approx(want, rel=1e-12)
     one_step = train_config("cae3d", epochs=1, batch_size=2, max_steps=1)
-    fit = T.fit_cae3d(ps, tmp_path / "auto", one_step)
+    fit = fit3d(ps, tmp_path / "auto", one_step)
     assert fit.meta["pos_weight"] == pytest.approx(want, rel=1e-12)
-    fixed = T.fit_cae3d(ps, tmp_path / "fixed", one_step.with_options("cae3d", pos_weight=2.0))
+    fixed = fit3d(ps, tmp_path / "fixed", one_step.with_options("cae3d", pos_weight=2.0))
     assert fixed.meta["pos_weight"] == 2.0
 
 
@@ -206,8 +215,8 @@ def test_auto_pos_weight_known_answer(tmp_path):
 
 def test_max_steps_zero_runs_every_epoch_and_a_cap_stops_mid_epoch(small_crops, tmp_path):
     crops, masks = small_crops  # 6 crops, 2 a step: 3 steps an epoch
-    every = T.fit_cae2d(crops, masks, tmp_path / "all", train_config("cae2d", epochs=2, batch_size=2, max_steps=0))
-    capped = T.fit_cae2d(crops, masks, tmp_path / "cap", train_config("cae2d", epochs=2, batch_size=2, max_steps=4))
+    every = fit2d(crops, masks, tmp_path / "all", train_config("cae2d", epochs=2, batch_size=2, max_steps=0))
+    capped = fit2d(crops, masks, tmp_path / "cap", train_config("cae2d", epochs=2, batch_size=2, max_steps=4))
     assert (every.steps, every.epochs) == (6, 2) and (capped.steps, capped.epochs) == (4, 1)
     assert capped.step_losses == every.step_losses[:4]
 

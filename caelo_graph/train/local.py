@@ -7,8 +7,8 @@
   (:func:`training_patches`), with binary cross-entropy on the logits of :meth:`CAE3D.forward`.
 
 Both precompute their inputs once, then run the shared loop (:func:`caelo_graph.train.loop.fit`)
-under a :class:`~caelo_graph.config.train.TrainConfig`; :func:`fit_cae2d` and :func:`fit_cae3d`
-start from precomputed inputs. The loss choices are explained in ``docs/design/training.md``.
+under a :class:`~caelo_graph.config.train.TrainConfig`; :func:`cae2d_task` and :func:`cae3d_task`
+build the loop's task from precomputed inputs. The loss choices are explained in ``docs/design/training.md``.
 """
 
 from __future__ import annotations
@@ -54,9 +54,9 @@ from caelo_graph.types import Scan
 
 __all__ = [
     "CHECKPOINT_NAME", "PatchSet", "Replica", "TrainConfig", "TrainHooks", "TrainResult", "auto_pos_weight",
-    "checkpoint_identity", "fit_cae2d", "fit_cae3d", "masked_mse", "pick_centers", "pos_weight_from_counts",
-    "read_checkpoint", "ring_crops", "scan_keypoints", "scan_patches", "train_cae2d", "train_cae3d",
-    "training_patches",
+    "cae2d_task", "cae3d_task", "checkpoint_identity", "fit", "masked_mse", "pick_centers",
+    "pos_weight_from_counts", "read_checkpoint", "ring_crops", "scan_keypoints", "scan_patches", "train_cae2d",
+    "train_cae3d", "training_patches",
 ]
 
 logger = logging.getLogger(__name__)
@@ -88,21 +88,12 @@ def pos_weight_from_counts(n_patches: int, n_occupied: int, size: int = 16) -> f
     return float(math.sqrt(max(empty, 1) / max(n_occupied, 1)))
 
 
-def fit_cae2d(
-    crops: np.ndarray,
-    masks: np.ndarray | None,
-    out_dir: Path,
-    cfg: TrainConfig = DEFAULT,
-    *,
-    resume: bool = False,
-    hooks: TrainHooks | None = None,
-    model: CAE2D | None = None,
-    meta: dict[str, Any] | None = None,
-    replica: Replica | None = None,
-) -> TrainResult:
-    """Train the 2D CAE on precomputed crops (B, 3, H, W) float32 (H, W divisible by 4) and their
-    valid-pixel masks (B, H, W) bool (None: the authors' unmasked MSE). ``model`` defaults to a fresh
-    CAE2D initialised under ``torch.manual_seed(cfg.seed)``. ``replica``: see :func:`fit`."""
+def cae2d_task(
+    crops: np.ndarray, masks: np.ndarray | None, cfg: TrainConfig = DEFAULT, meta: dict[str, Any] | None = None,
+) -> Task:
+    """The 2D CAE's training task for :func:`fit`: precomputed crops (B, 3, H, W) float32 (H, W
+    divisible by 4) and their valid-pixel masks (B, H, W) bool (None: the authors' unmasked MSE), a
+    fresh CAE2D initialised under ``torch.manual_seed(cfg.seed)``; ``meta`` goes into the weights."""
     crops = np.asarray(crops)
     if len(crops) == 0:
         raise DatasetError("training set is empty: no ring crops")
@@ -110,9 +101,8 @@ def fit_cae2d(
         raise ConfigError(f"crops must be (B, 3, H, W) with H, W divisible by 4, got {crops.shape}")
     if masks is not None and np.shape(masks) != (crops.shape[0], *crops.shape[2:]):
         raise ConfigError(f"masks must be {(crops.shape[0], *crops.shape[2:])}, got {np.shape(masks)}")
-    if model is None:
-        torch.manual_seed(cfg.seed)
-        model = CAE2D()
+    torch.manual_seed(cfg.seed)
+    model = CAE2D()
     crops_t = torch.from_numpy(np.ascontiguousarray(crops, dtype=np.float32))
     masks_t = None if masks is None else torch.from_numpy(np.ascontiguousarray(masks, dtype=bool))
 
@@ -124,31 +114,20 @@ def fit_cae2d(
         return masked_mse(m(x), x, mask)
 
     meta = {"loss": "masked MSE (valid pixels)" if masks is not None else "MSE (all pixels)", **(meta or {})}
-    return fit(Task("cae2d", model, len(crops), batch_fn, loss_fn, meta), out_dir, cfg, resume, hooks, replica)
+    return Task("cae2d", model, len(crops), batch_fn, loss_fn, meta)
 
 
-def fit_cae3d(
-    patches: PatchSet,
-    out_dir: Path,
-    cfg: TrainConfig = DEFAULT,
-    *,
-    resume: bool = False,
-    hooks: TrainHooks | None = None,
-    model: CAE3D | None = None,
-    meta: dict[str, Any] | None = None,
-    replica: Replica | None = None,
-) -> TrainResult:
-    """Train the 3D CAE (paper activations, ReLU) on precomputed patches with BCE on the logits,
-    occupied voxels weighted by ``cfg.cae3d.pos_weight``. ``model`` defaults to a fresh CAE3D
-    initialised under ``torch.manual_seed(cfg.seed)``. ``replica``: see :func:`fit` (give it the
-    ``pos_weight`` of all workers' patches)."""
+def cae3d_task(patches: PatchSet, cfg: TrainConfig = DEFAULT, meta: dict[str, Any] | None = None) -> Task:
+    """The 3D CAE's training task for :func:`fit` (paper activations, ReLU): BCE on the logits of
+    precomputed patches, occupied voxels weighted by ``cfg.cae3d.pos_weight`` (``auto``:
+    :func:`auto_pos_weight`; in a data-parallel run give the ``pos_weight`` of all workers'
+    patches), a fresh CAE3D initialised under ``torch.manual_seed(cfg.seed)``."""
     if len(patches) == 0:
         raise DatasetError("training set is empty: no voxel patches")
     pos_weight = cfg.cae3d.pos_weight
     pw = auto_pos_weight(patches) if pos_weight == "auto" else pos_weight
-    if model is None:
-        torch.manual_seed(cfg.seed)
-        model = CAE3D()
+    torch.manual_seed(cfg.seed)
+    model = CAE3D()
     bce = nn.BCEWithLogitsLoss(
         pos_weight=None if pw is None else torch.tensor([pw], dtype=torch.float32, device=cfg.device)
     )
@@ -165,7 +144,7 @@ def fit_cae3d(
         "occupied_fraction": patches.occupied_fraction,
         **(meta or {}),
     }
-    return fit(Task("cae3d", model, len(patches), batch_fn, loss_fn, meta), out_dir, cfg, resume, hooks, replica)
+    return Task("cae3d", model, len(patches), batch_fn, loss_fn, meta)
 
 
 def train_cae2d(
@@ -192,8 +171,8 @@ def train_cae2d(
     crops, masks = ring_crops(scans, projection)
     logger.info("train_cae2d: %d ring crops in %.1f s (%.1f %% valid pixels)",
                 len(crops), time.perf_counter() - t, 100 * masks.mean())
-    return fit_cae2d(crops, masks if cfg.cae2d.masked else None, out_dir, cfg, resume=resume, hooks=hooks,
-                     meta={"data": data or f"{len(scans)} scans", "command": command})
+    meta = {"data": data or f"{len(scans)} scans", "command": command}
+    return fit(cae2d_task(crops, masks if cfg.cae2d.masked else None, cfg, meta), out_dir, cfg, resume, hooks)
 
 
 def train_cae3d(
@@ -225,5 +204,5 @@ def train_cae3d(
     logger.info("train_cae3d: %d patches in %.1f s", len(patches), time.perf_counter() - t)
     meta = {"data": data or f"{len(scans)} scans", "command": command, "patches_per_scan": per_scan,
             "voxel_sizes_m": list(description.voxel_sizes_m)}
-    return fit_cae3d(patches, out_dir, cfg, resume=resume, hooks=hooks, meta=meta)
+    return fit(cae3d_task(patches, cfg, meta), out_dir, cfg, resume, hooks)
 

@@ -31,7 +31,7 @@ from caelo_graph.config import DescriptionConfig, DetectionConfig, ProjectionCon
 from caelo_graph.config.train import TrainConfig
 from caelo_graph.errors import CaeloError, ConfigError, DatasetError
 from caelo_graph.train import data as train_data
-from caelo_graph.train.local import fit_cae2d, fit_cae3d, pos_weight_from_counts
+from caelo_graph.train.local import cae2d_task, cae3d_task, fit, pos_weight_from_counts
 from caelo_graph.train.loop import (
     CHECKPOINT_NAME,
     Replica,
@@ -211,14 +211,13 @@ def _worker_loop(config: dict[str, Any]) -> None:
 
     replica = Replica(rank, world, config["samples"], wrap, mean, config["checkpoint"])
     cfg = dataclasses.replace(config["train"], device=device)
-    kw = dict(resume=config["resume"], hooks=_QueueHooks(config["queue"]) if rank == 0 else None,
-              meta=config["meta"], replica=replica)
-    out = Path(config["out_dir"])
     if config["kind"] == "cae2d":
-        res = fit_cae2d(cols["crop"], cols["mask"] if cfg.cae2d.masked else None, out, cfg, **kw)
+        task = cae2d_task(cols["crop"], cols["mask"] if cfg.cae2d.masked else None, cfg, config["meta"])
     else:
         patches = train_data.PatchSet.from_rows(list(cols["cells"]), cols["scale"], config["patch_size"])
-        res = fit_cae3d(patches, out, cfg, **kw)
+        task = cae3d_task(patches, cfg, config["meta"])
+    hooks = _QueueHooks(config["queue"]) if rank == 0 else None
+    res = fit(task, Path(config["out_dir"]), cfg, config["resume"], hooks, replica)
     if rank == 0:
         config["queue"].put(("result", {
             "epochs": res.epochs, "steps": res.steps, "final_loss": res.final_loss,
