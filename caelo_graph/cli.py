@@ -49,6 +49,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("compare", "every back end and KISS-ICP on the same scans: ATE and drift, per sequence and pooled"),
     "synth": ("synth", "write the simulated HDL-64E drive as a KITTI odometry tree (scans, calib, times, poses)"),
     "train": ("train", "train the 2D or 3D CAE without labels"),
+    "merge": ("merge", "join two sessions saved with odom --save-map into one (one graph, inter-session loops)"),
 }
 
 

@@ -54,11 +54,11 @@ def test_top_level_help_builds_no_command() -> None:
     assert "odom" in res.stdout and "examples:" in res.stdout
 
 
-@pytest.mark.parametrize("name", ["odom", "dump-config", "eval", "match", "compare", "synth", "train"])
+@pytest.mark.parametrize("name", ["odom", "dump-config", "eval", "match", "compare", "synth", "train", "merge"])
 def test_each_command_owns_its_parser_and_shows_examples(name: str, capsys: pytest.CaptureFixture) -> None:
     from caelo_graph import cli
 
-    assert list(cli.COMMANDS) == ["odom", "dump-config", "eval", "match", "compare", "synth", "train"]
+    assert list(cli.COMMANDS) == ["odom", "dump-config", "eval", "match", "compare", "synth", "train", "merge"]
     module = cli.command_module(name)
     assert callable(module.add_parser) and callable(module.run)
     with pytest.raises(SystemExit) as done:

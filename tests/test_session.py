@@ -4,6 +4,12 @@ it (a fix on a revisiting drive, none in another scene)."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -180,9 +186,10 @@ def test_a_drive_through_the_mapped_scene_is_fixed_in_the_map_frame(prior_map, s
     """Drive B starts between A's keyframes (other noise), either way round: its first keyframe
     is fixed, with B's frame in A's frame within 5 cm and 0.5 deg of the truth (the origins);
     the poses in the map frame follow."""
-    from caelo_graph.loops.session import poses_in_map
+    from caelo_graph.backend.joint import keyframe_chain
+    from caelo_graph.loops.prior_map import place
 
-    _, _, a, session = prior_map
+    cfg, _, a, session = prior_map
     b = SyntheticSequence(frames=9, seed=0, route="reverse", start_m=start_m, direction=direction, drive_seed=5)
     rel = _relocalise(prior_map, b, [0, 8])
     assert rel.first_fix == 0, rel.summary()
@@ -191,20 +198,22 @@ def test_a_drive_through_the_mapped_scene_is_fixed_in_the_map_frame(prior_map, s
     assert np.linalg.norm(err[:3, 3]) < 0.05 and np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5
     s = rel.summary()
     assert s["fixed"] and s["inter_session_loops"] == 1 and s["first_fix_frame"] == 0
-    mapped = poses_in_map(session, b.gt_poses, [0, 8], rel.loops)
+    mapped, summary = place(session, rel, b.gt_poses, keyframe_chain(b.gt_poses), cfg.backend)
     np.testing.assert_allclose(mapped[:, :3, 3], (truth @ b.gt_poses)[:, :3, 3], atol=0.05)
+    assert summary["loops_switched_off"] == 0 and summary["fixed"]
 
 
 def test_a_drive_through_another_scene_is_never_fixed(prior_map) -> None:
-    from caelo_graph.loops.session import poses_in_map
+    from caelo_graph.backend.joint import keyframe_chain
+    from caelo_graph.loops.prior_map import place
 
-    _, _, _, session = prior_map
+    cfg, _, _, session = prior_map
     b = SyntheticSequence(frames=9, seed=1, route="reverse")
     rel = _relocalise(prior_map, b, [0, 8])
     s = rel.summary()
     assert not s["fixed"] and s["first_fix_frame"] is None and s["queries"] == 2
-    assert sum(s["rejected_by"].values()) > 0  # candidates were verified, and refused
-    assert poses_in_map(session, b.gt_poses, [0, 8], rel.loops) is None
+    assert sum(s["rejected"].values()) > 0  # candidates were verified, and refused
+    assert place(session, rel, b.gt_poses, keyframe_chain(b.gt_poses), cfg.backend)[0] is None
 
 
 def test_save_map_without_the_loop_database_is_one_line(tmp_path) -> None:
@@ -216,3 +225,118 @@ def test_save_map_without_the_loop_database_is_one_line(tmp_path) -> None:
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and "add --loops" in r.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "s").exists()  # refused before the run
+
+
+# ------------------------------------------------------------------ odom --prior-map and merge (CLI)
+
+def _cli(tmp: Path, *argv: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "caelo_graph.cli", *argv], capture_output=True, text=True,
+                          cwd=tmp, timeout=600, env=env)
+
+
+def _drive(*sets: str) -> list[str]:
+    out = ["--seq", "synthetic", "--map-voxel", "0", "--no-progress", "--set", "synthetic.route=reverse"]
+    for s in sets:
+        out += ["--set", s]
+    return out
+
+
+@pytest.fixture(scope="module")
+def saved_map(tmp_path_factory):
+    """Drive A through the CLI (24 frames of the reverse route, seed 0) saved as a session."""
+    tmp = tmp_path_factory.mktemp("saved_map")
+    r = _cli(tmp, "odom", *_drive("synthetic.frames=24"), "--loops", "--out", str(tmp / "a"),
+             "--save-map", str(tmp / "map"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    return tmp
+
+
+@pytest.mark.slow
+def test_odom_prior_map_puts_a_revisiting_drive_in_the_map_frame(saved_map) -> None:
+    """Drive B (backward from 10 m, other noise) is fixed within its first two keyframes; poses.txt
+    is in A's frame (B's truth through the origins, within 0.15 m, frames before the fix too);
+    metrics.json says so."""
+    from caelo_graph.io.poses import read_poses
+
+    tmp = saved_map
+    r = _cli(tmp, "odom", *_drive("synthetic.frames=12", "synthetic.start_m=10", "synthetic.direction=backward",
+                                  "synthetic.drive_seed=3"), "--out", str(tmp / "b"), "--prior-map", str(tmp / "map"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    reloc = json.loads((tmp / "b" / "metrics.json").read_text())["relocalisation"]
+    keyframes = [int(k) for k in (tmp / "b" / "keyframes.txt").read_text().split()]
+    assert reloc["fixed"] and reloc["first_fix_frame"] in keyframes[:2] and reloc["inter_session_loops"] >= 1, reloc
+    assert reloc["loops_switched_off"] == 0 and reloc["ms_per_query"] > 0 and isinstance(reloc["rejected"], dict)
+    truth = _in_a(SyntheticSequence(frames=12, seed=0, route="reverse", start_m=10.0, direction="backward",
+                                    drive_seed=3))
+    gap = np.linalg.norm(np.asarray(read_poses(tmp / "b" / "poses.txt"))[:, :3, 3] - truth[:, :3, 3], axis=1)
+    assert gap.max() < 0.15, gap
+
+
+def _in_a(b: SyntheticSequence) -> np.ndarray:
+    """(N, 4, 4) drive b's true poses in drive A's frame (through the origins)."""
+    a = SyntheticSequence(frames=2, seed=0, route="reverse")
+    return se3.inverse(a.origin_pose) @ b.origin_pose @ b.gt_poses
+
+
+@pytest.mark.slow
+def test_merge_joins_two_sessions_into_one_that_loads(saved_map) -> None:
+    """Session C (forward from 6 m, its own frame) merged into A's: one session with both
+    databases, C's keyframes in A's frame within 0.15 m of the truth, loadable as --prior-map is."""
+    from caelo_graph.loops.session import load_session
+
+    tmp = saved_map
+    r = _cli(tmp, "odom", *_drive("synthetic.frames=12", "synthetic.start_m=6", "synthetic.drive_seed=4"),
+             "--out", str(tmp / "c"), "--loops", "--save-map", str(tmp / "map_c"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = _cli(tmp, "merge", str(tmp / "map"), str(tmp / "map_c"), "--out", str(tmp / "ac"), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout)["inter_session_loops"] >= 1
+    merged = load_session(tmp / "ac", _meta_of(tmp / "map"))
+    first, second = load_session(tmp / "map"), load_session(tmp / "map_c")
+    assert len(merged.entries) == len(first.entries) + len(second.entries)
+    truth = _in_a(SyntheticSequence(frames=12, seed=0, route="reverse", start_m=6.0, drive_seed=4))
+    top = max(x.index for x in first.entries)
+    for e, f in zip(merged.entries[len(first.entries):], second.entries):
+        assert e.index > top and np.linalg.norm(e.pose[:3, 3] - truth[f.index][:3, 3]) < 0.15
+
+
+def _meta_of(folder: Path) -> dict:
+    """The compatibility record a run with the saved config would have (what --prior-map checks)."""
+    from caelo_graph.loops.session import read_meta
+
+    m = read_meta(folder)
+    return {k: m[k] for k in ("weights_sha256", "geometry", "context")}
+
+
+@pytest.mark.slow
+def test_odom_prior_map_of_another_scene_keeps_the_own_frame(saved_map) -> None:
+    """A drive through another scene (seed 1): rc 0, a warning, fixed false, poses from identity."""
+    from caelo_graph.io.poses import read_poses
+
+    tmp = saved_map
+    r = _cli(tmp, "odom", *_drive("synthetic.frames=10", "synthetic.seed=1"), "--out", str(tmp / "o"),
+             "--prior-map", str(tmp / "map"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "no keyframe" in r.stderr and "fixed: false" in r.stderr
+    reloc = json.loads((tmp / "o" / "metrics.json").read_text())["relocalisation"]
+    assert not reloc["fixed"] and reloc["first_fix_frame"] is None and reloc["inter_session_loops"] == 0
+    assert reloc["queries"] >= 2 and sum(reloc["rejected"].values()) >= 1
+    np.testing.assert_allclose(np.asarray(read_poses(tmp / "o" / "poses.txt"))[0], np.eye(4), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_odom_prior_map_made_with_other_weights_is_refused_before_the_run(saved_map, tmp_path) -> None:
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(saved_map / "map", bad)
+    meta = json.loads((bad / "session.json").read_text())
+    meta["weights_sha256"]["cae2d"] = "0" * 64
+    (bad / "session.json").write_text(json.dumps(meta))
+    r = _cli(tmp_path, "odom", *_drive("synthetic.frames=4"), "--out", str(tmp_path / "o"), "--prior-map", str(bad))
+    assert r.returncode != 0 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert "other cae2d weights" in r.stderr and not (tmp_path / "o").exists()
+    r = _cli(tmp_path, "merge", str(saved_map / "map"), str(bad), "--out", str(tmp_path / "m"))
+    assert r.returncode != 0 and "merge" in r.stderr and "other cae2d weights" in r.stderr
+    assert not (tmp_path / "m").exists()

@@ -48,7 +48,8 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
         "  caelo-graph odom --kitti-root ~/kitti -s 00 05 07 --out runs/kitti   # one folder each\n"
         "  caelo-graph odom drive.bag --sensor VLP-16        # a ROS 1 bag (ROS 2: the bag folder, .db3, .mcap)\n"
         "  caelo-graph odom ~/scans/ --map-voxel 0.1         # a folder of .bin/.pcd/.ply/.npy scans\n"
-        "  caelo-graph odom --seq synthetic --loops --save-map session/   # loops, then the session kept",
+        "  caelo-graph odom --seq synthetic --loops --save-map session/   # loops, then the session kept\n"
+        "  caelo-graph odom --seq synthetic --set synthetic.start_m=40 --prior-map session/   # in its frame",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_data_args(p, many=True)
@@ -94,6 +95,11 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     p.add_argument("--save-map", type=Path, metavar="DIR",
                    help="also save the run as a session in DIR (the keyframe database at the final poses, "
                    "what made it, poses.txt, map.ply, graph.g2o); needs --loops")
+    p.add_argument("--prior-map", type=Path, metavar="DIR",
+                   help="relocalise the drive in a session saved with --save-map (or merge): its keyframes "
+                   "searched in the saved database, then one graph with the map held fixed; poses.txt in the "
+                   "map's frame (metrics.json -> relocalisation); refused when made with other weights or "
+                   "sensor geometry")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -178,6 +184,8 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     refuse_ambiguous_root(args, cfg)
     seq, cfg, info = open_input(args, cfg, seqs[0] if seqs else None)
     progress = _Progress(args, bar_cls, seq, cfg)
+    if getattr(args, "prior_map", None):
+        progress.after_run = prior_map_step(args.prior_map, seq, cfg)
     if getattr(args, "viz", None):  # checked now; the viewer starts once the results folder is open
         from caelo_graph.runs.outputs import sequence_inputs
         from caelo_graph.viz.live import check_viz_target
@@ -247,6 +255,7 @@ class _Progress:
         self.viewer: Any = None
         self.last_run: Any = None
         self.last_viewed: Any = None
+        self.after_run: Any = None
 
     def on_start(self, folder: Path) -> None:
         if getattr(self.args, "viz", None):
@@ -284,6 +293,7 @@ class _Progress:
                 self.seq, self.cfg, args.out, overwrite=args.overwrite, config_file=getattr(args, "config", None),
                 map_voxel=getattr(args, "map_voxel", 0.2), info=info, command=command_line(),
                 on_start=self.on_start, on_frame=self.on_frame, should_stop=lambda: stop.requested,
+                after_run=self.after_run,
             )
         finally:
             gc.enable()
@@ -291,6 +301,33 @@ class _Progress:
                 self.bar.close()
             if self.viewer is not None:
                 self.viewer.close(self.last_viewed)
+
+
+def prior_map_step(folder: Path, seq: Any, cfg: PipelineConfig) -> Any:
+    """``--prior-map``: the session in ``folder``, loaded now (refused in one line when made with
+    other weights, sensor geometry or place context), and the step that places the finished run
+    in its frame (:func:`caelo_graph.loops.prior_map.relocalise_run`): poses and poses_f2f moved."""
+    import dataclasses
+
+    import numpy as np
+
+    from caelo_graph.loops.prior_map import relocalise_run
+    from caelo_graph.loops.session import load_session, session_meta
+    from caelo_graph.runs.outputs import resolved_weights
+
+    _, weights = resolved_weights(cfg)
+    session = load_session(folder, session_meta(cfg, {n: r.get("sha256") for n, r in weights.items()}))
+
+    def after(odometry: Any, result: Any) -> tuple[Any, dict[str, Any]]:
+        placement = relocalise_run(session, odometry, seq, result, cfg)
+        block = {**placement.summary, "prior_map": str(Path(folder).expanduser().resolve())}
+        if placement.poses is None:
+            return result, {"relocalisation": block}
+        move = placement.poses[0] @ np.linalg.inv(result.poses[0])
+        return dataclasses.replace(result, poses=placement.poses, poses_f2f=move @ result.poses_f2f), \
+            {"relocalisation": block}
+
+    return after
 
 
 def report(seq: Any, run: Any, stop: StopSignals) -> int:
@@ -309,6 +346,11 @@ def report(seq: Any, run: Any, stop: StopSignals) -> int:
     print(keypoints_line(metrics.get("keypoints_per_frame")))
     if "ate_m" in metrics:
         print(format_metrics(metrics))
+    reloc = metrics.get("relocalisation")
+    if reloc is not None:
+        where = (f"fixed at frame {reloc['first_fix_frame']}, {reloc['inter_session_loops']} inter-session loops"
+                 if reloc["fixed"] else "not fixed: poses in the drive's own frame")
+        print(f"  prior map: {where} ({reloc['queries']} keyframes searched, {reloc['ms_per_query']:.0f} ms each)")
     if result.loop_stats is not None:
         ls = result.loop_stats
         print(f"  loops: {ls['accepted']} accepted, {ls['rejected']} rejected of {ls['candidates']} candidates "
@@ -340,6 +382,8 @@ def run_batch_command(args: argparse.Namespace, bar_cls: Any, seqs: list[str]) -
 
     if getattr(args, "path", None):
         raise ConfigError("several sequences come from --kitti-root/--seq, not PATH")
+    if getattr(args, "prior_map", None):
+        raise ConfigError("--prior-map places one drive: give one sequence")
     if not seqs:
         raise ConfigError("--ray / --resume need the sequences: --seq 00 01 ...")
     if len(set(seqs)) != len(seqs):

@@ -15,10 +15,8 @@ loop is (:class:`caelo_graph.loops.verification.Verifier`: RANSAC, EIP ICP, the 
 accepted pair is the fix; from then on each keyframe is searched near the pose the fix predicts.
 Every accepted pair is an inter-session loop ``T_m_k`` (map keyframe m, drive keyframe k).
 
-Map frame (:func:`poses_in_map`): the prior session's poses are held fixed; each inter-session
-loop becomes a prior on the drive keyframe's pose ``T_map_m @ T_m_k`` with the loop's
-information under DCS, the drive's own keyframe chain the between factors; the frames are carried
-from their keyframe, frames before the first fixed keyframe by the odometry back from it.
+In the map frame: :mod:`caelo_graph.loops.prior_map` (``odom --prior-map``, ``merge``), one
+joint graph with the map held fixed (:mod:`caelo_graph.backend.joint`).
 """
 
 from __future__ import annotations
@@ -39,7 +37,7 @@ from caelo_graph.errors import DatasetError
 from caelo_graph.loops.context import best_by_context, polar_context, ring_key
 from caelo_graph.loops.database import KeyframeEntry, voxelised
 from caelo_graph.loops.verification import LoopClosure, LoopStats, Verifier
-from caelo_graph.types import Descriptors, Edge, Keypoints, Scan
+from caelo_graph.types import Descriptors, Keypoints, Scan
 
 log = logging.getLogger(__name__)
 
@@ -166,19 +164,20 @@ def save_run_session(out: str | Path, odometry: Any, poses: np.ndarray, cfg: Any
     return save_session(out, entries, meta, [Path(run_folder) / n for n in SESSION_COPIES], overwrite, data)
 
 
-def read_meta(folder: str | Path) -> dict[str, Any]:
-    """``session.json`` of a session folder, checked for the format and version (one line else)."""
+def read_meta(folder: str | Path, flag: str = "--prior-map") -> dict[str, Any]:
+    """``session.json`` of a session folder, checked for the format and version (one line, that
+    starts with ``flag`` and the folder, else)."""
     f = Path(folder).expanduser() / META_FILE
     try:
         meta = json.loads(f.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise SessionError(f"--prior-map {folder}: no {META_FILE}; not a session saved with --save-map") from None
+        raise SessionError(f"{flag} {folder}: no {META_FILE}; not a session saved with --save-map") from None
     except (OSError, ValueError) as err:
-        raise SessionError(f"--prior-map {folder}: {META_FILE} cannot be read ({err})") from None
+        raise SessionError(f"{flag} {folder}: {META_FILE} cannot be read ({err})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise SessionError(f"--prior-map {folder}: {META_FILE} is not a caelo-graph session")
+        raise SessionError(f"{flag} {folder}: {META_FILE} is not a caelo-graph session")
     if meta.get("version") != VERSION:
-        raise SessionError(f"--prior-map {folder}: session format version {meta.get('version')!r}; "
+        raise SessionError(f"{flag} {folder}: session format version {meta.get('version')!r}; "
                            f"this caelo-graph reads version {VERSION}")
     return meta
 
@@ -189,13 +188,13 @@ def check_compatible(meta: dict[str, Any], now: dict[str, Any], where: str) -> N
     for name, sha in now["weights_sha256"].items():
         old = meta.get("weights_sha256", {}).get(name)
         if old != sha:
-            raise SessionError(f"--prior-map {where}: made with other {name} weights (SHA-256 "
+            raise SessionError(f"{where}: made with other {name} weights (SHA-256 "
                                f"{str(old)[:12]}..., this run {str(sha)[:12]}...); use the same weights")
     for part in ("geometry", "context"):
         old, new = meta.get(part, {}), now[part]
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         if diff:
-            raise SessionError(f"--prior-map {where}: made with another sensor {part} ({diff[0]}: "
+            raise SessionError(f"{where}: made with another sensor {part} ({diff[0]}: "
                                f"{_short(old, diff[0])} there, {_short(new, diff[0])} here)")
 
 
@@ -203,18 +202,18 @@ def _short(d: dict[str, Any], key: str) -> str:
     return json.dumps(d.get(key))[:60]
 
 
-def load_session(folder: str | Path, now: dict[str, Any] | None = None) -> Session:
+def load_session(folder: str | Path, now: dict[str, Any] | None = None, flag: str = "--prior-map") -> Session:
     """The session saved in ``folder``; with ``now`` (:func:`session_meta` of this run) a session
     made with other weights or geometry is refused in one line. Arrays are checked for shape."""
-    meta = read_meta(folder)
+    meta = read_meta(folder, flag)
     if now is not None:
-        check_compatible(meta, now, str(folder))
+        check_compatible(meta, now, f"{flag} {folder}")
     try:
         with np.load(Path(folder).expanduser() / ARRAYS_FILE, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
     except (OSError, ValueError) as err:
-        raise SessionError(f"--prior-map {folder}: {ARRAYS_FILE} cannot be read ({err})") from None
-    return Session(_entries(a, str(folder)), meta)
+        raise SessionError(f"{flag} {folder}: {ARRAYS_FILE} cannot be read ({err})") from None
+    return Session(_entries(a, f"{flag} {folder}"), meta)
 
 
 def _entries(a: dict[str, np.ndarray], where: str) -> list[KeyframeEntry]:
@@ -225,7 +224,7 @@ def _entries(a: dict[str, np.ndarray], where: str) -> list[KeyframeEntry]:
     if missing or any(len(a[k]) != n for k in need[:8]) or a["pose"].shape[1:] != (4, 4) \
             or int(a["n_keypoints"].sum()) != len(a["keypoints"]) or int(a["n_eips"].sum()) != len(a["eips"]) \
             or len(a["descriptors"]) != len(a["keypoints"]):
-        raise SessionError(f"--prior-map {where}: {ARRAYS_FILE} is damaged (missing or mismatched arrays)")
+        raise SessionError(f"{where}: {ARRAYS_FILE} is damaged (missing or mismatched arrays)")
     kp_at = np.concatenate([[0], np.cumsum(a["n_keypoints"])])
     eip_at = np.concatenate([[0], np.cumsum(a["n_eips"])])
     out = []
@@ -278,8 +277,24 @@ class Relocaliser:
         c = self.cfg
         source = eips if c.context_source == "eips" else scan.points
         ctx = polar_context(source, c.rings, c.sectors, c.max_range_m, self.sensor_height_m)
+        return self._verify(index, scan, keypoints, descriptors, voxelised(eips, c.database_voxel_m), ctx,
+                            T_o_k, t0)
+
+    def query_entry(self, entry: KeyframeEntry, T_o_k: np.ndarray, index: int | None = None) -> list[LoopClosure]:
+        """:meth:`query` with another session's database entry (its stored keypoints, descriptors,
+        voxelised EIPs and context; no scan, so a yaw beyond ``redescribe_above_deg`` cannot be
+        described again unless the relocaliser has no describer: then it is refused)."""
+        t0 = time.perf_counter()
+        n = len(entry.keypoints)
+        kp = Keypoints(entry.keypoint_xyz(), np.zeros((n, 2), np.int64), np.zeros(n, np.float32))
+        scan = Scan(entry.index if index is None else index, entry.stamp, entry.eip_xyz(),
+                    np.zeros(len(entry.eips), np.float32))
+        return self._verify(scan.index, scan, kp, Descriptors(entry.descriptors.astype(np.float32)),
+                            entry.eip_xyz(), entry.context, T_o_k, t0)
+
+    def _verify(self, index: int, scan: Scan, keypoints: Keypoints, descriptors: Descriptors, vox: np.ndarray,
+                ctx: np.ndarray, T_o_k: np.ndarray, t0: float) -> list[LoopClosure]:
         cands = self._candidates(ctx, ring_key(ctx), T_o_k)
-        vox = voxelised(eips, c.database_voxel_m)
         found = []
         for entry, dist, shift in cands:
             closure, _ = self.verifier.verify(index, scan, keypoints, descriptors, vox, ctx, entry, dist, shift)
@@ -321,43 +336,7 @@ class Relocaliser:
         ms = np.array(self.query_ms) if self.query_ms else np.zeros(1)
         return {
             "fixed": self.first_fix is not None, "first_fix_frame": self.first_fix,
-            "inter_session_loops": len(self.loops), "rejected_by": dict(self.rejected),
+            "inter_session_loops": len(self.loops), "rejected": dict(self.rejected),
             "queries": len(self.query_ms), "ms_per_query": float(ms.mean()),
             "ms_per_query_max": float(ms.max()), "map_keyframes": len(self.session.entries),
         }
-
-
-def poses_in_map(session: Session, poses: np.ndarray, keyframes: list[int], loops: list[LoopClosure],
-                 kernel_k: float = 30.0) -> np.ndarray | None:
-    """(N, 4, 4) the drive's poses (``poses``, its own frame) in the session's map frame, or None
-    without an inter-session loop. The map's poses are held fixed: each loop is a DCS-robust prior
-    ``T_map_m @ T_m_k`` on the drive keyframe k (the loop's information); the drive's keyframe chain
-    (``poses`` between consecutive ``keyframes``) gives tight between factors; a frame is carried
-    from the keyframe at or before it (the first keyframe for those before it)."""
-    import gtsam
-
-    by_index = {e.index: e for e in session.entries}
-    loops = [c for c in loops if c.accepted and c.edge is not None and c.match in by_index]
-    if not loops:
-        return None
-    kfs = sorted(set(keyframes) | {c.query for c in loops})
-    first = loops[0]
-    T_map_o = by_index[first.match].pose @ first.edge.T_i_j @ se3.inverse(poses[first.query])
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    chain = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3] * 3 + [1e-2] * 3))
-    for a, b in zip(kfs, kfs[1:]):
-        graph.add(gtsam.BetweenFactorPose3(a, b, gtsam.Pose3(se3.relative(poses[a], poses[b])), chain))
-    dcs = gtsam.noiseModel.mEstimator.DCS.Create(kernel_k * kernel_k)
-    for c in loops:
-        e: Edge = c.edge
-        noise = gtsam.noiseModel.Robust.Create(dcs, gtsam.noiseModel.Gaussian.Information(e.information))
-        graph.add(gtsam.PriorFactorPose3(c.query, gtsam.Pose3(by_index[c.match].pose @ e.T_i_j), noise))
-    for k in kfs:
-        values.insert(k, gtsam.Pose3(T_map_o @ poses[k]))
-    est = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-    out = np.empty_like(poses)
-    at = np.searchsorted(kfs, np.arange(len(poses)), side="right") - 1
-    for f in range(len(poses)):
-        k = kfs[max(at[f], 0)]
-        out[f] = est.atPose3(k).matrix() @ se3.relative(poses[k], poses[f])
-    return out

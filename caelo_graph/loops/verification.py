@@ -119,6 +119,10 @@ class Verifier:
         self.describer = describer
         self.stats = stats
         self.rng = np.random.default_rng([matching.seed, 0x100F])
+        # The query's second descriptions by yaw, for the query being verified (candidates that
+        # share a yaw hypothesis share it: the description is the cost of a verification).
+        self._described: dict[bytes, tuple[Keypoints, Descriptors]] = {}
+        self._described_for: int | None = None
 
     def verify(
         self, index: int, scan: Scan, keypoints: Keypoints, descriptors: Descriptors, voxel_eips: np.ndarray,
@@ -182,13 +186,18 @@ class Verifier:
         times = self.stats.times_ms
         kp_q, desc_q = keypoints, descriptors
         if R is not None:
-            t = time.perf_counter()
-            rot = R[:3, :3]
-            rotated = dataclasses.replace(scan, points=scan.points @ rot.T)
-            kp_q = Keypoints(keypoints.xyz @ rot.T, keypoints.pixel, keypoints.score)
-            desc_q = self.describer.describe(rotated, kp_q)  # type: ignore[attr-defined]
-            self.stats.redescribed += 1
-            times["describe"] += (time.perf_counter() - t) * 1e3
+            if self._described_for != index:
+                self._described, self._described_for = {}, index
+            key = R.tobytes()
+            if key not in self._described:
+                t = time.perf_counter()
+                rot = R[:3, :3]
+                rotated = dataclasses.replace(scan, points=scan.points @ rot.T)
+                kp_r = Keypoints(keypoints.xyz @ rot.T, keypoints.pixel, keypoints.score)
+                self._described[key] = (kp_r, self.describer.describe(rotated, kp_r))  # type: ignore[attr-defined]
+                self.stats.redescribed += 1
+                times["describe"] += (time.perf_counter() - t) * 1e3
+            kp_q, desc_q = self._described[key]
         t = time.perf_counter()
         kp_db = Keypoints(entry.keypoint_xyz(), np.zeros((len(entry.keypoints), 2), np.int64),
                           np.zeros(len(entry.keypoints), np.float32))

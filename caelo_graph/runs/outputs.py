@@ -386,6 +386,7 @@ def run_to_folder(
     on_start: Callable[[Path], None] | None = None,
     on_frame: Callable[[int, dict[str, Any]], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
+    after_run: Callable[[Any, Any], tuple[Any, dict[str, Any]]] | None = None,
 ) -> FolderRun:
     """Check and reserve the results folder (before the first frame), run the odometry over
     ``seq``, write every output into the folder and mark it complete (or interrupted).
@@ -394,6 +395,9 @@ def run_to_folder(
     every frame: when true the run stops and the frames done so far are written. A signal arriving
     while the outputs are written does not cut them short (the caller's handler only notes it).
     Raises :class:`CaeloError` (one line) for a bad folder; the folder is then left as it was.
+    ``after_run(odometry, result)``: called on a run that was not interrupted, before the map and
+    the outputs; returns the result to write (``odom --prior-map``: its poses in the map frame)
+    and what metrics.json records of it.
     """
     from caelo_graph.pipeline import Odometry
     from caelo_graph.pipeline import run as run_odometry
@@ -424,6 +428,9 @@ def run_to_folder(
         interrupted = result.interrupted or should_stop()
         if interrupted and not result.interrupted:
             result = dataclasses.replace(result, interrupted=True)
+        if after_run is not None and len(result.poses) and not interrupted:
+            result, extra = after_run(odo, result)
+            info.update(extra)
         vmap = None
         if map_voxel and len(result.poses):
             asked = should_stop()
