@@ -13,7 +13,7 @@ steadier one with 1 thread, the wall column tells what 2 threads buy) for
 - building the voxel patches at each scale,
 - the dense torch reference ``encoder(dense 16^3 patches)`` (fp32, and bf16 autocast), once,
 - the fast path ``encode_patches`` (sparse layers 1-2, dedup, pool-before-activation tail), by
-  torch and with the numba kernels (``use_numba``: layers 1-2 and the bf16 pooling compiled), fp32
+  torch and with the numba kernels (``kernels``: layers 1-2 and the bf16 pooling compiled), fp32
   and bf16, and the whole ``Describer.describe`` call,
 
 with the max abs difference of every path's codes to the fp32 dense reference.
@@ -39,6 +39,7 @@ from caelo_graph.frontend.description import (
     encode_patches,
     voxel_patches,
 )
+from caelo_graph.frontend.compiled import select
 from caelo_graph.frontend.detection import Detector
 from caelo_graph.models.cae3d import Encoder3D
 from caelo_graph.models.loading import load_cae2d, load_cae3d
@@ -108,7 +109,7 @@ def main() -> None:
             total_cpu = total_wall = 0.0
             for s in (0.02, 0.16, 0.64):
                 c, w, p = _best(
-                    lambda s=s, u=use: voxel_patches(pts, centers, s, layout=a.layout, use_numba=u), a.repeats
+                    lambda s=s, u=use: voxel_patches(pts, centers, s, layout=a.layout, kernels=select(u).kernels()), a.repeats
                 )
                 total_cpu, total_wall = total_cpu + c, total_wall + w
                 rows.append((f"patches {s:.2f} m, {tag}", c, w, f"mean {p.occupancy().mean():.1f} voxels/patch"))
@@ -123,7 +124,7 @@ def main() -> None:
         for dtype in ("float32", "bfloat16"):
             for use, tag in ((False, "torch"), (True, "kernels")):
                 c, w, out = _best(
-                    lambda d=dtype, u=use: encode_patches(enc, patches, dtype=d, use_numba=u), a.repeats
+                    lambda d=dtype, u=use: encode_patches(enc, patches, dtype=d, kernels=select(u).kernels()), a.repeats
                 )
                 rows.append((f"encode fast {dtype}, {tag}", c, w, diff(out, ref)))
         for dtype in ("float32", "bfloat16"):

@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Benchmark the keyframe ICP (``registration.icp_decaying``, eq. 7): the compiled path (default)
-against the numpy / Open3D path it replaces (``use_numba=False``), on real keyframe pairs.
+against the numpy / Open3D path it replaces (``kernels=None``), on real keyframe pairs.
 
 The pairs are the ``icp_decaying`` calls of odometry runs (:class:`caelo_graph.pipeline.Odometry`,
 captured with their arguments) on ``--frames`` frames of each ``--seq`` of a KITTI tree
@@ -25,6 +25,7 @@ import numpy as np
 
 from caelo_graph.frontend import icp as registration
 from caelo_graph.config import load_config
+from caelo_graph.frontend.compiled import select
 from caelo_graph.io.kitti import SAMPLE_ROOT, KittiSequence
 from caelo_graph.pipeline import Odometry
 
@@ -57,7 +58,7 @@ def best_ms(case: Case, use_numba: bool, repeats: int) -> tuple[float, registrat
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        res = registration.icp_decaying(*args, **kwargs, use_numba=use_numba)
+        res = registration.icp_decaying(*args, **{**kwargs, "kernels": select(use_numba).kernels()})
         times.append(time.perf_counter() - t)
     return 1e3 * min(times), res
 

@@ -16,6 +16,7 @@ from caelo_graph.frontend.patches import SparsePatches, unique_patches, voxel_pa
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
 from caelo_graph.types import Keypoints, Scan
+from oracles.description import brute_patch
 
 
 def _keypoints(xyz: np.ndarray) -> Keypoints:
@@ -32,15 +33,6 @@ def _far_keypoints(scan: Scan, k: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     far = np.flatnonzero(np.linalg.norm(scan.points, axis=1) >= 10.0)
     return scan.points[rng.choice(far, size=k, replace=False)]
-
-
-def _brute_patch(points: np.ndarray, center: np.ndarray, s: float, layout: str) -> np.ndarray:
-    off = np.floor(points / s).astype(np.int64) - np.floor(center / s).astype(np.int64)
-    off = off[((off >= -8) & (off <= 7)).all(axis=1)]
-    slot = off + 8 if layout == "centred" else np.mod(off, 16)
-    dense = np.zeros((16, 16, 16), bool)
-    dense[slot[:, 0], slot[:, 1], slot[:, 2]] = True
-    return dense
 
 
 # ----------------------------------------------------------------------------------------- patches
@@ -94,7 +86,7 @@ def test_patches_match_brute_force(layout: str) -> None:
         patches = voxel_patches(pts, centers, s, layout=layout)
         dense = patches.to_dense()
         for k in range(len(centers)):
-            np.testing.assert_array_equal(dense[k], _brute_patch(pts, centers[k], s, layout))
+            np.testing.assert_array_equal(dense[k], brute_patch(pts, centers[k], s, layout))
         flat = patches.patch * 4096 + patches.flat
         assert np.all(np.diff(flat) > 0)  # ascending, unique
 

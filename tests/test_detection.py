@@ -27,6 +27,7 @@ from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.models.loading import load_cae2d, save_weights
 from caelo_graph.frontend.projection import cae_inputs, pixel_of, project_scan
 from caelo_graph.types import Keypoints, Scan, SphericalRing
+from oracles.detection import score_loop
 
 CFG = DetectionConfig()
 PCFG = ProjectionConfig()
@@ -62,26 +63,6 @@ def _one_thread():
 # --------------------------------------------------------------------------------------------------
 # score map (eq. 4)
 # --------------------------------------------------------------------------------------------------
-def score_loop(resp: np.ndarray, mask: np.ndarray, cfg: DetectionConfig) -> np.ndarray:
-    """Reference: eq. 4 pixel by pixel."""
-    H, W, _ = resp.shape
-    h, bd = cfg.window_half, cfg.border
-    out = np.full((H, W), -np.inf, dtype=np.float32)
-    for y in range(bd, H - bd):
-        for x in range(bd, W - bd):
-            if not mask[y, x]:
-                continue
-            d = [
-                np.linalg.norm(resp[y, x] - resp[y + dy, x + dx])
-                for dy in range(-h, h + 1)
-                for dx in range(-h, h + 1)
-                if (dy or dx) and 0 <= y + dy < H and 0 <= x + dx < W and mask[y + dy, x + dx]
-            ]
-            if len(d) >= cfg.min_valid_neighbours:
-                out[y, x] = min(d)
-    return out
-
-
 @pytest.mark.parametrize("h, border", [(1, 8), (1, 0), (2, 3)])
 def test_score_map_matches_a_pixel_loop(h: int, border: int):
     rng = np.random.default_rng(h * 10 + border)

@@ -63,9 +63,9 @@ def detected(sample_scans: list) -> list:
     model = default_model()
     out = []
     for scan in sample_scans[:3]:
-        ring = project_scan(scan.points, use_numba=False)
+        ring = project_scan(scan.points, kernels=None)
         resp = compute_response(model, cae_inputs([ring]))[0]
-        score = score_map(resp, ring.mask[:64, :1792], use_numba=False)
+        score = score_map(resp, ring.mask[:64, :1792], kernels=None)
         out.append((scan, ring, resp, select_keypoints(score, ring, DetectionConfig(), scan.points)))
     return out
 
@@ -91,22 +91,44 @@ def test_load_switches(monkeypatch: pytest.MonkeyPatch) -> None:
         kernels.load(True)
 
 
+def test_the_compute_path_is_chosen_once_by_select(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``select``: False numpy, True the kernels from the first scan, None the kernels from a
+    stage's second scan; ``CAELO_GRAPH_NUMBA=0`` and a missing numba give numpy (True: an error)."""
+    import importlib.util
+
+    from caelo_graph.errors import ConfigError
+    from caelo_graph.frontend import compiled
+
+    assert compiled.select(False) == compiled.NUMPY and compiled.NUMPY.kernels() is None
+    assert compiled.select(True).kernels(first_scan=True) is kernels
+    auto = compiled.select()
+    assert auto.compiled and auto.kernels(first_scan=True) is None and auto.kernels() is kernels
+    monkeypatch.setenv(compiled.ENV_SWITCH, "off")
+    assert compiled.select() == compiled.ComputePath(False, first_scan_numpy=True)
+    assert compiled.select(True).kernels() is kernels  # explicit beats the environment
+    monkeypatch.delenv(compiled.ENV_SWITCH)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None)
+    assert not compiled.select().compiled
+    with pytest.raises(ConfigError, match="numba"):
+        compiled.select(True)
+
+
 # -- projection ------------------------------------------------------------------------------------
 def test_ring_index_matches_numpy(sample_scans: list) -> None:
     for scan in sample_scans[:4]:
         for above in ("drop", "clamp"):
-            a = project_scan(scan.points, above_fov=above, use_numba=False)
-            b = project_scan(scan.points, above_fov=above, use_numba=True)
+            a = project_scan(scan.points, above_fov=above, kernels=None)
+            b = project_scan(scan.points, above_fov=above, kernels=kernels)
             assert _rings_equal(a, b)
     pts = _absurd(sample_scans[0])
     for max_range in (1000.0, 30.0):
-        a = project_scan(pts, max_range_m=max_range, use_numba=False)
-        b = project_scan(pts, max_range_m=max_range, use_numba=True)
+        a = project_scan(pts, max_range_m=max_range, kernels=None)
+        b = project_scan(pts, max_range_m=max_range, kernels=kernels)
         assert _rings_equal(a, b)
     small = ProjectionConfig(rows=40, beams=32, cols=900, crop_rows=32, crop_cols=896)
-    a = project_scan(sample_scans[1].points, small, use_numba=False)
-    assert _rings_equal(a, project_scan(sample_scans[1].points, small, use_numba=True))
-    empty = project_scan(np.zeros((0, 3)), use_numba=True)
+    a = project_scan(sample_scans[1].points, small, kernels=None)
+    assert _rings_equal(a, project_scan(sample_scans[1].points, small, kernels=kernels))
+    empty = project_scan(np.zeros((0, 3)), kernels=kernels)
     assert not empty.mask.any() and (empty.point_index == -1).all()
 
 
@@ -121,8 +143,8 @@ def test_score_map_matches_numpy(detected: list) -> None:
         mask = ring.mask[:64, :1792]
         for cfg in cfgs:
             for beams in (64, 16, 128):  # the window and border rows scale with the beams
-                a = score_map(resp, mask, cfg, beams=beams, use_numba=False)
-                b = score_map(resp, mask, cfg, beams=beams, use_numba=True)
+                a = score_map(resp, mask, cfg, beams=beams, kernels=None)
+                b = score_map(resp, mask, cfg, beams=beams, kernels=kernels)
                 assert a.dtype == b.dtype == np.float32
                 np.testing.assert_array_equal(a, b)
     rng = np.random.default_rng(0)
@@ -130,7 +152,7 @@ def test_score_map_matches_numpy(detected: list) -> None:
     m = rng.random((20, 30)) < 0.6
     for cfg in cfgs[:2] + [DetectionConfig(border=15)]:  # border 15: no interior at all
         np.testing.assert_array_equal(
-            score_map(r, m, cfg, use_numba=False), score_map(r, m, cfg, use_numba=True)
+            score_map(r, m, cfg, kernels=None), score_map(r, m, cfg, kernels=kernels)
         )
 
 
@@ -139,20 +161,20 @@ def test_eips_match_numpy(detected: list) -> None:
         for he, beams in ((0, 64), (3, 64), (7, 64), (7, 16), (7, 32), (3, 128)):
             cfg = DetectionConfig(eip_half=he)
             for pts in (None, scan.points):
-                a = extended_interest_points(kps, ring, cfg, pts, beams=beams, use_numba=False)
-                b = extended_interest_points(kps, ring, cfg, pts, beams=beams, use_numba=True)
+                a = extended_interest_points(kps, ring, cfg, pts, beams=beams, kernels=None)
+                b = extended_interest_points(kps, ring, cfg, pts, beams=beams, kernels=kernels)
                 np.testing.assert_array_equal(a.keypoint, b.keypoint)
                 np.testing.assert_array_equal(a.xyz, b.xyz)
 
 
 def test_detector_first_scan_numpy_then_kernels(sample_scans: list, monkeypatch) -> None:  # noqa: ANN001
-    """use_numba=None: the first scan runs the numpy paths (no numba start-up for one scan), the
-    next ones the kernels; the keypoints and EIPs are the same either way."""
-    calls: list[bool | None] = []
+    """use_numba=None: the path chosen at construction runs the numpy paths on the first scan (no
+    numba start-up for one scan), the kernels on the next; the same keypoints and EIPs either way."""
+    calls: list[object] = []
     import caelo_graph.frontend.detection as det
 
     real = det.score_map
-    monkeypatch.setattr(det, "score_map", lambda *a, **k: (calls.append(k["use_numba"]), real(*a, **k))[1])
+    monkeypatch.setattr(det, "score_map", lambda *a, **k: (calls.append(k["kernels"]), real(*a, **k))[1])
     d_auto = Detector(default_model())
     d_numpy = Detector(default_model(), use_numba=False)
     for scan in sample_scans[:3]:
@@ -162,7 +184,7 @@ def test_detector_first_scan_numpy_then_kernels(sample_scans: list, monkeypatch)
             np.testing.assert_array_equal(getattr(ka, f), getattr(kb, f))
         np.testing.assert_array_equal(ea.xyz, eb.xyz)
         np.testing.assert_array_equal(ea.keypoint, eb.keypoint)
-    assert calls == [False, False, None, False, None, False]
+    assert calls == [None, None, kernels, None, kernels, None]
 
 
 # -- voxel patches ---------------------------------------------------------------------------------
@@ -176,20 +198,20 @@ def _same_patches(a: SparsePatches, b: SparsePatches) -> None:
 def test_voxel_patches_match_numpy(detected: list) -> None:
     for scan, _, _, kps in detected:
         for s in (0.02, 0.16, 0.64, 2.0):
-            a = voxel_patches(scan.points, kps.xyz, s, use_numba=False)
-            _same_patches(a, voxel_patches(scan.points, kps.xyz, s, use_numba=True))
+            a = voxel_patches(scan.points, kps.xyz, s, kernels=None)
+            _same_patches(a, voxel_patches(scan.points, kps.xyz, s, kernels=kernels))
     scan, _, _, kps = detected[0]
     pts = _absurd(scan)  # non-finite and far points are dropped the same way
     _same_patches(
-        voxel_patches(pts, kps.xyz[:50], 0.16, use_numba=False),
-        voxel_patches(pts, kps.xyz[:50], 0.16, use_numba=True),
+        voxel_patches(pts, kps.xyz[:50], 0.16, kernels=None),
+        voxel_patches(pts, kps.xyz[:50], 0.16, kernels=kernels),
     )
     far = np.array([[1e6, 0.0, 0.0]])  # a keypoint far from every point: an empty patch
     _same_patches(
-        voxel_patches(scan.points, np.concatenate([kps.xyz[:3], far]), 0.16, use_numba=False),
-        voxel_patches(scan.points, np.concatenate([kps.xyz[:3], far]), 0.16, use_numba=True),
+        voxel_patches(scan.points, np.concatenate([kps.xyz[:3], far]), 0.16, kernels=None),
+        voxel_patches(scan.points, np.concatenate([kps.xyz[:3], far]), 0.16, kernels=kernels),
     )
-    assert voxel_patches(np.zeros((0, 3)), kps.xyz[:4], 0.16, use_numba=True).count == 4
+    assert voxel_patches(np.zeros((0, 3)), kps.xyz[:4], 0.16, kernels=kernels).count == 4
 
 
 def test_unique_bitmaps_match_numpy(detected: list) -> None:
@@ -270,15 +292,15 @@ def test_encode_patches_compiled_matches_torch_and_dense(patches: SparsePatches,
     enc = _encoder(activation, seed=5)
     dense = encode_dense(enc, patches)
     for dtype in ("float32", "bfloat16"):
-        a = encode_patches(enc, patches, 256, dtype, use_numba=False)
-        b = encode_patches(enc, patches, 256, dtype, use_numba=True)
+        a = encode_patches(enc, patches, 256, dtype, kernels=None)
+        b = encode_patches(enc, patches, 256, dtype, kernels=kernels)
         if activation == "relu":
             np.testing.assert_array_equal(a, b)
         else:
             np.testing.assert_allclose(a, b, rtol=0, atol=2e-5 if dtype == "float32" else 2e-2)
         if dtype == "float32":  # the exact path stays exact against the dense encoder
             np.testing.assert_allclose(b, dense, rtol=0, atol=1e-5)
-    b = encode_patches(enc, patches, 256, "float32", deduplicate=False, use_numba=True)
+    b = encode_patches(enc, patches, 256, "float32", deduplicate=False, kernels=kernels)
     np.testing.assert_allclose(b, dense, rtol=0, atol=1e-5)
 
 
@@ -290,13 +312,13 @@ def test_shipped_encoder_compiled_exact(patches: SparsePatches) -> None:
 
     enc = load_cae3d().encoder
     np.testing.assert_allclose(
-        encode_patches(enc, patches, dtype="float32", use_numba=True), encode_dense(enc, patches),
+        encode_patches(enc, patches, dtype="float32", kernels=kernels), encode_dense(enc, patches),
         rtol=0, atol=1e-5,
     )
     for dtype in ("float32", "bfloat16"):
         np.testing.assert_array_equal(
-            encode_patches(enc, patches, dtype=dtype, use_numba=True),
-            encode_patches(enc, patches, dtype=dtype, use_numba=False),
+            encode_patches(enc, patches, dtype=dtype, kernels=kernels),
+            encode_patches(enc, patches, dtype=dtype, kernels=None),
         )
 
 
@@ -359,11 +381,11 @@ def test_ground_extraction_compiled_matches_numpy(sample_scans: list) -> None:
     clouds.append(sample_scans[0].points[sample_scans[0].points[:, 2] > 0])  # no ground at all
     for pts in clouds:
         for voxel in (0.5, 0.2):
-            want = extract_ground(pts, voxel, -1.2, use_numba=False)
-            got = extract_ground(pts, voxel, -1.2, use_numba=True)
+            want = extract_ground(pts, voxel, -1.2, kernels=None)
+            got = extract_ground(pts, voxel, -1.2, kernels=kernels)
             assert got.dtype == want.dtype and got.shape == want.shape
             np.testing.assert_array_equal(got, want)
-    assert len(extract_ground(clouds[-1], 0.5, -1.2, use_numba=True)) == 0
+    assert len(extract_ground(clouds[-1], 0.5, -1.2, kernels=kernels)) == 0
     keys, ok = kernels.voxel_grid_keys(np.array([[0.0, 0.0, 0.0], [9e8, 9e8, 9e8]]), np.zeros(3), 1e-3)
     assert not ok
 
@@ -473,16 +495,16 @@ def test_vertical_correction_is_the_numpy_path_bit_for_bit(sample_scans: list) -
                      [-4.0, -0.0, 0.0], [1e-13, 0.0, 2.0], [1e-11, -1e-11, 7.0]])
     for pts in [s.points for s in sample_scans[::4]] + [edge]:
         for angle in (0.22, -1.5):
-            ref = correct_vertical_angle(pts, angle, use_numba=False)
-            got = correct_vertical_angle(pts, angle, use_numba=True)
+            ref = correct_vertical_angle(pts, angle, kernels=None)
+            got = correct_vertical_angle(pts, angle, kernels=kernels)
             assert got.dtype == np.float64 and got.shape == pts.shape and got is not pts
             np.testing.assert_array_equal(got, ref)
             np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))
-    np.testing.assert_array_equal(correct_vertical_angle(edge, 0.22, use_numba=True)[:3], edge[:3])
+    np.testing.assert_array_equal(correct_vertical_angle(edge, 0.22, kernels=kernels)[:3], edge[:3])
 
 
 def test_reading_uses_the_vertical_kernel_only_once_the_kernels_are_loaded() -> None:
-    """``correct_vertical_angle(use_numba=None)`` never imports numba itself: in a fresh process
+    """``correct_vertical_angle`` (default ``kernels="loaded"``) never imports numba itself: in a fresh process
     reading a KITTI scan leaves ``caelo_graph.kernels`` unimported."""
     code = ("import sys\nfrom caelo_graph.io.kitti import KittiSequence, SAMPLE_ROOT\n"
             "s = KittiSequence(SAMPLE_ROOT, '00')[0]\n"

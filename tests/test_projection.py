@@ -7,6 +7,7 @@ import pytest
 
 from caelo_graph.config import ProjectionConfig
 from caelo_graph.errors import ConfigError, GeometryError
+from caelo_graph.frontend.compiled import select
 from caelo_graph.frontend.projection import (
     cae_input,
     cae_inputs,
@@ -201,12 +202,12 @@ def test_ring_that_agrees_with_elevation_gives_the_same_ring(sample_scan, use_nu
     inside = keep & (row < 64)  # points with a beam row (no safety rows, none above the top)
     pts, row = pts[inside], row[inside]
     ids = np.random.default_rng(3).permutation(64)[row].astype(np.int32)
-    plain = project_scan(pts, use_numba=use_numba)
-    assert _rings_equal(project_scan(pts, use_numba=use_numba, ring=ids), plain)
+    plain = project_scan(pts, kernels=select(use_numba).kernels())
+    assert _rings_equal(project_scan(pts, kernels=select(use_numba).kernels(), ring=ids), plain)
     # without a few beams (no returns: open sky), the others keep their rows
     some = ~np.isin(row, [0, 1, 2, 40])
-    assert _rings_equal(project_scan(pts[some], use_numba=use_numba, ring=ids[some]),
-                        project_scan(pts[some], use_numba=use_numba))
+    assert _rings_equal(project_scan(pts[some], kernels=select(use_numba).kernels(), ring=ids[some]),
+                        project_scan(pts[some], kernels=select(use_numba).kernels()))
 
 
 @pytest.mark.parametrize("use_numba", [False, True])
@@ -217,10 +218,10 @@ def test_ring_gives_each_beam_its_row_where_elevation_is_ambiguous(use_numba: bo
     dv = vertical_step_deg(CFG)
     pts, beam = _beams(CFG.fov_up_deg - np.arange(64) * dv, noise_deg=0.7 * dv)
     ids = (63 - beam).astype(np.uint16)
-    plain = project_scan(pts, use_numba=use_numba)
+    plain = project_scan(pts, kernels=select(use_numba).kernels())
     mixed = plain.mask & (beam[plain.point_index] != np.arange(69)[:, None])
     assert mixed.sum() > 10_000  # eq. 1 alone mixes the beams
-    ring = project_scan(pts, use_numba=use_numba, ring=ids)
+    ring = project_scan(pts, kernels=select(use_numba).kernels(), ring=ids)
     assert ring.mask[:64].all() and not ring.mask[64:].any()
     np.testing.assert_array_equal(beam[ring.point_index[:64]], np.repeat(np.arange(64)[:, None], 1800, axis=1))
     np.testing.assert_array_equal(ring.xyz[:64], pts[ring.point_index[:64]].astype(np.float32))
@@ -245,10 +246,10 @@ def test_ring_rows_follow_elevation_on_uneven_beams() -> None:
 def test_ring_ids_that_do_not_fit_fall_back_to_elevation(fresh_ring_warnings, caplog) -> None:
     dv = vertical_step_deg(CFG)
     pts, beam = _beams(CFG.fov_up_deg - np.arange(64) * dv, cols=90)
-    plain = project_scan(pts, use_numba=False)
+    plain = project_scan(pts)
     with caplog.at_level("WARNING", logger="caelo_graph.frontend.projection"):
         for use in (False, True):  # ids of a 128-beam sensor in a 64-beam ring
-            assert _rings_equal(project_scan(pts, use_numba=use, ring=beam * 2), plain)
+            assert _rings_equal(project_scan(pts, kernels=select(use).kernels(), ring=beam * 2), plain)
         assert _rings_equal(project_scan(pts, ring=beam[:10]), plain)  # wrong length
     warned = [r.getMessage() for r in caplog.records]
     assert len(warned) == 2  # once per kind

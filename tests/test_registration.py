@@ -13,6 +13,7 @@ from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
 from caelo_graph.frontend.icp import icp_decaying, refine_keyframe_edge, threshold_schedule
 from caelo_graph.frontend.voxels import extract_ground, voxel_centroids, voxel_downsample
+from oracles.neighbours import nearest_brute
 
 
 def _pose_error(A, B):
@@ -223,14 +224,11 @@ def test_extract_ground_is_open3d_ground_on_a_kitti_scan(sample_scan):
 # ------------------------------------------------------------------------------------------
 
 
-def _nearest_brute(tree_pts, query, d):
-    """Index of each query's nearest tree point with squared distance < d * d (Open3D's sum
-    ``(dx*dx + dy*dy) + dz*dz``), -1 where none, and that squared distance."""
-    diff = query[:, None, :] - tree_pts[None, :, :]
-    d2 = (diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]) + diff[..., 2] * diff[..., 2]
-    j = np.argmin(d2, axis=1)
-    best = d2[np.arange(len(query)), j]
-    return np.where(best < d * d, j, -1), best
+def kernels_package():
+    """The compiled path (:mod:`caelo_graph.kernels`), imported only by the tests that skip without numba."""
+    from caelo_graph import kernels
+
+    return kernels
 
 
 def test_kd_tracker_is_the_bounded_nearest_neighbour():
@@ -253,7 +251,7 @@ def test_kd_tracker_is_the_bounded_nearest_neighbour():
     for d, s in steps:
         moved = se3.transform_points(se3.exp(s * u), query)
         keep, idx = tracker.within(moved, d)
-        ref, _ = _nearest_brute(tree_pts, moved, d)
+        ref, _ = nearest_brute(tree_pts, moved, d)
         assert np.any(ref >= 0), d
         unkept += int(np.count_nonzero(ref < 0))
         np.testing.assert_array_equal(keep, ref >= 0)
@@ -267,7 +265,7 @@ def test_kd_tracker_is_the_bounded_nearest_neighbour():
 @pytest.mark.parametrize("metric", ["plane", "point"])
 def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, metric):
     """icp_decaying's compiled path (default) against the numpy / Open3D path it replaces
-    (``use_numba=False``: Open3D's kNN and _gn_step) on KITTI 00 frames 20 -> 21 with ground
+    (``kernels=None``: Open3D's kNN and _gn_step) on KITTI 00 frames 20 -> 21 with ground
     planes: the same iterations, thresholds and correspondences (bit for bit), T to rounding."""
     pytest.importorskip("numba")
     tgt_full, src_full, gt = kitti_pair
@@ -276,8 +274,8 @@ def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, me
     g_src, g_tgt = extract_ground(src_full), extract_ground(tgt_full)
     T_init = gt @ se3.exp(np.r_[np.radians([0.5, 0.5, 2.0]), [0.5, -0.3, 0.2]])
     for grounds in ((g_src, g_tgt), (None, None)):
-        ref = icp_decaying(src, tgt, T_init, cfg, *grounds, use_numba=False)
-        new = icp_decaying(src, tgt, T_init, cfg, *grounds, use_numba=True)
+        ref = icp_decaying(src, tgt, T_init, cfg, *grounds, kernels=None)
+        new = icp_decaying(src, tgt, T_init, cfg, *grounds, kernels=kernels_package())
         assert ref.iterations > 10
         assert new.iterations == ref.iterations
         np.testing.assert_array_equal(new.thresholds, ref.thresholds)
@@ -294,13 +292,13 @@ def test_compiled_icp_equals_the_open3d_path_on_a_real_kitti_pair(kitti_pair, me
 
 
 def _assert_open3d_normals(pts, radius_m):
-    """The kernel's normals = Open3D's (``use_numba=False``): same shape, within 1e-9 everywhere
+    """The kernel's normals = Open3D's (``kernels=None``): same shape, within 1e-9 everywhere
     and bit for bit on all but a few rows (ties of exactly equal distances aside, none expected),
     the same rows at the default (0, 0, 1) of fewer than 3 neighbours."""
     from caelo_graph.frontend.normals import estimate_normals
 
-    ref = estimate_normals(pts, radius_m, use_numba=False)
-    new = estimate_normals(pts, radius_m, use_numba=True)
+    ref = estimate_normals(pts, radius_m, None)
+    new = estimate_normals(pts, radius_m, kernels_package())
     assert new.shape == ref.shape == (len(pts), 3) and new.dtype == np.float64
     assert float(np.abs(new - ref).max(initial=0.0)) <= 1e-9
     assert np.count_nonzero(np.any(new != ref, axis=1)) <= len(pts) // 1000
@@ -349,7 +347,7 @@ def test_icp_with_compiled_normals_equals_icp_with_open3d_normals(kitti_pair, mo
     new = icp_decaying(src, tgt, T_init, cfg, *grounds)
     plain = registration.estimate_normals
     monkeypatch.setattr(registration, "estimate_normals",
-                        lambda p, r, use_numba=None: plain(p, r, use_numba=False))
+                        lambda p, r, kernels=None: plain(p, r, None))
     ref = icp_decaying(src, tgt, T_init, cfg, *grounds)
     assert ref.iterations > 10 and new.iterations == ref.iterations
     np.testing.assert_array_equal(new.T, ref.T)

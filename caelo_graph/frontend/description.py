@@ -25,14 +25,14 @@ import logging
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from types import ModuleType
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from caelo_graph.config import DescriptionConfig
-from caelo_graph.frontend.compiled import kernels_for
+from caelo_graph.frontend.compiled import select
 from caelo_graph.frontend.patches import PatchLayout, SparsePatches, unique_patches, as_xyz, voxel_patches
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
@@ -289,7 +289,7 @@ def encode_patches(
     device: str = "cpu",
     deduplicate: bool = True,
     *,
-    use_numba: bool | None = None,
+    kernels: ModuleType | None = None,
 ) -> np.ndarray:
     """Table 2 codes of sparse binary patches: (K, 20) float32.
 
@@ -301,10 +301,9 @@ def encode_patches(
     accumulation (codes differ from float32 by ~2e-2 abs; layers 1-2 stay float32 and exact). ``device``: where torch runs; the encoder's parameters
     must already be there. Runs under ``torch.inference_mode()``.
 
-    use_numba: None: on the CPU where numba is available, the compiled kernels for layers 1-2
+    kernels: the compute path: on the CPU the kernels package runs layers 1-2
     (:func:`caelo_graph.kernels.encode_layer12`), the distinct patterns and bfloat16 layer 4
-    (MaxPool + ReLU): the torch path's codes bit for bit; False: the torch path; True: the
-    kernels (CPU only).
+    (MaxPool + ReLU): the torch path's codes bit for bit; None (or another device) the torch path.
     """
     encoder = _encoder_of(encoder)
     dtype = resolve_dtype(dtype, device)
@@ -319,7 +318,6 @@ def encode_patches(
     K = patches.count
     if K == 0:
         return np.zeros((0, CODE_DIM), dtype=np.float32)
-    kernels = kernels_for(use_numba)
     if kernels is not None and dev.type == "cpu":
         return _encode_compiled(kernels, encoder, patches, batch_size, dtype, deduplicate)
     if deduplicate:
@@ -455,10 +453,10 @@ class Describer:
     cfg: voxel sizes (scale order of the descriptor), patch size, batch size, dtype (``self.dtype``
         is what ``"auto"`` resolved to on ``device``).
     patch_layout, max_voxels: see :func:`voxel_patches` (not yet fields of DescriptionConfig).
-    use_numba: the compiled kernels for the patches and layers 1-2 (:mod:`caelo_graph.kernels`,
-        the same descriptors as the numpy / torch paths): None (default) where numba is available,
-        from the describer's second scan on, so that a one-scan run does not pay numba's start-up
-        (~0.6 s); False: never; True: always.
+    use_numba: the compute path of the patches and layers 1-2, chosen here once
+        (:func:`caelo_graph.frontend.compiled.select`; the same descriptors either way): None
+        (default) the kernels where numba is available, from the describer's second scan on, so
+        that a one-scan run does not pay numba's start-up; False: numpy / torch; True: the kernels.
     """
 
     def __init__(
@@ -487,13 +485,13 @@ class Describer:
         self.dtype = resolve_dtype(cfg.dtype, self.device)  # what "auto" chose here
         self.patch_layout: PatchLayout = patch_layout
         self.max_voxels = max_voxels
-        self.use_numba = use_numba
+        self.path = select(use_numba)
         self._scans = 0  # scans described so far (see use_numba; the count races harmlessly)
 
-    def _kernels_now(self, n: int) -> bool | None:
+    def _kernels_now(self, n: int) -> ModuleType | None:
         first = self._scans == 0
         self._scans += n
-        return False if self.use_numba is None and first else self.use_numba
+        return self.path.kernels(first)
 
     @property
     def dim(self) -> int:
@@ -504,7 +502,8 @@ class Describer:
         """One :class:`SparsePatches` per voxel size, in ``cfg.voxel_sizes_m`` order."""
         return [
             voxel_patches(
-                points, centers, s, self.cfg.patch_size, self.patch_layout, self.max_voxels
+                points, centers, s, self.cfg.patch_size, self.patch_layout, self.max_voxels,
+                kernels=self.path.kernels(),
             )
             for s in self.cfg.voxel_sizes_m
         ]
@@ -525,16 +524,16 @@ class Describer:
         return xyz[first], inverse.ravel().astype(np.int64)
 
     def distinct_patches(
-        self, points: np.ndarray, centers: np.ndarray, *, use_numba: bool | None = None
+        self, points: np.ndarray, centers: np.ndarray, *, kernels: ModuleType | None = None
     ) -> list[tuple[SparsePatches, np.ndarray]]:
         """Per voxel size: (patches of the distinct keypoint voxels, (K,) inverse), so that
         ``patches.select(inverse)`` equals :meth:`patches`; what :meth:`describe` encodes.
-        ``use_numba``: see :func:`voxel_patches`."""
+        ``kernels``: see :func:`voxel_patches`."""
         def one_scale(size: float) -> tuple[SparsePatches, np.ndarray]:
             uniq, inverse = self._distinct_centers(centers, size)
             patches = voxel_patches(
                 points, uniq, size, self.cfg.patch_size, self.patch_layout, self.max_voxels,
-                use_numba=use_numba,
+                kernels=kernels,
             )
             return patches, inverse
 
@@ -558,7 +557,7 @@ class Describer:
         rows: list[np.ndarray] = []  # per (scan, scale): each keypoint's row in the codes
         pos = 0
         for scan, kp in zip(scans, keypoints_list):
-            for patches, inverse in self.distinct_patches(scan.points, kp.xyz, use_numba=use):
+            for patches, inverse in self.distinct_patches(scan.points, kp.xyz, kernels=use):
                 parts.append(patches)
                 rows.append(pos + inverse)
                 pos += patches.count
@@ -568,7 +567,7 @@ class Describer:
             self.cfg.batch_size,
             self.dtype,
             self.device,
-            use_numba=use,
+            kernels=use,
         )
         out: list[Descriptors] = []
         for b, kp in enumerate(keypoints_list):

@@ -30,12 +30,13 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 import torch
 
 from caelo_graph.config import DetectionConfig, ProjectionConfig
-from caelo_graph.frontend.compiled import kernels_for
+from caelo_graph.frontend.compiled import ComputePath, select
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.frontend.projection import cae_inputs, project_scan
@@ -147,7 +148,7 @@ def score_map(
     cfg: DetectionConfig = DetectionConfig(),
     *,
     beams: int = REFERENCE_BEAMS,
-    use_numba: bool | None = None,
+    kernels: ModuleType | None = None,
 ) -> np.ndarray:
     """Interest score of every pixel (eq. 4).
 
@@ -159,10 +160,8 @@ def score_map(
     outside the image count as invalid (no azimuth wrap: the crop is not the full circle).
     beams: the ring's beam rows; window and border rows scale with them (:func:`ring_extents`).
 
-    use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.score_map8`, same scores
-        bit for bit, GIL-free) for 8-D responses where numba is available; False: the numpy path
-        below (its oracle: vectorised over shifted arrays, each +-offset pair computed once, the
-        distance being symmetric); True: the kernel or an error.
+    kernels: the compute path: the kernels package runs :func:`caelo_graph.kernels.score_map8`
+        for 8-D responses (the same scores bit for bit, GIL-free); None the numpy path below.
     """
     r = np.asarray(response)
     m = np.asarray(mask, dtype=bool)
@@ -175,8 +174,7 @@ def score_map(
         raise ConfigError(f"detection: window_half must be >= 1 and border >= 0, got {h} and {bd}")
     ext = ring_extents(cfg, beams)
     hy, hx, by, bx = ext.window_rows, ext.window_cols, ext.border_rows, ext.border_cols
-    kernels = kernels_for(use_numba) if r.shape[2] == 8 else None
-    if kernels is not None:
+    if kernels is not None and r.shape[2] == 8:
         return kernels.score_map8(
             np.ascontiguousarray(r, dtype=np.float32), np.ascontiguousarray(m), hy, hx, by, bx,
             int(cfg.min_valid_neighbours),
@@ -310,7 +308,7 @@ def extended_interest_points(
     points: np.ndarray | None = None,
     *,
     beams: int = REFERENCE_BEAMS,
-    use_numba: bool | None = None,
+    kernels: ModuleType | None = None,
 ) -> ExtendedInterestPoints:
     """Extended interest points (section 4.3): valid ring pixels within h_E of each keypoint.
 
@@ -320,8 +318,8 @@ def extended_interest_points(
     Window: the pixels with |drow| <= h_E rows and |dcol| <= h_E (``cfg.eip_half``; the rows
     scaled by ``beams / 64``, :func:`ring_extents`), the keypoint's own pixel included. A pixel in several windows appears **once**, assigned to the
     first (highest-scoring) keypoint. Order: by keypoint, then raster order within the window.
-    use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.eip_pixels`, same EIPs)
-        where numba is available; False: the numpy path below (its oracle); True: the kernel.
+    kernels: the compute path: the kernels package runs :func:`caelo_graph.kernels.eip_pixels`
+        (the same EIPs); None the numpy path below.
     Returns :class:`ExtendedInterestPoints` (xyz (M, 3) float64 LiDAR frame, keypoint (M,) int64).
     """
     if cfg.eip_half < 0:
@@ -332,7 +330,6 @@ def extended_interest_points(
     K = len(keypoints)
     if K == 0:
         return ExtendedInterestPoints(xyz=np.zeros((0, 3)), keypoint=np.zeros(0, dtype=np.int64))
-    kernels = kernels_for(use_numba)
     if kernels is not None:
         flat, kp = kernels.eip_pixels(
             np.ascontiguousarray(keypoints.pixel, dtype=np.int64), np.ascontiguousarray(ring.mask), hr, hc
@@ -378,10 +375,10 @@ class Detector:
 
     model: a :class:`CAE2D` (moved to ``device`` and set to eval mode in place).
     batch_size: scans per CNN forward pass in :meth:`detect_batch` / :meth:`detect_rings`.
-    use_numba: the compiled kernels for projection, scores and EIPs (:mod:`caelo_graph.kernels`,
-        the same results as the numpy paths): None (default) where numba is available, from the
-        detector's second scan on, so that a one-scan run does not pay numba's start-up (~0.6 s:
-        its import and its first call); False: never; True: always.
+    use_numba: the compute path of projection, scores and EIPs, chosen here once
+        (:func:`caelo_graph.frontend.compiled.select`; the same results either way): None
+        (default) the kernels where numba is available, from the detector's second scan on, so
+        that a one-scan run does not pay numba's start-up; False: numpy; True: the kernels.
     ``times`` holds the per-stage milliseconds of the last call.
     """
 
@@ -392,17 +389,19 @@ class Detector:
     batch_size: int = 8
     times: StageTimes = field(default_factory=StageTimes)
     use_numba: bool | None = None
+    path: ComputePath = field(init=False, repr=False)
     _scans: int = field(default=0, init=False, repr=False)
 
-    def _kernels_now(self, n: int) -> bool | None:
-        """``use_numba`` for a call on ``n`` more scans (counted; the count races harmlessly)."""
+    def _kernels_now(self, n: int) -> ModuleType | None:
+        """The kernels (or None) for a call on ``n`` more scans (counted; races harmlessly)."""
         first = self._scans == 0
         self._scans += n
-        return False if self.use_numba is None and first else self.use_numba
+        return self.path.kernels(first)
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
             raise ConfigError(f"Detector: batch_size must be >= 1, got {self.batch_size}")
+        self.path = select(self.use_numba)
         self.model = self.model.to(self.device).eval()
 
     def detect(self, scan: Scan) -> tuple[Keypoints, ExtendedInterestPoints]:
@@ -415,7 +414,7 @@ class Detector:
         times = StageTimes()
         use = self._kernels_now(1)
         t0 = time.perf_counter()
-        ring = project_scan(scan.points, self.projection, use_numba=use, ring=scan.ring)
+        ring = project_scan(scan.points, self.projection, kernels=use, ring=scan.ring)
         times.projection += (time.perf_counter() - t0) * 1e3
         kps, eips = self._detect_chunk([ring], [scan.points], times, use)[0]
         return kps, eips, times
@@ -437,7 +436,7 @@ class Detector:
             chunk = scans[s0 : s0 + self.batch_size]
             use = self._kernels_now(len(chunk))
             t0 = time.perf_counter()
-            rings = [project_scan(s.points, self.projection, use_numba=use, ring=s.ring) for s in chunk]
+            rings = [project_scan(s.points, self.projection, kernels=use, ring=s.ring) for s in chunk]
             times.projection += (time.perf_counter() - t0) * 1e3
             out.extend(self._detect_chunk(rings, [s.points for s in chunk], times, use))
         self.times = times
@@ -463,7 +462,7 @@ class Detector:
         rings: Sequence[SphericalRing],
         points: Sequence[np.ndarray] | None,
         times: StageTimes,
-        use_numba: bool | None = None,
+        kernels: ModuleType | None = None,
     ) -> list[tuple[Keypoints, ExtendedInterestPoints]]:
         pc = self.projection
         t = time.perf_counter()
@@ -475,12 +474,12 @@ class Detector:
             t0 = time.perf_counter()
             score = score_map(
                 resp[b], ring.mask[: pc.crop_rows, : pc.crop_cols], self.cfg, beams=pc.beams,
-                use_numba=use_numba,
+                kernels=kernels,
             )
             t1 = time.perf_counter()
             kps = select_keypoints(score, ring, self.cfg, pts)
             t2 = time.perf_counter()
-            eips = extended_interest_points(kps, ring, self.cfg, pts, beams=pc.beams, use_numba=use_numba)
+            eips = extended_interest_points(kps, ring, self.cfg, pts, beams=pc.beams, kernels=kernels)
             t3 = time.perf_counter()
             times.scoring += (t1 - t0) * 1e3
             times.selection += (t2 - t1) * 1e3

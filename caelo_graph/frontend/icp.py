@@ -33,13 +33,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from types import ModuleType
+from typing import Literal
 
 import numpy as np
 
 from caelo_graph import se3
 from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.frontend.compiled import kernels_for
+from caelo_graph.frontend.compiled import select
 from caelo_graph.frontend.information import information_from_correspondences
 from caelo_graph.frontend.kdtree import KdTracker, Open3dIndex, nn_index
 from caelo_graph.frontend.normals import NORMAL_RADIUS_M, estimate_normals
@@ -142,7 +143,7 @@ class _Ground:
 
 def _ground_terms(
     cfg: RegistrationConfig, src_ground: np.ndarray | None, tgt_ground: np.ndarray | None,
-    use_numba: bool | None,
+    kernels: ModuleType | None,
 ) -> _Ground | None:
     """The ground terms where ``cfg.use_ground_planes``, both clouds are given and each keeps at
     least 3 points (the target's after dropping the tilted normals); else None."""
@@ -152,12 +153,12 @@ def _ground_terms(
     gt = drop_far(check_cloud(tgt_ground, "icp: tgt_ground"), "icp: tgt_ground")
     if len(gs) < 3 or len(gt) < 3:
         return None
-    g_normals = estimate_normals(gt, 3.0 * cfg.ground_voxel_m, use_numba)
+    g_normals = estimate_normals(gt, 3.0 * cfg.ground_voxel_m, kernels)
     flat = np.abs(g_normals[:, 2]) >= GROUND_MIN_NORMAL_Z
     gt, g_normals = gt[flat], g_normals[flat]
     if len(gt) < 3:
         return None
-    return _Ground(gs, gt, g_normals, nn_index(gt, len(gs), use_numba))
+    return _Ground(gs, gt, g_normals, nn_index(gt, len(gs), kernels))
 
 
 def _update(
@@ -203,6 +204,17 @@ def _update(
     return se3.exp(_gn_step(pp[0], pp[1], pm, pq, pn, pw)) @ T
 
 
+def _inputs(
+    src: np.ndarray, tgt: np.ndarray, T: np.ndarray, where: str, names: tuple[str, str, str]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``src`` and ``tgt`` as finite (M, 3) float64 clouds without their points beyond
+    ``MAX_RANGE_M``, and a checked copy of the (4, 4) ``T``; GeometryError naming ``where`` and
+    the argument otherwise."""
+    s, t, pose = (f"{where}: {n}" for n in names)
+    src, tgt = drop_far(check_cloud(src, s), s), drop_far(check_cloud(tgt, t), t)
+    return src, tgt, se3.check_se3(np.array(T, dtype=np.float64), pose).copy()
+
+
 def icp_decaying(
     src: np.ndarray,
     tgt: np.ndarray,
@@ -210,7 +222,7 @@ def icp_decaying(
     cfg: RegistrationConfig,
     src_ground: np.ndarray | None = None,
     tgt_ground: np.ndarray | None = None,
-    use_numba: bool | None = None,
+    kernels: ModuleType | Literal["auto"] | None = "auto",
 ) -> IcpResult:
     """ICP with the eq. 7 decaying rejection threshold (see the module docstring).
 
@@ -225,9 +237,10 @@ def icp_decaying(
         src_ground, tgt_ground: optional (G, 3) ground points (see
             :func:`~caelo_graph.frontend.voxels.extract_ground`), used when both are given and
             ``cfg.use_ground_planes``.
-        use_numba: None (default): the compiled path where numba is available; False: the numpy /
-            Open3D path (Open3D's kNN and :func:`_gn_step`); True: the compiled path, ConfigError
-            without numba.
+        kernels: the compute path: the kernels package (the compiled k-d tree, normals and
+            normal equations), None the numpy / Open3D path (Open3D's kNN and :func:`_gn_step`);
+            ``"auto"`` (default, for callers that hold no stage): the kernels where
+            :func:`~caelo_graph.frontend.compiled.select` gives them.
 
     Returns:
         :class:`IcpResult`; ``iterations`` is 0 when even the first threshold leaves too few pairs.
@@ -235,19 +248,18 @@ def icp_decaying(
     Raises:
         GeometryError: bad shapes, NaNs, a non-SE(3) ``T_init``, an empty target.
     """
-    src = drop_far(check_cloud(src, "icp: src"), "icp: src")
-    tgt = drop_far(check_cloud(tgt, "icp: tgt"), "icp: tgt")
+    src, tgt, T = _inputs(src, tgt, T_init, "icp", ("src", "tgt", "T_init"))
     if len(tgt) == 0:
         raise GeometryError("icp: the target cloud is empty")
-    T = se3.check_se3(np.array(T_init, dtype=np.float64), "icp: T_init").copy()
     metric, min_correspondences = cfg.metric, cfg.min_correspondences
     if metric not in ("plane", "point"):
         raise GeometryError(f"icp: metric must be 'plane' or 'point', got {metric!r}")
     schedule = threshold_schedule(cfg)
-    kernels = kernels_for(use_numba)
-    index = nn_index(tgt, len(src), use_numba)
-    t_normals = estimate_normals(tgt, NORMAL_RADIUS_M, use_numba) if metric == "plane" else None
-    ground = _ground_terms(cfg, src_ground, tgt_ground, use_numba)
+    if kernels == "auto":
+        kernels = select().kernels()
+    index = nn_index(tgt, len(src), kernels)
+    t_normals = estimate_normals(tgt, NORMAL_RADIUS_M, kernels) if metric == "plane" else None
+    ground = _ground_terms(cfg, src_ground, tgt_ground, kernels)
     used: list[float] = []
     for d in schedule:
         moved_all = se3.transform_points(T, src)
@@ -272,15 +284,9 @@ def icp_decaying(
 
 
 def refine_keyframe_edge(
-    src_eips: np.ndarray,
-    tgt_eips: np.ndarray,
-    T_i_j_init: np.ndarray,
-    cfg: RegistrationConfig,
-    src_ground: np.ndarray | None = None,
-    tgt_ground: np.ndarray | None = None,
-    *,
-    i: int,
-    j: int,
+    src_eips: np.ndarray, tgt_eips: np.ndarray, T_i_j_init: np.ndarray, cfg: RegistrationConfig,
+    src_ground: np.ndarray | None = None, tgt_ground: np.ndarray | None = None,
+    *, i: int, j: int, kernels: ModuleType | Literal["auto"] | None = "auto",
 ) -> Edge | None:
     """Refine the keyframe edge (i, j) by EIP ICP (section 3.4, eq. 7).
 
@@ -295,6 +301,7 @@ def refine_keyframe_edge(
         src_ground, tgt_ground: optional (G, 3) ground points of j and i
             (:func:`~caelo_graph.frontend.voxels.extract_ground`) for point-to-plane terms (section 4.3), used when ``cfg.use_ground_planes``.
         i, j: keyframe indices stored in the edge.
+        kernels: the compute path of the ICP (:func:`icp_decaying`).
 
     Returns:
         An :class:`Edge` of kind "icp" with the refined ``T_i_j`` and an information matrix from
@@ -313,16 +320,14 @@ def refine_keyframe_edge(
     Raises:
         GeometryError: bad shapes, NaNs, a non-SE(3) init.
     """
-    src = drop_far(check_cloud(src_eips, "refine_keyframe_edge: src_eips"), "src_eips")
-    tgt = drop_far(check_cloud(tgt_eips, "refine_keyframe_edge: tgt_eips"), "tgt_eips")
-    T0 = se3.check_se3(np.array(T_i_j_init, dtype=np.float64), "refine_keyframe_edge: T_i_j_init")
+    src, tgt, T0 = _inputs(src_eips, tgt_eips, T_i_j_init, "refine_keyframe_edge", ("src_eips", "tgt_eips", "T_i_j_init"))
     min_correspondences = cfg.min_correspondences
     if len(src) < min_correspondences or len(tgt) < min_correspondences:
         log.warning(
             "keyframe edge (%d, %d): too few EIPs to refine (%d, %d)", i, j, len(src), len(tgt)
         )
         return None
-    res = icp_decaying(src, tgt, T0, cfg, src_ground, tgt_ground)
+    res = icp_decaying(src, tgt, T0, cfg, src_ground, tgt_ground, kernels=kernels)
     if res.iterations == 0 or len(res.src_corr) < max(min_correspondences, 3):
         log.warning("keyframe edge (%d, %d): too few correspondences to refine", i, j)
         return None

@@ -11,7 +11,6 @@ from types import ModuleType
 
 import numpy as np
 
-from caelo_graph.frontend.compiled import kernels_for
 
 #: Leaf size of the compiled k-d tree (:func:`caelo_graph.kernels.kdtree.kd_build`).
 KD_LEAF = 16
@@ -21,7 +20,7 @@ _TRACK_EPS_M = 1e-9
 
 class Open3dIndex:
     """Nearest-neighbour index over a fixed (M, 3) cloud (Open3D core NNS): the path that
-    :class:`KdTracker` replaces (``icp_decaying(..., use_numba=False)``)."""
+    :class:`KdTracker` replaces (``icp_decaying`` on the numpy path)."""
 
     def __init__(self, points: np.ndarray) -> None:
         import open3d as o3d
@@ -69,10 +68,9 @@ class KdTracker:
         return idx >= 0, idx
 
 
-def nn_index(points: np.ndarray, n_queries: int, use_numba: bool | None) -> Open3dIndex | KdTracker:
-    """:class:`KdTracker` where the compiled kernels run (see
-    :func:`~caelo_graph.frontend.compiled.kernels_for`), else :class:`Open3dIndex`."""
-    kernels = kernels_for(use_numba)
+def nn_index(points: np.ndarray, n_queries: int, kernels: ModuleType | None) -> Open3dIndex | KdTracker:
+    """:class:`KdTracker` on the compiled path (``kernels``, the kernels package), else
+    :class:`Open3dIndex`."""
     if kernels is not None:
         return KdTracker(points, n_queries, kernels)
     return Open3dIndex(points)

@@ -8,9 +8,10 @@ importing Open3D (docs/design/normals.md says what is reproduced and where it ca
 
 from __future__ import annotations
 
+from types import ModuleType
+
 import numpy as np
 
-from caelo_graph.frontend.compiled import kernels_for
 from caelo_graph.frontend.kdtree import KD_LEAF
 from caelo_graph.frontend.voxels import open3d_cloud
 
@@ -19,15 +20,14 @@ NORMAL_RADIUS_M = 1.0
 NORMAL_MAX_NN = 20
 
 
-def estimate_normals(points: np.ndarray, radius_m: float, use_numba: bool | None = None) -> np.ndarray:
+def estimate_normals(points: np.ndarray, radius_m: float, kernels: ModuleType | None = None) -> np.ndarray:
     """(G, 3) unit normals (PCA on <= :data:`NORMAL_MAX_NN` neighbours within ``radius_m``) of
     (G, 3) float64 ``points``, oriented to +z.
 
-    use_numba: None (default): the compiled kernel where :func:`caelo_graph.kernels.load` says the
-    kernels run; False: Open3D's ``estimate_normals(KDTreeSearchParamHybrid(radius_m,
-    NORMAL_MAX_NN))``, the kernel's reference; True: the kernel, ConfigError without numba.
+    kernels: the compute path: the kernels package runs :func:`caelo_graph.kernels.normals`; None
+    Open3D's ``estimate_normals(KDTreeSearchParamHybrid(radius_m, NORMAL_MAX_NN))``, which it
+    reproduces.
     """
-    kernels = kernels_for(use_numba)
     if kernels is not None:
         pts = np.require(points, np.float64, ["C"])
         if len(pts) == 0:

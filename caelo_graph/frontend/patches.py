@@ -13,12 +13,12 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
 
 from caelo_graph.errors import ConfigError, GeometryError
-from caelo_graph.frontend.compiled import kernels_for
 
 logger = logging.getLogger(__name__)
 
@@ -207,7 +207,7 @@ def voxel_patches(
     layout: PatchLayout = "centred",
     max_voxels: int | None = None,
     *,
-    use_numba: bool | None = None,
+    kernels: ModuleType | None = None,
 ) -> SparsePatches:
     """Binary occupancy voxel patches around ``centers`` (section 3.3).
 
@@ -228,10 +228,9 @@ def voxel_patches(
     (unique voxel keys), then every keypoint's ``S_P^2`` columns of ``S_P`` voxels along z are
     found by binary search in the sorted keys; there is no loop over keypoints.
 
-    use_numba: None: for the centred layout without ``max_voxels``, the compiled kernels
-    (:func:`caelo_graph.kernels.voxel_keys` and :func:`~caelo_graph.kernels.window_cells`: the
-    same patches, GIL-free) where numba is available; False: the numpy path (their oracle);
-    True: the kernels where they apply.
+    kernels: the compute path: for the centred layout without ``max_voxels`` the kernels package
+    runs :func:`caelo_graph.kernels.voxel_keys` and :func:`~caelo_graph.kernels.window_cells`
+    (the same patches, GIL-free); None (or another layout) the numpy path.
     """
     points = as_xyz(points, "points")
     centers = as_xyz(centers, "centers")
@@ -253,8 +252,7 @@ def voxel_patches(
     span = hi - lo + 1
     if int(span[0]) * int(span[1]) * int(span[2]) >= 2**62:
         raise GeometryError("centers spread too far apart for one voxel key space")
-    kernels = kernels_for(use_numba) if layout == "centred" and max_voxels is None else None
-    if kernels is not None:
+    if kernels is not None and layout == "centred" and max_voxels is None:
         keys = kernels.voxel_keys(np.ascontiguousarray(points), float(voxel_size), lo, span)
         patch, slot = kernels.window_cells(keys, np.ascontiguousarray(vc - lo), span, S)
         return SparsePatches(patch, slot, K, S)

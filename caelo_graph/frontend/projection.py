@@ -33,12 +33,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from types import ModuleType
 from typing import Any, Literal
 
 import numpy as np
 
 from caelo_graph.config import ProjectionConfig
-from caelo_graph.frontend.compiled import kernels_for
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.types import SphericalRing
 
@@ -207,7 +207,7 @@ def project_scan(
     above_fov: AboveFov = "drop",
     max_range_m: float = MAX_RANGE_M,
     *,
-    use_numba: bool | None = None,
+    kernels: ModuleType | None = None,
     ring: np.ndarray | None = None,
 ) -> SphericalRing:
     """Project a scan onto the spherical ring (eq. 1-2); a pixel's last point wins (sec. 4.1.1).
@@ -217,15 +217,14 @@ def project_scan(
         (``"clamp"``).
     max_range_m: points farther from the sensor are dropped (default :data:`MAX_RANGE_M`), as are
         points at the origin and non-finite ones; a scan of only such points gives an empty ring.
-    use_numba: None: the compiled kernel (:func:`caelo_graph.kernels.ring_index`, same ring bit
-        for bit, ~4x faster and GIL-free) where numba is available, False: the numpy path below
-        (its test oracle), True: the kernel or an error.
+    kernels: the compute path (:mod:`caelo_graph.frontend.compiled`): the kernels package runs
+        :func:`caelo_graph.kernels.ring_index` (the same ring bit for bit, ~4x faster, GIL-free),
+        None the numpy path below.
     ring: (N,) per-point beam ids (``Scan.ring``), or None: see :func:`ring_rows`; without it the
         ring is eq. 1-2's, bit for bit.
     Returns a :class:`SphericalRing` with xyz (rows, cols, 3) float32 (zero where empty), mask
     (rows, cols) bool and point_index (rows, cols) int64 (-1 where empty), (69, 1800) by default.
     """
-    kernels = kernels_for(use_numba)
     if kernels is not None:
         return _project_compiled(kernels, points, cfg, above_fov, max_range_m, ring)
     row, col, keep = pixel_of(points, cfg, above_fov, max_range_m, ring=ring)

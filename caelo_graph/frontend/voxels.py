@@ -10,13 +10,14 @@ beyond ~1e9 voxels), a k-d tree or the normal equations.
 from __future__ import annotations
 
 import logging
+from types import ModuleType
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from caelo_graph.config import RegistrationConfig
 from caelo_graph.errors import GeometryError
-from caelo_graph.frontend.compiled import kernels_for
+from caelo_graph.frontend.compiled import loaded
 from caelo_graph.frontend.projection import MAX_RANGE_M, in_range
 
 if TYPE_CHECKING:
@@ -147,7 +148,7 @@ def extract_ground(
     voxel_m: float = RegistrationConfig.ground_voxel_m,
     z_max_m: float = RegistrationConfig.ground_z_max_m,
     *,
-    use_numba: bool | None = None,
+    kernels: ModuleType | None | str = "loaded",
 ) -> np.ndarray:
     """Ground points for the point-to-plane terms (section 4.3): (G, 3) float64, LiDAR frame.
 
@@ -159,16 +160,18 @@ def extract_ground(
     beyond that range are dropped (a corrupt scan may hold them): they are no ground, and one of
     them would stretch the voxel grid. A scan with no such point gives (0, 3).
 
-    use_numba: None: the compiled kernels (:func:`caelo_graph.kernels.ground.ground_points`,
-    :func:`~caelo_graph.kernels.voxel_grid_keys`, :func:`~caelo_graph.kernels.centroids_by_key`;
-    the same points bit for bit, ~2.5x faster) where numba is available and the kernels module is
-    already loaded, so that the first scan of a run does not pay numba's import; False: numpy
-    (the oracle); True: the kernels.
+    kernels: the compute path: the kernels package runs
+    :func:`caelo_graph.kernels.ground.ground_points`, :func:`~caelo_graph.kernels.voxel_grid_keys`
+    and :func:`~caelo_graph.kernels.centroids_by_key` (the same points bit for bit, ~2.5x faster),
+    None numpy; ``"loaded"`` (default, for callers that hold no stage): the kernels once a stage
+    has loaded them (:func:`~caelo_graph.frontend.compiled.loaded`), so that the first scan of a
+    run does not pay numba's import.
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise GeometryError(f"extract_ground: points: expected shape (M, 3), got {pts.shape}")
-    kernels = kernels_for(use_numba, if_loaded=True)
+    if kernels == "loaded":
+        kernels = loaded()
     if kernels is not None:
         ground = kernels.ground_points(np.ascontiguousarray(pts), float(z_max_m), MAX_RANGE_M**2)
     else:

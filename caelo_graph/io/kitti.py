@@ -26,9 +26,10 @@ import logging
 import lzma
 import os
 import re
-import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import ModuleType
+from typing import Literal
 
 import numpy as np
 
@@ -130,26 +131,28 @@ def lidar_to_camera_poses(poses_lidar: np.ndarray, Tr: np.ndarray) -> np.ndarray
     return Tr @ poses_lidar @ inverse(Tr)
 
 
-def correct_vertical_angle(points: np.ndarray, angle_deg: float, use_numba: bool | None = None) -> np.ndarray:
+def correct_vertical_angle(
+    points: np.ndarray, angle_deg: float, kernels: ModuleType | Literal["loaded"] | None = "loaded"
+) -> np.ndarray:
     """KITTI's intrinsic-calibration fix (CAE-LO section 4; also KISS-ICP): rotate every point by
     ``angle_deg`` about the axis ``p x z``, i.e. tilt it upwards in its own vertical plane.
 
-    points: (N, 3) float64, LiDAR frame. Returns a new array. use_numba: None (default) runs
-    :func:`caelo_graph.kernels.vertical_correction` (the same bits, ~1 ms instead of ~12-18 for a
-    120k-point scan) where the kernels are already loaded by the front end, and this numpy path
-    otherwise, so that reading never imports numba itself (a one-frame run stays light); True /
-    False: the kernel where numba runs / numpy.
+    points: (N, 3) float64, LiDAR frame. Returns a new array. kernels: the compute path: the
+    kernels package runs :func:`caelo_graph.kernels.vertical_correction` (the same bits, ~1 ms
+    instead of ~12-18 for a 120k-point scan), None this numpy path; ``"loaded"`` (default: a
+    reader holds no stage) the kernels once the front end has loaded them
+    (:func:`caelo_graph.frontend.compiled.loaded`), so that reading never imports numba itself.
     """
     if angle_deg == 0.0 or len(points) == 0:
         return points
     theta = np.deg2rad(angle_deg)
-    if use_numba is not False and (use_numba or "caelo_graph.kernels" in sys.modules):
-        from caelo_graph.kernels import load
+    if kernels == "loaded":
+        from caelo_graph.frontend.compiled import loaded
 
-        kernels = load(use_numba)
-        if kernels is not None:
-            return kernels.vertical_correction(np.ascontiguousarray(points, dtype=np.float64),
-                                               float(np.cos(theta)), float(np.sin(theta)))
+        kernels = loaded()
+    if kernels is not None:
+        return kernels.vertical_correction(np.ascontiguousarray(points, dtype=np.float64),
+                                           float(np.cos(theta)), float(np.sin(theta)))
     k = np.cross(points, np.array([0.0, 0.0, 1.0]))
     norm = np.linalg.norm(k, axis=1, keepdims=True)
     ok = norm[:, 0] > 1e-12

@@ -10,7 +10,7 @@ therefore grows with the number of occupied voxels, not with the number of point
 Two paths, the same bits (``tests/test_kernels.py`` and ``tests/test_outputs.py`` compare them on
 real scans, down to the PLY bytes):
 
-- numpy (the oracle; ``use_numba=False``, ``CAELO_GRAPH_NUMBA=0`` or no numba): a scan is reduced
+- numpy (``use_numba=False``, ``CAELO_GRAPH_NUMBA=0`` or no numba): a scan is reduced
   by a sort + ``bincount`` (:func:`_reduce`), the chunk waits in a buffer and is merged into the
   sorted map in one pass (``searchsorted`` + ``insert``): 48 bytes a voxel, twice that for a
   moment while a chunk merges; but every merge copies the whole map, so a long drive slows down
@@ -138,9 +138,9 @@ class VoxelMap:
     """A streamed voxel map (see the module docstring).
 
     voxel_m: voxel edge, metres (> 0). chunk_rows: reduced voxel rows (summed over the scans, a
-    voxel counted once per scan) gathered before a merge. use_numba: None: the compiled path where
-    :func:`caelo_graph.kernels.load` gives it; False: numpy; True: compiled (ConfigError without
-    numba). Each voxel holds its key (int64) and one float64 row: the sums of x, y, z offsets from
+    voxel counted once per scan) gathered before a merge. use_numba: the map's compute path, chosen
+    here once (:func:`caelo_graph.frontend.compiled.select`): None: the compiled path where numba
+    runs; False: numpy; True: compiled (ConfigError without numba). Each voxel holds its key (int64) and one float64 row: the sums of x, y, z offsets from
     the voxel corner, of the intensities, and the point count.
 
     :meth:`reduce_scan` may run in several threads at once; adding (:meth:`add_reduced`,
@@ -161,11 +161,9 @@ class VoxelMap:
         self._acc = np.empty((0, 5), np.float64)  # sum dx, dy, dz, sum intensity, count
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         # compiled path: rows in first-seen order, their hash table, the open chunk
-        self._k: Any = None
-        if use_numba is not False:  # (False: numba is not even imported)
-            from caelo_graph import kernels
+        from caelo_graph.frontend.compiled import select
 
-            self._k = kernels.load(use_numba)
+        self._k: Any = select(use_numba).kernels()  # (False: numba is not even imported)
         if self._k is not None:
             self._n = 0  # rows
             self._row_keys = np.empty(0, np.int64)
