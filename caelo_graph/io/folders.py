@@ -25,14 +25,13 @@ import dataclasses
 import logging
 import os
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from caelo_graph.errors import DatasetError
 from caelo_graph.frontend.deskew import time_from_fields
-from caelo_graph.io.kitti import natural_key, read_velodyne, scan_from_file, select_positions
+from caelo_graph.io.kitti import ScanFiles, natural_key, read_velodyne, scan_from_file, select_positions
 from caelo_graph.io.pointclouds import INTENSITY_FIELDS, RING_FIELDS, read_point_cloud
 from caelo_graph.types import Scan
 
@@ -150,7 +149,7 @@ def read_scan(path: Path, index: int, stamp: float, vertical_correction_deg: flo
     return dataclasses.replace(scan, ring=ring, time=time)
 
 
-class FolderSequence:
+class FolderSequence(ScanFiles):
     """The scans of a folder, read lazily: ``len(seq)``, ``seq[i] -> Scan``, ``iter(seq)``.
 
     folder: the folder; frames: a Python slice over the files in natural order;
@@ -179,19 +178,5 @@ class FolderSequence:
         self.positions = positions
         self._files = [all_files[k] for k in positions]
 
-    @property
-    def files(self) -> list[Path]:
-        return list(self._files)
-
-    def __len__(self) -> int:
-        return len(self._files)
-
-    def __iter__(self) -> Iterator[Scan]:
-        for i in range(len(self)):
-            yield self[i]
-
-    def __getitem__(self, i: int) -> Scan:
-        if not -len(self) <= i < len(self):
-            raise IndexError(i)
-        i = i % len(self)
+    def _read(self, i: int) -> Scan:
         return read_scan(self._files[i], i, float(self.positions[i]) / FRAME_RATE_HZ, self.vertical_correction_deg)

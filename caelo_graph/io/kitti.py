@@ -294,7 +294,33 @@ def scan_from_file(
     return Scan(index=index, stamp=stamp, points=points, intensity=intensity, flags=flags)
 
 
-class KittiSequence:
+class ScanFiles:
+    """The sequence protocol of a reader over the scan files ``self._files`` (``len``, ``iter``,
+    ``seq[i]`` with negative ``i``, ``files``); a reader adds ``_read(i)``, ``i`` in range."""
+
+    _files: list[Path]
+
+    @property
+    def files(self) -> list[Path]:
+        return list(self._files)
+
+    def __len__(self) -> int:
+        return len(self._files)
+
+    def __iter__(self) -> Iterator[Scan]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def __getitem__(self, i: int) -> Scan:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        return self._read(i % len(self))
+
+    def _read(self, i: int) -> Scan:
+        raise NotImplementedError
+
+
+class KittiSequence(ScanFiles):
     """A KITTI odometry sequence read lazily: ``len(seq)``, ``seq[i] -> Scan``, ``iter(seq)``.
 
     root: KITTI root; seq: sequence name ("00"); frames: a Python slice over scan positions
@@ -377,36 +403,22 @@ class KittiSequence:
                 )
         positions = select_positions(len(all_scans), frames, velo)
         self.positions = positions
-        self._scans = [all_scans[k] for k in positions]
+        self._files = [all_scans[k] for k in positions]
         self._stamps = all_stamps[positions]
         self.gt_poses_camera = None if poses_cam is None else poses_cam[positions]
         self.gt_poses = None if poses_cam is None else camera_to_lidar_poses(self.gt_poses_camera, self.Tr)
-
-    @property
-    def files(self) -> list[Path]:
-        return list(self._scans)
-
-    def __len__(self) -> int:
-        return len(self._scans)
-
-    def __iter__(self) -> Iterator[Scan]:
-        for i in range(len(self)):
-            yield self[i]
 
     @property
     def stamps(self) -> np.ndarray:
         """(N,) float64 seconds of the selected scans (``times.txt``), without reading a scan."""
         return self._stamps.copy()
 
-    def __getitem__(self, i: int) -> Scan:
-        if not -len(self) <= i < len(self):
-            raise IndexError(i)
-        i = i % len(self)
-        if self._scans[i].suffix == ".pcd":
+    def _read(self, i: int) -> Scan:
+        if self._files[i].suffix == ".pcd":
             from caelo_graph.io.folders import read_scan
 
-            return read_scan(self._scans[i], i, float(self._stamps[i]), self.vertical_correction_deg)
-        return scan_from_file(self._scans[i], read_velodyne, i, float(self._stamps[i]), self.vertical_correction_deg)
+            return read_scan(self._files[i], i, float(self._stamps[i]), self.vertical_correction_deg)
+        return scan_from_file(self._files[i], read_velodyne, i, float(self._stamps[i]), self.vertical_correction_deg)
 
     def to_camera(self, poses_lidar: np.ndarray) -> np.ndarray:
         """Estimated LiDAR poses -> KITTI camera-frame poses for writing ``poses.txt``."""
