@@ -109,17 +109,18 @@ def split_describe(describer: Any, frames: list[tuple[np.ndarray, np.ndarray]]) 
     from caelo_graph.frontend.description import SparsePatches, encode_patches
 
     t_p = t_e = 0.0
+    k = describer.path.kernels()  # the describer's path from its second scan on
     if frames:  # warm-up: compile the kernels for this thread count first
         pts, kp = frames[0]
-        parts = [p for p, _ in describer.distinct_patches(pts, kp)]
+        parts = [p for p, _ in describer.distinct_patches(pts, kp, kernels=k)]
         encode_patches(describer.encoder, SparsePatches.concatenate(parts), describer.cfg.batch_size,
-                       describer.dtype, describer.device)
+                       describer.dtype, describer.device, kernels=k)
     for pts, kp in frames:
         t0 = time.perf_counter()
-        parts = [p for p, _ in describer.distinct_patches(pts, kp)]  # as describe() builds them
+        parts = [p for p, _ in describer.distinct_patches(pts, kp, kernels=k)]  # as describe() builds them
         t1 = time.perf_counter()
         encode_patches(describer.encoder, SparsePatches.concatenate(parts), describer.cfg.batch_size,
-                       describer.dtype, describer.device)
+                       describer.dtype, describer.device, kernels=k)
         t2 = time.perf_counter()
         t_p += t1 - t0
         t_e += t2 - t1

@@ -36,15 +36,17 @@ def ring_crops(
     Returns crops (N, 3, 64, 1792) float32 (x, y, z, LiDAR frame metres, zero where empty) and
     masks (N, 64, 1792) bool (valid pixels). Raises DatasetError for an empty scan list.
     """
+    from caelo_graph.frontend.compiled import select
     from caelo_graph.frontend.projection import cae_input, crop_mask, project_scan
 
+    kernels = select().kernels()
     n = len(scans)
     if n == 0:
         raise DatasetError("training set is empty: no scans given")
     crops = np.empty((n, 3, cfg.crop_rows, cfg.crop_cols), dtype=np.float32)
     masks = np.empty((n, cfg.crop_rows, cfg.crop_cols), dtype=bool)
     for i in range(n):
-        ring = project_scan(scans[i].points, cfg)
+        ring = project_scan(scans[i].points, cfg, kernels=kernels)
         crops[i] = cae_input(ring, cfg)
         masks[i] = crop_mask(ring, cfg)
     return crops, masks
@@ -167,7 +169,7 @@ def scan_keypoints(
     out: list[np.ndarray] = []
     for s0 in range(0, len(scans), batch_size):
         chunk = [scans[i] for i in range(s0, min(len(scans), s0 + batch_size))]
-        rings = [project_scan(s.points, projection) for s in chunk]
+        rings = [project_scan(s.points, projection, kernels=det.path.kernels()) for s in chunk]
         out.extend(kps.xyz for kps, _ in det.detect_rings(rings, [s.points for s in chunk]))
     return out
 
@@ -189,6 +191,8 @@ def pick_centers(keypoints: Sequence[np.ndarray], patches_per_scan: int, seed: i
 def scan_patches(points: np.ndarray, centers: np.ndarray, voxel_sizes: Sequence[float] = DESCRIPTION.voxel_sizes_m,
                  patch_size: int = DESCRIPTION.patch_size) -> list[Any]:
     """One ``description.SparsePatches`` per voxel size: a centred occupancy patch around each centre."""
+    from caelo_graph.frontend.compiled import select
     from caelo_graph.frontend.description import voxel_patches
 
-    return [voxel_patches(points, centers, vs, patch_size, layout="centred") for vs in voxel_sizes]
+    kernels = select().kernels()
+    return [voxel_patches(points, centers, vs, patch_size, layout="centred", kernels=kernels) for vs in voxel_sizes]
