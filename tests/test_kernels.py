@@ -113,6 +113,26 @@ def test_the_compute_path_is_chosen_once_by_select(monkeypatch: pytest.MonkeyPat
         compiled.select(True)
 
 
+def test_the_stages_keep_the_path_they_were_built_with(monkeypatch: pytest.MonkeyPatch, sample_scan) -> None:  # noqa: ANN001
+    """The environment is read when a stage is built, not at each call: a detector, describer and
+    map built under ``CAELO_GRAPH_NUMBA=0`` stay numpy after the switch is lifted, and the others
+    stay compiled after it is set."""
+    from caelo_graph.io.maps import VoxelMap
+
+    monkeypatch.setenv(kernels.ENV_SWITCH, "0")
+    off = Detector(default_model()), Describer(), VoxelMap(0.2)
+    monkeypatch.delenv(kernels.ENV_SWITCH)
+    on = Detector(default_model()), Describer(), VoxelMap(0.2)
+    monkeypatch.setenv(kernels.ENV_SWITCH, "0")
+    for stage in off[:2]:
+        stage._kernels_now(1)
+        assert stage._kernels_now(1) is None
+    for stage in on[:2]:
+        stage._kernels_now(1)
+        assert stage._kernels_now(1) is kernels
+    assert not off[2].compiled and on[2].compiled
+
+
 # -- projection ------------------------------------------------------------------------------------
 def test_ring_index_matches_numpy(sample_scans: list) -> None:
     for scan in sample_scans[:4]:

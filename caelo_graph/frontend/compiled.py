@@ -34,9 +34,11 @@ class ComputePath:
         """The kernels package for a call (importing numba the first time), or None for numpy."""
         if not self.compiled or (first_scan and self.first_scan_numpy):
             return None
-        from caelo_graph.kernels import load
+        from caelo_graph import kernels
 
-        return load(None if self.first_scan_numpy else True)
+        if kernels.nb is None and self.first_scan_numpy:  # numba found, but its import failed
+            return None
+        return kernels.load(True)  # (the environment was read by select)
 
 
 NUMPY = ComputePath(False)

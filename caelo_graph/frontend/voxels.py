@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from types import ModuleType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -148,7 +148,7 @@ def extract_ground(
     voxel_m: float = RegistrationConfig.ground_voxel_m,
     z_max_m: float = RegistrationConfig.ground_z_max_m,
     *,
-    kernels: ModuleType | None | str = "loaded",
+    kernels: ModuleType | Literal["loaded"] | None = "loaded",
 ) -> np.ndarray:
     """Ground points for the point-to-plane terms (section 4.3): (G, 3) float64, LiDAR frame.
 
