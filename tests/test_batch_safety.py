@@ -19,40 +19,22 @@ import pytest
 import torch
 
 from caelo_graph.cli import main
-from caelo_graph.io.kitti import SAMPLE_ROOT
 from caelo_graph.io.results import MARKER, read_marker
 from caelo_graph.runs import batch
 
 CLI = [sys.executable, "-m", "caelo_graph.cli"]
 
 
-def _tree(root: Path, scans: int, copies: tuple[str, ...] = ("02",)) -> Path:
-    """A KITTI tree: the sample's sequence 00 cut to ``scans`` scans, and copies of it."""
-    shutil.copytree(SAMPLE_ROOT, root)
-    seqs = root / "sequences"
-    for f in sorted((seqs / "00" / "velodyne").iterdir())[scans:]:
-        f.unlink()
-    for name in ("times.txt",):
-        f = seqs / "00" / name
-        if f.is_file():
-            f.write_text("".join(f.read_text().splitlines(True)[:scans]))
-    poses = root / "poses" / "00.txt"
-    poses.write_text("".join(poses.read_text().splitlines(True)[:scans]))
-    for s in copies:
-        shutil.copytree(seqs / "00", seqs / s)
-        shutil.copy(poses, root / "poses" / f"{s}.txt")
-    return root
+@pytest.fixture(scope="module")
+def small_tree(kitti_tree) -> Path:
+    """00 and 02: the sample's first 2 scans."""
+    return kitti_tree(frames=2, copies=("02",))
 
 
 @pytest.fixture(scope="module")
-def small_tree(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _tree(tmp_path_factory.mktemp("small") / "kitti", 2)
-
-
-@pytest.fixture(scope="module")
-def batch_tree(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def batch_tree(kitti_tree) -> Path:
     """00 and 02 with all 20 sample scans, 05 without calib.txt (fails to open)."""
-    root = _tree(tmp_path_factory.mktemp("batch") / "kitti", 20, ("02", "05"))
+    root = kitti_tree(copies=("02", "05"))
     (root / "sequences" / "05" / "calib.txt").unlink()
     return root
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -17,7 +16,6 @@ import pytest
 import yaml
 
 from caelo_graph.errors import OutputError
-from caelo_graph.io.kitti import SAMPLE_ROOT
 from caelo_graph.io.results import LOCK, MARKER, ResultsFolder
 from caelo_graph.models.loading import WEIGHTS_DIR, resolve_weights
 
@@ -42,11 +40,9 @@ def snapshot(folder: Path) -> dict[str, bytes]:
 
 
 @pytest.fixture()
-def kitti_copy(tmp_path: Path) -> Path:
+def kitti_copy(kitti_tree, tmp_path: Path) -> Path:
     """A writable copy of the bundled sample's KITTI tree."""
-    root = tmp_path / "kitti"
-    shutil.copytree(SAMPLE_ROOT, root)
-    return root
+    return kitti_tree(tmp_path / "kitti")
 
 
 # -- row 1, 2, 5: what --out may be ----------------------------------------------------------------

@@ -211,20 +211,18 @@ def test_match_seq_and_seqs_exclude_each_other() -> None:
     assert res.returncode == 2 and "not allowed with" in res.stderr
 
 
-def test_seqs_all_is_every_sequence_under_the_root(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import shutil
+def test_seqs_all_is_every_sequence_under_the_root(kitti_tree, tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     from argparse import Namespace
 
-    from caelo_graph.io.kitti import ENV_ROOT, SAMPLE_ROOT
+    from caelo_graph.io.kitti import ENV_ROOT
 
     monkeypatch.delenv(ENV_ROOT, raising=False)
     from caelo_graph.commands import compare, match
     from caelo_graph.config import load_config
 
-    root = tmp_path / "kitti"
     every = ["00", "01", "05", "10"]
-    for s in every:  # sequence folders need only a velodyne/ folder to be listed
-        shutil.copytree(SAMPLE_ROOT / "sequences" / "00", root / "sequences" / s)
+    root = kitti_tree(tmp_path / "kitti", copies=every[1:])
     args = Namespace(seqs=["01", "all"], kitti_root=str(root))
     assert match._sequence_names(args, load_config()) == ["01", *[s for s in every if s != "01"]]
     assert compare._sequence_names(Namespace(seqs=None, kitti_root=str(root)), load_config()) == every

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -151,8 +150,8 @@ def test_the_samples_ground_truth_loads() -> None:
     assert KittiSequence(SAMPLE_ROOT, "00").gt_poses.shape == (20, 4, 4)
 
 
-def test_kitti_sequence_refuses_a_non_rotation_gt(tmp_path: Path) -> None:
-    root = _copy_sample(tmp_path)
+def test_kitti_sequence_refuses_a_non_rotation_gt(kitti_tree, tmp_path: Path) -> None:
+    root = kitti_tree(tmp_path / "kitti")
     f = root / "poses" / "00.txt"
     lines = f.read_text().splitlines()
     lines[7] = _with_rotation(lines[7], np.zeros((3, 3)))
@@ -229,26 +228,20 @@ def test_natural_key() -> None:
     assert sorted(["1", "01", "x", "", "1a", "a1"], key=natural_key) == ["", "01", "1", "1a", "a1", "x"]
 
 
-def _write_unpadded_tree(root: Path, n: int, padded: bool = False) -> Path:
+def _counting_tree(kitti_tree, root: Path, n: int, padded: bool = False) -> Path:
     """Scan k has k + 1 points all at x = k; GT pose k is a pure translation of k metres."""
-    seq = root / "sequences" / "04"
-    velo = seq / "velodyne"
-    velo.mkdir(parents=True)
+    scans = [np.zeros((k + 1, 4), np.float32) for k in range(n)]
+    poses = [np.eye(4) for _ in range(n)]
     for k in range(n):
-        pts = np.zeros((k + 1, 4), np.float32)
-        pts[:, 0] = k
-        pts.tofile(velo / (f"{k:06d}.bin" if padded else f"{k}.bin"))
-    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
-    (seq / "times.txt").write_text("".join(f"{0.1 * k:.6e}\n" for k in range(n)))
-    (root / "poses").mkdir()
-    (root / "poses" / "04.txt").write_text("".join(f"1 0 0 {k} 0 1 0 0 0 0 1 0\n" for k in range(n)))
-    return root
+        scans[k][:, 0] = k
+        poses[k][0, 3] = k
+    return kitti_tree(root, seq="04", scans=scans, poses=poses, padded=padded)
 
 
 def test_unpadded_scan_names_come_in_numeric_order_with_one_warning(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    kitti_tree, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    root = _write_unpadded_tree(tmp_path, 28)
+    root = _counting_tree(kitti_tree, tmp_path, 28)
     with caplog.at_level(logging.WARNING, logger="caelo_graph.io.kitti"):
         seq = KittiSequence(root, "04", vertical_correction_deg=0.0)
     assert [p.name for p in seq.files] == [f"{k}.bin" for k in range(28)]
@@ -262,18 +255,15 @@ def test_unpadded_scan_names_come_in_numeric_order_with_one_warning(
     # Zero-padded names: same order as before, and no warning.
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="caelo_graph.io.kitti"):
-        padded = KittiSequence(_write_unpadded_tree(tmp_path / "p", 28, padded=True), "04")
+        padded = KittiSequence(_counting_tree(kitti_tree, tmp_path / "p", 28, padded=True), "04")
     assert [p.name for p in padded.files] == [f"{k:06d}.bin" for k in range(28)]
     assert not [r for r in caplog.records if "not zero-padded" in r.getMessage()]
 
 
-def test_match_and_train_paths_take_the_same_numeric_order(tmp_path: Path) -> None:
-    try:  # the `train` command's scan list (caelo_graph/run.py is being split into commands/)
-        from caelo_graph.commands.train import training_scans
-    except ImportError:
-        from caelo_graph.run import training_scans
+def test_match_and_train_paths_take_the_same_numeric_order(kitti_tree, tmp_path: Path) -> None:
+    from caelo_graph.commands.train import training_scans  # the `train` command's scan list
 
-    root = _write_unpadded_tree(tmp_path, 12)
+    root = _counting_tree(kitti_tree, tmp_path, 12)
     cfg = PipelineConfig()
     # `odom` and `match` open their sequence with open_sequence; --frames selects in that order.
     seq = open_sequence("04", cfg, root)
@@ -294,16 +284,10 @@ def test_available_sequences_in_natural_order(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------------------
 # 4. Unreadable or malformed scan files: a flagged empty scan, not a dead run
 # ----------------------------------------------------------------------------------------------
-def _copy_sample(tmp_path: Path) -> Path:
-    root = tmp_path / "kitti"
-    shutil.copytree(SAMPLE_ROOT, root)
-    return root
-
-
 def test_truncated_xz_in_the_real_sample_gives_a_flagged_empty_scan(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    kitti_tree, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    root = _copy_sample(tmp_path)
+    root = kitti_tree(tmp_path / "kitti")
     velo = root / "sequences" / "00" / "velodyne"
     bad = velo / "000021.xz"  # position 5
     bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
@@ -324,8 +308,8 @@ def test_truncated_xz_in_the_real_sample_gives_a_flagged_empty_scan(
         np.testing.assert_array_equal(a.intensity, b.intensity)
 
 
-def test_one_corrupt_bin_among_many(tmp_path: Path) -> None:
-    root = _write_unpadded_tree(tmp_path, 8, padded=True)
+def test_one_corrupt_bin_among_many(kitti_tree, tmp_path: Path) -> None:
+    root = _counting_tree(kitti_tree, tmp_path, 8, padded=True)
     velo = root / "sequences" / "04" / "velodyne"
     f3 = velo / "000003.bin"
     f3.write_bytes(f3.read_bytes()[:-4])  # 60 bytes: not a multiple of 16
@@ -338,8 +322,8 @@ def test_one_corrupt_bin_among_many(tmp_path: Path) -> None:
         read_velodyne(f3)
 
 
-def test_unreadable_scan_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    root = _write_unpadded_tree(tmp_path, 4, padded=True)
+def test_unreadable_scan_file(kitti_tree, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    root = _counting_tree(kitti_tree, tmp_path, 4, padded=True)
     velo = root / "sequences" / "04" / "velodyne"
     # A "scan" that is a directory: reading it fails with an OSError on any user.
     (velo / "000002.bin").unlink()
@@ -367,8 +351,8 @@ def test_unreadable_scan_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
     f1.chmod(0o644)
 
 
-def test_empty_file_is_still_flagged_empty_not_unreadable(tmp_path: Path) -> None:
-    root = _write_unpadded_tree(tmp_path, 3, padded=True)
+def test_empty_file_is_still_flagged_empty_not_unreadable(kitti_tree, tmp_path: Path) -> None:
+    root = _counting_tree(kitti_tree, tmp_path, 3, padded=True)
     (root / "sequences" / "04" / "velodyne" / "000001.bin").write_bytes(b"")
     assert KittiSequence(root, "04")[1].flags == ("empty",)
 
@@ -456,8 +440,8 @@ def test_missing_sequence_in_the_sample_says_only_the_sample_was_searched(monkey
     assert msg.endswith(f"pass --kitti-root PATH or set {ENV_ROOT}") and ENV_ROOT == "CAELO_KITTI_ROOT"
 
 
-def test_missing_sequence_in_a_real_root_has_no_sample_hint(tmp_path: Path) -> None:
-    root = _write_unpadded_tree(tmp_path, 2, padded=True)
+def test_missing_sequence_in_a_real_root_has_no_sample_hint(kitti_tree, tmp_path: Path) -> None:
+    root = _counting_tree(kitti_tree, tmp_path, 2, padded=True)
     with pytest.raises(DatasetError) as exc:
         KittiSequence(root, "07")
     msg = _one_line(exc.value)

@@ -31,25 +31,13 @@ from caelo_graph.io.kitti import (
 RAW = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_raw_sample"
 
 
-def make_tree(root: Path, n: int = 3, seed: int = 0, poses: bool = True) -> Path:
-    """A tiny KITTI tree with random points and a random-walk ground truth."""
+def make_tree(kitti_tree, root: Path, n: int = 3, seed: int = 0, poses: bool = True) -> Path:
+    """A tiny KITTI tree, sequence 04: random points, a random ``Tr`` and a random-walk ground truth."""
     rng = np.random.default_rng(seed)
-    velo = root / "sequences" / "04" / "velodyne"
-    velo.mkdir(parents=True)
-    for i in range(n):
-        rng.normal(scale=10, size=(100, 4)).astype(np.float32).tofile(velo / f"{i:06d}.bin")
+    scans = [rng.normal(scale=10, size=(100, 4)).astype(np.float32) for _ in range(n)]
     Tr = se3.random_pose(rng, 0.1, 0.5)
-    (root / "sequences" / "04" / "calib.txt").write_text(
-        "P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:.12e}" for v in Tr[:3].ravel()) + "\n"
-    )
-    (root / "sequences" / "04" / "times.txt").write_text("\n".join(f"{0.1 * i:.6e}" for i in range(n)))
-    if poses:
-        (root / "poses").mkdir()
-        P = [se3.random_pose(rng, 0.1, 3.0) for _ in range(n)]
-        (root / "poses" / "04.txt").write_text(
-            "\n".join(" ".join(f"{v:.12e}" for v in p[:3].ravel()) for p in P) + "\n"
-        )
-    return root
+    P = [se3.random_pose(rng, 0.1, 3.0) for _ in range(n)] if poses else False
+    return kitti_tree(root, seq="04", scans=scans, tr=Tr, poses=P)
 
 
 def test_bundled_sample_reads_lazily_with_gt(sample_root: Path) -> None:
@@ -83,8 +71,8 @@ def test_raw_files_read_exactly_and_the_sample_matches_the_developer_set(shared_
     assert np.abs(a.points - b.points).max() <= 0.0006  # millimetre quantisation
 
 
-def test_pose_line_i_belongs_to_scan_i_and_frames_slice(tmp_path: Path) -> None:
-    root = make_tree(tmp_path, n=6)
+def test_pose_line_i_belongs_to_scan_i_and_frames_slice(kitti_tree, tmp_path: Path) -> None:
+    root = make_tree(kitti_tree, tmp_path, n=6)
     seq = KittiSequence(root, "04", vertical_correction_deg=0.0)
     part = KittiSequence(root, "04", frames=slice(2, 5), vertical_correction_deg=0.0)
     assert len(part) == 3
@@ -93,8 +81,8 @@ def test_pose_line_i_belongs_to_scan_i_and_frames_slice(tmp_path: Path) -> None:
     assert part.files[0].name == "000002.bin"
 
 
-def test_camera_lidar_conversion_round_trip_and_formula(tmp_path: Path) -> None:
-    root = make_tree(tmp_path, n=4)
+def test_camera_lidar_conversion_round_trip_and_formula(kitti_tree, tmp_path: Path) -> None:
+    root = make_tree(kitti_tree, tmp_path, n=4)
     seq = KittiSequence(root, "04")
     Tr = seq.Tr
     for P, T in zip(seq.gt_poses_camera, seq.gt_poses):
@@ -147,24 +135,24 @@ def test_missing_root(tmp_path: Path) -> None:
         KittiSequence(tmp_path / "nope", "00")
 
 
-def test_missing_sequence_lists_the_available_ones(tmp_path: Path) -> None:
-    root = make_tree(tmp_path)
+def test_missing_sequence_lists_the_available_ones(kitti_tree, tmp_path: Path) -> None:
+    root = make_tree(kitti_tree, tmp_path)
     with pytest.raises(DatasetError, match=r"sequence '07' not found \(available: 04\)"):
         KittiSequence(root, "07")
 
 
-def test_missing_velodyne_folder(tmp_path: Path) -> None:
-    root = make_tree(tmp_path)
+def test_missing_velodyne_folder(kitti_tree, tmp_path: Path) -> None:
+    root = make_tree(kitti_tree, tmp_path)
     shutil.rmtree(root / "sequences" / "04" / "velodyne")
     (root / "sequences" / "04" / "velodyne_points").mkdir()
     with pytest.raises(DatasetError):
         KittiSequence(root, "04")
 
 
-def test_bin_size_not_multiple_of_16(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_bin_size_not_multiple_of_16(kitti_tree, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """The reader refuses the file; the sequence logs why and hands out an empty scan flagged
     'unreadable' in its place, so one bad file does not end a run."""
-    root = make_tree(tmp_path)
+    root = make_tree(kitti_tree, tmp_path)
     bad = root / "sequences" / "04" / "velodyne" / "000001.bin"
     bad.write_bytes(bad.read_bytes()[:-4])
     with pytest.raises(DatasetError, match=r"000001\.bin: size \d+ bytes is not a multiple of 16"):
@@ -177,8 +165,8 @@ def test_bin_size_not_multiple_of_16(tmp_path: Path, caplog: pytest.LogCaptureFi
     assert len(seq[0].points) == len(seq[2].points) == 100  # the neighbours read as before
 
 
-def test_empty_scan_reads_empty_with_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    root = make_tree(tmp_path)
+def test_empty_scan_reads_empty_with_warning(kitti_tree, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    root = make_tree(kitti_tree, tmp_path)
     (root / "sequences" / "04" / "velodyne" / "000001.bin").write_bytes(b"")
     with caplog.at_level(logging.WARNING):
         scan = KittiSequence(root, "04")[1]
@@ -186,8 +174,8 @@ def test_empty_scan_reads_empty_with_warning(tmp_path: Path, caplog: pytest.LogC
     assert "empty scan" in caplog.text
 
 
-def test_nan_points_dropped_with_count(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    root = make_tree(tmp_path)
+def test_nan_points_dropped_with_count(kitti_tree, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    root = make_tree(kitti_tree, tmp_path)
     f = root / "sequences" / "04" / "velodyne" / "000000.bin"
     pts = np.fromfile(f, dtype=np.float32).reshape(-1, 4)
     pts[3, 0] = np.nan
@@ -199,8 +187,8 @@ def test_nan_points_dropped_with_count(tmp_path: Path, caplog: pytest.LogCapture
     assert "dropped 2 NaN or infinite points" in caplog.text
 
 
-def test_pose_file_wrong_columns(tmp_path: Path) -> None:
-    root = make_tree(tmp_path)
+def test_pose_file_wrong_columns(kitti_tree, tmp_path: Path) -> None:
+    root = make_tree(kitti_tree, tmp_path)
     f = root / "poses" / "04.txt"
     lines = f.read_text().splitlines()
     lines[1] = " ".join(lines[1].split()[:11])
@@ -209,23 +197,23 @@ def test_pose_file_wrong_columns(tmp_path: Path) -> None:
         KittiSequence(root, "04")
 
 
-def test_pose_count_differs_from_scan_count(tmp_path: Path) -> None:
-    root = make_tree(tmp_path)
+def test_pose_count_differs_from_scan_count(kitti_tree, tmp_path: Path) -> None:
+    root = make_tree(kitti_tree, tmp_path)
     f = root / "poses" / "04.txt"
     f.write_text("\n".join(f.read_text().splitlines()[:2]) + "\n")
     with pytest.raises(PoseFileError, match="2 poses for 3 scans"):
         KittiSequence(root, "04")
 
 
-def test_calib_without_tr(tmp_path: Path) -> None:
-    root = make_tree(tmp_path)
+def test_calib_without_tr(kitti_tree, tmp_path: Path) -> None:
+    root = make_tree(kitti_tree, tmp_path)
     (root / "sequences" / "04" / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\n")
     with pytest.raises(DatasetError, match=r"calib\.txt: no 'Tr' line"):
         KittiSequence(root, "04")
 
 
-def test_sequence_without_poses_is_fine(tmp_path: Path) -> None:
-    seq = KittiSequence(make_tree(tmp_path, poses=False), "04")
+def test_sequence_without_poses_is_fine(kitti_tree, tmp_path: Path) -> None:
+    seq = KittiSequence(make_tree(kitti_tree, tmp_path, poses=False), "04")
     assert seq.gt_poses is None and len(seq) == 3
 
 
@@ -265,9 +253,9 @@ def _odom_one_line(tmp_path: Path, root: Path, capsys: pytest.CaptureFixture, wo
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "-nan"])
-def test_a_non_finite_stamp_is_refused_when_the_sequence_opens(tmp_path: Path, value: str,
+def test_a_non_finite_stamp_is_refused_when_the_sequence_opens(kitti_tree, tmp_path: Path, value: str,
                                                                capsys: pytest.CaptureFixture) -> None:
-    root = make_tree(tmp_path / "kitti")
+    root = make_tree(kitti_tree, tmp_path / "kitti")
     times = root / "sequences" / "04" / "times.txt"
     lines = times.read_text().split("\n")
     lines[1] = value
@@ -278,11 +266,11 @@ def test_a_non_finite_stamp_is_refused_when_the_sequence_opens(tmp_path: Path, v
 
 
 @pytest.mark.parametrize("scale", [2.0, 0.5, -1.0])
-def test_a_tr_that_is_not_rigid_is_refused_when_the_sequence_opens(tmp_path: Path, scale: float,
+def test_a_tr_that_is_not_rigid_is_refused_when_the_sequence_opens(kitti_tree, tmp_path: Path, scale: float,
                                                                    capsys: pytest.CaptureFixture) -> None:
     """``Tr`` with its rotation block scaled (or mirrored: det -1) is no rigid transform; KITTI's
     own calibrations (10 digits) and one written to 6 digits still read."""
-    root = make_tree(tmp_path / "kitti")
+    root = make_tree(kitti_tree, tmp_path / "kitti")
     calib = root / "sequences" / "04" / "calib.txt"
     Tr = read_calib_tr(calib)
     bad = Tr.copy()

@@ -86,24 +86,20 @@ def test_graph_backend_and_frames_slice(tmp_path: Path) -> None:
     assert "backend:\n  kind: graph" in (out / "config.yaml").read_text().replace("\r", "")
 
 
-def _tree_with_empty_and_duplicate(tmp_path: Path) -> Path:
-    root = tmp_path / "kitti"
-    src = SAMPLE_ROOT / "sequences" / "00"
-    dst = root / "sequences" / "00"
-    (dst / "velodyne").mkdir(parents=True)
-    shutil.copy(src / "calib.txt", dst / "calib.txt")
-    scans = sorted((src / "velodyne").glob("*.xz"))[:6]
-    for k, p in enumerate(scans):
-        shutil.copy(p, dst / "velodyne" / f"{k:06d}.xz")
-    shutil.copy(scans[3], dst / "velodyne" / "000004.xz")  # frame 4 duplicates frame 3
-    (dst / "velodyne" / "000002.bin").write_bytes(b"")  # frame 2 is empty ...
-    (dst / "velodyne" / "000002.xz").unlink()  # ... instead of its real scan
+def _tree_with_empty_and_duplicate(kitti_tree, tmp_path: Path) -> Path:
+    """The sample's first 6 scans (calib.txt, no times or poses); frame 2 is empty and frame 4
+    duplicates frame 3."""
+    root = kitti_tree(tmp_path / "kitti", frames=6, times=False, poses=False)
+    velo = sorted((root / "sequences" / "00" / "velodyne").iterdir())
+    shutil.copy(velo[3], velo[4])  # frame 4 duplicates frame 3
+    velo[2].with_suffix(".bin").write_bytes(b"")  # frame 2 is empty ...
+    velo[2].unlink()  # ... instead of its real scan
     return root
 
 
 @pytest.mark.slow
-def test_empty_and_duplicated_scans_are_marked(tmp_path: Path) -> None:
-    root = _tree_with_empty_and_duplicate(tmp_path)
+def test_empty_and_duplicated_scans_are_marked(kitti_tree, tmp_path: Path) -> None:
+    root = _tree_with_empty_and_duplicate(kitti_tree, tmp_path)
     out = tmp_path / "run"
     res = odom("--kitti-root", str(root), "--seq", "00", "--backend", "graph", "--out", str(out))
     assert res.returncode == 0, res.stderr[-2000:]

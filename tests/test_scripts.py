@@ -100,28 +100,15 @@ def test_bench_io_on_two_scans_and_a_three_frame_map(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def bin_tree(tmp_path_factory: pytest.TempPathFactory, sample_root: Path) -> Path:
-    """The sample's first 3 scans as a plain KITTI tree of .bin files (the scripts read .bin)."""
-    from caelo_graph.io.kitti import read_velodyne
-
-    root = tmp_path_factory.mktemp("bin") / "kitti"
-    velo = root / "sequences" / "00" / "velodyne"
-    velo.mkdir(parents=True)
-    src = sample_root / "sequences" / "00"
-    for k, f in enumerate(sorted((src / "velodyne").iterdir())[:3]):
-        read_velodyne(f).astype(np.float32).tofile(velo / f"{k:06d}.bin")
-    (root / "sequences" / "00" / "calib.txt").write_text((src / "calib.txt").read_text())
-    (root / "sequences" / "00" / "times.txt").write_text("".join((src / "times.txt").read_text().splitlines(True)[:3]))
-    (root / "poses").mkdir()
-    lines = (sample_root / "poses" / "00.txt").read_text().splitlines(True)[:3]
-    (root / "poses" / "00.txt").write_text("".join(lines))
-    return root
+def bin_tree(kitti_tree) -> Path:
+    """The sample's first 3 scans (KITTI 00 frames 16-18) as a plain KITTI tree of .bin files (the scripts read .bin)."""
+    return kitti_tree(frames=3, as_bin=True)
 
 
 @pytest.mark.slow
 def test_bench_description_on_one_scan(bin_tree: Path) -> None:
     res = run_script("bench_description", "--kitti-root", str(bin_tree), "--seq", "00",
-                     "--frame", "0", "--keypoints", "64", "--threads", "1", "--repeats", "1", "--skip-dense")
+                     "--frame", "16", "--keypoints", "64", "--threads", "1", "--repeats", "1", "--skip-dense")
     assert "64 keypoints" in res.stdout and "patches" in res.stdout
 
 
@@ -165,22 +152,15 @@ def test_eval_loops_on_a_short_loop_drive(tmp_path: Path) -> None:
     assert "ATE no loops" in res.stdout
 
 
-def _fake_kitti(root: Path, frames: int = 4) -> None:
+def _fake_kitti(kitti_tree, root: Path, frames: int = 4) -> None:
+    """``frames`` scans of 50 random points, identity Tr and poses."""
     rng = np.random.default_rng(15)
-    seq = root / "sequences" / "00"
-    (seq / "velodyne").mkdir(parents=True)
-    for k in range(frames):
-        pts = np.c_[rng.normal(scale=10.0, size=(50, 3)), rng.random(50)].astype(np.float32)
-        pts.tofile(seq / "velodyne" / f"{k:06d}.bin")
-    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
-    (seq / "times.txt").write_text("".join(f"{0.1 * k:.6e}\n" for k in range(frames)))
-    (root / "poses").mkdir()
-    (root / "poses" / "00.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * frames)
+    kitti_tree(root, scans=[np.c_[rng.normal(scale=10.0, size=(50, 3)), rng.random(50)] for _ in range(frames)])
 
 
-def test_make_sample_keeps_what_it_did_not_create(tmp_path: Path) -> None:
+def test_make_sample_keeps_what_it_did_not_create(kitti_tree, tmp_path: Path) -> None:
     kitti, out = tmp_path / "kitti", tmp_path / "sample"
-    _fake_kitti(kitti)
+    _fake_kitti(kitti_tree, kitti)
     out.mkdir()
     (out / "LICENSE-KITTI.md").write_text("licence\n")
     (out / "README.md").write_text("readme\n")
@@ -201,9 +181,9 @@ def test_make_sample_keeps_what_it_did_not_create(tmp_path: Path) -> None:
     assert not list(tmp_path.glob("**/.sample.*"))
 
 
-def test_make_sample_writes_the_licence_into_a_new_folder(tmp_path: Path) -> None:
+def test_make_sample_writes_the_licence_into_a_new_folder(kitti_tree, tmp_path: Path) -> None:
     kitti, out = tmp_path / "kitti", tmp_path / "new_sample"
-    _fake_kitti(kitti)
+    _fake_kitti(kitti_tree, kitti)
     subprocess.run(
         [sys.executable, str(SCRIPTS / "make_sample.py"), "--kitti-root", str(kitti),
          "--frames", "0:2", "--out", str(out)],

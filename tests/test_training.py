@@ -17,12 +17,7 @@ from caelo_graph.errors import ConfigError, DatasetError
 from caelo_graph.models.cae2d import CAE2D
 from caelo_graph.models.loading import load_cae2d, load_cae3d, weights_meta
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
