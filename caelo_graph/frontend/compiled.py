@@ -1,7 +1,9 @@
 """The compute path of the front end: the compiled kernels (:mod:`caelo_graph.kernels`) or numpy.
 
 The path is chosen once, when a stage is built (:func:`select`), and the stage hands the kernels
-package (or None: the numpy / torch / Open3D paths) to the functions it calls; no function chooses.
+package (or None: the numpy / torch / Open3D paths) to the functions it calls as ``kernels=``. Only
+the entry points whose callers hold no stage have a named default: the ICP's ``"auto"``
+(:func:`select`), the ground points' and KITTI's vertical correction's ``"loaded"`` (:func:`loaded`).
 """
 
 from __future__ import annotations

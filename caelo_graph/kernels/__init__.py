@@ -5,8 +5,8 @@ order, no fused multiply-adds: numba does not contract without ``fastmath``);
 ``tests/test_kernels.py`` compares them on real scans. docs/design/kernels.md lists them.
 
 Every kernel is compiled by :func:`~caelo_graph.kernels.jit.kernel`. Importing this package
-imports numba (~0.3 s), so callers reach it lazily through :func:`load`: None when numba is
-missing or ``CAELO_GRAPH_NUMBA=0`` is set, and the caller then takes its numpy path.
+imports numba (~0.3 s), so the stages reach it lazily, through the compute path chosen when they
+are built (:func:`caelo_graph.frontend.compiled.select`), and pass it to the functions they call.
 """
 
 from __future__ import annotations
