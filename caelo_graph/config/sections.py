@@ -81,7 +81,10 @@ class DescriptionConfig:
 
     voxel_sizes_m: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (0.02, 0.16, 0.64)
     patch_size: Annotated[int, Range(0, 64, lo_open=True)] = 16  # 64^3 voxels a patch at most
-    batch_size: Annotated[int, Range(0, 65_536, lo_open=True)] = 1024
+    # Patches per 3D CAE forward pass. A batch's dense buffers take ~64 KB a patch (layer 3's
+    # input and output, 8 and 16 channels x 8^3 floats, and its channels-last copy): ~16 MB per
+    # front end at 256 against ~64 MB at 1024, two front ends at once; same codes either way.
+    batch_size: Annotated[int, Range(0, 65_536, lo_open=True)] = 256
     # "auto": bfloat16 for the encoder's dense layers where the hardware computes it natively
     # (x86 AVX512-BF16 / AMX, or a CUDA GPU with bf16), else float32. Table 3 and ATE measured
     # the same either way (README); "float32" gives the exact codes.

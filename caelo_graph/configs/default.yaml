@@ -27,7 +27,7 @@ description:
   - 0.16
   - 0.64
   patch_size: 16
-  batch_size: 1024
+  batch_size: 256
   dtype: auto
   patch_layout: centred
   max_voxels: 0
