@@ -84,6 +84,7 @@ def test_a_checkpoint_whose_pickle_runs_code_is_refused_unread(trained: Path, sm
     assert not pwned.exists() and sorted(p.name for p in bare.iterdir()) == ["checkpoint.pt"]
 
 
+@pytest.mark.slow
 def test_train_out_never_replaces_user_files_nor_writes_into_the_data(trained: Path, small_tree: Path,
                                                                       tmp_path: Path) -> None:
     mine = tmp_path / "mine"

@@ -256,6 +256,7 @@ def test_map_is_in_the_frame_of_the_poses(sample_run) -> None:
     assert np.median(tree.query(first)[0]) > 1.0  # not the LiDAR frame
 
 
+@pytest.mark.slow
 def test_keypoints_per_frame_in_metrics_and_summary(sample_run) -> None:
     out, res = sample_run
     kp = json.loads((out / "metrics.json").read_text())["keypoints_per_frame"]
@@ -277,6 +278,7 @@ def test_keypoint_counts_read_each_frames_front_end() -> None:
 # ----------------------------------------------------------------------------------------------
 # eval: stamps, alignment, plot; files that are not pose files
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_eval_pairs_tum_by_stamp_and_plots(tmp_path: Path, sample_run) -> None:
     out, _ = sample_run
     few = tmp_path / "few.tum"

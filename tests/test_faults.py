@@ -230,6 +230,7 @@ def test_front_end_ignores_absurd_points(odometry: Odometry, scans: list[Scan]) 
     assert only.flags == ("out_of_range", "empty")
 
 
+@pytest.mark.slow
 def test_run_with_absurd_points_matches_clean_run(
     cfg: PipelineConfig, scans: list[Scan], clean_run: tuple[np.ndarray, RunResult]
 ) -> None:
@@ -244,6 +245,7 @@ def test_run_with_absurd_points_matches_clean_run(
     assert res.f2f_stats()["flags"] == {"1": ["out_of_range"], "2": ["out_of_range"]}
 
 
+@pytest.mark.slow
 def test_unreadable_and_all_absurd_scans_are_marked_and_passed(
     cfg: PipelineConfig, scans: list[Scan]
 ) -> None:

@@ -357,6 +357,7 @@ def _python(code: str, env: dict[str, str], cwd: Path | None = None) -> subproce
     )
 
 
+@pytest.mark.slow
 def test_one_scan_does_not_import_numba(sample_root: Path) -> None:
     """A one-scan detect + describe never imports numba (its start-up is paid from the second)."""
     code = (
@@ -375,6 +376,7 @@ def test_one_scan_does_not_import_numba(sample_root: Path) -> None:
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow
 def test_kernels_run_without_any_cache_folder(tmp_path: Path) -> None:
     """Package folder and user cache not writable (here: paths that cannot be folders): the
     kernels compile per process instead of failing at import."""

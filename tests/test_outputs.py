@@ -97,6 +97,7 @@ def test_every_input_gives_the_kitti_readers_trajectory(kitti_run: Path, runs: d
     assert m["stamps"]["source"] == ("header" if m["dataloader"] == "rosbag" else "index")
 
 
+@pytest.mark.slow
 def test_stamps_in_poses_tum(kitti_run: Path, runs: dict[str, Path]) -> None:
     times = np.loadtxt(SAMPLE_ROOT / "sequences" / "00" / "times.txt")[:3]
     stamps, poses = read_tum_poses(kitti_run / "poses_tum.txt")
@@ -111,6 +112,7 @@ def test_stamps_in_poses_tum(kitti_run: Path, runs: dict[str, Path]) -> None:
     assert "frame index / 10 Hz" in json.loads((runs["pcd"] / "metrics.json").read_text())["stamps"]["note"]
 
 
+@pytest.mark.slow
 def test_evo_reads_the_pose_files(kitti_run: Path, runs: dict[str, Path]) -> None:
     file_interface = pytest.importorskip("evo.tools.file_interface")
     for run in (kitti_run, runs["ros1"]):

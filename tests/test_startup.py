@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from caelo_graph.io.kitti import SAMPLE_ROOT
 
 #: Loaded only where used; a one-frame run uses none of them.
@@ -36,6 +38,7 @@ def _modules(stdout: str) -> set[str]:
     return set(json.loads(line[len("MODULES "):]))
 
 
+@pytest.mark.slow
 def test_one_frame_odom_loads_no_open3d_numba_or_gtsam(tmp_path: Path) -> None:
     out = tmp_path / "run"
     res = subprocess.run(
