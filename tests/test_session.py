@@ -168,11 +168,11 @@ def test_sessions_made_otherwise_are_refused_in_one_line(prior_map, tmp_path) ->
         load_session(tmp_path)
 
 
-def _relocalise(prior_map, drive: SyntheticSequence, frames: list[int]):
+def _relocalise(prior_map, drive: SyntheticSequence, frames: list[int], **kw):
     from caelo_graph.loops.session import Relocaliser
 
     cfg, odo, _, session = prior_map
-    rel = Relocaliser(session, cfg.loops, cfg.matching, cfg.registration, odo.describer)
+    rel = Relocaliser(session, cfg.loops, cfg.matching, cfg.registration, odo.describer, **kw)
     for f in frames:
         fe = odo.front_end(drive[f])
         rel.query(f, drive[f], fe.keypoints, fe.descriptors, fe.eips, drive.gt_poses[f])
@@ -182,17 +182,20 @@ def _relocalise(prior_map, drive: SyntheticSequence, frames: list[int]):
 
 
 @pytest.mark.parametrize("start_m, direction", [(13.0, "forward"), (22.0, "backward")])
-def test_a_drive_through_the_mapped_scene_is_fixed_in_the_map_frame(prior_map, start_m, direction) -> None:
+@pytest.mark.parametrize("cheap", [False, True])
+def test_a_drive_through_the_mapped_scene_is_fixed_in_the_map_frame(prior_map, start_m, direction, cheap) -> None:
     """Drive B starts between A's keyframes (other noise), either way round: its first keyframe
     is fixed, with B's frame in A's frame within 5 cm and 0.5 deg of the truth (the origins);
-    the poses in the map frame follow."""
+    the poses in the map frame follow. ``cheap``: as odom --prior-map queries (the best 448
+    keypoints, 1,000 RANSAC iterations)."""
     from caelo_graph.backend.joint import keyframe_chain
     from caelo_graph.loops.prior_map import place
 
     cfg, _, a, session = prior_map
     b = SyntheticSequence(frames=9, seed=0, route="reverse", start_m=start_m, direction=direction, drive_seed=5)
-    rel = _relocalise(prior_map, b, [0, 8])
+    rel = _relocalise(prior_map, b, [0, 8], **({"query_keypoints": 448, "ransac_iterations": 1000} if cheap else {}))
     assert rel.first_fix == 0, rel.summary()
+    assert rel.verifier.matching.max_iterations == (1000 if cheap else 10000)
     truth = se3.inverse(a.origin_pose) @ b.origin_pose  # B's frame 0 in A's frame
     err = se3.relative(truth, rel.T_map_o)
     assert np.linalg.norm(err[:3, 3]) < 0.05 and np.degrees(se3.rotation_angle(err[:3, :3])) < 0.5

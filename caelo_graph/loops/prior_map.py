@@ -37,6 +37,14 @@ log = logging.getLogger(__name__)
 #: A loop whose DCS weight at the solution falls below this counts as switched off.
 SWITCHED_OFF = 0.5
 HELD = "fixed: each map keyframe under a 1e-6 rad / 1e-6 m prior"
+#: RANSAC iterations a relocalisation candidate gets (the matching section's 10,000 is for
+#: neighbouring frames; a wrong place of the global search is given up sooner). Measured with
+#: scripts/eval_reloc.py: the same fixes at 1,000 and 10,000 (docs/results.md, Saved sessions).
+RANSAC_ITERATIONS = 1000
+#: The farthest apart (m) a relocalisation pair's sensors may be (loops.max_distance_m, 4.5 m, keeps
+#: loops between near scans; a map's keyframes lie 10-20 m apart). Measured the same way: 6/6
+#: drives fixed instead of 4/6, no false fix in other scenes.
+MAX_DISTANCE_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -48,9 +56,14 @@ class Placement:
     summary: dict[str, Any]
 
 
-def relocaliser_for(session: Session, cfg: Any, describer: object | None) -> Relocaliser:
-    """A :class:`Relocaliser` over ``session`` with the pipeline config's sections."""
-    return Relocaliser(session, cfg.loops, cfg.matching, cfg.registration, describer, cfg.loops.sensor_height_m)
+def relocaliser_for(session: Session, cfg: Any, describer: object | None,
+                    max_distance_m: float = MAX_DISTANCE_M) -> Relocaliser:
+    """A :class:`Relocaliser` over ``session`` with the pipeline config's sections; a query keeps
+    its ``loops.database_keypoints`` best keypoints (as the database does), each candidate gets
+    :data:`RANSAC_ITERATIONS` and a pair may be ``max_distance_m`` apart (0: the loops')."""
+    return Relocaliser(session, cfg.loops, cfg.matching, cfg.registration, describer, cfg.loops.sensor_height_m,
+                       query_keypoints=cfg.loops.database_keypoints, ransac_iterations=RANSAC_ITERATIONS,
+                       max_distance_m=max_distance_m)
 
 
 def _inter_session(session: Session, loops: list[LoopClosure]) -> tuple[dict[int, np.ndarray], list[Any]]:
@@ -81,14 +94,15 @@ def place(session: Session, rel: Relocaliser, own: np.ndarray, edges: list[Any],
     return sol.poses, summary
 
 
-def relocalise_run(session: Session, odometry: Any, seq: Any, result: Any, cfg: Any) -> Placement:
+def relocalise_run(session: Session, odometry: Any, seq: Any, result: Any, cfg: Any,
+                   max_distance_m: float = MAX_DISTANCE_M) -> Placement:
     """``odom --prior-map``: the run's keyframes (``result.keyframes``, scans ``seq[k]`` read again,
     front end ``odometry.front_end``) queried in order, then :func:`place` with the run's graph
     edges (:func:`caelo_graph.backend.trajectory.graph_edges`). Logs a warning when no keyframe
     verified."""
     from caelo_graph.backend.trajectory import graph_edges
 
-    rel = relocaliser_for(session, cfg, odometry.describer)
+    rel = relocaliser_for(session, cfg, odometry.describer, max_distance_m)
     own = np.asarray(result.poses, dtype=np.float64)
     for k in result.keyframes:
         if k >= len(own):

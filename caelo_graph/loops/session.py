@@ -250,6 +250,13 @@ class Relocaliser:
     Feed keyframes in order with :meth:`query` (their odometry pose ``T_o_k`` in the drive's own
     frame); :attr:`loops` lists the accepted inter-session loops (edge ``i`` = the map keyframe,
     ``j`` = the drive's keyframe, ``T_i_j``), :attr:`first_fix` the first fixed keyframe.
+    ``query_keypoints``: a query keeps its best this many keypoints by score (the database keeps
+    ``database_keypoints``), so that its second description and RANSAC cost less; 0: all.
+    ``ransac_iterations``: the most RANSAC iterations a candidate gets (below the matching
+    section's ``max_iterations``: a wrong place of the global search is given up sooner); 0: the
+    matching section's. ``max_distance_m``: the farthest apart a verified pair's two sensors may
+    be (0: ``loops.max_distance_m``; a fix needs no near pair, and a map's keyframes lie some
+    10-20 m apart).
     """
 
     session: Session
@@ -263,10 +270,19 @@ class Relocaliser:
     first_fix: int | None = None
     T_map_o: np.ndarray | None = None  # the drive's own frame in the map frame, from the last fix
     query_ms: list[float] = field(default_factory=list)
+    query_keypoints: int = 0
+    ransac_iterations: int = 0
+    max_distance_m: float = 0.0
 
     def __post_init__(self) -> None:
         self.stats = LoopStats()
-        self.verifier = Verifier(self.cfg, self.matching, self.registration, self.describer, self.stats)
+        if self.max_distance_m > 0:
+            self.cfg = dataclasses.replace(self.cfg, max_distance_m=self.max_distance_m)
+        matching = self.matching
+        if 0 < self.ransac_iterations < matching.max_iterations:
+            matching = dataclasses.replace(matching, max_iterations=self.ransac_iterations,
+                                           min_iterations=min(matching.min_iterations, self.ransac_iterations))
+        self.verifier = Verifier(self.cfg, matching, self.registration, self.describer, self.stats)
         self._keys = np.stack([e.key for e in self.session.entries]) if self.session.entries else None
 
     def query(self, index: int, scan: Scan, keypoints: Keypoints, descriptors: Descriptors, eips: np.ndarray,
@@ -277,6 +293,10 @@ class Relocaliser:
         c = self.cfg
         source = eips if c.context_source == "eips" else scan.points
         ctx = polar_context(source, c.rings, c.sectors, c.max_range_m, self.sensor_height_m)
+        if 0 < self.query_keypoints < len(keypoints):
+            best = np.sort(np.argsort(-keypoints.score, kind="stable")[: self.query_keypoints])
+            keypoints = Keypoints(keypoints.xyz[best], keypoints.pixel[best], keypoints.score[best])
+            descriptors = Descriptors(descriptors.values[best])
         return self._verify(index, scan, keypoints, descriptors, voxelised(eips, c.database_voxel_m), ctx,
                             T_o_k, t0)
 
@@ -294,7 +314,9 @@ class Relocaliser:
 
     def _verify(self, index: int, scan: Scan, keypoints: Keypoints, descriptors: Descriptors, vox: np.ndarray,
                 ctx: np.ndarray, T_o_k: np.ndarray, t0: float) -> list[LoopClosure]:
+        t1 = time.perf_counter()
         cands = self._candidates(ctx, ring_key(ctx), T_o_k)
+        self.stats.times_ms["search"] += (time.perf_counter() - t1) * 1e3
         found = []
         for entry, dist, shift in cands:
             closure, _ = self.verifier.verify(index, scan, keypoints, descriptors, vox, ctx, entry, dist, shift)
@@ -339,4 +361,6 @@ class Relocaliser:
             "inter_session_loops": len(self.loops), "rejected": dict(self.rejected),
             "queries": len(self.query_ms), "ms_per_query": float(ms.mean()),
             "ms_per_query_max": float(ms.max()), "map_keyframes": len(self.session.entries),
+            "stage_ms_per_query": {k: round(v / max(len(self.query_ms), 1), 2) for k, v in self.stats.times_ms.items()
+                                   if k != "anchor"},
         }
