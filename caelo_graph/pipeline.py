@@ -17,8 +17,8 @@ the refined keyframe edges into the final trajectory.
 
 Steps 1-2 depend on the scan alone (:meth:`Odometry.front_end`), so :meth:`Odometry.register_frames`
 runs them for the next frames in worker threads (:mod:`caelo_graph.frontend.parallel`) while the
-main thread does steps 3-4 in order. Deskewing (:mod:`caelo_graph.frontend.deskew`) compensates
-each scan with the last step's motion (front ends then one at a time), keyframes' EIPs and ground again.
+main thread does steps 3-4 in order. Deskewing (:mod:`caelo_graph.frontend.deskew`): each scan with
+the last step's motion (front ends then in order), keypoints, keyframes' EIPs and ground again.
 
 Memory is bounded: only the frames since the last keyframe keep their front ends and their edges'
 inlier pairs; every earlier frame keeps only its pose and its edge (transform, information).
@@ -383,6 +383,8 @@ class Odometry:
             self.marks.mark(j, "implausible_step")
             return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
         if edge.success:
+            if self.deskewer.enabled:  # refit with the motion it measured; edge j-2, pose j-1 too
+                edge = self.deskewer.refine_edges(j, self.window, self.edges, self.poses, edge, self.cfg.matching)
             self.last_motion = edge.T_i_j
             self._plausible_steps += 1
             self._refused_in_a_row = 0
@@ -470,7 +472,7 @@ class Odometry:
         t = time.perf_counter()
         a, b = self.window[k0], self.window[k]
         for f, fe in ((k0, a), (k, b))[k0 == 0:] if self.deskewer.enabled else ():  # refined motions
-            fe.eips, fe.ground = self.deskewer.redo(f, [fe.eips, fe.ground], self._scan_motion(f))
+            fe.eips, fe.ground = self.deskewer.redo(f, [fe.eips, fe.ground], self.deskewer.scan_motion(self.poses, f))
         rc = self.cfg.registration
         try:
             edge = refine_keyframe_edge(
@@ -491,12 +493,6 @@ class Odometry:
                 # motion is the best prediction for the next step (see _implausible_step).
                 self.last_motion = edge.T_i_j
         self.timer.add("keyframe_icp", t)
-
-    def _scan_motion(self, f: int) -> np.ndarray:
-        """Frame f's motion over a scan: ``Exp(Log(T_{f-1,f+1}) / 2)`` once f + 1 is registered, else ``T_{f-1,f}``."""
-        if f + 1 < len(self.poses):
-            return se3.exp(0.5 * se3.log(se3.relative(self.poses[f - 1], self.poses[f + 1])))
-        return se3.relative(self.poses[f - 1], self.poses[f])
 
     def _forget_before(self, k: int) -> None:
         """Drop the front ends before keyframe k and the inlier pairs (~10 KB a frame) of the edges

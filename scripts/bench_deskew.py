@@ -14,7 +14,11 @@ With ``--kitti-raw DIR`` (a folder of KITTI raw ``.bin`` scans, not motion-compe
 the map's sharpness with deskew on and off: the mean point-to-plane residual of the fused map
 (0.1 m voxels; each voxel centroid against the plane of its 12 nearest neighbours), no GT needed.
 
-    python scripts/bench_deskew.py --frames 120 --speed 18 --seed 2 [--kitti-raw DIR] [--skip-synthetic]
+With ``--newer-college DIR`` (``../shared/data/real_sensors/newer_college_os1``) our deskewing of its
+raw points against the source's own deskewed points (:func:`newer_college`).
+
+    python scripts/bench_deskew.py --frames 120 --speed 18 --seed 2 [--kitti-raw DIR] [--newer-college DIR]
+        [--skip-synthetic] [--skip-kiss]
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import time
 
 import numpy as np
 
+from caelo_graph import se3
 from caelo_graph.config import load_config
 from caelo_graph.evaluation import evaluate
 from caelo_graph.frontend.deskew import deskew_points
@@ -89,6 +94,46 @@ def kitti_raw(folder: str) -> None:
               f"{time.perf_counter() - t:.0f} s)")
 
 
+def source_motion(raw: np.ndarray, theirs: np.ndarray, time: np.ndarray, bins: int = 10) -> np.ndarray:
+    """The motion over 0.1 s that the source's deskewing applied (4x4): ``theirs[i]`` is
+    ``raw[i]`` moved into the source's frame, so a rigid fit of each 10 ms slice of the turn gives
+    the source's pose at that time; the motion is that from the first slice's to the last's."""
+    b = np.minimum((time / (time.max() / bins + 1e-12)).astype(np.int64), bins - 1)
+    first, last = b == 0, b == bins - 1
+    T0, T1 = se3.kabsch(raw[first], theirs[first]), se3.kabsch(raw[last], theirs[last])
+    span = float(time[last].mean() - time[first].mean())
+    return se3.exp(se3.log(se3.relative(T0, T1)) * 0.1 / span)
+
+
+def newer_college(folder: str) -> list[dict]:
+    """Our deskewing of ``raw_0N.bin`` with ``times_0N.bin`` against the source's ``deskewed_0N.bin``
+    (the same points in the same order, in the Ouster sensor frame: x, y turned 180 deg): each point's
+    distance (m) after a rigid fit of the whole cloud, for the raw points and for ours deskewed with
+    the source's own motion over the scan (:func:`source_motion`), at our reference time."""
+    from caelo_graph.frontend.deskew import scan_time
+
+    out = []
+    for n in range(3):
+        raw = np.fromfile(f"{folder}/raw_0{n}.bin", np.float32).reshape(-1, 3).astype(np.float64)
+        theirs = np.fromfile(f"{folder}/deskewed_0{n}.bin", np.float32).reshape(-1, 3).astype(np.float64)
+        t, source = scan_time(raw, np.fromfile(f"{folder}/times_0{n}.bin", np.float32))
+        motion = source_motion(raw, theirs, t)
+        row = {"scan": n, "time": source, "motion_m": float(np.linalg.norm(motion[:3, 3])),
+               "motion_deg": float(np.degrees(se3.rotation_angle(motion[:3, :3])))}
+        t_az = scan_time(raw, None)[0]  # the time read from the azimuth instead
+        for name, pts in (("raw", raw), ("ours", deskew_points(raw, t, motion, 0.1)),
+                          ("ours_azimuth", deskew_points(raw, t_az, motion, 0.1))):
+            d = np.linalg.norm(se3.transform_points(se3.kabsch(pts, theirs), pts) - theirs, axis=1)
+            row[name] = (float(np.median(d)), float(np.percentile(d, 90)))
+        out.append(row)
+        print(f"Newer College OS1 scan {n} ({source} time; the source's motion {row['motion_m']:.2f} m, "
+              f"{row['motion_deg']:.1f} deg a turn): distance to the source's deskewed points, median / p90: "
+              f"raw {row['raw'][0] * 100:.1f} / {row['raw'][1] * 100:.1f} cm, ours {row['ours'][0] * 100:.1f} / "
+              f"{row['ours'][1] * 100:.1f} cm (azimuth time {row['ours_azimuth'][0] * 100:.1f} / "
+              f"{row['ours_azimuth'][1] * 100:.1f} cm)")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=120)
@@ -96,10 +141,15 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2)
     ap.add_argument("--route", default="open")
     ap.add_argument("--kitti-raw", metavar="DIR", help="a folder of KITTI raw .bin scans: map sharpness on/off")
-    ap.add_argument("--skip-synthetic", action="store_true", help="only the KITTI raw part")
+    ap.add_argument("--newer-college", metavar="DIR", help="newer_college_os1 of ../shared/data/real_sensors: "
+                    "our deskewing against the source's")
+    ap.add_argument("--skip-synthetic", action="store_true", help="only the KITTI raw / Newer College parts")
+    ap.add_argument("--skip-kiss", action="store_true", help="no KISS-ICP run")
     args = ap.parse_args()
     if args.kitti_raw:
         kitti_raw(args.kitti_raw)
+    if args.newer_college:
+        newer_college(args.newer_college)
     if args.skip_synthetic:
         return
     kw = dict(frames=args.frames, seed=args.seed, route=args.route, speed_mps=args.speed)
@@ -119,12 +169,15 @@ def main() -> None:
         t = time.perf_counter()
         poses, info = ours(store, mode, comp)
         rows[name] = evaluate(gt, poses).ate_m
-        extra = f", deskew {info['ms_per_frame_median']:.2f} ms/frame (median)" if info.get("deskewed") else ""
+        extra = (f", deskew {info['ms_per_frame_median']:.2f} ms/frame + keypoints and edge refit "
+                 f"{info['refit_ms_per_frame_median']:.2f} ms (medians)") if info.get("deskewed") else ""
         print(f"ours, {name:24s} ATE {rows[name]:.3f} m  ({time.perf_counter() - t:.0f} s{extra})")
     end = dist_seq.T_world_map @ dist_seq._poses_at(np.arange(args.frames) / 10.0 + 0.05)
-    kp = kiss(dist)
-    k_end, k_mid = evaluate(end, kp).ate_m, evaluate(gt, kp).ate_m
-    print(f"KISS-ICP, distorted, its deskew  ATE {k_end:.3f} m at scan end (its reference), {k_mid:.3f} m vs mid-scan GT")
+    k_end = float("nan")
+    if not args.skip_kiss:
+        kp = kiss(dist)
+        k_end, k_mid = evaluate(end, kp).ate_m, evaluate(gt, kp).ate_m
+        print(f"KISS-ICP, distorted, its deskew  ATE {k_end:.3f} m at scan end (its reference), {k_mid:.3f} m vs mid-scan GT")
     scan = dist_seq[args.frames // 2]
     deskew_points(scan.points, scan.time, steps[0], 0.1)  # compile
     times = []

@@ -227,3 +227,77 @@ def test_map_of_a_distorted_drive_is_built_from_deskewed_scans() -> None:
     raw = np.percentile(ref.query(centroids(swept))[0], 90)
     fixed = np.percentile(ref.query(centroids(swept, steps))[0], 90)
     assert fixed < 0.6 * raw, (raw, fixed)
+
+
+# -- the edge refit with the motion it measured -------------------------------------------------
+def test_refine_edges_refits_both_edges_with_the_measured_motion() -> None:
+    """Three scans of a static ring of walls swept at 2 m and 6.9 deg a scan; the first pass
+    deskews them with poor motions (none, half, 1.5 times), so the fitted edges are biased. Deskewed
+    again with the motion each edge measured and refit, edge (1, 2) and the revised edge (0, 1)
+    lie closer to the true step, and pose 1 follows the revised edge."""
+    from types import SimpleNamespace
+
+    from caelo_graph.config import load_config
+    from caelo_graph.frontend.deskew import Deskewer
+    from caelo_graph.frontend.matching import estimate_rigid
+    from caelo_graph.types import Edge, Keypoints, Scan
+
+    xi = np.array([0.0, 0.0, 0.12, 2.0, 0.1, 0.0])
+    world = _ring(16, 900) * np.array([1.0, 1.5, 1.0])
+    t = np.tile(np.linspace(0, 0.1, 900, endpoint=False), 16)
+    dsk, window, sub = Deskewer("on"), {}, np.arange(0, len(world), 37)
+    for f, guess in enumerate([np.eye(4), se3.exp(0.5 * xi), se3.exp(1.5 * xi)]):
+        full = np.empty_like(world)
+        for ti in np.unique(t):  # each column from the pose at its time
+            col = t == ti
+            full[col] = se3.transform_points(se3.inverse(se3.exp((f + (ti - 0.05) / 0.1) * xi)), world[col])
+        dsk.first_pass(f, Scan(f, f / 10, full, np.zeros(len(full), np.float32), time=t.astype(np.float32)), guess)
+        kp = dsk._kept[f][0][sub]  # the first pass's points
+        window[f] = SimpleNamespace(keypoints=Keypoints(kp, np.zeros((len(kp), 2), np.int64), np.zeros(len(kp), np.float32)))
+    pairs = np.stack([np.arange(len(sub))] * 2, axis=1)
+    true = se3.exp(xi)
+
+    def err(T: np.ndarray) -> float:
+        return float(np.linalg.norm(se3.relative(true, T)[:3, 3]))
+
+    def fitted(i: int) -> Edge:
+        T = estimate_rigid(window[i + 1].keypoints.xyz, window[i].keypoints.xyz)
+        return Edge(i, i + 1, T, np.eye(6), inlier_pairs=pairs)
+
+    cfg = load_config(None).matching
+    e01 = fitted(0)
+    edges, poses = [], [np.eye(4)]
+    e01_new = dsk.refine_edges(1, window, edges, poses, e01, cfg)
+    assert err(e01_new.T_i_j) < 0.5 * err(e01.T_i_j) and err(e01.T_i_j) > 0.05, (err(e01.T_i_j), err(e01_new.T_i_j))
+    edges.append(e01_new)
+    poses.append(poses[0] @ e01_new.T_i_j)
+    e12 = fitted(1)
+    e12_new = dsk.refine_edges(2, window, edges, poses, e12, cfg)
+    assert err(e12_new.T_i_j) < 0.5 * err(e12.T_i_j) and err(e12.T_i_j) > 0.05, (err(e12.T_i_j), err(e12_new.T_i_j))
+    assert edges[-1] is not e01_new and err(edges[-1].T_i_j) < 0.1 * err(e01.T_i_j)
+    np.testing.assert_allclose(poses[-1], edges[-1].T_i_j, atol=1e-9)
+    assert dsk.summary()["refit_ms_per_frame_median"] > 0
+    # frames without a first pass (deskewing off, no time) and failed edges are left as they are
+    off = Deskewer("off")
+    assert off.refine_edges(1, window, [], [np.eye(4)], e01, cfg) is e01
+    failed = dataclasses.replace(e12, success=False)
+    assert dsk.refine_edges(2, window, edges, poses, failed, cfg) is failed
+
+
+@pytest.mark.shared
+def test_ouster_deskewed_as_the_source_deskewed_it() -> None:
+    """Newer College OS1-64: the raw points deskewed by us (recorded time, constant velocity at the
+    source's own motion over the turn) lie within 5 cm (median) of the source's deskewed points,
+    where the raw points lie 21-68 cm off; the azimuth time does nearly as well."""
+    import importlib.util
+
+    folder = _real("newer_college_os1")
+    spec = importlib.util.spec_from_file_location("bench_deskew", Path(__file__).resolve().parents[1] / "scripts" / "bench_deskew.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = bench.newer_college(str(folder))
+    assert len(rows) == 3
+    for row in rows:
+        assert row["time"] == "field" and row["raw"][0] > 0.2, row
+        assert row["ours"][0] < min(0.05, 0.25 * row["raw"][0]) and row["ours"][1] < 0.25 * row["raw"][1], row
+        assert row["ours_azimuth"][0] < min(0.08, 0.35 * row["raw"][0]), row

@@ -20,14 +20,15 @@ Per-point time (``Scan.time``, float32 seconds from the scan's first point) come
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from collections.abc import Callable
-from typing import Literal
+from collections.abc import Callable, Mapping
+from typing import Any, Literal
 
 import numpy as np
 
 from caelo_graph import se3
-from caelo_graph.types import Scan
+from caelo_graph.types import Edge, Keypoints, Scan
 
 #: Per-point time field names, in order of preference (drivers' spellings: Ouster ``t``, Velodyne
 #: ``time``, Hesai ``timestamp``, Nebula ``time_stamp``, Livox ``offset_time``).
@@ -38,6 +39,9 @@ SPLIT_TIME_FIELDS = ("time_sec", "time_nsec")
 REFERENCE = "mid-scan"
 #: Sweep period (s) assumed for azimuth time: a 10 Hz spinning LiDAR.
 DEFAULT_PERIOD_S = 0.1
+#: Rounds of :meth:`Deskewer.refine_edges` (keypoints deskewed with the edge's motion, refit): on
+#: the benchmark's drive 2 rounds give steps closer to the truth but no better trajectory.
+REFIT_ROUNDS = 1
 
 TimeSource = Literal["field", "azimuth", "none"]
 
@@ -204,12 +208,13 @@ def _direction_grid(points: np.ndarray, bins: tuple[int, int] = (720, 64)) -> np
     return a * bins[1] + e
 
 
-def time_by_direction(points: np.ndarray, time: np.ndarray, queries: np.ndarray) -> np.ndarray:
+def time_by_direction(points: np.ndarray, time: np.ndarray, queries: np.ndarray,
+                      bins: tuple[int, int] = (720, 64)) -> np.ndarray:
     """(Q,) float64 time of each query point: the mean time of the scan's points in the same
-    direction cell (:func:`_direction_grid`; a spinning ring and a raster scan alike sweep each
-    direction at one time), the scan's reference time where the cell is empty."""
-    cells, q = _direction_grid(points), _direction_grid(queries)
-    n = 720 * 64
+    direction cell (:func:`_direction_grid` with ``bins``; a spinning ring and a raster scan alike
+    sweep each direction at one time), the scan's reference time where the cell is empty."""
+    cells, q = _direction_grid(points, bins), _direction_grid(queries, bins)
+    n = bins[0] * bins[1]
     count = np.bincount(cells, minlength=n)
     mean = np.bincount(cells, weights=time.astype(np.float64), minlength=n) / np.maximum(count, 1)
     return np.where(count[q] > 0, mean[q], reference_time(time))
@@ -236,6 +241,9 @@ class Deskewer:
         self.ms: list[float] = []
         self._prev_stamp: float | None = None
         self._kept: dict[int, tuple[np.ndarray, np.ndarray, float, float, np.ndarray]] = {}
+        self._kp_motion: dict[int, np.ndarray] = {}  # the motion frame j's keypoints carry
+        self._kp_time: dict[int, np.ndarray] = {}  # frame j's keypoints' times
+        self.refine_ms: list[float] = []
 
     @property
     def enabled(self) -> bool:
@@ -254,7 +262,6 @@ class Deskewer:
     def first_pass(self, j: int, scan: Scan, T_step: np.ndarray) -> Scan:
         """Scan j deskewed with ``T_step`` (the motion over one scan period); as it is where
         deskewing is off, its points carry no time, or no motion is known (frame 0)."""
-        import dataclasses
         import time as clock
 
         if not self.enabled or scan.is_empty:
@@ -271,6 +278,8 @@ class Deskewer:
         t_ref = reference_time(time)
         points = deskew_points(scan.points, time, T_step, dt, t_ref) if j > 0 else scan.points
         self._kept[j] = (points, time, t_ref, dt, T_step)
+        if j > 0:
+            self._kp_motion[j] = T_step
         self.frames += j > 0
         self.ms.append((clock.perf_counter() - t0) * 1e3)
         return dataclasses.replace(scan, points=points, time=time)
@@ -294,13 +303,88 @@ class Deskewer:
             self._kept[j] = (*self._kept[j][:4], T_step)
         return out
 
+    def keypoints_at(self, j: int, kp: Keypoints, T_step: np.ndarray) -> Keypoints:
+        """Frame j's keypoints deskewed again with ``T_step`` (undo the motion they carry, apply
+        ``T_step``), each at the time of its direction cell (:func:`time_by_direction`)."""
+        kept = self._kept.get(j)
+        if kept is None or len(kp.xyz) == 0:
+            return kp
+        scan_pts, time, t_ref, dt, _ = kept
+        if j not in self._kp_time:  # a 1 deg x 5.6 deg grid of ~16k of the scan's points will do
+            n = max(1, len(scan_pts) // 16384)
+            self._kp_time[j] = time_by_direction(scan_pts[::n], time[::n], kp.xyz, (360, 32)).astype(np.float32)
+        t, carried = self._kp_time[j], self._kp_motion.get(j)
+        xyz = kp.xyz if carried is None else deskew_points(kp.xyz, t, se3.inverse(carried), dt, t_ref)
+        self._kp_motion[j] = T_step
+        return dataclasses.replace(kp, xyz=deskew_points(xyz, t, T_step, dt, t_ref))
+
+    def refine_edges(self, j: int, window: Mapping[int, Any], edges: list[Edge], poses: list[np.ndarray],
+                     edge: Edge, cfg: Any) -> Edge:
+        """The RANSAC edge (j-1, j) once more, with the motion it measured: frame j-1's keypoints
+        deskewed with the motion centred on it, ``Exp(Log(T_{j-2,j}) / 2)``, frame j's with
+        ``T_{j-1,j}`` (the first pass took ``T_{j-2,j-1}``), then the edge refit on its inlier
+        pairs (:func:`refit_edge`). Edge (j-2, j-1), ``edges[-1]``, is refit too (frame j-1's
+        keypoints moved), and pose j-1, ``poses[-1]``, follows it (both lists are the odometry's,
+        updated in place). ``window``: the frames' front ends (their ``keypoints`` replaced);
+        ``cfg``: the matching section. Returns edge (j-1, j) refit."""
+        import time as clock
+
+        before = edges[-1] if edges else None
+        a, b = window.get(j - 1), window.get(j)
+        if (not edge.success or len(edge.inlier_pairs) == 0 or a is None or b is None
+                or j not in self._kept or j - 1 not in self._kept):
+            return edge
+        t0 = clock.perf_counter()
+        for _ in range(REFIT_ROUNDS):
+            T = edge.T_i_j
+            centred = se3.exp(0.5 * se3.log(before.T_i_j @ T)) if before is not None else T
+            a.keypoints = self.keypoints_at(j - 1, a.keypoints, centred)
+            b.keypoints = self.keypoints_at(j, b.keypoints, T)
+            edge = refit_edge(edge, a.keypoints.xyz, b.keypoints.xyz, cfg)
+        c = window.get(j - 2)
+        if before is not None and c is not None and before.success and len(before.inlier_pairs):
+            edges[-1] = refit_edge(before, c.keypoints.xyz, a.keypoints.xyz, cfg)
+            poses[-1] = se3.orthonormalise(poses[-2] @ edges[-1].T_i_j)
+        self.refine_ms.append((clock.perf_counter() - t0) * 1e3)
+        return edge
+
+    def scan_motion(self, poses: list[np.ndarray], f: int) -> np.ndarray:
+        """Frame f's motion over a scan: ``Exp(Log(T_{f-1,f+1}) / 2)`` once f + 1 is registered,
+        else ``T_{f-1,f}``."""
+        if f + 1 < len(poses):
+            return se3.exp(0.5 * se3.log(se3.relative(poses[f - 1], poses[f + 1])))
+        return se3.relative(poses[f - 1], poses[f])
+
     def forget_before(self, k: int) -> None:
-        for f in [f for f in self._kept if f < k]:
-            del self._kept[f]
+        for store in (self._kept, self._kp_motion, self._kp_time):
+            for f in [f for f in store if f < k]:
+                del store[f]
 
     def summary(self) -> dict:
         """For metrics.json: the mode, whether it ran, the time sources, the cost."""
         return {"mode": self.mode, "input_motion_compensated": self.compensated, "deskewed": self.frames > 0,
                 "frames_deskewed": self.frames, "time_source": dict(self.sources), "pose_time": REFERENCE
                 if self.frames else "scan (no per-point time used)",
-                "ms_per_frame_median": float(np.median(self.ms)) if self.ms else 0.0}
+                "ms_per_frame_median": float(np.median(self.ms)) if self.ms else 0.0,
+                "refit_ms_per_frame_median": float(np.median(self.refine_ms)) if self.refine_ms else 0.0}
+
+
+def refit_edge(edge: Edge, xyz_i: np.ndarray, xyz_j: np.ndarray, cfg: Any) -> Edge:
+    """``edge`` (i, j) refit on its inlier pairs between keypoints ``xyz_i`` and ``xyz_j``, from
+    its transform: least squares with the Cauchy weights of the RANSAC's final refit
+    (``cfg.refine_scale_m``, ``cfg.refine_iterations``; a plain fit where the scale is 0), and
+    the information of the pairs at the new transform."""
+    from caelo_graph.frontend.information import information_from_correspondences
+
+    p = edge.inlier_pairs
+    src, tgt, T = xyz_j[p[:, 1]], xyz_i[p[:, 0]], edge.T_i_j
+    scale = float(cfg.refine_scale_m)
+    for _ in range(max(int(cfg.refine_iterations), 1) if scale > 0 else 1):
+        r = np.linalg.norm(se3.transform_points(T, src) - tgt, axis=1)
+        T_new = se3.kabsch(src, tgt, 1.0 / (1.0 + (r / scale) ** 2) if scale > 0 else None)
+        step = np.abs(T_new[:3] - T[:3]).max()
+        T = T_new
+        if step < 1e-5:  # converged (10 um: the RANSAC's transform is close already)
+            break
+    info = information_from_correspondences(src, tgt, T, cfg.point_sigma_floor_m, f"edge ({edge.i}, {edge.j})")
+    return dataclasses.replace(edge, T_i_j=T, information=info)
