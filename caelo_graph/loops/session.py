@@ -5,8 +5,9 @@ A session folder (results-folder rules, :class:`caelo_graph.io.results.ResultsFo
 ``session.json`` (format name and :data:`VERSION`, the config, the weights' SHA-256, the sensor
 geometry, per keyframe its index and stamp) and ``database.npz`` (no pickle; loaded with
 ``allow_pickle=False``): every keyframe entry's keypoints, descriptors, EIPs, context, ring key
-and its pose ``T_map_k`` in the session's map frame (the frame of its ``poses.txt``). The entries'
-satellites are not kept: relocalisation verifies keyframes only.
+and its pose ``T_map_k`` in the session's map frame (the LiDAR frame of the run's first frame;
+its ``poses.txt`` holds the same poses, in the camera frame with a KITTI calibration). The
+entries' satellites are not kept: relocalisation verifies keyframes only.
 
 Relocalisation (:class:`Relocaliser`): until the first fix, each keyframe of the new drive is
 searched against the whole database (no position prior; the context's best column shift is the
