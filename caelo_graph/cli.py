@@ -17,6 +17,7 @@ from typing import Any
 from caelo_graph import __version__
 from caelo_graph.commands.options import add_data_args  # noqa: F401  (scripts/ take it from here)
 from caelo_graph.errors import CaeloError
+from caelo_graph.runs import memory
 
 log = logging.getLogger("caelo_graph")
 
@@ -102,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` (default ``sys.argv[1:]``), run the command; its exit code, 2 after a
     :class:`CaeloError` (printed as one line), 130 after Ctrl-C outside a command's own handling."""
     argv = sys.argv[1:] if argv is None else list(argv)
+    memory.limit_heap_retention()  # freed big blocks back to the OS: ~15 % of a run's peak RSS
     named = next((a for a in argv if not a.startswith("-")), "")  # the command; "": none
     parser = build_parser(named if named in COMMANDS else "")
     args = parser.parse_args(argv)

@@ -18,6 +18,7 @@ import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 STAYING = ["bench", "bench_backend", "bench_description", "bench_deskew", "bench_icp", "bench_io", "bench_sensors",
+           "bench_memory",
            "eval_loops", "eval_reloc", "import_keras_weights", "make_sample", "memory_scale", "speed_accuracy"]
 
 
