@@ -309,6 +309,41 @@ def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
     assert agree >= 0.97, f"bf16 and float32 agree on {agree:.1%} of the nearest neighbours"
 
 
+@pytest.mark.slow
+def test_int8_descriptors_match_like_float32(sample_root: Path) -> None:
+    """dtype int8 (opt-in): shipped weights, real pairs of the sample (frames 0-1 and 10-11): the
+    codes stay within a few per cent of float32's range and keep >= 97 % of its nearest-neighbour
+    matches, as the bf16 path is held; the compiled and torch paths give the same int8 codes."""
+    from caelo_graph.frontend.detection import Detector, default_model
+    from caelo_graph.io.kitti import KittiSequence
+
+    seq = KittiSequence(sample_root, "00")
+    det = Detector(default_model())
+    d32 = Describer(cfg=DescriptionConfig(dtype="float32"))
+    d8 = Describer(cfg=DescriptionConfig(dtype="int8"), use_numba=True)
+    for first in (0, 10):
+        scans = [seq[first], seq[first + 1]]
+        kps = [det.detect(s)[0] for s in scans]
+        a = [d32.describe(s, k).values for s, k in zip(scans, kps)]
+        b = [d8.describe(s, k).values for s, k in zip(scans, kps)]
+        np.testing.assert_allclose(b[0], a[0], atol=5e-2 * np.abs(a[0]).max(), rtol=0)
+        assert not np.array_equal(b[0], a[0])  # the int8 path ran
+
+        def nn(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            return ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1).argmin(1)
+
+        agree = np.mean(nn(b[1], b[0]) == nn(a[1], a[0]))
+        assert agree >= 0.97, f"int8 and float32 agree on {agree:.1%} of the nearest neighbours"
+    torch_path = Describer(cfg=DescriptionConfig(dtype="int8"), use_numba=False).describe(scans[0], kps[0])
+    np.testing.assert_allclose(torch_path.values, b[0], atol=1e-5, rtol=0)
+
+
+def test_int8_refuses_tanh_encoders(sample_scan: Scan) -> None:
+    patches = voxel_patches(sample_scan.points, _far_keypoints(sample_scan, 4, seed=3), 0.16)
+    with pytest.raises(ConfigError, match="int8 needs a ReLU encoder"):
+        encode_patches(_encoder("tanh"), patches, dtype="int8")
+
+
 def test_encoder_batches_take_few_shapes(sample_scan: Scan) -> None:
     """Batches are padded to multiples of SHAPE_STEP (oneDNN caches a kernel per shape: ever-new
     shapes grew the process ~2 MB a frame); the padding does not change the codes."""

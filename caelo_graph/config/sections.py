@@ -87,8 +87,9 @@ class DescriptionConfig:
     batch_size: Annotated[int, Range(0, 65_536, lo_open=True)] = 256
     # "auto": bfloat16 for the encoder's dense layers where the hardware computes it natively
     # (x86 AVX512-BF16 / AMX, or a CUDA GPU with bf16), else float32. Table 3 and ATE measured
-    # the same either way (README); "float32" gives the exact codes.
-    dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    # the same either way (README); "float32" gives the exact codes; "int8" (opt-in, CPU only):
+    # layers 3-6 in int8 (caelo_graph/models/quantized.py), ~1 % of the codes' range off float32.
+    dtype: Literal["auto", "float32", "bfloat16", "int8"] = "auto"
     patch_layout: Literal["centred", "wrapped"] = "centred"  # "wrapped": the authors' code layout
     max_voxels: NonNegativeInt = 0  # 0: all occupied voxels; the authors kept the 496 nearest
 

@@ -248,9 +248,16 @@ def _encoder_of(model: CAE3D | Encoder3D) -> Encoder3D:
     raise ConfigError(f"model must be a CAE3D or an Encoder3D, got {type(model).__name__}")
 
 
+def _float_tail(encoder: Encoder3D, dtype: str) -> Any:
+    """Layers 3-8 from float32 maps: ``encoder``, or its int8 twin (cached) for ``"int8"``."""
+    from caelo_graph.models import quantized  # torch.ao only where int8 is asked for
+
+    return _derived(encoder, "int8", lambda: quantized.int8_tail(encoder)) if dtype == "int8" else encoder
+
+
 def _check_dtype(dtype: str) -> None:
-    if dtype not in ("auto", "float32", "bfloat16"):
-        raise ConfigError(f"dtype must be 'auto', 'float32' or 'bfloat16', got {dtype!r}")
+    if dtype not in ("auto", "float32", "bfloat16", "int8"):
+        raise ConfigError(f"dtype must be 'auto', 'float32', 'bfloat16' or 'int8', got {dtype!r}")
 
 
 @functools.lru_cache(maxsize=8)
@@ -273,12 +280,12 @@ def native_bf16(device: str = "cpu") -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def resolve_dtype(dtype: str, device: str = "cpu") -> Literal["float32", "bfloat16"]:
+def resolve_dtype(dtype: str, device: str = "cpu") -> Literal["float32", "bfloat16", "int8"]:
     """``"auto"`` -> ``"bfloat16"`` where :func:`native_bf16`, else ``"float32"``; others unchanged."""
     _check_dtype(dtype)
     if dtype == "auto":
         return "bfloat16" if native_bf16(str(device)) else "float32"
-    return "bfloat16" if dtype == "bfloat16" else "float32"
+    return dtype if dtype in ("bfloat16", "int8") else "float32"  # type: ignore[return-value]
 
 
 def encode_patches(
@@ -298,7 +305,8 @@ def encode_patches(
     each distinct patch once (``deduplicate``) and runs :meth:`Encoder3D.tail` for the rest.
     ``dtype="bfloat16"`` (or ``"auto"`` on bf16 hardware, :func:`resolve_dtype`) runs the dense
     layers (:meth:`Encoder3D.tail`) with bfloat16 weights and activations and float32
-    accumulation (codes differ from float32 by ~2e-2 abs; layers 1-2 stay float32 and exact). ``device``: where torch runs; the encoder's parameters
+    accumulation (codes differ from float32 by ~2e-2 abs; layers 1-2 stay float32 and exact);
+    ``"int8"`` layers 3-6 in int8 on the CPU (:mod:`caelo_graph.models.quantized`). ``device``: where torch runs; the encoder's parameters
     must already be there. Runs under ``torch.inference_mode()``.
 
     kernels: the compute path: on the CPU the kernels package runs layers 1-2
@@ -324,7 +332,7 @@ def encode_patches(
         uniq, inverse = unique_patches(patches)
     else:
         uniq, inverse = patches, np.arange(K, dtype=np.int64)
-    U = uniq.count
+    U, tail = uniq.count, _float_tail(encoder, dtype)
     codes = np.empty((U, CODE_DIM), dtype=np.float32)
     starts = np.searchsorted(uniq.patch, np.arange(0, U + batch_size, batch_size))
     with torch.inference_mode():
@@ -340,8 +348,7 @@ def encode_patches(
                 tail = _cached_bf16(encoder)
                 z = _tail2_inference(tail, tail.act(tail.pool(tail.conv2(p1))))
             else:
-                p1 = layer1_pooled(encoder, part, dev)
-                z = encoder.tail(p1)
+                z = tail.tail(layer1_pooled(encoder, part, dev))
             codes[a:e] = z[: e - a].float().cpu().numpy()
     logger.debug("encode_patches: %d patches, %d distinct", K, U)
     return codes[inverse]
@@ -372,7 +379,7 @@ def _encode_compiled(
     v1 = encoder.act(b1).numpy()
     b1 = b1.numpy()
     bf16 = dtype == "bfloat16"
-    tail = _cached_bf16(encoder) if bf16 else encoder
+    tail = _cached_bf16(encoder) if bf16 else _float_tail(encoder, dtype)
     U = len(reps)
     codes = np.empty((U, CODE_DIM), dtype=np.float32)
     unused_f = np.empty((0, 512, c1), dtype=np.float32)
@@ -405,7 +412,7 @@ def _encode_compiled(
             elif bf16:
                 z = _tail2_inference(tail, tail.act(tail.pool(tail.conv2(x))))
             else:
-                z = tail.tail(x)  # float32: torch's layers 3-8 (the exact path)
+                z = tail.tail(x)  # float32: torch's layers 3-8 (the exact path), or int8
             codes[a:e] = z[: e - a].float().numpy()
     logger.debug("encode_patches: %d patches, %d distinct (compiled layers 1-2)", K, U)
     return codes[inverse]
@@ -561,14 +568,8 @@ class Describer:
                 parts.append(patches)
                 rows.append(pos + inverse)
                 pos += patches.count
-        codes = encode_patches(
-            self.encoder,
-            SparsePatches.concatenate(parts),
-            self.cfg.batch_size,
-            self.dtype,
-            self.device,
-            kernels=use,
-        )
+        codes = encode_patches(self.encoder, SparsePatches.concatenate(parts), self.cfg.batch_size,
+                               self.dtype, self.device, kernels=use)
         out: list[Descriptors] = []
         for b, kp in enumerate(keypoints_list):
             K = len(kp.xyz)
