@@ -343,3 +343,21 @@ def test_odom_prior_map_made_with_other_weights_is_refused_before_the_run(saved_
     r = _cli(tmp_path, "merge", str(saved_map / "map"), str(bad), "--out", str(tmp_path / "m"))
     assert r.returncode != 0 and "merge" in r.stderr and "other cae2d weights" in r.stderr
     assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flag", ["--out", "--save-map"])
+def test_odom_never_writes_into_or_over_the_prior_map(saved_map, flag) -> None:
+    """--out or --save-map naming the --prior-map session (even with --overwrite, which would
+    otherwise replace an earlier caelo-graph result) is refused in one line before the run, and the
+    session is left byte for byte."""
+    tmp = saved_map
+    before = {p.name: p.read_bytes() for p in (tmp / "map").iterdir() if p.is_file()}
+    for target in (tmp / "map", tmp / "map" / "inner"):
+        other = {"--out": ["--save-map", str(tmp / "never")], "--save-map": ["--out", str(tmp / "never")]}[flag]
+        r = _cli(tmp, "odom", *_drive("synthetic.frames=4"), "--loops", flag, str(target), *other,
+                 "--prior-map", str(tmp / "map"), "--overwrite")
+        assert r.returncode != 0 and r.stderr.strip().count("\n") == 0, r.stderr
+        assert str(tmp / "map") in r.stderr
+    assert {p.name: p.read_bytes() for p in (tmp / "map").iterdir() if p.is_file()} == before
+    assert not (tmp / "never").exists() and not (tmp / "map" / "inner").exists()

@@ -184,8 +184,14 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     refuse_ambiguous_root(args, cfg)
     seq, cfg, info = open_input(args, cfg, seqs[0] if seqs else None)
     progress = _Progress(args, bar_cls, seq, cfg)
-    if getattr(args, "prior_map", None):
+    prior = [Path(args.prior_map)] if getattr(args, "prior_map", None) else []
+    if prior and getattr(args, "save_map", None):  # checked now, not after the drive
+        from caelo_graph.io.results import check_outside_data
+
+        check_outside_data(args.save_map, prior, option="--save-map")
+    if prior:
         progress.after_run = prior_map_step(args.prior_map, seq, cfg)
+        progress.protected = prior  # the results folder may not enter or replace the map
     if getattr(args, "viz", None):  # checked now; the viewer starts once the results folder is open
         from caelo_graph.runs.outputs import sequence_inputs
         from caelo_graph.viz.live import check_viz_target
@@ -198,7 +204,7 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         from caelo_graph.runs.outputs import sequence_inputs
 
         saved = save_run_session(args.save_map, progress.last_run, run.result.poses, cfg, run.folder,
-                                 args.overwrite, sequence_inputs(seq))
+                                 args.overwrite, [*sequence_inputs(seq), *prior])
         print(f"session: {len(progress.last_run.loops.database)} keyframes -> {saved}", file=sys.stderr)
     viewer = progress.viewer
     if viewer is not None and viewer.target != "spawn":
@@ -256,6 +262,7 @@ class _Progress:
         self.last_run: Any = None
         self.last_viewed: Any = None
         self.after_run: Any = None
+        self.protected: list[Path] = []  # folders no output may enter (--prior-map)
 
     def on_start(self, folder: Path) -> None:
         if getattr(self.args, "viz", None):
@@ -293,7 +300,7 @@ class _Progress:
                 self.seq, self.cfg, args.out, overwrite=args.overwrite, config_file=getattr(args, "config", None),
                 map_voxel=getattr(args, "map_voxel", 0.2), info=info, command=command_line(),
                 on_start=self.on_start, on_frame=self.on_frame, should_stop=lambda: stop.requested,
-                after_run=self.after_run,
+                after_run=self.after_run, protected=self.protected,
             )
         finally:
             gc.enable()

@@ -14,7 +14,7 @@ import dataclasses
 import json
 import logging
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -387,6 +387,7 @@ def run_to_folder(
     on_frame: Callable[[int, dict[str, Any]], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
     after_run: Callable[[Any, Any], tuple[Any, dict[str, Any]]] | None = None,
+    protected: Iterable[Path] = (),
 ) -> FolderRun:
     """Check and reserve the results folder (before the first frame), run the odometry over
     ``seq``, write every output into the folder and mark it complete (or interrupted).
@@ -397,14 +398,15 @@ def run_to_folder(
     Raises :class:`CaeloError` (one line) for a bad folder; the folder is then left as it was.
     ``after_run(odometry, result)``: called on a run that was not interrupted, before the map and
     the outputs; returns the result to write (``odom --prior-map``: its poses in the map frame)
-    and what metrics.json records of it.
+    and what metrics.json records of it. ``protected``: more folders the run reads and no output
+    may enter or replace (``--prior-map``'s session).
     """
     from caelo_graph.pipeline import Odometry
     from caelo_graph.pipeline import run as run_odometry
 
     out_cfg, weights = resolved_weights(cfg)
     inputs = [Path(out_cfg.model.cae2d), Path(out_cfg.model.cae3d)] + ([Path(config_file)] if config_file else [])
-    folder = ResultsFolder.open(out, seq.name, inputs, overwrite=overwrite, data=sequence_inputs(seq),
+    folder = ResultsFolder.open(out, seq.name, inputs, overwrite=overwrite, data=[*sequence_inputs(seq), *protected],
                                 writes=RUN_FILES)
     info = dict(info or {})
     try:
