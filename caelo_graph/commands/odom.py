@@ -23,7 +23,7 @@ from caelo_graph.commands.common import (
     StopSignals, command_line, config_from_args, config_sets, format_metrics,
 )
 from caelo_graph.commands.options import (
-    add_data_args, add_ray_arg, add_source_args, non_negative_float, non_negative_int, positive_int, resolve_dataloader,
+    add_data_args, command_parser, add_ray_arg, add_source_args, non_negative_float, non_negative_int, positive_int, resolve_dataloader,
 )
 
 if TYPE_CHECKING:
@@ -32,26 +32,26 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+DESCRIPTION = """\
+Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair
+transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI format; camera
+frame when a KITTI calibration is known, else the sensor's), poses_f2f.txt, poses_tum.txt (TUM,
+the scans' stamps), map.ply (voxel map), keyframes.txt, config.yaml, metrics.json and
+trajectory.png into --out."""
+EXAMPLES = """\
+caelo-graph odom                                  # the bundled KITTI sample (00, frames 16-35)
+caelo-graph odom --kitti-root ~/kitti --seq 07    # a full KITTI sequence
+caelo-graph odom --kitti-root ~/kitti -s 00 05 07 --out runs/kitti   # one folder each
+caelo-graph odom drive.bag --sensor VLP-16        # a ROS 1 bag (ROS 2: the bag folder, .db3, .mcap)
+caelo-graph odom ~/scans/ --map-voxel 0.1         # a folder of .bin/.pcd/.ply/.npy scans
+caelo-graph odom --seq synthetic --loops --save-map session/   # loops, then the session kept
+caelo-graph odom --seq synthetic --set synthetic.start_m=40 --prior-map session/   # in its frame"""
+
+
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph odom``'s options: the data (a KITTI sequence or PATH), the outputs, several
     sequences, the back end."""
-    p = sub.add_parser(
-        name, help=summary,
-        description="Run CAE-LO odometry: detect, describe, match + RANSAC, keyframes by matching-pair\n"
-        "transfer, EIP ICP between keyframes, then a back end. Writes poses.txt (KITTI format; camera\n"
-        "frame when a KITTI calibration is known, else the sensor's), poses_f2f.txt, poses_tum.txt (TUM,\n"
-        "the scans' stamps), map.ply (voxel map), keyframes.txt, config.yaml, metrics.json and\n"
-        "trajectory.png into --out.",
-        epilog="examples:\n"
-        "  caelo-graph odom                                  # the bundled KITTI sample (00, frames 16-35)\n"
-        "  caelo-graph odom --kitti-root ~/kitti --seq 07    # a full KITTI sequence\n"
-        "  caelo-graph odom --kitti-root ~/kitti -s 00 05 07 --out runs/kitti   # one folder each\n"
-        "  caelo-graph odom drive.bag --sensor VLP-16        # a ROS 1 bag (ROS 2: the bag folder, .db3, .mcap)\n"
-        "  caelo-graph odom ~/scans/ --map-voxel 0.1         # a folder of .bin/.pcd/.ply/.npy scans\n"
-        "  caelo-graph odom --seq synthetic --loops --save-map session/   # loops, then the session kept\n"
-        "  caelo-graph odom --seq synthetic --set synthetic.start_m=40 --prior-map session/   # in its frame",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     add_data_args(p, many=True)
     g = add_source_args(
         p, "the data: a KITTI root or sequence folder, a ROS 1 .bag, a ROS 2 bag folder (metadata.yaml) "
