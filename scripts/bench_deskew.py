@@ -188,8 +188,8 @@ def main() -> None:
     print(f"deskew_points on a {len(scan.points)}-point scan: {np.median(times):.2f} ms (median of 20)")
     on, off, und = rows["distorted, deskew on"], rows["distorted, deskew off"], rows["undistorted"]
     print(f"targets: on <= 1.1 x undistorted: {on:.3f} <= {1.1 * und:.3f} {'met' if on <= 1.1 * und else 'NOT met'}; "
-          f"on < off: {'met' if on < off else 'NOT met'}; on <= KISS-ICP: {on:.3f} <= {k_end:.3f} "
-          f"{'met' if on <= k_end else 'NOT met'}")
+          f"on < off: {'met' if on < off else 'NOT met'}" + ("" if args.skip_kiss else
+          f"; on <= KISS-ICP: {on:.3f} <= {k_end:.3f} {'met' if on <= k_end else 'NOT met'}"))
 
 
 if __name__ == "__main__":

@@ -224,9 +224,10 @@ class Deskewer:
     """The odometry's deskewing (``data.deskew``): one per run, frames in order.
 
     :meth:`first_pass` deskews scan j with the constant-velocity motion (the last step,
-    ``T_{j-2,j-1}``) before its front end; :meth:`second_pass` / :meth:`redo` redo it on the frame's
-    EIPs and ground points with a refined motion before the keyframe ICP (undo ``Exp(s xi)``, apply
-    ``Exp(s xi')``). Poses then refer to each scan's :data:`REFERENCE` time.
+    ``T_{j-2,j-1}``) before its front end; :meth:`refine_edges` redoes it on the keypoints of
+    frames j-1 and j with the motion edge (j-1, j) measured and refits the edges;
+    :meth:`second_pass` / :meth:`redo` redo it on the frame's EIPs and ground points with a refined
+    motion before the keyframe ICP (undo ``Exp(s xi)``, apply ``Exp(s xi')``). Poses then refer to each scan's :data:`REFERENCE` time.
     mode: ``on``, ``off`` or ``auto``: on unless ``compensated`` (the input is deskewed already);
     with ``compensated`` None (not known) only scans with a time field are deskewed, not those
     whose time would come from the azimuth.
