@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     report: dict = {"frames": args.frames, "seq": args.seq, "sets": args.set}
     rows = _child_json(IMPORT_CODE, *IMPORTS)
     report["imports"] = rows
-    print("| import | RSS after (MiB) | + (MiB) |\n|---|---|---|")
+    print(f"| import | RSS after (MiB) | + (MiB) |\n|---|---|---|\n| (python) | {rows[0][1]:.0f} | |")
     for (name, mib), (_, before) in zip(rows[1:], rows):
         print(f"| {name} | {mib:.0f} | {mib - before:+.0f} |")
     data = {k: getattr(args, k) for k in ("kitti_root", "seq", "frames", "config", "set")}
