@@ -185,6 +185,7 @@ class Odometry:
     def __init__(self, cfg: PipelineConfig, detector: Any = None, describer: Any = None,
                  motion_compensated: bool | None = None) -> None:
         from caelo_graph.frontend.keyframes import KeyframeSelector
+        from caelo_graph.frontend.compiled import select
         from caelo_graph.frontend.stages import build_describer, build_detector
 
         # Imported here, not in the first frame's worker threads. Open3D (~0.6 s) is not: the
@@ -196,6 +197,8 @@ class Odometry:
         self.cfg = cfg
         self.detector = detector if detector is not None else build_detector(cfg)
         self.describer = describer if describer is not None else build_describer(cfg)
+        self.path = getattr(self.detector, "path", None) or select()  # the run's, for ground and ICP too
+        self._grounds = 0  # front ends so far (the first scan's ground takes numpy, as its detection)
         self.rng = np.random.default_rng(cfg.matching.seed)
         self.selector = KeyframeSelector(cfg.keyframes)
         self.deskewer = Deskewer(getattr(cfg.data, "deskew", "auto"), motion_compensated)
@@ -268,7 +271,8 @@ class Odometry:
         desc = self.describer.describe(scan, kps)  # section 3.3
         t2 = time.perf_counter()
         rc = self.cfg.registration
-        ground = extract_ground(scan.points, rc.ground_voxel_m, rc.ground_z_max_m) if rc.use_ground_planes and len(scan.points) else None
+        first, self._grounds = self._grounds == 0, self._grounds + 1  # (counted; races harmlessly)
+        ground = extract_ground(scan.points, rc.ground_voxel_m, rc.ground_z_max_m, kernels=self.path.kernels(first)) if rc.use_ground_planes and len(scan.points) else None
         t3 = time.perf_counter()
         times = {**vars(stage), "detect": (t1 - t0) * 1e3, "describe": (t2 - t1) * 1e3, "ground": (t3 - t2) * 1e3}
         with np.errstate(over="ignore", invalid="ignore"):  # absurd points: an inf or NaN digest
@@ -477,7 +481,7 @@ class Odometry:
         try:
             edge = refine_keyframe_edge(
                 b.eips, a.eips, se3.relative(self.poses[k0], self.poses[k]), rc, b.ground, a.ground,
-                i=k0, j=k,
+                i=k0, j=k, kernels=self.path.kernels(),
             )
         except Exception as err:  # noqa: BLE001 - any failure of this optional step: keep the chain
             log.warning("keyframe edge (%d, %d): refinement failed (%s); the RANSAC edges kept",
