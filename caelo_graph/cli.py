@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` (default ``sys.argv[1:]``), run the command; its exit code, 2 after a
     :class:`CaeloError` (printed as one line), 130 after Ctrl-C outside a command's own handling."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    memory.limit_heap_retention()  # freed big blocks back to the OS: ~15 % of a run's peak RSS
+    memory.limit_if_asked()  # CAELO_GRAPH_LOW_MEMORY=1: freed big blocks back to the OS
     named = next((a for a in argv if not a.startswith("-")), "")  # the command; "": none
     parser = build_parser(named if named in COMMANDS else "")
     args = parser.parse_args(argv)

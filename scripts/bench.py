@@ -22,7 +22,7 @@ simulated drive unless 0) it reports:
   compiles the kernels), with the run's config (1024 keypoints and keyframe refinement on
   by default);
 - peak resident memory (``ru_maxrss``, the process's peak so far: after our run, and at the end),
-  with glibc's malloc thresholds fixed as ``caelo-graph`` fixes them (``--glibc-own``: not);
+  glibc's malloc thresholds fixed with ``--low-memory`` (or ``CAELO_GRAPH_LOW_MEMORY=1``, as the CLI);
   ``--tracemalloc`` adds the Python-heap peak of our run (slower);
 - ``--kernels both`` (default): our odometry three times in the same process: with the compiled
   numba kernels (``caelo_graph/kernels.py``, the default), again with them (``ours_warm``: every
@@ -417,14 +417,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-startup", action="store_true", help="skip the one-frame start-up runs")
     ap.add_argument("--startup-runs", type=int, default=3,
                     help="warm one-frame start-up runs after the cold one (default 3)")
-    ap.add_argument("--glibc-own", action="store_true",
-                    help="leave glibc's malloc thresholds as they are (default: fixed, as caelo-graph does)")
+    ap.add_argument("--low-memory", action="store_true",
+                    help="fix glibc's malloc thresholds, as caelo-graph does with CAELO_GRAPH_LOW_MEMORY=1")
     ap.add_argument("--json", default=None, help="write all figures here")
     args = ap.parse_args(argv)
-    if not args.glibc_own:
-        from caelo_graph.runs.memory import limit_heap_retention
+    from caelo_graph.runs.memory import limit_heap_retention, limit_if_asked
 
-        limit_heap_retention()
+    _ = limit_heap_retention() if args.low_memory else limit_if_asked()
 
     import torch
 

@@ -9,14 +9,14 @@ heap:
 
 - imports: the resident set after each import in turn (numpy, scipy, torch, numba, gtsam, the
   package's pipeline), and the increment;
-- stages of one in-process run (the CLI's glibc thresholds set first, as ``caelo-graph`` does):
+- stages of one in-process run (glibc's thresholds as the CLI leaves them by default):
   imports, ``Odometry(cfg)`` built (the 2D and 3D CAE models), the frames (the peak sampled every
   10 ms while ``register_frames`` runs; the window of front ends, the scans and keyframes held),
   the back end's ``finish``;
 - whole ``caelo-graph odom`` processes (peak RSS from ``wait4``, wall seconds) with the defaults
-  and with each memory lever undone: the 3D CAE batch (``description.batch_size``), glibc's own
-  thresholds (:func:`caelo_graph.runs.memory.limit_heap_retention` skipped), one front end
-  (``model.frame_workers=1``). ``--runs`` of each, min-max (RSS is noisy run to run).
+  and with each memory lever: the 3D CAE batch (``description.batch_size``), glibc's thresholds
+  fixed (``CAELO_GRAPH_LOW_MEMORY=1``, :func:`caelo_graph.runs.memory.limit_heap_retention`), one
+  front end (``model.frame_workers=1``). ``--runs`` of each, min-max (RSS is noisy run to run).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 from caelo_graph.cli import add_data_args
+from caelo_graph.runs.memory import SWITCH
 
 IMPORTS = ["numpy", "scipy", "torch", "numba", "gtsam", "caelo_graph.pipeline"]
 
@@ -47,7 +48,7 @@ print(json.dumps(rows))
 STAGE_CODE = """
 import json, sys, threading, time
 from caelo_graph.runs import memory
-memory.limit_heap_retention()
+memory.limit_if_asked()
 from caelo_graph.config import load_config
 from caelo_graph.io.datasets import open_sequence, parse_frames
 from caelo_graph.pipeline import Odometry
@@ -73,9 +74,6 @@ rows.append(("process peak (ru_maxrss)", memory.peak_rss_mib()))
 print(json.dumps(rows))
 """
 
-NO_LIMIT = "import sys; from caelo_graph.runs import memory; memory._applied = False; " \
-           "from caelo_graph.cli import main; sys.exit(main())"
-WITH_LIMIT = "import sys; from caelo_graph.cli import main; sys.exit(main())"
 
 
 def _child_json(code: str, *args: str) -> list:
@@ -87,8 +85,7 @@ def _child_json(code: str, *args: str) -> list:
 
 def whole_process(args: argparse.Namespace, sets: list[str], limit: bool, out: Path) -> dict:
     """One ``caelo-graph odom`` process: peak RSS (MiB, wait4) and wall seconds."""
-    cmd = [sys.executable, "-c", WITH_LIMIT if limit else NO_LIMIT, "odom", "--out", str(out),
-           "--overwrite", "--no-progress"]
+    cmd = [sys.executable, "-m", "caelo_graph.cli", "odom", "--out", str(out), "--overwrite", "--no-progress"]
     for flag, value in (("--kitti-root", args.kitti_root), ("--seq", args.seq), ("--frames", args.frames),
                         ("--config", args.config)):
         cmd += [flag, value] if value else []
@@ -96,7 +93,8 @@ def whole_process(args: argparse.Namespace, sets: list[str], limit: bool, out: P
         cmd += ["--set", s]
     with tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        env = {k: v for k, v in os.environ.items() if k != SWITCH} | ({SWITCH: "1"} if limit else {})
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)
@@ -107,11 +105,11 @@ def whole_process(args: argparse.Namespace, sets: list[str], limit: bool, out: P
 
 
 VARIANTS = [  # (label, extra --set, glibc thresholds fixed)
-    ("defaults (batch 256, thresholds fixed)", [], True),
-    ("batch 1024", ["description.batch_size=1024"], True),
-    ("glibc's own thresholds", [], False),
-    ("batch 1024 + glibc's own (the old defaults)", ["description.batch_size=1024"], False),
-    ("one front end (frame_workers=1)", ["model.frame_workers=1"], True),
+    ("defaults (batch 256)", [], False),
+    ("batch 1024 (the old default)", ["description.batch_size=1024"], False),
+    ("CAELO_GRAPH_LOW_MEMORY=1", [], True),
+    ("CAELO_GRAPH_LOW_MEMORY=1, batch 1024", ["description.batch_size=1024"], True),
+    ("CAELO_GRAPH_LOW_MEMORY=1, one front end (frame_workers=1)", ["model.frame_workers=1"], True),
 ]
 
 

@@ -72,7 +72,7 @@ def test_ground_extraction_and_registration_import_no_open3d() -> None:
 _HEAP = """
 import numpy as np
 from caelo_graph.runs import memory
-print([memory.limit_heap_retention(), memory.limit_heap_retention()])
+print([memory.limit_if_asked(), memory.limit_heap_retention(), memory.limit_heap_retention()])
 a = np.ones(2 << 20, np.uint8); del a    # glibc's own rule: the mmap threshold rises to 2 MiB
 blocks = [np.ones(1 << 20, np.uint8) for _ in range(48)]
 keep = np.ones(64 << 10, np.uint8)       # above them on the heap: the heap's top is not free
@@ -85,15 +85,17 @@ print(before - memory.rss_mib())
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's thresholds: Linux")
 def test_heap_retention_limit_gives_freed_big_blocks_back() -> None:
     """48 freed 1 MiB arrays, after a 2 MiB one (which raises glibc's own threshold), are given
-    back once the thresholds are fixed (the CLI's start); the second call reports the first's
-    result; a user's MALLOC_MMAP_THRESHOLD_ stands (no call made). (Without the call this small
+    back once the thresholds are fixed; the CLI's call fixes them only under
+    CAELO_GRAPH_LOW_MEMORY=1; a second call reports the first's result; a user's
+    MALLOC_MMAP_THRESHOLD_ stands (no call made). (Without the call this small
     case is given back too on this glibc; a whole run's peak is not: docs/results.md, Memory.)"""
     import os
     import platform
 
     if platform.libc_ver()[0] != "glibc":
         pytest.skip("not glibc")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("MALLOC_") and k not in ("GLIBC_TUNABLES", "CAELO_GRAPH_LOW_MEMORY")}
 
     def run(**extra: str) -> tuple[str, float]:
         res = subprocess.run([sys.executable, "-c", _HEAP], capture_output=True, text=True,
@@ -102,5 +104,6 @@ def test_heap_retention_limit_gives_freed_big_blocks_back() -> None:
         return flags, float(freed)
 
     flags, given_back = run()
-    assert flags == "[True, True]" and given_back > 40
-    assert run(MALLOC_MMAP_THRESHOLD_="131072")[0] == "[False, False]"
+    assert flags == "[False, True, True]" and given_back > 40
+    assert run(CAELO_GRAPH_LOW_MEMORY="1")[0] == "[True, True, True]"
+    assert run(CAELO_GRAPH_LOW_MEMORY="1", MALLOC_MMAP_THRESHOLD_="131072")[0] == "[False, False, False]"

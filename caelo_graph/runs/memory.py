@@ -7,7 +7,9 @@ tables, the 3D CAE's batch buffers, KD-trees) come from the heap from then on, a
 block stays resident until the top of the heap is free. Two front ends running at once thus keep
 their peak's worth each. :func:`limit_heap_retention` fixes the thresholds (which also turns the
 raising off): freed big blocks go back at once. The cost is a fresh mmap and page faults per big
-block, measured in ``scripts/bench_memory.py`` with the RSS it saves (docs/results.md, Memory).
+block, measured in ``scripts/bench_memory.py`` with the RSS it saves (docs/results.md, Memory):
+~100 MiB of a 40-frame run's peak for ~50 % more wall time on 2 cores, so ``caelo-graph`` fixes
+them only where asked (``CAELO_GRAPH_LOW_MEMORY=1``, :func:`limit_if_asked`).
 """
 
 from __future__ import annotations
@@ -23,7 +25,14 @@ HEAP_THRESHOLD = 128 * 1024  # bytes: glibc's own starting mmap threshold
 # Set by the user, these already choose glibc's thresholds, and we leave them as they are.
 USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_", "GLIBC_TUNABLES")
 
+SWITCH = "CAELO_GRAPH_LOW_MEMORY"  # "1": the CLI fixes glibc's thresholds at start
+
 _applied: bool | None = None
+
+
+def limit_if_asked() -> bool:
+    """:func:`limit_heap_retention` where ``$CAELO_GRAPH_LOW_MEMORY`` is ``1``; else nothing (False)."""
+    return limit_heap_retention() if os.environ.get(SWITCH) == "1" else False
 
 
 def limit_heap_retention(threshold: int = HEAP_THRESHOLD) -> bool:
