@@ -8,7 +8,7 @@ block stays resident until the top of the heap is free. Two front ends running a
 their peak's worth each. :func:`limit_heap_retention` fixes the thresholds (which also turns the
 raising off): freed big blocks go back at once. The cost is a fresh mmap and page faults per big
 block, measured in ``scripts/bench_memory.py`` with the RSS it saves (docs/results.md, Memory):
-~100 MiB of a 40-frame run's peak for ~50 % more wall time on 2 cores, so ``caelo-graph`` fixes
+~100 MiB of a 40-frame run's peak for 40-50 % more wall time on 2 cores, so ``caelo-graph`` fixes
 them only where asked (``CAELO_GRAPH_LOW_MEMORY=1``, :func:`limit_if_asked`).
 """
 
