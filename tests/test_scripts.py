@@ -18,7 +18,7 @@ import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 STAYING = ["bench", "bench_backend", "bench_description", "bench_deskew", "bench_icp", "bench_io", "bench_sensors",
-           "bench_memory",
+           "bench_memory", "bench_loops_and_rings",
            "eval_loops", "eval_reloc", "import_keras_weights", "make_sample", "memory_scale", "speed_accuracy"]
 
 
@@ -151,6 +151,30 @@ def test_eval_loops_on_a_short_loop_drive(tmp_path: Path) -> None:
     assert "note" in loop["kiss_slam"] and report["kitti"]["00"]["accepted"] == 0
     assert (out / "eval_loops.png").stat().st_size > 10_000
     assert "ATE no loops" in res.stdout
+
+
+@pytest.mark.slow
+def test_bench_loops_and_rings_on_two_frames(tmp_path: Path, sample_root: Path) -> None:
+    """Both modes as whole odom processes: two sample frames with and without --loops, and two
+    yawed copies of one simulated 64-beam scan (ring inferred) beside the sample."""
+    from caelo_graph.sim.synthetic import SyntheticSequence
+
+    scan = next(iter(SyntheticSequence(frames=1)))
+    np.save(tmp_path / "scan.npy", np.c_[scan.points, np.zeros(len(scan.points))])
+    data = ["--", "--kitti-root", str(sample_root), "--seq", "00", "--frames", "0:2"]
+    out = tmp_path / "loops.json"
+    res = run_script("bench_loops_and_rings", "loops", "--rounds", "1", "--json", str(out), *data)
+    d = json.loads(out.read_text())
+    assert [r["label"] for r in d["rows"]] == ["no_loops", "loops"] and all(r["frames"] == 2 for r in d["rows"])
+    assert "loops" in d["rows"][1]["stages_ms"] and "loops" not in d["rows"][0]["stages_ms"]
+    assert d["summary"]["fps_ratio"] > 0 and "loops cost" in res.stdout
+    out = tmp_path / "ring.json"
+    run_script("bench_loops_and_rings", "ring", "--scan", str(tmp_path / "scan.npy"), "--frames", "2",
+               "--rounds", "1", "--json", str(out), *data)
+    d = json.loads(out.read_text())
+    ring, ref = d["rows"]
+    assert ring["ring"]["beams"] == 64 and ring["frames"] == 2 and ref["label"] == "reference"
+    assert d["points"] == len(scan.points) and d["summary"]["ring"]["fps_median"] > 0
 
 
 def _fake_kitti(kitti_tree, root: Path, frames: int = 4) -> None:
