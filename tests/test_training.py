@@ -276,3 +276,90 @@ def test_patch_set_from_rows_is_the_patch_set(patch_set):
     assert np.array_equal(again.flat, patch_set.flat) and np.array_equal(again.offsets, patch_set.offsets)
     assert np.array_equal(again.scale, patch_set.scale) and again.flat.dtype == np.int64
     assert len(T.PatchSet.from_rows([], np.zeros(0, np.int64))) == 0
+
+
+# ---------------------------------------------------------------- train PATH: any input
+
+
+@pytest.fixture(scope="module")
+def npy_folder(scans, tmp_path_factory):
+    """A folder of scans as a user records them: the sample's first three scans as .npy (N, 3) float32."""
+    d = tmp_path_factory.mktemp("npy_scans")
+    for i, s in enumerate(scans):
+        np.save(d / f"{i:06d}.npy", s.points.astype(np.float32))
+    return d
+
+
+def _train_cli(*argv: str) -> int:
+    from caelo_graph.cli import main
+
+    return main(["train", *argv, "--epochs", "1", "--set", "train.max_steps=1", "--no-progress"])
+
+
+def _marker(folder: Path) -> dict:
+    import json
+
+    from caelo_graph.io.results import MARKER
+
+    return json.loads((folder / MARKER).read_text())
+
+
+def test_cli_train_cae2d_on_the_sample_as_a_path_keeps_the_kitti_ring(sample_root, tmp_path):
+    out = tmp_path / "run"
+    assert _train_cli("cae2d", str(sample_root), "--frames", "0:2", "--batch-size", "1", "--out", str(out)) == 0
+    meta = weights_meta(out / "cae2d.pt")
+    assert meta["samples"] == 2 and meta["steps"] == 1 and "(kitti, 2 scans)" in meta["data"]
+    ring = meta["ring"]
+    assert ring["sensor"] == "HDL-64E" and "inferred" not in ring  # a KITTI tree keeps the HDL-64E ring
+    assert (ring["projection"]["beams"], ring["projection"]["crop_rows"]) == (64, 64)
+    assert _marker(out)["ring"] == ring and _marker(out)["state"] == "complete"
+    load_cae2d(out / "cae2d.pt")
+
+
+def test_cli_train_on_a_folder_of_scans_infers_the_ring_and_writes_it(npy_folder, tmp_path):
+    out2, out3 = tmp_path / "cae2d", tmp_path / "cae3d"
+    assert _train_cli("cae2d", str(npy_folder), "--batch-size", "2", "--out", str(out2)) == 0
+    meta = weights_meta(out2 / "cae2d.pt")
+    assert meta["samples"] == 3 and f"{npy_folder} (folder, 3 scans)" == meta["data"]
+    ring = meta["ring"]
+    assert ring["sensor"] == "auto" and ring["inferred"]["beams"] == 64 and ring["inferred"]["scans"] >= 1
+    assert ring["projection"]["beams"] == 64
+    # the 3D CAE on the same folder, with the 2D CAE just trained there
+    assert _train_cli("cae3d", str(npy_folder), "--cae2d", str(out2 / "cae2d.pt"), "--batch-size", "8",
+                      "--set", "train.cae3d.patches_per_scan=4", "--out", str(out3)) == 0
+    meta3 = weights_meta(out3 / "cae3d.pt")
+    assert meta3["ring"] == ring and meta3["patches_per_scan"] == 4 and meta3["samples"] > 0
+    load_cae3d(out3 / "cae3d.pt")
+
+
+def test_cli_train_with_a_sensor_preset_trains_on_its_ring(sample_root, tmp_path):
+    out = tmp_path / "run"
+    assert _train_cli("cae2d", str(sample_root), "--sensor", "VLP-16", "--frames", "0:1", "--batch-size", "1",
+                      "--out", str(out)) == 0
+    ring = weights_meta(out / "cae2d.pt")["ring"]
+    assert ring["sensor"] == "VLP-16" and (ring["projection"]["beams"], ring["projection"]["crop_rows"]) == (16, 16)
+
+
+def test_cli_train_refuses_a_path_it_cannot_train_on_in_one_line(npy_folder, sample_root, tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "notes.txt").write_text("not a scan")
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "notes.txt").write_text("not a scan")
+    for argv, words in (
+        ([str(tmp_path / "missing")], "not found"),
+        ([str(tmp_path / "empty"), "--dataloader", "folder"], "no .bin/.pcd/.ply/.npy scan files"),
+        ([str(tmp_path / "notes.txt")], "a file that is not a bag"),
+        ([str(tmp_path / "docs")], "not a KITTI tree, a bag or a folder"),
+        ([str(sample_root), "--kitti-root", str(sample_root)], "give a PATH or --kitti-root/--seqs, not both"),
+        ([str(npy_folder), "--ray"], "train --ray reads KITTI trees"),
+        (["--dataloader", "folder"], "--dataloader needs a PATH"),
+    ):
+        out = tmp_path / "run"
+        assert _train_cli("cae2d", *argv, "--out", str(out)) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert words in err and "\n" not in err, (argv, err)
+        assert not out.exists()
+    # the data is protected: no --out inside it
+    assert _train_cli("cae2d", str(npy_folder), "--out", str(npy_folder / "run")) == 2
+    assert "is inside the data of this run" in capsys.readouterr().err
+    assert sorted(p.name for p in npy_folder.iterdir()) == ["000000.npy", "000001.npy", "000002.npy"]

@@ -1,6 +1,7 @@
-"""``caelo-graph train cae2d|cae3d``: unsupervised training with progress, checkpoints and resume;
-in one process (:mod:`caelo_graph.train.local`) or, with ``--ray``, data-parallel on Ray workers
-(:mod:`caelo_graph.train.ray`), writing the same files."""
+"""``caelo-graph train cae2d|cae3d [PATH]``: unsupervised training with progress, checkpoints and
+resume; in one process (:mod:`caelo_graph.train.local`) or, with ``--ray``, data-parallel on Ray
+workers (:mod:`caelo_graph.train.ray`), writing the same files. The scans come from PATH (any input
+``odom`` reads, its ring inferred as ``odom`` does) or from ``--kitti-root``/``--seqs``."""
 
 from __future__ import annotations
 
@@ -12,7 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from caelo_graph.commands.common import command_line, config_from_args
-from caelo_graph.commands.options import add_config_args, add_ray_arg, command_parser, positive_float, positive_int
+from caelo_graph.commands.options import (
+    add_config_args,
+    add_ray_arg,
+    add_source_args,
+    command_parser,
+    positive_float,
+    positive_int,
+)
 from caelo_graph.config import PipelineConfig, TrainConfig
 from caelo_graph.errors import ConfigError, DatasetError, OutputError
 from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
@@ -24,6 +32,8 @@ DESCRIPTION = """\
 Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE reconstruction of voxel patches around interest points detected by the trained cae2d."""
 EXAMPLES = """\
 caelo-graph train cae2d --kitti-root ~/kitti --epochs 10 --out runs/cae2d
+caelo-graph train cae2d my_drive.bag --epochs 10 --out runs/cae2d_mine  # the ring inferred from the bag
+caelo-graph train cae3d scans/ --sensor VLP-16 --cae2d runs/cae2d_mine/cae2d.pt --out runs/cae3d_mine
 caelo-graph train cae3d --kitti-root /data/kitti --ray auto --workers 8 --out /shared/runs/cae3d"""
 
 
@@ -31,6 +41,9 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph train``'s options: the net, the data, the training settings, the run folder, Ray."""
     p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     p.add_argument("net", choices=["cae2d", "cae3d"])
+    g = add_source_args(p, "the scans to train on: a KITTI root or sequence folder, a ROS 1 .bag, a ROS 2 bag "
+                        "(folder, .db3, .mcap) or a folder of .bin/.pcd/.ply/.npy scans (default: --kitti-root)", "input")
+    g.add_argument("--frames", metavar="A:B", help="scans by position, as a Python slice (e.g. 0:100)")
     p.add_argument("--kitti-root", metavar="PATH")
     p.add_argument("--seqs", nargs="+", metavar="SS", help="sequences (default: all under the root)")
     add_config_args(p, "YAML config, a file or a bundled name (train, projection, detection, description sections)")
@@ -75,7 +88,9 @@ class _ConcatScans:
             yield self[k]
 
 
-def training_scans(root: str | None, seqs: list[str] | None, cfg: PipelineConfig) -> tuple[_ConcatScans, str]:
+def training_scans(root: str | None, seqs: list[str] | None, cfg: PipelineConfig,
+                   frames: slice | None = None) -> tuple[_ConcatScans, str]:
+    """The scans of ``seqs`` (default: all) under the KITTI root ``root`` (``frames`` of each)."""
     from caelo_graph.io.kitti import available_sequences, resolve_root
 
     r = resolve_root(root, cfg.data.kitti_root)
@@ -84,11 +99,47 @@ def training_scans(root: str | None, seqs: list[str] | None, cfg: PipelineConfig
     names = seqs or available_sequences(r)
     if not names:
         raise DatasetError(f"{r}: no sequences to train on (the training set has no scans)")
-    opened = [open_sequence(n, cfg, r) if n != SYNTHETIC else open_sequence(n, cfg) for n in names]
+    opened = [open_sequence(n, cfg, r, frames) if n != SYNTHETIC else open_sequence(n, cfg, frames=frames)
+              for n in names]
     scans = _ConcatScans(opened)
     if len(scans) == 0:
         raise DatasetError(f"{r}: the training set has no scans")
     return scans, f"{r} sequences {','.join(names)} ({len(scans)} scans)"
+
+
+def input_scans(args: argparse.Namespace, cfg: PipelineConfig) -> tuple[_ConcatScans, str, PipelineConfig, dict]:
+    """The training scans, what they are (for the weights' meta), the config again with the ring
+    inferred from PATH's first scans (``--sensor auto``, the default for bags and folders, as
+    ``odom``'s) and the ring: the sensor, the projection trained on, what was inferred."""
+    from caelo_graph.config import explicit_vertical_correction
+    from caelo_graph.io.datasets import dataloader_name, parse_frames
+    from caelo_graph.sensors import DEFAULT_SENSOR, infer_ring
+
+    frames, inferred = parse_frames(args.frames), None
+    if args.path is None:
+        if args.dataloader is not None or args.topic is not None:
+            raise ConfigError(f"--{'dataloader' if args.dataloader else 'topic'} needs a PATH")
+        scans, data = training_scans(args.kitti_root, args.seqs, cfg, frames)
+    else:
+        if args.kitti_root is not None or args.seqs:
+            raise ConfigError("give a PATH or --kitti-root/--seqs, not both")
+        seq = open_sequence(None, cfg, None, frames, path=args.path, dataloader=args.dataloader, topic=args.topic,
+                            vertical_correction_deg=explicit_vertical_correction(cfg, args.set or []))
+        if args.ray is not None and dataloader_name(seq) != "kitti":
+            raise ConfigError(f"train --ray reads KITTI trees; {args.path} is read as '{dataloader_name(seq)}' "
+                              "(drop --ray to train on it in one process)")
+        inferred = infer_ring(seq, args)
+        if inferred is not None:
+            cfg = config_from_args(args, train_sets(args))
+        scans = _ConcatScans([seq])
+        if len(scans) == 0:
+            raise DatasetError(f"{args.path}: the training set has no scans")
+        data = f"{Path(args.path).expanduser().resolve()} ({dataloader_name(seq)}, {len(scans)} scans)"
+    ring: dict[str, Any] = {"sensor": getattr(args, "sensor", None) or DEFAULT_SENSOR,
+                            "projection": dataclasses.asdict(cfg.projection)}
+    if inferred is not None:
+        ring["inferred"] = inferred
+    return scans, data, cfg, ring
 
 
 class _TrainBar:
@@ -116,21 +167,22 @@ def training_files(net: str) -> list[str]:
     return [CHECKPOINT_NAME, f"{net}.pt", f"loss_{net}.png"]
 
 
-def training_inputs(seqs: list[Sequence], extra: list[str | None]) -> list[Path]:
-    """What a training run reads: every sequence's files and scan folder, the weights, the config."""
+def training_inputs(seqs: list[Sequence], extra: list[str | None]) -> tuple[list[Path], list[Path]]:
+    """What a training run reads: the data (every sequence's files and scan folder: no output inside
+    their folders) and the other inputs (the weights, the config)."""
     from caelo_graph.runs.outputs import sequence_inputs
 
-    inputs = [p for s in seqs for p in sequence_inputs(s)]
-    inputs += sorted({Path(f).parent for s in seqs for f in (getattr(s, "files", None) or [])[:1]})
-    return inputs + [Path(e) for e in extra if e]
+    data = [p for s in seqs for p in sequence_inputs(s)]
+    data += sorted({Path(f).parent for s in seqs for f in (getattr(s, "files", None) or [])[:1]})
+    return data, [Path(e) for e in extra if e]
 
 
-def open_training_folder(args: argparse.Namespace, out: Path, inputs: list[Path]) -> Any:
+def open_training_folder(args: argparse.Namespace, out: Path, data: list[Path], inputs: list[Path]) -> Any:
     """``--out`` under the results-folder rules (:class:`caelo_graph.io.results.ResultsFolder`): a
     new or empty folder, or an earlier training run with ``--resume`` (continue it) or
     ``--overwrite`` (start afresh; only the files training writes are replaced), never one holding
-    files caelo-graph did not write, nor an input's folder. Marked at once, so a run killed
-    outright can be resumed."""
+    files caelo-graph did not write, nor one inside the data's folders or above an input. Marked at
+    once, so a run killed outright can be resumed."""
     from caelo_graph.io.results import ResultsFolder, read_marker
     from caelo_graph.runs.batch import mark_folder
     from caelo_graph.train.loop import CHECKPOINT_NAME, read_checkpoint
@@ -138,7 +190,7 @@ def open_training_folder(args: argparse.Namespace, out: Path, inputs: list[Path]
     if read_marker(out) is not None and not (args.resume or args.overwrite):
         raise OutputError(f"--out {out}: holds an earlier training run; pass --resume to continue it, --overwrite "
                           "to start afresh, or give another folder")
-    folder = ResultsFolder.open(out, f"train_{args.net}", inputs, overwrite=args.resume or args.overwrite)
+    folder = ResultsFolder.open(out, f"train_{args.net}", inputs, overwrite=args.resume or args.overwrite, data=data)
     ours = {n for net in ("cae2d", "cae3d") for n in training_files(net)}
     earlier = [f for f in (folder.previous or {}).get("files", []) if f in ours]
     files = sorted(set(earlier) | set(training_files(args.net)))
@@ -189,18 +241,18 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
         args.workers, args.cpus_per_worker = args.workers or 1, args.cpus_per_worker or 1
     train = _train_config(args, cfg)
     out = Path(args.out or Path("runs") / args.net)
-    scans, data = training_scans(args.kitti_root, args.seqs, cfg)
+    scans, data, cfg, ring = input_scans(args, cfg)
     weights = str(resolve_weights(args.cae2d)) if args.net == "cae3d" else None
-    inputs = training_inputs(scans.seqs, [weights, getattr(args, "config", None)])
-    folder, files = open_training_folder(args, out, inputs)
+    data_paths, inputs = training_inputs(scans.seqs, [weights, getattr(args, "config", None)])
+    folder, files = open_training_folder(args, out, data_paths, inputs)
     out = folder.path
     try:
-        res = _train(args, bar_cls, cfg, train, scans, data, out, weights)
+        res = _train(args, bar_cls, cfg, train, scans, data, out, weights, ring)
     except BaseException:
         abandon_marked(folder)
         raise
     mark_folder(out, "complete", [f for f in files if (out / f).is_file()],
-                {"net": args.net, "command": command_line(), "steps": res.steps})
+                {"net": args.net, "command": command_line(), "steps": res.steps, "ring": ring})
     folder.close()
     print(f"{args.net}: {res.epochs} epochs, {res.steps} steps, {res.samples} samples, final loss {res.final_loss:.5g}, "
           f"{res.seconds_per_step:.3g} s/step")
@@ -209,8 +261,9 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
 
 
 def _train(args: argparse.Namespace, bar_cls: Any, cfg: PipelineConfig, train: TrainConfig, scans: _ConcatScans,
-           data: str, out: Path, weights: str | None) -> Any:
-    """One training run into ``out`` (already opened and marked), in one process or on Ray."""
+           data: str, out: Path, weights: str | None, ring: dict) -> Any:
+    """One training run into ``out`` (already opened and marked), in one process or on Ray (whose
+    weights' meta leaves out the ``ring``; the run folder's marker has it)."""
     from caelo_graph.models.loading import load_cae2d
     from caelo_graph.train import local as training
 
@@ -228,8 +281,8 @@ def _train(args: argparse.Namespace, bar_cls: Any, cfg: PipelineConfig, train: T
                                 detection=cfg.detection, description=cfg.description,
                                 projection=cfg.projection, **kw)
         if args.net == "cae2d":
-            return training.train_cae2d(scans, out, train, projection=cfg.projection, **kw)
+            return training.train_cae2d(scans, out, train, projection=cfg.projection, ring=ring, **kw)
         return training.train_cae3d(scans, load_cae2d(weights, train.device), out, train, detection=cfg.detection,
-                                    description=cfg.description, projection=cfg.projection, **kw)
+                                    description=cfg.description, projection=cfg.projection, ring=ring, **kw)
     finally:
         hooks.close()

@@ -157,13 +157,14 @@ def train_cae2d(
     projection: ProjectionConfig = PROJECTION,
     data: str = "",
     command: str = "",
+    ring: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Unsupervised training of the 2D CAE (Table 1) on the scans' ring crops, MSE loss (section 3.2),
     over the valid pixels when ``cfg.cae2d.masked``.
 
     scans: any sequence of :class:`Scan` (e.g. ``KittiSequence``), read once. Writes ``cae2d.pt``,
-    ``checkpoint.pt`` and ``loss_cae2d.png`` into ``out_dir``; ``data`` and ``command`` go into the
-    weights' meta.
+    ``checkpoint.pt`` and ``loss_cae2d.png`` into ``out_dir``; ``data``, ``command`` and ``ring``
+    (the sensor and projection trained on, when given) go into the weights' meta.
     """
     if len(scans) == 0:
         raise DatasetError("training set is empty: no scans given")
@@ -171,7 +172,7 @@ def train_cae2d(
     crops, masks = ring_crops(scans, projection)
     logger.info("train_cae2d: %d ring crops in %.1f s (%.1f %% valid pixels)",
                 len(crops), time.perf_counter() - t, 100 * masks.mean())
-    meta = {"data": data or f"{len(scans)} scans", "command": command}
+    meta = {"data": data or f"{len(scans)} scans", "command": command, **({"ring": ring} if ring else {})}
     return fit(cae2d_task(crops, masks if cfg.cae2d.masked else None, cfg, meta), out_dir, cfg, resume, hooks)
 
 
@@ -188,13 +189,14 @@ def train_cae3d(
     projection: ProjectionConfig = PROJECTION,
     data: str = "",
     command: str = "",
+    ring: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Unsupervised training of the 3D CAE (Table 2) on voxel patches around the interest points that
     the trained ``cae2d`` detects (section 3.3), all three scales in one set, BCE loss.
 
     Up to ``cfg.cae3d.patches_per_scan`` keypoints per scan (a seeded random subset of the <= 1024
     detected), each giving one patch per voxel size. Writes ``cae3d.pt``, ``checkpoint.pt``,
-    ``loss_cae3d.png``.
+    ``loss_cae3d.png``; ``ring`` as :func:`train_cae2d`'s.
     """
     if len(scans) == 0:
         raise DatasetError("training set is empty: no scans given")
@@ -203,6 +205,6 @@ def train_cae3d(
     patches = training_patches(scans, cae2d, per_scan, cfg.seed, cfg.device, detection, description, projection)
     logger.info("train_cae3d: %d patches in %.1f s", len(patches), time.perf_counter() - t)
     meta = {"data": data or f"{len(scans)} scans", "command": command, "patches_per_scan": per_scan,
-            "voxel_sizes_m": list(description.voxel_sizes_m)}
+            "voxel_sizes_m": list(description.voxel_sizes_m), **({"ring": ring} if ring else {})}
     return fit(cae3d_task(patches, cfg, meta), out_dir, cfg, resume, hooks)
 
