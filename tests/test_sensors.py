@@ -284,3 +284,27 @@ def test_unordered_points_of_a_full_turn_fall_back_to_the_default_ring() -> None
 
     with pytest.raises(NotARingError):
         _infer([_scan(third(s.points)) for s in shuffled])
+
+
+@pytest.mark.slow
+def test_odom_runs_on_a_full_turn_without_sharp_rows(tmp_path: Path) -> None:
+    """Unordered points of a full turn whose elevations are spread (no sharp beam rows): --sensor
+    auto falls back to the HDL-64E ring with a warning, and the run goes on (it once raised
+    KeyError while logging the inferred ring)."""
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(0)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i, scan in enumerate(KittiSequence(SAMPLE_ROOT, SAMPLE_SEQUENCE, slice(0, 2))):
+        r = np.linalg.norm(scan.points, axis=1)
+        az = np.arctan2(scan.points[:, 1], scan.points[:, 0])
+        el = np.deg2rad(rng.uniform(-24.8, 2.0, len(r)))
+        xyz = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], axis=1)
+        np.save(scans / f"{i:06d}.npy", xyz[rng.permutation(len(r))].astype(np.float32))
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "caelo_graph.cli", "odom", str(scans), "--out", str(out),
+                          "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "no sharp beam rows found" in run.stderr and (out / "poses.txt").is_file()

@@ -229,8 +229,9 @@ def open_input(args: argparse.Namespace, cfg: PipelineConfig, name: str | None) 
     ring = infer_ring(seq, args)
     if ring is not None:
         cfg = config_from_args(args, backend_sets(args))
-        log.info("%s: ring inferred from the data (%s): %d beams, %.2f..%.2f deg, %d columns", seq.name,
-                 ring["source"], ring["beams"], ring["fov_up_deg"], ring["fov_down_deg"], ring["cols"])
+        if "beams" in ring:  # (else the default ring: infer_ring has said so)
+            log.info("%s: ring inferred from the data (%s): %d beams, %.2f..%.2f deg, %d columns", seq.name,
+                     ring["source"], ring["beams"], ring["fov_up_deg"], ring["fov_down_deg"], ring["cols"])
     warning = ring_warning(cfg.projection)
     if warning:
         log.warning("%s", warning)
