@@ -398,19 +398,28 @@ def test_odom_writes_the_frames_before_an_unexpected_error(tmp_path: Path, monke
 @pytest.mark.slow
 def test_register_frame_takes_numpy_arrays_as_kiss_icp_does(sample_scans) -> None:
     """(N, 4) x, y, z, intensity and (N, 3) arrays give the poses a Scan gives, bit for bit;
-    per-point timestamps are taken (and not used); a wrong shape is a GeometryError."""
+    per-point timestamps are a Scan's time (the scan is deskewed with them: the poses of a Scan
+    with that time, bit for bit, and a small correction of the step); a wrong shape is a
+    GeometryError."""
+    import dataclasses
+
     from caelo_graph.errors import GeometryError
 
     cfg = load_config()
     scans = sample_scans[:2]
-    by_scan, by_xyzi, by_xyz = Odometry(cfg), Odometry(cfg), Odometry(cfg)
-    for s in scans:
+    by_scan, by_xyzi, by_xyz, by_timed = Odometry(cfg), Odometry(cfg), Odometry(cfg), Odometry(cfg)
+    for k, s in enumerate(scans):
         expected = by_scan.register_frame(s)
         np.testing.assert_array_equal(by_xyzi.register_frame(np.c_[s.points, s.intensity]), expected)
         times = np.linspace(0.0, 0.1, len(s.points))
-        np.testing.assert_array_equal(by_xyz.register_frame(s.points, timestamps=times),
-                                      expected)
+        # (an array's scan is stamped index / 10 s: the deskewing's scan period comes from stamps)
+        timed = by_timed.register_frame(dataclasses.replace(s, index=k, stamp=k / 10.0,
+                                                            time=times.astype(np.float32)))
+        np.testing.assert_array_equal(by_xyz.register_frame(s.points, timestamps=times), timed)
     assert np.linalg.norm(by_scan.poses[1][:3, 3]) > 0.5  # a real step
+    assert by_xyz.deskewer.summary()["deskewed"] and not by_scan.deskewer.summary()["deskewed"]
+    step = se3.relative(by_scan.poses[1], by_xyz.poses[1])
+    assert 0 < np.linalg.norm(step[:3, 3]) < 0.01  # deskewed: a correction, and a small one
     with pytest.raises(GeometryError, match=r"\(N, 3\) or \(N, 4\)"):
         by_xyz.register_frame(np.zeros((10, 2)))
     with pytest.raises(GeometryError, match="one per point"):
