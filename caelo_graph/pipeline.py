@@ -277,7 +277,7 @@ class Odometry:
         times = {**vars(stage), "detect": (t1 - t0) * 1e3, "describe": (t2 - t1) * 1e3, "ground": (t3 - t2) * 1e3}
         with np.errstate(over="ignore", invalid="ignore"):  # absurd points: an inf or NaN digest
             digest = scan_digest(scan.points)
-        return FrontEnd(kps, desc, eips.xyz, ground, digest, times, tuple(flags))
+        return FrontEnd(kps, desc, eips.xyz, ground, digest, times, tuple(flags), eips.point_index)
 
     def register_frame(self, frame: Scan | np.ndarray, timestamps: np.ndarray | None = None) -> np.ndarray:
         """Process the next scan; returns its frame-to-frame pose ``T_w_j`` (4, 4).
@@ -476,7 +476,7 @@ class Odometry:
         t = time.perf_counter()
         a, b = self.window[k0], self.window[k]
         for f, fe in ((k0, a), (k, b))[k0 == 0:] if self.deskewer.enabled else ():  # refined motions
-            fe.eips, fe.ground = self.deskewer.redo(f, [fe.eips, fe.ground], self.deskewer.scan_motion(self.poses, f))
+            self.deskewer.redo_front_end(f, fe, self.poses)
         rc = self.cfg.registration
         try:
             edge = refine_keyframe_edge(

@@ -283,11 +283,15 @@ def check_se3(T: np.ndarray, name: str = "pose", atol: float = 1e-6) -> np.ndarr
         raise GeometryError(f"{name}: contains NaN or infinite values")
     R = T[..., :3, :3]
     RtR = np.swapaxes(R, -1, -2) @ R
-    if not np.allclose(RtR, np.eye(3), atol=atol):
+
+    def close(a: np.ndarray, b: np.ndarray) -> bool:  # np.allclose(a, b, atol=atol) for finite a, b, ~10x cheaper
+        return bool(np.all(np.abs(a - b) <= atol + 1e-5 * np.abs(b)))
+
+    if not close(RtR, np.eye(3)):
         raise GeometryError(f"{name}: rotation block is not orthonormal")
-    if not np.allclose(np.linalg.det(R), 1.0, atol=atol):
+    if not close(np.linalg.det(R), np.float64(1.0)):
         raise GeometryError(f"{name}: rotation block has determinant != +1")
-    if not np.allclose(T[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=atol):
+    if not close(T[..., 3, :], np.array([0.0, 0.0, 0.0, 1.0])):
         raise GeometryError(f"{name}: last row is not [0, 0, 0, 1]")
     return T
 

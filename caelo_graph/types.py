@@ -62,11 +62,14 @@ class Keypoints:
     xyz: (K, 3) float64, LiDAR frame.
     pixel: (K, 2) int64, (row, col) in the spherical ring.
     score: (K,) float32, eq. 4 score, descending.
+    point_index: (K,) int64 index of each keypoint's point in ``Scan.points`` (the ring pixel's
+    point), or None where the keypoints come from elsewhere (a saved session, a rotated copy).
     """
 
     xyz: np.ndarray
     pixel: np.ndarray
     score: np.ndarray
+    point_index: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -78,10 +81,12 @@ class ExtendedInterestPoints:
 
     xyz: (M, 3) float64, LiDAR frame.
     keypoint: (M,) int64, index of the keypoint each EIP belongs to.
+    point_index: (M,) int64 index of each EIP's point in ``Scan.points``, or None.
     """
 
     xyz: np.ndarray
     keypoint: np.ndarray
+    point_index: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

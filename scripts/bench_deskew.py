@@ -6,8 +6,10 @@ odometry runs on the undistorted scans, on the distorted ones with ``data.deskew
 ``data.deskew=on``; KISS-ICP runs on the distorted scans with its own deskew (per-point
 timestamps passed). ATE (SE(3)-aligned, m) against the ground truth at each method's reference
 time: mid-scan for ours (``gt_poses``), the scan's end for KISS-ICP (its deskew's reference; also
-shown against mid-scan). Deskewing's cost: the median ms a frame of the pipeline's first pass,
-and of :func:`caelo_graph.frontend.deskew.deskew_points` alone on a full scan.
+shown against mid-scan). Deskewing's cost a frame (``ms_per_frame_total`` of ``metrics.json``'s
+``deskew``): the medians of the pipeline's first pass and of the keypoints' and edges' refit, plus
+the keyframe ICP's redo spread over the frames; and :func:`caelo_graph.frontend.deskew.deskew_points`
+alone on a full scan.
 
 With ``--kitti-raw DIR`` (a folder of KITTI raw ``.bin`` scans, not motion-compensated; e.g.
 ``python ../shared/data/unpack_kitti.py OUT --set kitti_raw_packed`` then ``OUT/drive_a/velodyne``)
@@ -169,8 +171,11 @@ def main() -> None:
         t = time.perf_counter()
         poses, info = ours(store, mode, comp)
         rows[name] = evaluate(gt, poses).ate_m
-        extra = (f", deskew {info['ms_per_frame_median']:.2f} ms/frame + keypoints and edge refit "
-                 f"{info['refit_ms_per_frame_median']:.2f} ms (medians)") if info.get("deskewed") else ""
+        extra = (f", deskew {info['ms_per_frame_total']:.2f} ms/frame: first pass {info['ms_per_frame_median']:.2f}"
+                 f" + keypoints and edge refit {info['refit_ms_per_frame_median']:.2f} (medians) + keyframe"
+                 f" ICP's redo {info['redo_ms_per_frame_mean']:.2f} (mean)") if info.get("deskewed") else ""
+        if info.get("deskewed"):
+            cost = info["ms_per_frame_total"]
         print(f"ours, {name:24s} ATE {rows[name]:.3f} m  ({time.perf_counter() - t:.0f} s{extra})")
     end = dist_seq.T_world_map @ dist_seq._poses_at(np.arange(args.frames) / 10.0 + 0.05)
     k_end = float("nan")
@@ -189,7 +194,8 @@ def main() -> None:
     on, off, und = rows["distorted, deskew on"], rows["distorted, deskew off"], rows["undistorted"]
     print(f"targets: on <= 1.1 x undistorted: {on:.3f} <= {1.1 * und:.3f} {'met' if on <= 1.1 * und else 'NOT met'}; "
           f"on < off: {'met' if on < off else 'NOT met'}" + ("" if args.skip_kiss else
-          f"; on <= KISS-ICP: {on:.3f} <= {k_end:.3f} {'met' if on <= k_end else 'NOT met'}"))
+          f"; on <= KISS-ICP: {on:.3f} <= {k_end:.3f} {'met' if on <= k_end else 'NOT met'}")
+          + f"; cost <= 3 ms a frame: {cost:.2f} {'met' if cost <= 3 else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -183,8 +183,10 @@ def test_deskewer_modes_and_compensated_input() -> None:
 
 
 def test_second_pass_swaps_the_motion_on_a_subset() -> None:
-    """EIP-like subsets deskewed with a wrong motion first are redone with the right one."""
-    from caelo_graph.frontend.deskew import Deskewer
+    """EIP-like subsets deskewed with a wrong motion first are redone with the right one: exactly
+    with their points' times (the EIPs' path), to within the direction grid's cells without (the
+    ground's path: a 1 deg cell spans 0.28 ms of the turn, <= ~6 mm at this 20 m/s and 69 deg/s)."""
+    from caelo_graph.frontend.deskew import FRAME_GRID_BINS, Deskewer
 
     xi = np.array([0, 0, 0.12, 2.0, 0, 0])
     scan, world = _swept_ring_scan(1, xi)
@@ -193,8 +195,16 @@ def test_second_pass_swaps_the_motion_on_a_subset() -> None:
     first = dsk.first_pass(1, scan, se3.exp(0.5 * xi))  # a poor prediction
     subset = first.points[::7]
     assert np.abs(subset - world[::7]).max() > 0.2
+    exact = dsk.second_pass(1, subset, se3.exp(xi), scan.time[::7])
+    # t_ref is the span's middle, 0.04994 s: the world (at 0.05 s) lies 0.06 ms of motion away, ~2 mm
+    np.testing.assert_allclose(exact, world[::7], atol=3e-3)
+    right = Deskewer("on")
+    right.first_pass(0, scan, np.eye(4))
+    np.testing.assert_allclose(exact, right.first_pass(1, scan, se3.exp(xi)).points[::7], atol=1e-9)
     redone = dsk.second_pass(1, subset, se3.exp(xi))
-    np.testing.assert_allclose(redone, world[::7], atol=5e-3)
+    assert FRAME_GRID_BINS[0] == 360
+    np.testing.assert_allclose(redone, world[::7], atol=6e-3)
+    assert np.median(np.abs(redone - world[::7])) < 1e-3
     np.testing.assert_allclose(dsk.second_pass(1, subset, se3.exp(0.5 * xi)), subset, atol=1e-9)
     dsk.forget_before(2)
     assert dsk.second_pass(1, subset, se3.exp(xi)) is subset

@@ -491,3 +491,15 @@ def test_every_public_name_resolves_where_the_package_says() -> None:
 
     assert caelo_graph.smooth_trajectory is direct and caelo_graph.PoseGraph is PoseGraph
 
+
+
+def test_point_pair_information_is_the_sum_of_point_jacobians(sample_scan) -> None:  # noqa: ANN001
+    """The closed form (from sum p p^T and sum p) equals sum_k J_k^T J_k / sigma^2 with J_k the
+    point Jacobians [-[p_k]x, I] summed one by one, on a real scan's points."""
+    src = sample_scan.points[::40].astype(np.float64)
+    T = se3.exp(np.array([0.01, 0.02, -0.1, 1.0, 0.5, 0.0]))
+    J = se3.point_jacobians(src)
+    want = np.einsum("pki,pkj->ij", J, J) / 0.05**2
+    got = information_from_point_pairs(src, se3.transform_points(T, src), T, 0.05)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+    np.testing.assert_array_equal(got, got.T)

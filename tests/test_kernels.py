@@ -535,3 +535,28 @@ def test_reading_uses_the_vertical_kernel_only_once_the_kernels_are_loaded() -> 
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_cauchy_refit_compiled_matches_numpy(sample_scans: list) -> None:
+    """The deskew refit's IRLS (kernels.rigid.cauchy_refit) against its numpy loop on pairs of a
+    real scan's points with noise and 10 % gross outliers, from a start 2 cm and 0.3 deg off: the
+    same transform to rounding, closer to the truth than the start; an unweighted fit (scale 0)
+    is the plain Kabsch fit."""
+    from caelo_graph import se3
+    from caelo_graph.frontend.deskew import REFIT_TOL, _cauchy_refit_numpy
+
+    rng = np.random.default_rng(4)
+    src = sample_scans[0].points[::180].astype(np.float64)
+    truth = se3.exp(np.array([0.01, -0.02, 0.08, 1.2, 0.1, 0.02]))
+    tgt = se3.transform_points(truth, src) + rng.normal(scale=0.03, size=src.shape)
+    tgt[: len(src) // 10] += rng.normal(scale=1.0, size=(len(src) // 10, 3))
+    start = se3.exp(np.array([0.0, 0.0, 0.005, 0.02, 0.0, 0.0])) @ truth
+    for scale, iterations in ((0.15, 10), (0.15, 1), (0.0, 10)):
+        want = _cauchy_refit_numpy(src, tgt, start, scale, iterations)
+        got = np.empty((4, 4))
+        rounds = kernels.cauchy_refit(src, tgt, start, scale, iterations, REFIT_TOL, got)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        assert 1 <= rounds <= max(iterations, 1)
+        if scale > 0 and iterations > 1:
+            assert np.linalg.norm(se3.relative(truth, got)[:3, 3]) < 0.5 * 0.02
+    np.testing.assert_allclose(got, se3.kabsch(src, tgt), rtol=0, atol=1e-12)

@@ -133,40 +133,43 @@ def reference_time(time: np.ndarray) -> float:
     return 0.5 * (float(time.min()) + float(time.max())) if len(time) else 0.0
 
 
-def _deskew_loop(points: np.ndarray, s: np.ndarray, k: np.ndarray, v: np.ndarray, theta: float,
-                 out: np.ndarray) -> None:
-    """:func:`deskew_points`' closed form, point by point, for ``|s theta| < 0.2`` (compiled by
-    numba where it runs)."""
-    kv0, kv1, kv2 = k[1] * v[2] - k[2] * v[1], k[2] * v[0] - k[0] * v[2], k[0] * v[1] - k[1] * v[0]
-    kkv0, kkv1, kkv2 = k[1] * kv2 - k[2] * kv1, k[2] * kv0 - k[0] * kv2, k[0] * kv1 - k[1] * kv0
-    inv = 1.0 / theta if theta > 1e-12 else 0.0
+def _deskew_loop(points: np.ndarray, time: np.ndarray, t_ref: float, dt: float, k: np.ndarray, v: np.ndarray,
+                 theta: float, out: np.ndarray) -> None:
+    """:func:`deskew_points`' closed form, point by point, with ``s_i = (t_i - t_ref) / dt`` taken
+    here, for ``|s theta| < 0.2`` (the caller's check; compiled by numba where it runs)."""
+    k0, k1, k2, v0, v1, v2 = k[0], k[1], k[2], v[0], v[1], v[2]
+    kv0, kv1, kv2 = k1 * v2 - k2 * v1, k2 * v0 - k0 * v2, k0 * v1 - k1 * v0
+    kkv0, kkv1, kkv2 = k1 * kv2 - k2 * kv1, k2 * kv0 - k0 * kv2, k0 * kv1 - k1 * kv0
+    inv, inv_dt = (1.0 / theta if theta > 1e-12 else 0.0), 1.0 / dt
     for i in range(points.shape[0]):
-        a = s[i] * theta
+        s = (np.float64(time[i]) - t_ref) * inv_dt
+        a = s * theta
         a2 = a * a
-        # |a| < 0.2 rad (the caller's check): Taylor series, relative error < a^8 / 9! < 7e-12
+        # |a| < 0.2 rad: Taylor series, relative error < a^8 / 9! < 7e-12 (no branch: the loop vectorises)
         sa = a * (1.0 - a2 * (1.0 / 6.0) * (1.0 - a2 * (1.0 / 20.0) * (1.0 - a2 * (1.0 / 42.0))))
         c1 = a2 * 0.5 * (1.0 - a2 * (1.0 / 12.0) * (1.0 - a2 * (1.0 / 30.0) * (1.0 - a2 * (1.0 / 56.0))))
         p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
-        kp0, kp1, kp2 = k[1] * p2 - k[2] * p1, k[2] * p0 - k[0] * p2, k[0] * p1 - k[1] * p0
-        kkp0, kkp1, kkp2 = k[1] * kp2 - k[2] * kp1, k[2] * kp0 - k[0] * kp2, k[0] * kp1 - k[1] * kp0
+        kp0, kp1, kp2 = k1 * p2 - k2 * p1, k2 * p0 - k0 * p2, k0 * p1 - k1 * p0
+        kkp0, kkp1, kkp2 = k1 * kp2 - k2 * kp1, k2 * kp0 - k0 * kp2, k0 * kp1 - k1 * kp0
         ct, st = c1 * inv, (a - sa) * inv
-        out[i, 0] = p0 + sa * kp0 + c1 * kkp0 + s[i] * v[0] + ct * kv0 + st * kkv0
-        out[i, 1] = p1 + sa * kp1 + c1 * kkp1 + s[i] * v[1] + ct * kv1 + st * kkv1
-        out[i, 2] = p2 + sa * kp2 + c1 * kkp2 + s[i] * v[2] + ct * kv2 + st * kkv2
+        out[i, 0] = p0 + sa * kp0 + c1 * kkp0 + s * v0 + ct * kv0 + st * kkv0
+        out[i, 1] = p1 + sa * kp1 + c1 * kkp1 + s * v1 + ct * kv1 + st * kkv1
+        out[i, 2] = p2 + sa * kp2 + c1 * kkp2 + s * v2 + ct * kv2 + st * kkv2
 
 
 @functools.cache
 def _compiled() -> Callable[..., None]:
-    """:func:`_deskew_loop` compiled by numba (``CAELO_GRAPH_NUMBA`` honoured), else the Python
-    loop vectorised by :func:`_deskew_numpy`."""
+    """:func:`_deskew_loop` compiled by numba with fused multiply-adds (``CAELO_GRAPH_NUMBA``
+    honoured; its series has no numpy bits to keep), else the loop vectorised by :func:`_deskew_numpy`."""
     from caelo_graph.kernels import enabled, kernel
 
-    return kernel(_deskew_loop) if enabled() else _deskew_numpy
+    return kernel(_deskew_loop, fma=True) if enabled() else _deskew_numpy
 
 
-def _deskew_numpy(points: np.ndarray, s: np.ndarray, k: np.ndarray, v: np.ndarray, theta: float,
-                  out: np.ndarray) -> None:
-    """:func:`_deskew_loop` in numpy (~90 ms for 120k points instead of ~1)."""
+def _deskew_numpy(points: np.ndarray, time: np.ndarray, t_ref: float, dt: float, k: np.ndarray, v: np.ndarray,
+                  theta: float, out: np.ndarray) -> None:
+    """:func:`_deskew_loop` in numpy (~90 ms for 120k points instead of ~1.3)."""
+    s = (time.astype(np.float64) - t_ref) * (1.0 / dt)
     a = s * theta
     sa, c1 = np.sin(a), 1.0 - np.cos(a)
     kp = np.cross(k, points)
@@ -185,17 +188,20 @@ def deskew_points(points: np.ndarray, time: np.ndarray, T_step: np.ndarray, dt: 
     ``s = (t - t_ref) / dt``: ``Exp(s xi) p = R(s) p + t(s)`` where
     ``R(s) p = p + sin(s theta) k x p + (1 - cos(s theta)) k x (k x p)`` and
     ``t(s) = s v + (1 - cos(s theta)) / theta k x v + (s theta - sin(s theta)) / theta k x (k x v)``
-    (the closed-form SE(3) exponential). points: (N, 3) float64; returns (N, 3) float64."""
+    (the closed-form SE(3) exponential). points: (N, 3) float64; time: (N,) seconds (float32 as
+    ``Scan.time``, or float64); returns (N, 3) float64."""
     if len(points) == 0:
         return points
     xi = se3.log(T_step)
     w, v = xi[:3], xi[3:]
-    s = (time.astype(np.float64) - (reference_time(time) if t_ref is None else t_ref)) / dt
     theta = float(np.linalg.norm(w))
     k = w / theta if theta > 1e-12 else np.zeros(3)
     out = np.empty((len(points), 3), np.float64)
-    small = theta * float(np.max(np.abs(s))) < 0.2  # the kernel's series holds
-    (_compiled() if small else _deskew_numpy)(np.ascontiguousarray(points, dtype=np.float64), s, k, v, theta, out)
+    lo, hi = float(time.min()), float(time.max())
+    t_ref = 0.5 * (lo + hi) if t_ref is None else float(t_ref)
+    small = theta * max(hi - t_ref, t_ref - lo) / dt < 0.2  # the kernel's series holds
+    (_compiled() if small else _deskew_numpy)(np.ascontiguousarray(points, dtype=np.float64),
+                                              np.ascontiguousarray(time), t_ref, float(dt), k, v, theta, out)
     return out
 
 
@@ -208,16 +214,35 @@ def _direction_grid(points: np.ndarray, bins: tuple[int, int] = (720, 64)) -> np
     return a * bins[1] + e
 
 
+class DirectionTimes:
+    """The time at which a scan swept each direction: the mean time of its points in each cell of
+    an azimuth x elevation grid (:func:`_direction_grid` with ``bins``; a spinning ring and a
+    raster scan alike sweep each direction at one time). Built once a frame, looked up for any
+    points (:meth:`__call__`)."""
+
+    def __init__(self, points: np.ndarray, time: np.ndarray, bins: tuple[int, int] = (720, 64)) -> None:
+        self.bins, self.reference = bins, reference_time(time)
+        n = bins[0] * bins[1]
+        cells = _direction_grid(points, bins)
+        self.count = np.bincount(cells, minlength=n)
+        self.mean = np.bincount(cells, weights=time.astype(np.float64), minlength=n) / np.maximum(self.count, 1)
+
+    def __call__(self, queries: np.ndarray) -> np.ndarray:
+        """(Q,) float64 time of each query point; the scan's reference time where its cell is empty."""
+        q = _direction_grid(queries, self.bins)
+        return np.where(self.count[q] > 0, self.mean[q], self.reference)
+
+
 def time_by_direction(points: np.ndarray, time: np.ndarray, queries: np.ndarray,
                       bins: tuple[int, int] = (720, 64)) -> np.ndarray:
-    """(Q,) float64 time of each query point: the mean time of the scan's points in the same
-    direction cell (:func:`_direction_grid` with ``bins``; a spinning ring and a raster scan alike
-    sweep each direction at one time), the scan's reference time where the cell is empty."""
-    cells, q = _direction_grid(points, bins), _direction_grid(queries, bins)
-    n = bins[0] * bins[1]
-    count = np.bincount(cells, minlength=n)
-    mean = np.bincount(cells, weights=time.astype(np.float64), minlength=n) / np.maximum(count, 1)
-    return np.where(count[q] > 0, mean[q], reference_time(time))
+    """(Q,) float64 time of each query point from the scan's points in the same direction cell
+    (:class:`DirectionTimes`)."""
+    return DirectionTimes(points, time, bins)(queries)
+
+
+#: :class:`Deskewer`'s direction grid (1 x 5.6 deg) and the scan points it is built from (every
+#: n-th, ~32k): ~2 points a cell, ~1 ms a frame; a 1 deg cell spans 0.3 ms of a 10 Hz turn.
+FRAME_GRID_BINS, FRAME_GRID_POINTS = (360, 32), 32768
 
 
 class Deskewer:
@@ -245,6 +270,8 @@ class Deskewer:
         self._kp_motion: dict[int, np.ndarray] = {}  # the motion frame j's keypoints carry
         self._kp_time: dict[int, np.ndarray] = {}  # frame j's keypoints' times
         self.refine_ms: list[float] = []
+        self.redo_ms = 0.0  # summed: the keyframe ICP's frames
+        self._grid: dict[int, DirectionTimes] = {}
 
     @property
     def enabled(self) -> bool:
@@ -285,35 +312,64 @@ class Deskewer:
         self.ms.append((clock.perf_counter() - t0) * 1e3)
         return dataclasses.replace(scan, points=points, time=time)
 
-    def second_pass(self, j: int, points: np.ndarray | None, T_step: np.ndarray) -> np.ndarray | None:
+    def directions(self, j: int) -> DirectionTimes:
+        """Frame j's :class:`DirectionTimes` (:data:`FRAME_GRID_BINS`, from every n-th point of
+        its first pass), built at the first call."""
+        if j not in self._grid:
+            scan_pts, time = self._kept[j][:2]
+            n = max(1, len(scan_pts) // FRAME_GRID_POINTS)
+            self._grid[j] = DirectionTimes(scan_pts[::n], time[::n], FRAME_GRID_BINS)
+        return self._grid[j]
+
+    def second_pass(self, j: int, points: np.ndarray | None, T_step: np.ndarray,
+                    time: np.ndarray | None = None) -> np.ndarray | None:
         """Frame j's points (its EIPs or ground, deskewed by :meth:`first_pass`) deskewed again with
-        the refined motion ``T_step``; None and frames without a first pass as they are."""
+        the refined motion ``T_step``, each at ``time`` (its point's time, (M,)) where given, else
+        at its direction's (:meth:`directions`); None and frames without a first pass as they are."""
         kept = self._kept.get(j)
         if kept is None or points is None or len(points) == 0 or j == 0:
             return points
-        scan_pts, time, t_ref, dt, T_used = kept
-        t = time_by_direction(scan_pts, time, points).astype(np.float32)
+        t_ref, dt, T_used = kept[2:]
+        t = time if time is not None and len(time) == len(points) else self.directions(j)(points).astype(np.float32)
         undone = deskew_points(points, t, se3.inverse(T_used), dt, t_ref)
         return deskew_points(undone, t, T_step, dt, t_ref)
 
-    def redo(self, j: int, arrays: list[np.ndarray | None], T_step: np.ndarray) -> list[np.ndarray | None]:
-        """:meth:`second_pass` of each of frame j's arrays (EIPs, ground); ``T_step`` then counts as
-        the motion they carry, so that a later call with a better motion replaces it."""
-        out = [self.second_pass(j, a, T_step) for a in arrays]
+    def redo(self, j: int, arrays: list[np.ndarray | None], T_step: np.ndarray,
+             times: list[np.ndarray | None] | None = None) -> list[np.ndarray | None]:
+        """:meth:`second_pass` of each of frame j's arrays (EIPs, ground), with ``times`` (each
+        array's per-point time, or None); ``T_step`` then counts as the motion they carry, so that a
+        later call with a better motion replaces it."""
+        import time as clock
+
+        t0 = clock.perf_counter()
+        times = times if times is not None else [None] * len(arrays)
+        out = [self.second_pass(j, a, T_step, t) for a, t in zip(arrays, times)]
         if j in self._kept:
             self._kept[j] = (*self._kept[j][:4], T_step)
+            self.redo_ms += (clock.perf_counter() - t0) * 1e3
         return out
+
+    def redo_front_end(self, f: int, fe: Any, poses: list[np.ndarray]) -> None:
+        """Frame f's front end (a :class:`~caelo_graph.frontend.parallel.FrontEnd`: its ``eips``,
+        each at its point's time by ``eip_index``, and ``ground``) deskewed again with
+        :meth:`scan_motion`, in place: the keyframe ICP's second pass."""
+        kept, index = self._kept.get(f), fe.eip_index
+        eip_time = kept[1][index] if kept is not None and index is not None else None
+        fe.eips, fe.ground = self.redo(f, [fe.eips, fe.ground], self.scan_motion(poses, f), [eip_time, None])
 
     def keypoints_at(self, j: int, kp: Keypoints, T_step: np.ndarray) -> Keypoints:
         """Frame j's keypoints deskewed again with ``T_step`` (undo the motion they carry, apply
-        ``T_step``), each at the time of its direction cell (:func:`time_by_direction`)."""
+        ``T_step``), each at its point's time (``kp.point_index``), else at the time of its
+        direction (:meth:`directions`)."""
         kept = self._kept.get(j)
         if kept is None or len(kp.xyz) == 0:
             return kp
-        scan_pts, time, t_ref, dt, _ = kept
-        if j not in self._kp_time:  # a 1 deg x 5.6 deg grid of ~16k of the scan's points will do
-            n = max(1, len(scan_pts) // 16384)
-            self._kp_time[j] = time_by_direction(scan_pts[::n], time[::n], kp.xyz, (360, 32)).astype(np.float32)
+        _, time, t_ref, dt, _ = kept
+        if j not in self._kp_time:
+            if kp.point_index is not None and len(kp.point_index) == len(kp.xyz):
+                self._kp_time[j] = time[kp.point_index]
+            else:
+                self._kp_time[j] = self.directions(j)(kp.xyz).astype(np.float32)
         t, carried = self._kp_time[j], self._kp_motion.get(j)
         xyz = kp.xyz if carried is None else deskew_points(kp.xyz, t, se3.inverse(carried), dt, t_ref)
         self._kp_motion[j] = T_step
@@ -357,17 +413,22 @@ class Deskewer:
         return se3.relative(poses[f - 1], poses[f])
 
     def forget_before(self, k: int) -> None:
-        for store in (self._kept, self._kp_motion, self._kp_time):
+        for store in (self._kept, self._kp_motion, self._kp_time, self._grid):
             for f in [f for f in store if f < k]:
                 del store[f]
 
     def summary(self) -> dict:
-        """For metrics.json: the mode, whether it ran, the time sources, the cost."""
+        """For metrics.json: the mode, whether it ran, the time sources, the cost (ms a frame: the
+        first pass's and the edge refit's medians, the keyframe ICP's redo spread over the frames,
+        and their sum, ``ms_per_frame_total``)."""
         return {"mode": self.mode, "input_motion_compensated": self.compensated, "deskewed": self.frames > 0,
                 "frames_deskewed": self.frames, "time_source": dict(self.sources), "pose_time": REFERENCE
                 if self.frames else "scan (no per-point time used)",
                 "ms_per_frame_median": float(np.median(self.ms)) if self.ms else 0.0,
-                "refit_ms_per_frame_median": float(np.median(self.refine_ms)) if self.refine_ms else 0.0}
+                "refit_ms_per_frame_median": float(np.median(self.refine_ms)) if self.refine_ms else 0.0,
+                "redo_ms_per_frame_mean": self.redo_ms / max(self.frames, 1),
+                "ms_per_frame_total": (float(np.median(self.ms)) if self.ms else 0.0)
+                + (float(np.median(self.refine_ms)) if self.refine_ms else 0.0) + self.redo_ms / max(self.frames, 1)}
 
 
 def refit_edge(edge: Edge, xyz_i: np.ndarray, xyz_j: np.ndarray, cfg: Any) -> Edge:
@@ -378,14 +439,43 @@ def refit_edge(edge: Edge, xyz_i: np.ndarray, xyz_j: np.ndarray, cfg: Any) -> Ed
     from caelo_graph.frontend.information import information_from_correspondences
 
     p = edge.inlier_pairs
-    src, tgt, T = xyz_j[p[:, 1]], xyz_i[p[:, 0]], edge.T_i_j
-    scale = float(cfg.refine_scale_m)
-    for _ in range(max(int(cfg.refine_iterations), 1) if scale > 0 else 1):
+    src, tgt = xyz_j[p[:, 1]], xyz_i[p[:, 0]]
+    T = _cauchy_refit_path()(src, tgt, edge.T_i_j, float(cfg.refine_scale_m), int(cfg.refine_iterations))
+    info = information_from_correspondences(src, tgt, T, cfg.point_sigma_floor_m, f"edge ({edge.i}, {edge.j})")
+    return dataclasses.replace(edge, T_i_j=T, information=info)
+
+
+#: :func:`refit_edge`'s convergence: no entry of ``[R | t]`` moves by 10 um (or 1e-5 rad) more.
+REFIT_TOL = 1e-5
+
+
+def _cauchy_refit_numpy(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, scale: float, iterations: int) -> np.ndarray:
+    """IRLS with Cauchy weights from ``T`` (the numpy path of
+    :func:`caelo_graph.kernels.rigid.cauchy_refit`, which documents it)."""
+    for _ in range(max(iterations, 1) if scale > 0 else 1):
         r = np.linalg.norm(se3.transform_points(T, src) - tgt, axis=1)
         T_new = se3.kabsch(src, tgt, 1.0 / (1.0 + (r / scale) ** 2) if scale > 0 else None)
         step = np.abs(T_new[:3] - T[:3]).max()
         T = T_new
-        if step < 1e-5:  # converged (10 um: the RANSAC's transform is close already)
+        if step < REFIT_TOL:
             break
-    info = information_from_correspondences(src, tgt, T, cfg.point_sigma_floor_m, f"edge ({edge.i}, {edge.j})")
-    return dataclasses.replace(edge, T_i_j=T, information=info)
+    return T
+
+
+@functools.cache
+def _cauchy_refit_path() -> Callable[..., np.ndarray]:
+    """The compiled refit (one call, ~20 us for 700 pairs instead of ~0.6 ms) where the kernels
+    run (``CAELO_GRAPH_NUMBA`` honoured), else :func:`_cauchy_refit_numpy`."""
+    from caelo_graph.kernels import enabled
+
+    if not enabled():
+        return _cauchy_refit_numpy
+    from caelo_graph.kernels.rigid import cauchy_refit
+
+    def compiled(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, scale: float, iterations: int) -> np.ndarray:
+        out = np.empty((4, 4))
+        cauchy_refit(np.ascontiguousarray(src, np.float64), np.ascontiguousarray(tgt, np.float64),
+                     np.ascontiguousarray(T, np.float64), scale, iterations, REFIT_TOL, out)
+        return out
+
+    return compiled

@@ -295,6 +295,7 @@ def select_keypoints(
         xyz=_pixel_xyz(ring, flat_ring, points).reshape(-1, 3),
         pixel=np.stack([rows, cols], axis=1).astype(np.int64).reshape(-1, 2),
         score=cs.astype(np.float32),
+        point_index=ring.point_index.reshape(-1)[flat_ring].astype(np.int64),
     )
 
 
@@ -334,7 +335,8 @@ def extended_interest_points(
         flat, kp = kernels.eip_pixels(
             np.ascontiguousarray(keypoints.pixel, dtype=np.int64), np.ascontiguousarray(ring.mask), hr, hc
         )
-        return ExtendedInterestPoints(xyz=_pixel_xyz(ring, flat, points).reshape(-1, 3), keypoint=kp)
+        return ExtendedInterestPoints(xyz=_pixel_xyz(ring, flat, points).reshape(-1, 3), keypoint=kp,
+                                      point_index=ring.point_index.reshape(-1)[flat].astype(np.int64))
     rr = keypoints.pixel[:, 0, None, None] + np.arange(-hr, hr + 1)[None, :, None]  # (K, Sr, 1)
     cc = keypoints.pixel[:, 1, None, None] + np.arange(-hc, hc + 1)[None, None, :]  # (K, 1, Sc)
     rr, cc = np.broadcast_arrays(rr, cc)
@@ -348,7 +350,8 @@ def extended_interest_points(
     np.minimum.at(owner, flat, kp)  # the lowest keypoint index wins, order-independent
     first = owner[flat] == kp
     flat, kp = flat[first], kp[first]
-    return ExtendedInterestPoints(xyz=_pixel_xyz(ring, flat, points).reshape(-1, 3), keypoint=kp)
+    return ExtendedInterestPoints(xyz=_pixel_xyz(ring, flat, points).reshape(-1, 3), keypoint=kp,
+                                      point_index=ring.point_index.reshape(-1)[flat].astype(np.int64))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -106,9 +106,16 @@ def information_from_point_pairs(
         sigma = float(point_sigma_m)
     if not np.isfinite(sigma) or sigma <= 0:
         raise GeometryError(f"information_from_point_pairs: point sigma must be > 0, got {sigma}")
-    J = se3.point_jacobians(src)
-    info = np.einsum("pki,pkj->ij", J, J) / sigma**2
-    return 0.5 * (info + info.T)
+    # the sum in closed form, from S = sum p p^T and m = sum p: -[p]x^2 = |p|^2 I - p p^T (its
+    # diagonal y^2 + z^2, ... summed as such: no cancellation), sum [p]x = [m]x
+    S, m = src.T @ src, src.sum(axis=0)
+    info = np.zeros((6, 6))
+    info[:3, :3] = -S
+    info[0, 0], info[1, 1], info[2, 2] = S[1, 1] + S[2, 2], S[0, 0] + S[2, 2], S[0, 0] + S[1, 1]
+    mx = np.array([[0.0, -m[2], m[1]], [m[2], 0.0, -m[0]], [-m[1], m[0], 0.0]])
+    info[:3, 3:], info[3:, :3] = mx, mx.T
+    info[3:, 3:] = len(src) * np.eye(3)
+    return info / sigma**2
 
 
 def information_from_correspondences(

@@ -32,6 +32,7 @@ class FrontEnd:
     points_digest: tuple[int, float]
     times: dict[str, float]  # ms per stage
     flags: tuple[str, ...] = ()  # what the front end noticed about the scan
+    eip_index: np.ndarray | None = None  # (M,) int64, each EIP's point in Scan.points (deskewing's times)
 
 
 def frame_workers(cfg: PipelineConfig) -> int:

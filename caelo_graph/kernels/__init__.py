@@ -29,11 +29,12 @@ from .kitti import vertical_correction
 from .maps import fold_chunk, hash_rows, merge_scan_voxels, scan_voxels
 from .normals import normals
 from .projection import ring_index, ring_index_rows
+from .rigid import cauchy_refit
 
 __all__ = [
     "ENV_SWITCH", "enabled", "kernel", "load", "nb",
     "_bf16_bits", "encode_layer12", "patch_starts", "pool_relu_bits", "unique_bitmaps", "voxel_keys",
     "window_cells", "eip_pixels", "score_map8", "centroids_by_key", "ground_points", "voxel_grid_keys",
     "gn_accumulate", "kd_build", "kd_track", "vertical_correction", "fold_chunk", "hash_rows",
-    "merge_scan_voxels", "scan_voxels", "normals", "ring_index", "ring_index_rows",
+    "merge_scan_voxels", "scan_voxels", "normals", "ring_index", "ring_index_rows", "cauchy_refit",
 ]

@@ -21,17 +21,21 @@ logger = logging.getLogger(__name__)
 ENV_SWITCH = "CAELO_GRAPH_NUMBA"
 
 
-def kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
+def kernel(fn: Callable[..., Any], *, fma: bool = False) -> Callable[..., Any]:
     """``numba.njit(nogil=True, cache=True)``: GIL-free (front-end threads run kernels at once), the
     machine code cached beside the module or in numba's user cache; compiled in every process
-    instead where no cache folder can be written. Without numba: ``fn`` (never called)."""
+    instead where no cache folder can be written. Without numba: ``fn`` (never called).
+
+    fma: let LLVM fuse multiply-adds (``fastmath={"contract"}``; NaN and inf kept as IEEE has
+    them), for a kernel that has no numpy path's bits to keep (~1.3x on the deskew loop)."""
     if nb is None:
         return fn
+    opts: dict[str, Any] = {"nogil": True, **({"fastmath": {"contract"}} if fma else {})}
     try:
-        return nb.njit(nogil=True, cache=True)(fn)
+        return nb.njit(cache=True, **opts)(fn)
     except RuntimeError as exc:  # "cannot cache function ...: no locator available"
         logger.debug("numba cache unavailable for %s (%s): compiling per process", fn.__name__, exc)
-        return nb.njit(nogil=True)(fn)
+        return nb.njit(**opts)(fn)
 
 
 def enabled() -> bool:
