@@ -41,6 +41,7 @@ from caelo_graph.backend.trajectory import apply_backend
 from caelo_graph.config import PipelineConfig
 from caelo_graph.errors import GeometryError
 from caelo_graph.frontend.deskew import Deskewer
+from caelo_graph.frontend.motion_gate import MAX_REFUSED_IN_A_ROW, MotionGate  # noqa: F401 - re-exported
 from caelo_graph.frontend.parallel import FrontEnd, frame_workers, parallel_front_ends, torch_threads
 from caelo_graph.types import Edge, Scan
 
@@ -73,6 +74,7 @@ class RunResult:
     loop_stats: dict[str, Any] | None = None  # None without --loops
     error: str | None = None
     deskew: dict[str, Any] = field(default_factory=dict)  # Deskewer.summary()
+    motion_gate: str = ""  # MotionGate.summary()
 
     @property
     def loop_edges(self) -> list[Edge]:
@@ -92,6 +94,7 @@ class RunResult:
             "keyframe_gap_mean": float(np.mean(np.diff(self.keyframes))) if len(self.keyframes) > 1 else None,
             "refined_keyframe_edges": len(self.keyframe_edges),
             "rejected_refinements": [list(p) for p in self.rejected_refinements],
+            "motion_gate": self.motion_gate,
             "flags": {str(k): v for k, v in sorted(self.flags.items())},
             "frames_per_second": self.frames_per_second,
             "timings_ms_per_frame": self.timings_ms,
@@ -103,10 +106,6 @@ class RunResult:
 
 
 _NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
-#: After this many steps refused in a row the next RANSAC step is taken as it is: the gate must not
-#: lock the odometry on a prediction that the motion has left (the prediction follows the one-step
-#: keyframe ICP edges of the refused frames meanwhile).
-MAX_REFUSED_IN_A_ROW = 10
 
 
 def scan_digest(points: np.ndarray) -> tuple[int, float]:
@@ -211,8 +210,7 @@ class Odometry:
         self.keyframe_edges: dict[int, Edge] = {}  # refined (k_prev, k), keyed by k
         self.rejected: list[tuple[int, int]] = []
         self.last_motion = np.eye(4)
-        self._plausible_steps = 0  # RANSAC steps accepted so far
-        self._refused_in_a_row = 0  # consecutive steps refused by _implausible_step
+        self.gate = MotionGate(cfg.matching)  # refuses RANSAC steps far off the prediction
         self._prev_stamp = 0.0  # the stamp (s) of frame len(self.poses) - 1
         self.t_start: float | None = None
         self._edges_stripped = 0  # self.edges[:n] no longer hold their inlier pairs
@@ -315,6 +313,7 @@ class Odometry:
 
         n_workers = frame_workers(self.cfg) if workers is None else int(workers)
         self.deskewer.adopt(scans)  # a sequence says whether its scans are deskewed already
+        self.gate.adopt(scans)  # and whether its stamps are real
         if self.deskewer.enabled:  # scan j is deskewed with the motion up to j - 1: in order
             n_workers = min(n_workers, 1)
             scans = (self.deskewer.first_pass(len(self.poses), s, self.last_motion) for s in scans)
@@ -381,44 +380,20 @@ class Odometry:
         )
         self.timer.add("match_ransac", t)
         dt_s = float(scan.stamp) - self._prev_stamp
-        if edge.success and self._refused_in_a_row < MAX_REFUSED_IN_A_ROW and self._implausible_step(edge.T_i_j, j, dt_s):
-            self._refused_in_a_row += 1
+        if edge.success and self.gate.refuses(self.last_motion, edge.T_i_j, j, dt_s):
             self.marks.failed.append(j)
             self.marks.mark(j, "implausible_step")
             return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
         if edge.success:
             if self.deskewer.enabled:  # refit with the motion it measured; edge j-2, pose j-1 too
                 edge = self.deskewer.refine_edges(j, self.window, self.edges, self.poses, edge, self.cfg.matching)
+            self.gate.accept()
             self.last_motion = edge.T_i_j
-            self._plausible_steps += 1
-            self._refused_in_a_row = 0
             return edge
         self.marks.failed.append(j)
         self.marks.mark(j, "ransac_failed")
         log.warning("frame %d: RANSAC failed, constant-velocity prediction", j)
         return Edge(j - 1, j, self.last_motion.copy(), np.zeros((6, 6)), kind="prediction", success=False)
-
-    def _implausible_step(self, T: np.ndarray, j: int, dt_s: float) -> bool:
-        """``matching.max_step_change_m`` / ``_deg`` (0: off) per ``step_change_period_s`` of the
-        step's ``dt_s`` (``matching.step_gate_scale``): a RANSAC step that far off the last accepted
-        one (the constant-velocity prediction) is refused, once a step has been accepted. Two steps
-        over ``dt`` differ by the change of velocity times ``dt`` (~0.1 m at 1 g and 10 Hz); a step
-        far off is a match to similar-looking structure (a scene symmetric about an axis, such as a
-        circular turnaround, gives a near-identity step while the car moves)."""
-        from caelo_graph.frontend.matching import step_gate_scale
-
-        mc = self.cfg.matching
-        if self._plausible_steps == 0 or (mc.max_step_change_m <= 0 and mc.max_step_change_deg <= 0):
-            return False
-        d = se3.relative(self.last_motion, T)
-        moved = float(np.linalg.norm(d[:3, 3]))
-        turned = float(np.degrees(se3.rotation_angle(d[:3, :3])))
-        scale = step_gate_scale(dt_s, mc.step_change_period_s)
-        if (0 < mc.max_step_change_m * scale < moved) or (0 < mc.max_step_change_deg * scale < turned):
-            log.warning("frame %d: RANSAC step %.2f m / %.2f deg off the prediction; constant-velocity "
-                        "prediction instead", j, moved, turned)
-            return True
-        return False
 
     def _close_keyframe(self, k: int) -> None:
         """Keyframe k is decided: refine (k_prev, k) by EIP ICP (eq. 7), then forget what k ends."""
@@ -494,7 +469,7 @@ class Odometry:
             self.keyframe_edges[k] = edge
             if k - k0 == 1 and k == len(self.poses) - 1:
                 # A one-step keyframe edge (every refused or failed step is a keyframe): its ICP
-                # motion is the best prediction for the next step (see _implausible_step).
+                # motion is the best prediction for the next step (frontend.motion_gate).
                 self.last_motion = edge.T_i_j
         self.timer.add("keyframe_icp", t)
 
@@ -562,6 +537,7 @@ class Odometry:
             loop_stats=None if self.loops is None else self.loops.summary(n),
             error=error,
             deskew=self.deskewer.summary(),
+            motion_gate=self.gate.summary(),
         )
 
 

@@ -129,3 +129,24 @@ def test_the_gate_is_per_second_at_2_hz(front_ends, turned_12) -> None:
     assert "implausible_step" in far.flags[5] and far.edges[4].kind == "prediction"
     per_frame = _register(["matching.step_change_period_s=0"], _at_rate(head + [(turned, fe_turned)], 2.0))
     assert "implausible_step" in per_frame.flags[5]
+
+
+def test_no_gate_for_a_folder_without_stamps(front_ends, sample_scans, tmp_path) -> None:  # noqa: ANN001
+    """A folder of scans has no stamps (each frame taken as 0.1 s): the gate is off there and says
+    so, and the 5 deg turn refused for stamped scans is taken; a KITTI tree's stamps keep it on."""
+    from caelo_graph.io.folders import FolderSequence
+
+    for n, scan in enumerate(sample_scans[:3]):
+        np.save(tmp_path / f"{n:06d}.npy", scan.points.astype(np.float32))
+    folder = FolderSequence(tmp_path)
+    scans, fes, turned, fe_turned = front_ends
+    pairs = list(zip(scans[:5], fes[:5])) + [(turned, fe_turned)]
+    odo = Odometry(load_config(None, NO_ICP))
+    odo.gate.adopt(folder)
+    assert odo.gate.off and odo.gate.summary() == "off: no stamps in the data"
+    for scan, fe in pairs:
+        odo.register_front_end(scan, fe)
+    assert odo.edges[4].kind == "ransac" and "implausible_step" not in odo.flags.get(5, [])
+    stamped = Odometry(load_config(None, NO_ICP))
+    stamped.gate.adopt(scans)  # a list declares nothing: the gate stays on
+    assert not stamped.gate.off and stamped.gate.summary().startswith("0.3 m / 2 deg per 0.1 s")

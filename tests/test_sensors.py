@@ -7,6 +7,7 @@ beam counts (the README's models); the Luminar bag (a raster, not a ring) a one-
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -308,3 +309,5 @@ def test_odom_runs_on_a_full_turn_without_sharp_rows(tmp_path: Path) -> None:
                           "--no-progress"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "no sharp beam rows found" in run.stderr and (out / "poses.txt").is_file()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frame_to_frame"]["motion_gate"] == "off: no stamps in the data"  # a folder has none

@@ -411,6 +411,7 @@ def run_to_folder(
     info = dict(info or {})
     try:
         odo = Odometry(cfg, motion_compensated=bool(getattr(seq, "motion_compensated", False)))
+        odo.gate.adopt(seq)  # no motion gate without stamps in the data
         if on_start is not None:
             on_start(folder.path)
         if should_stop():
