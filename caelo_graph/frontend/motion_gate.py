@@ -11,9 +11,10 @@ gate never locks the odometry on a prediction the motion has left.
 A gate per second needs the time between scans. Where the data holds no stamps (a folder of
 scans: ``stamp_source`` ``"index"``, each frame taken as 0.1 s) the gate is off
 (:meth:`MotionGate.adopt`): such a folder often keeps every n-th scan, or was recorded by hand,
-and a guessed 0.1 s turns real motion into refusals. On the Hilti XT32 folder (a handheld sensor
-whose reference steps change by 1.8-2.6 deg a frame, and by 19 deg at one frame) the car's gate
-refused 15 of 29 steps.
+and a guessed 0.1 s turns real motion into refusals. The gate is a car's, so a scene smaller than a
+street (``--sensor auto``'s scene scale < 1: ``io.ring_geometry.RingGeometry.scale_sets``) turns it
+off too. On the Hilti XT32 folder (a handheld sensor whose reference steps change by 1.8-2.6 deg a
+frame, and by 19 deg at one frame) the car's gate refused 15 of 29 steps.
 """
 
 from __future__ import annotations

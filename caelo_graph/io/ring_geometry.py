@@ -84,7 +84,9 @@ class RingGeometry:
     def scale_sets(self) -> list[str]:
         """The metric defaults times :attr:`scene_scale` as ``--set`` items (none when it is 1): the
         minimum keypoint range (sigma of eq. 5), the RANSAC inlier threshold and the eq. 7 ICP
-        threshold schedule (its start and floor)."""
+        threshold schedule (its start and floor); and the motion gate off
+        (``frontend/motion_gate.py``): its 0.3 m / 2 deg per 0.1 s are a car's, and a scene smaller
+        than a street is no road (a handheld sensor's steps change by 2-3 deg a frame)."""
         from caelo_graph.config import DetectionConfig, MatchingConfig, RegistrationConfig
 
         s = self.scene_scale
@@ -96,6 +98,7 @@ class RingGeometry:
             f"matching.inlier_threshold_m={mat.inlier_threshold_m * s:.4g}",
             f"registration.initial_threshold_m={reg.initial_threshold_m * s:.4g}",
             f"registration.min_threshold_m={reg.min_threshold_m * s:.4g}",
+            "matching.max_step_change_m=0", "matching.max_step_change_deg=0",
         ]
 
     @property
