@@ -14,8 +14,10 @@ are the current OS1 (rev 6/7) 45 deg uniform field of view in its default 1024 x
 ``--sensor auto`` (the default for bags and folders of scans) infers the ring from the data
 instead (:func:`infer_ring`, :mod:`caelo_graph.io.ring_geometry`).
 
-The shipped CAE weights were trained on HDL-64E scans only (KITTI, 100 scans); other beam
-counts run (:func:`ring_warning` says so) but their accuracy is not measured by this project.
+The shipped CAE weights were trained on KITTI's HDL-64E scans (100 scans); a ring of at most
+:data:`SPARSE_RING_BEAMS` beams takes the 2D CAE trained on the same scans decimated to 16 lasers
+(``cae2d_16.pt``, :func:`ring_weights`). Other rings run with the HDL-64E weights (:func:`ring_warning`
+says so).
 """
 
 from __future__ import annotations
@@ -30,6 +32,11 @@ from caelo_graph.config import ProjectionConfig
 from caelo_graph.errors import ConfigError
 
 TRAINED_BEAMS = 64
+#: Rings of at most this many beams take the 2D CAE trained on 16-laser rings (``cae2d_16.pt``):
+#: on KITTI 00 decimated to 16 lasers it took the ATE from frame 16 from 0.043 to 0.030 m (the
+#: 32-laser one moved 0.318 -> 0.314 m over frames 0-39, the XT32's 28 rows 0.087 -> 0.104 m: not shipped).
+SPARSE_RING_BEAMS = 24
+SPARSE_RING_CAE2D = "cae2d_16.pt"
 logger = logging.getLogger(__name__)
 
 
@@ -91,6 +98,12 @@ def projection_overrides(name: str) -> list[str]:
     return [f"projection.{k}={getattr(p, k)}" for k in keys]
 
 
+def ring_weights(beams: int) -> list[str]:
+    """The weights a ring of ``beams`` beams takes, as ``--set`` items (before the user's):
+    :data:`SPARSE_RING_CAE2D` for at most :data:`SPARSE_RING_BEAMS` beams, else none (the defaults)."""
+    return [f"model.cae2d={SPARSE_RING_CAE2D}"] if beams <= SPARSE_RING_BEAMS else []
+
+
 def ring_warning(cfg: ProjectionConfig) -> str | None:
     """A warning for a ring the 2D CAE was not trained for (beams or row spacing other than the
     HDL-64E's), or None."""
@@ -99,6 +112,10 @@ def ring_warning(cfg: ProjectionConfig) -> str | None:
     ref_spacing = (ref.fov_up_deg - ref.fov_down_deg) / (ref.beams - 1)
     if cfg.beams == TRAINED_BEAMS and abs(spacing - ref_spacing) < 1e-6 and cfg.cols == ref.cols:
         return None
+    if cfg.beams <= SPARSE_RING_BEAMS:
+        return (f"the ring is {cfg.beams} beams x {cfg.cols} columns ({spacing:.2f} deg rows): the 2D CAE "
+                f"{SPARSE_RING_CAE2D} (KITTI scans decimated to 16 lasers) and the HDL-64E 3D CAE; for "
+                "your sensor's own weights, caelo-graph train")
     return (
         f"the ring is {cfg.beams} beams x {cfg.cols} columns ({spacing:.2f} deg rows); the shipped CAE "
         f"weights were trained on HDL-64E rings only ({ref.beams} x {ref.cols}, {ref_spacing:.2f} deg rows, "
@@ -144,7 +161,7 @@ def infer_ring(seq: Any, args: Any) -> dict[str, Any] | None:
     args.sensor = AUTO
     preset = matching_preset(geometry.beams, geometry.elevations_deg[0], geometry.elevations_deg[-1])
     ring = projection_overrides(preset) if preset else geometry.projection_sets()
-    args.ring_sets = ring + geometry.scale_sets()  # the thresholds follow the scene's range
+    args.ring_sets = ring + geometry.scale_sets() + ring_weights(geometry.beams)  # thresholds follow the scene
     return {**geometry.as_dict(), "preset": preset}
 
 

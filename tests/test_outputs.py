@@ -289,7 +289,7 @@ def test_sensor_presets() -> None:
         load_config(None, [f"projection.{k}={getattr(p, k)}" for k in ("beams", "rows", "cols", "crop_rows", "crop_cols")])
         assert p.crop_rows == p.beams <= p.rows and p.crop_cols <= p.cols and p.crop_cols % 4 == 0
         if name != "HDL-64E":
-            assert "trained on HDL-64E rings only" in ring_warning(p)
+            assert ("cae2d_16.pt" if p.beams <= 24 else "trained on HDL-64E rings only") in ring_warning(p)
     assert sensor_projection("vlp16").beams == 16
     with pytest.raises(ConfigError, match="unknown sensor 'HDL-16'"):
         sensor_projection("HDL-16")

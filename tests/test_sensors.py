@@ -312,3 +312,30 @@ def test_odom_runs_on_a_full_turn_without_sharp_rows(tmp_path: Path) -> None:
     assert "no sharp beam rows found" in run.stderr and (out / "poses.txt").is_file()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frame_to_frame"]["motion_gate"] == "off: no stamps in the data"  # a folder has none
+
+
+def test_sparse_rings_take_the_16_laser_cae2d() -> None:
+    """The sample decimated to 16 lasers (inferred) and the VLP-16 preset take cae2d_16.pt, 32 lasers
+    and the HDL-32E keep cae2d.pt; the user's --set model.cae2d wins; the shipped file loads and
+    says it was trained on a 16-beam ring."""
+    from types import SimpleNamespace
+
+    from caelo_graph.commands.common import config_from_args
+    from caelo_graph.models.loading import load_cae2d, resolve_weights
+
+    _, args16 = _infer(_sample_scans(4))
+    assert "model.cae2d=cae2d_16.pt" in args16.ring_sets
+    assert config_from_args(SimpleNamespace(config=None, set=[], **vars(args16))).model.cae2d == "cae2d_16.pt"
+    _, args32 = _infer(_sample_scans(2))
+    assert not any(s.startswith("model.cae2d") for s in args32.ring_sets)
+
+    def preset(name: str, *sets: str) -> str:
+        return config_from_args(SimpleNamespace(config=None, sensor=name, set=list(sets))).model.cae2d
+
+    assert preset("VLP-16") == "cae2d_16.pt" and preset("HDL-32E") == "cae2d.pt" == preset("HDL-64E")
+    assert preset("VLP-16", "model.cae2d=./mine.pt") == "./mine.pt"
+    import torch
+
+    assert load_cae2d("cae2d_16.pt") is not None
+    state = torch.load(resolve_weights("cae2d_16.pt"), weights_only=True)
+    assert state["meta"]["ring"]["projection"]["beams"] == 16

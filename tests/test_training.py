@@ -340,6 +340,23 @@ def test_cli_train_with_a_sensor_preset_trains_on_its_ring(sample_root, tmp_path
     assert ring["sensor"] == "VLP-16" and (ring["projection"]["beams"], ring["projection"]["crop_rows"]) == (16, 16)
 
 
+def test_cli_train_on_a_kitti_root_with_sensor_auto_infers_the_ring(kitti_tree, tmp_path):
+    """``--kitti-root R --sensor auto`` infers the ring from the first sequence (it once trained on
+    the HDL-64E ring whatever the scans): the sample's scans cut to every 4th laser train on 16 rows."""
+    from caelo_graph.io.kitti import SAMPLE_ROOT, read_velodyne
+    from caelo_graph.io.ring_geometry import kitti_laser_ids
+
+    scans = []
+    for f in sorted((SAMPLE_ROOT / "sequences" / "00" / "velodyne").iterdir())[:2]:
+        xyzr = read_velodyne(f)
+        scans.append(xyzr[kitti_laser_ids(xyzr[:, :3]) % 4 == 0])
+    root, out = kitti_tree(scans=scans), tmp_path / "run"
+    assert _train_cli("cae2d", "--kitti-root", str(root), "--sensor", "auto", "--batch-size", "1", "--out", str(out)) == 0
+    ring = weights_meta(out / "cae2d.pt")["ring"]
+    assert ring["sensor"] == "auto" and ring["inferred"]["beams"] == 16
+    assert (ring["projection"]["beams"], ring["projection"]["crop_rows"]) == (16, 16)
+
+
 def test_cli_train_refuses_a_path_it_cannot_train_on_in_one_line(npy_folder, sample_root, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     (tmp_path / "notes.txt").write_text("not a scan")

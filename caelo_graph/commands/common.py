@@ -25,10 +25,11 @@ def config_sets(
     ``--set``, then ``extra`` (flags that override ``--set``: ``--backend``, ``--loops``)."""
     preset: list[str] = []
     if getattr(args, "sensor", None):
-        from caelo_graph.sensors import AUTO, projection_overrides
+        from caelo_graph.sensors import AUTO, projection_overrides, ring_weights, sensor_model
 
         auto = args.sensor.lower() == AUTO  # the ring inferred from the data (sensors.infer_ring)
-        preset = list(getattr(args, "ring_sets", [])) if auto else projection_overrides(args.sensor)
+        preset = (list(getattr(args, "ring_sets", [])) if auto
+                  else projection_overrides(args.sensor) + ring_weights(sensor_model(args.sensor).beams))
     return [*preset, *before, *(getattr(args, "set", None) or []), *extra]
 
 

@@ -120,6 +120,9 @@ def input_scans(args: argparse.Namespace, cfg: PipelineConfig) -> tuple[_ConcatS
         if args.dataloader is not None or args.topic is not None:
             raise ConfigError(f"--{'dataloader' if args.dataloader else 'topic'} needs a PATH")
         scans, data = training_scans(args.kitti_root, args.seqs, cfg, frames)
+        inferred = infer_ring(scans.seqs[0], args)  # --sensor auto: from the first sequence's scans
+        if inferred is not None:
+            cfg = config_from_args(args, train_sets(args))
     else:
         if args.kitti_root is not None or args.seqs:
             raise ConfigError("give a PATH or --kitti-root/--seqs, not both")

@@ -20,7 +20,7 @@ from caelo_graph.models.cae3d import CAE3D
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
-SHIPPED = ("cae2d.pt", "cae3d.pt")
+SHIPPED = ("cae2d.pt", "cae3d.pt", "cae2d_16.pt")  # cae2d_16: rings of <= 24 beams (sensors.ring_weights)
 #: The largest weights file read (bytes): the shipped ones are 28 kB and 3.6 MB; anything near
 #: this is no CAE's weights, and is refused before it is hashed or loaded.
 MAX_WEIGHTS_BYTES = 1 << 30
