@@ -305,15 +305,21 @@ def _marker(folder: Path) -> dict:
 
 
 def test_cli_train_cae2d_on_the_sample_as_a_path_keeps_the_kitti_ring(sample_root, tmp_path):
+    """A KITTI root as PATH trains on its sequences as --kitti-root does (it once read only one);
+    a sequence folder as PATH on that sequence."""
     out = tmp_path / "run"
     assert _train_cli("cae2d", str(sample_root), "--frames", "0:2", "--batch-size", "1", "--out", str(out)) == 0
     meta = weights_meta(out / "cae2d.pt")
-    assert meta["samples"] == 2 and meta["steps"] == 1 and "(kitti, 2 scans)" in meta["data"]
+    assert meta["samples"] == 2 and meta["steps"] == 1 and "sequences 00 (2 scans)" in meta["data"]
     ring = meta["ring"]
     assert ring["sensor"] == "HDL-64E" and "inferred" not in ring  # a KITTI tree keeps the HDL-64E ring
     assert (ring["projection"]["beams"], ring["projection"]["crop_rows"]) == (64, 64)
     assert _marker(out)["ring"] == ring and _marker(out)["state"] == "complete"
     load_cae2d(out / "cae2d.pt")
+    one = tmp_path / "one"
+    assert _train_cli("cae2d", str(sample_root / "sequences" / "00"), "--frames", "0:2", "--batch-size", "1",
+                      "--out", str(one)) == 0
+    assert "(kitti, 2 scans)" in weights_meta(one / "cae2d.pt")["data"]
 
 
 def test_cli_train_on_a_folder_of_scans_infers_the_ring_and_writes_it(npy_folder, tmp_path):
@@ -341,7 +347,7 @@ def test_cli_train_with_a_sensor_preset_trains_on_its_ring(sample_root, tmp_path
 
 
 def test_cli_train_on_a_kitti_root_with_sensor_auto_infers_the_ring(kitti_tree, tmp_path):
-    """``--kitti-root R --sensor auto`` infers the ring from the first sequence (it once trained on
+    """A KITTI root with ``--sensor auto`` infers the ring from the first sequence (it once trained on
     the HDL-64E ring whatever the scans): the sample's scans cut to every 4th laser train on 16 rows."""
     from caelo_graph.io.kitti import SAMPLE_ROOT, read_velodyne
     from caelo_graph.io.ring_geometry import kitti_laser_ids
@@ -350,8 +356,9 @@ def test_cli_train_on_a_kitti_root_with_sensor_auto_infers_the_ring(kitti_tree, 
     for f in sorted((SAMPLE_ROOT / "sequences" / "00" / "velodyne").iterdir())[:2]:
         xyzr = read_velodyne(f)
         scans.append(xyzr[kitti_laser_ids(xyzr[:, :3]) % 4 == 0])
-    root, out = kitti_tree(scans=scans), tmp_path / "run"
-    assert _train_cli("cae2d", "--kitti-root", str(root), "--sensor", "auto", "--batch-size", "1", "--out", str(out)) == 0
+    root, out = kitti_tree(scans=scans, copies=("01",)), tmp_path / "run"
+    assert _train_cli("cae2d", str(root), "--sensor", "auto", "--batch-size", "1", "--out", str(out)) == 0
+    assert "sequences 00,01 (4 scans)" in weights_meta(out / "cae2d.pt")["data"]  # every sequence of the root
     ring = weights_meta(out / "cae2d.pt")["ring"]
     assert ring["sensor"] == "auto" and ring["inferred"]["beams"] == 16
     assert (ring["projection"]["beams"], ring["projection"]["crop_rows"]) == (16, 16)
@@ -367,7 +374,8 @@ def test_cli_train_refuses_a_path_it_cannot_train_on_in_one_line(npy_folder, sam
         ([str(tmp_path / "empty"), "--dataloader", "folder"], "no .bin/.pcd/.ply/.npy scan files"),
         ([str(tmp_path / "notes.txt")], "a file that is not a bag"),
         ([str(tmp_path / "docs")], "not a KITTI tree, a bag or a folder"),
-        ([str(sample_root), "--kitti-root", str(sample_root)], "give a PATH or --kitti-root/--seqs, not both"),
+        ([str(sample_root), "--kitti-root", str(sample_root)], "give a PATH or --kitti-root, not both"),
+        ([str(sample_root / "sequences" / "00"), "--seqs", "00"], "give a PATH or --kitti-root/--seqs, not both"),
         ([str(npy_folder), "--ray"], "train --ray reads KITTI trees"),
         (["--dataloader", "folder"], "--dataloader needs a PATH"),
     ):

@@ -41,8 +41,9 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph train``'s options: the net, the data, the training settings, the run folder, Ray."""
     p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
     p.add_argument("net", choices=["cae2d", "cae3d"])
-    g = add_source_args(p, "the scans to train on: a KITTI root or sequence folder, a ROS 1 .bag, a ROS 2 bag "
-                        "(folder, .db3, .mcap) or a folder of .bin/.pcd/.ply/.npy scans (default: --kitti-root)", "input")
+    g = add_source_args(p, "the scans to train on: a KITTI root (all its sequences, or --seqs) or sequence folder, a "
+                        "ROS 1 .bag, a ROS 2 bag (folder, .db3, .mcap) or a folder of .bin/.pcd/.ply/.npy scans "
+                        "(default: --kitti-root)", "input")
     g.add_argument("--frames", metavar="A:B", help="scans by position, as a Python slice (e.g. 0:100)")
     p.add_argument("--kitti-root", metavar="PATH")
     p.add_argument("--seqs", nargs="+", metavar="SS", help="sequences (default: all under the root)")
@@ -116,6 +117,11 @@ def input_scans(args: argparse.Namespace, cfg: PipelineConfig) -> tuple[_ConcatS
     from caelo_graph.sensors import DEFAULT_SENSOR, infer_ring
 
     frames, inferred = parse_frames(args.frames), None
+    root_path = kitti_root_path(args)
+    if root_path is not None:  # a KITTI root as PATH: all its sequences (or --seqs), as --kitti-root
+        if args.kitti_root is not None:
+            raise ConfigError("give a PATH or --kitti-root, not both")
+        args.kitti_root, args.path = str(root_path), None
     if args.path is None:
         if args.dataloader is not None or args.topic is not None:
             raise ConfigError(f"--{'dataloader' if args.dataloader else 'topic'} needs a PATH")
@@ -143,6 +149,16 @@ def input_scans(args: argparse.Namespace, cfg: PipelineConfig) -> tuple[_ConcatS
     if inferred is not None:
         ring["inferred"] = inferred
     return scans, data, cfg, ring
+
+
+def kitti_root_path(args: argparse.Namespace) -> Path | None:
+    """PATH when it is a KITTI root (a ``sequences/`` folder inside; not one sequence), else None."""
+    from caelo_graph.io.datasets import kitti_location
+
+    if args.path is None or args.dataloader not in (None, "kitti"):
+        return None
+    where = kitti_location(Path(args.path).expanduser())
+    return where[0] if where is not None and where[1] is None else None
 
 
 class _TrainBar:
