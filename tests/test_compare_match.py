@@ -191,7 +191,8 @@ def test_pooling_with_no_success_has_no_means() -> None:
 
 def test_weights_option() -> None:
     assert weights_overrides(None) == []
-    assert weights_overrides("ours") == ["model.cae2d=cae2d.pt", "model.cae3d=cae3d.pt"]
+    assert weights_overrides("ours") == ["model.cae2d=cae2d.pt", "model.cae3d=cae3d_distilled.pt"]
+    assert weights_overrides("table2") == ["model.cae2d=cae2d.pt", "model.cae3d=cae3d.pt"]
     authors = weights_overrides("authors")
     assert "model.cae2d=anchors_ported/cae2d_authors.pt" in authors
     assert "description.patch_layout=wrapped" in authors and "description.max_voxels=496" in authors

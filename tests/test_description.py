@@ -11,12 +11,19 @@ import pytest
 import torch
 
 from caelo_graph.config import DescriptionConfig
-from caelo_graph.frontend.description import Describer, describe, encode_dense, encode_patches, layer1_pooled
+from caelo_graph.frontend.description import Describer, encode_dense, encode_patches, layer1_pooled
 from caelo_graph.frontend.patches import SparsePatches, unique_patches, voxel_patches
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
 from caelo_graph.types import Keypoints, Scan
 from oracles.description import brute_patch
+
+
+def table2():  # noqa: ANN201
+    """The shipped Table 2 encoder (the pipeline's default is the distilled one)."""
+    from caelo_graph.models.loading import load_cae3d
+
+    return load_cae3d("cae3d.pt")
 
 
 def _keypoints(xyz: np.ndarray) -> Keypoints:
@@ -211,7 +218,7 @@ def test_describe_shapes_order_determinism(sample_scan: Scan) -> None:
     torch.manual_seed(4)
     model = CAE3D().eval()
     kp = _keypoints(_far_keypoints(sample_scan, 96, seed=7))
-    d1 = describe(sample_scan, kp, model=model)
+    d1 = Describer(model).describe(sample_scan, kp)
     describer = Describer(model)
     d2 = describer.describe(sample_scan, kp)
     assert d1.values.shape == (96, 60) and d1.values.dtype == np.float32
@@ -220,7 +227,7 @@ def test_describe_shapes_order_determinism(sample_scan: Scan) -> None:
     for i, s in enumerate(DescriptionConfig().voxel_sizes_m):
         codes = encode_patches(model.encoder, voxel_patches(sample_scan.points, kp.xyz, s), dtype=describer.dtype)
         np.testing.assert_array_equal(d1.values[:, 20 * i : 20 * (i + 1)], codes)
-    empty = describe(sample_scan, _keypoints(np.zeros((0, 3))), model=model)
+    empty = Describer(model).describe(sample_scan, _keypoints(np.zeros((0, 3))))
     assert empty.values.shape == (0, 60) and empty.values.dtype == np.float32
 
 
@@ -297,8 +304,8 @@ def test_bf16_descriptors_match_like_float32(sample_root: Path) -> None:
     det = Detector(default_model())
     scans = [seq[0], seq[1]]
     kps = [det.detect(s)[0] for s in scans]
-    d32 = [Describer(cfg=DescriptionConfig(dtype="float32")).describe(s, k).values for s, k in zip(scans, kps)]
-    d16 = [Describer(cfg=DescriptionConfig(dtype="bfloat16")).describe(s, k).values for s, k in zip(scans, kps)]
+    d32 = [Describer(table2(), DescriptionConfig(dtype="float32")).describe(s, k).values for s, k in zip(scans, kps)]
+    d16 = [Describer(table2(), DescriptionConfig(dtype="bfloat16")).describe(s, k).values for s, k in zip(scans, kps)]
     scale = np.abs(d32[0]).max()
     np.testing.assert_allclose(d16[0], d32[0], atol=2e-2 * scale, rtol=0)
 
@@ -319,8 +326,8 @@ def test_int8_descriptors_match_like_float32(sample_root: Path) -> None:
 
     seq = KittiSequence(sample_root, "00")
     det = Detector(default_model())
-    d32 = Describer(cfg=DescriptionConfig(dtype="float32"))
-    d8 = Describer(cfg=DescriptionConfig(dtype="int8"), use_numba=True)
+    d32 = Describer(table2(), DescriptionConfig(dtype="float32"))
+    d8 = Describer(table2(), DescriptionConfig(dtype="int8"), use_numba=True)
     for first in (0, 10):
         scans = [seq[first], seq[first + 1]]
         kps = [det.detect(s)[0] for s in scans]
@@ -334,7 +341,7 @@ def test_int8_descriptors_match_like_float32(sample_root: Path) -> None:
 
         agree = np.mean(nn(b[1], b[0]) == nn(a[1], a[0]))
         assert agree >= 0.97, f"int8 and float32 agree on {agree:.1%} of the nearest neighbours"
-    torch_path = Describer(cfg=DescriptionConfig(dtype="int8"), use_numba=False).describe(scans[0], kps[0])
+    torch_path = Describer(table2(), DescriptionConfig(dtype="int8"), use_numba=False).describe(scans[0], kps[0])
     np.testing.assert_allclose(torch_path.values, b[0], atol=1e-5, rtol=0)
 
 

@@ -342,8 +342,11 @@ def test_shipped_encoder_compiled_exact(patches: SparsePatches) -> None:
         )
 
 
-def test_describer_same_descriptors_with_kernels(detected: list) -> None:
-    d_auto, d_numpy = Describer(), Describer(use_numba=False)
+@pytest.mark.parametrize("encoder", ["cae3d_distilled.pt", "cae3d.pt"])
+def test_describer_same_descriptors_with_kernels(detected: list, encoder: str) -> None:
+    from caelo_graph.models.loading import load_encoder3d
+
+    d_auto, d_numpy = Describer(load_encoder3d(encoder)), Describer(load_encoder3d(encoder), use_numba=False)
     for scan, _, _, kps in detected:  # the first scan: numpy paths in both; then kernels
         np.testing.assert_array_equal(d_auto.describe(scan, kps).values, d_numpy.describe(scan, kps).values)
     assert d_auto._scans == 3

@@ -439,17 +439,25 @@ def test_the_front_ends_ground_comes_from_the_config(sample_scans) -> None:
 GOLDEN = Path(__file__).parent / "data"
 
 
-def test_the_sample_gives_the_poses_it_gave_before_the_package_was_regrouped(tmp_path: Path) -> None:
+@pytest.mark.parametrize("encoder", ["", "table2"])
+def test_the_sample_gives_the_poses_it_gave_before_the_package_was_regrouped(tmp_path: Path, encoder: str) -> None:
     """``odom --frames 0:20`` on the bundled sample, default config: the poses and keyframes the
     package wrote before its modules were regrouped into wings and split (files written then by
     the same command). Regrouping, splitting and new features off by default must leave them as
-    they were; a change that moves them on purpose regenerates the files and says why."""
+    they were; a change that moves them on purpose regenerates the files and says why.
+
+    ``table2``: with ``--set model.cae3d=cae3d.pt`` (the Table 2 3D encoder), the files written
+    before the distilled encoder became the default; the default's files were written by the
+    command when it did (its descriptors differ from the Table 2 encoder's by ~1 % of their
+    variance: the poses move by up to 6 mm)."""
     from caelo_graph import cli
 
     out = tmp_path / "run"
-    assert cli.main(["odom", "--no-progress", "--frames", "0:20", "--map-voxel", "0", "--out", str(out)]) == 0
-    want = read_kitti_poses(GOLDEN / "sample_00_frames_0_20_poses.txt")
+    sets = ["--set", "model.cae3d=cae3d.pt"] if encoder else []
+    assert cli.main(["odom", "--no-progress", "--frames", "0:20", "--map-voxel", "0", *sets, "--out", str(out)]) == 0
+    tag = f"_{encoder}" if encoder else ""
+    want = read_kitti_poses(GOLDEN / f"sample_00_frames_0_20{tag}_poses.txt")
     got = read_kitti_poses(out / "poses.txt")
     assert got.shape == want.shape == (20, 4, 4)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
-    assert (out / "keyframes.txt").read_text() == (GOLDEN / "sample_00_frames_0_20_keyframes.txt").read_text()
+    assert (out / "keyframes.txt").read_text() == (GOLDEN / f"sample_00_frames_0_20{tag}_keyframes.txt").read_text()

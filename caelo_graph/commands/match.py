@@ -44,8 +44,9 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     add_data_args(p, seqs=", each and pooled")
     p.add_argument("--max-gap", type=positive_int, default=1, metavar="K", help="largest frame gap (default 1)")
     p.add_argument(
-        "--weights", metavar="ours|authors|PATH2D,PATH3D",
-        help="the CAE weights: ours (shipped), authors (the ported Keras weights in ./anchors_ported, "
+        "--weights", metavar="ours|table2|authors|PATH2D,PATH3D",
+        help="the CAE weights: ours (shipped: the distilled 3D encoder), table2 (shipped: the Table 2 3D "
+        "encoder, the distilled one's teacher), authors (the ported Keras weights in ./anchors_ported, "
         "from scripts/import_keras_weights.py, with their patch layout) or two files (default: the config's)",
     )
     p.add_argument("--repeatability", action="store_true",
@@ -58,18 +59,21 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
 
 
 def weights_overrides(spec: str | None) -> list[str]:
-    """``--weights``: ``ours`` (the shipped), ``authors`` (the ported Keras weights and their patch
-    layout) or ``PATH2D,PATH3D``, as config overrides (``--set`` given after them still wins)."""
+    """``--weights``: ``ours`` (the shipped defaults), ``table2`` (the shipped Table 2 3D encoder),
+    ``authors`` (the ported Keras weights and their patch layout) or ``PATH2D,PATH3D``, as config
+    overrides (``--set`` given after them still wins)."""
     if spec is None:
         return []
     if spec == "ours":
+        return ["model.cae2d=cae2d.pt", "model.cae3d=cae3d_distilled.pt"]
+    if spec == "table2":
         return ["model.cae2d=cae2d.pt", "model.cae3d=cae3d.pt"]
     if spec == "authors":
         return [f"model.cae2d={AUTHORS_DIR / 'cae2d_authors.pt'}",
                 f"model.cae3d={AUTHORS_DIR / 'cae3d_authors.pt'}", *AUTHORS_SETTINGS]
     parts = [p.strip() for p in spec.split(",")]
     if len(parts) != 2 or not all(parts):
-        raise ConfigError(f"--weights: expected ours, authors or PATH2D,PATH3D, got '{spec}'")
+        raise ConfigError(f"--weights: expected ours, table2, authors or PATH2D,PATH3D, got '{spec}'")
     return [f"model.cae2d={parts[0]}", f"model.cae3d={parts[1]}"]
 
 

@@ -1,4 +1,4 @@
-"""``caelo-graph train cae2d|cae3d [PATH]``: unsupervised training with progress, checkpoints and
+"""``caelo-graph train cae2d|cae3d|distil3d [PATH]``: unsupervised training with progress, checkpoints and
 resume; in one process (:mod:`caelo_graph.train.local`) or, with ``--ray``, data-parallel on Ray
 workers (:mod:`caelo_graph.train.ray`), writing the same files. The scans come from PATH (any input
 ``odom`` reads, its ring inferred as ``odom`` does) or from ``--kitti-root``/``--seqs``."""
@@ -22,6 +22,7 @@ from caelo_graph.commands.options import (
     positive_int,
 )
 from caelo_graph.config import PipelineConfig, TrainConfig
+from caelo_graph.config.train import NETS
 from caelo_graph.errors import ConfigError, DatasetError, OutputError
 from caelo_graph.io.datasets import SYNTHETIC, Sequence, open_sequence
 
@@ -29,18 +30,19 @@ log = logging.getLogger(__name__)
 
 
 DESCRIPTION = """\
-Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE reconstruction of voxel patches around interest points detected by the trained cae2d."""
+Unsupervised training. cae2d: MSE reconstruction of spherical-ring crops. cae3d: BCE reconstruction of voxel patches around interest points detected by the trained cae2d. distil3d: the small 3D encoder that odom uses by default, taught the codes a trained cae3d (--teacher) gives the same patches (model.cae3d takes the distil3d.pt it writes)."""
 EXAMPLES = """\
 caelo-graph train cae2d --kitti-root ~/kitti --epochs 10 --out runs/cae2d
 caelo-graph train cae2d my_drive.bag --epochs 10 --out runs/cae2d_mine  # the ring inferred from the bag
 caelo-graph train cae3d scans/ --sensor VLP-16 --cae2d runs/cae2d_mine/cae2d.pt --out runs/cae3d_mine
-caelo-graph train cae3d --kitti-root /data/kitti --ray auto --workers 8 --out /shared/runs/cae3d"""
+caelo-graph train cae3d --kitti-root /data/kitti --ray auto --workers 8 --out /shared/runs/cae3d
+caelo-graph train distil3d scans/ --teacher runs/cae3d_mine/cae3d.pt --epochs 12 --out runs/distil3d_mine"""
 
 
 def add_parser(sub: Any, name: str, summary: str) -> None:
     """``caelo-graph train``'s options: the net, the data, the training settings, the run folder, Ray."""
     p = command_parser(sub, name, summary, DESCRIPTION, EXAMPLES)
-    p.add_argument("net", choices=["cae2d", "cae3d"])
+    p.add_argument("net", choices=["cae2d", "cae3d", "distil3d"])
     g = add_source_args(p, "the scans to train on: a KITTI root (all its sequences, or --seqs) or sequence folder, a "
                         "ROS 1 .bag, a ROS 2 bag (folder, .db3, .mcap) or a folder of .bin/.pcd/.ply/.npy scans "
                         "(default: --kitti-root)", "input")
@@ -55,7 +57,9 @@ def add_parser(sub: Any, name: str, summary: str) -> None:
     p.add_argument("--seed", type=int, help="weights, shuffling and patch draws (train.seed, default 0)")
     p.add_argument("--device", help="cpu, cuda, cuda:N or auto (train.device, default cpu)")
     p.add_argument("--cae2d", default="cae2d.pt",
-                   help="cae2d weights for cae3d's interest points: the shipped 'cae2d.pt' or a path")
+                   help="cae2d weights for the interest points of cae3d and distil3d: the shipped 'cae2d.pt' or a path")
+    p.add_argument("--teacher", default="cae3d.pt",
+                   help="distil3d: the Table 2 encoder whose codes it learns: the shipped 'cae3d.pt' or a path")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="run folder (default runs/<net>): a new or empty one, or an earlier run's with --resume or --overwrite")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
@@ -210,7 +214,7 @@ def open_training_folder(args: argparse.Namespace, out: Path, data: list[Path], 
         raise OutputError(f"--out {out}: holds an earlier training run; pass --resume to continue it, --overwrite "
                           "to start afresh, or give another folder")
     folder = ResultsFolder.open(out, f"train_{args.net}", inputs, overwrite=args.resume or args.overwrite, data=data)
-    ours = {n for net in ("cae2d", "cae3d") for n in training_files(net)}
+    ours = {n for net in NETS for n in training_files(net)}
     earlier = [f for f in (folder.previous or {}).get("files", []) if f in ours]
     files = sorted(set(earlier) | set(training_files(args.net)))
     try:
@@ -258,11 +262,14 @@ def run(args: argparse.Namespace, bar_cls: Any) -> int:
     args.overwrite = getattr(args, "overwrite", False)
     if args.ray is not None:
         args.workers, args.cpus_per_worker = args.workers or 1, args.cpus_per_worker or 1
+    if args.ray is not None and args.net == "distil3d":
+        raise ConfigError("train distil3d runs in one process (a few minutes on 2 cores): drop --ray")
     train = _train_config(args, cfg)
     out = Path(args.out or Path("runs") / args.net)
     scans, data, cfg, ring = input_scans(args, cfg)
-    weights = str(resolve_weights(args.cae2d)) if args.net == "cae3d" else None
-    data_paths, inputs = training_inputs(scans.seqs, [weights, getattr(args, "config", None)])
+    weights = str(resolve_weights(args.cae2d)) if args.net != "cae2d" else None
+    args.teacher_path = str(resolve_weights(getattr(args, "teacher", "cae3d.pt"))) if args.net == "distil3d" else None
+    data_paths, inputs = training_inputs(scans.seqs, [weights, args.teacher_path, getattr(args, "config", None)])
     folder, files = open_training_folder(args, out, data_paths, inputs)
     out = folder.path
     try:
@@ -301,7 +308,13 @@ def _train(args: argparse.Namespace, bar_cls: Any, cfg: PipelineConfig, train: T
                                 projection=cfg.projection, **kw)
         if args.net == "cae2d":
             return training.train_cae2d(scans, out, train, projection=cfg.projection, ring=ring, **kw)
+        teacher = record = None
+        if args.net == "distil3d":
+            from caelo_graph.models.loading import load_cae3d, weights_record
+
+            teacher, record = load_cae3d(args.teacher_path, "cpu").encoder, weights_record(args.teacher_path)
         return training.train_cae3d(scans, load_cae2d(weights, train.device), out, train, detection=cfg.detection,
-                                    description=cfg.description, projection=cfg.projection, ring=ring, **kw)
+                                    description=cfg.description, projection=cfg.projection, ring=ring,
+                                    teacher=teacher, teacher_record=record, **kw)
     finally:
         hooks.close()

@@ -199,7 +199,7 @@ class ModelConfig:
     """
 
     cae2d: str = "cae2d.pt"
-    cae3d: str = "cae3d.pt"
+    cae3d: str = "cae3d_distilled.pt"  # the Table 2 encoder: cae3d.pt
     device: str = "cpu"
     # Frames whose front end (detection + description) runs at once, each in its own thread
     # (Odometry.register_frames); 0: 2 on a CPU with >= 2 cores, else 1.

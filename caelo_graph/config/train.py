@@ -1,8 +1,9 @@
 """The ``train`` section: the options of an unsupervised training run of either CAE.
 
 The options both nets share sit at the top (``train.epochs``, ``train.lr``, ...); those whose
-good values differ by net sit in ``train.cae2d`` and ``train.cae3d`` (``train.cae3d.batch_size``),
-so one config file serves both ``train cae2d`` and ``train cae3d``. The loss choices behind
+good values differ by net sit in ``train.cae2d``, ``train.cae3d`` and ``train.distil3d``
+(``train.cae3d.batch_size``), so one config file serves ``train cae2d``, ``train cae3d`` and
+``train distil3d``. The loss choices behind
 ``masked`` and ``pos_weight`` are in ``docs/design/training.md``.
 """
 
@@ -17,7 +18,8 @@ from typing import Any, Literal
 from caelo_graph.config.rules import Count, NonNegativeInt, PositiveFloat
 from caelo_graph.errors import ConfigError
 
-Net = Literal["cae2d", "cae3d"]
+Net = Literal["cae2d", "cae3d", "distil3d"]
+NETS: tuple[str, ...] = ("cae2d", "cae3d", "distil3d")
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,23 @@ class Cae3dTraining:
 
 
 @dataclass(frozen=True)
+class Distil3dTraining:
+    """The distilled 3D encoder's options (:mod:`caelo_graph.models.distilled`).
+
+    batch_size: patches per optimiser step.
+    checkpoint_every: steps between checkpoints (one is also written at every epoch end).
+    patches_per_scan: detected interest points kept per scan (all of a default run's 1,024), one
+        patch per voxel size each; the teacher's code of each patch is its target.
+    hidden: the width H of the encoder's two hidden layers.
+    """
+
+    batch_size: Count = 512
+    checkpoint_every: Count = 200
+    patches_per_scan: Count = 1024
+    hidden: Count = 256
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run: Adam for ``epochs`` epochs, seeded.
 
@@ -69,7 +88,7 @@ class TrainConfig:
         of interest points (``np.random.default_rng``).
     device: cpu, cuda, cuda:N or auto (with ``--ray``: cpu, cuda or auto, one GPU per worker).
     max_steps: stop after this many optimiser steps in all (0: every step of every epoch).
-    cae2d, cae3d: each net's own options.
+    cae2d, cae3d, distil3d: each net's own options.
     """
 
     epochs: Count = 10
@@ -79,17 +98,18 @@ class TrainConfig:
     max_steps: NonNegativeInt = 0
     cae2d: Cae2dTraining = field(default_factory=Cae2dTraining)
     cae3d: Cae3dTraining = field(default_factory=Cae3dTraining)
+    distil3d: Distil3dTraining = field(default_factory=Distil3dTraining)
 
-    def net(self, kind: Net) -> Cae2dTraining | Cae3dTraining:
+    def net(self, kind: Net) -> Cae2dTraining | Cae3dTraining | Distil3dTraining:
         """The options of net ``kind``."""
-        if kind not in ("cae2d", "cae3d"):
-            raise ConfigError(f"no training options for {kind!r} (cae2d or cae3d)")
-        return self.cae2d if kind == "cae2d" else self.cae3d
+        if kind not in NETS:
+            raise ConfigError(f"no training options for {kind!r} ({', '.join(NETS)})")
+        return getattr(self, kind)
 
     def with_options(self, kind: Net, **options: Any) -> TrainConfig:
         """A copy with ``options`` set, each a field of this section or of net ``kind``'s
         (``cfg.with_options("cae2d", epochs=2, batch_size=8)``)."""
-        top = {f.name for f in dataclasses.fields(self)} - {"cae2d", "cae3d"}
+        top = {f.name for f in dataclasses.fields(self)} - set(NETS)
         net = self.net(kind)
         own = {f.name for f in dataclasses.fields(net)}
         unknown = sorted(set(options) - top - own)

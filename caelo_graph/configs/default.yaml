@@ -75,7 +75,7 @@ backend:
   loop_kernel_k: 30.0
 model:
   cae2d: cae2d.pt
-  cae3d: cae3d.pt
+  cae3d: cae3d_distilled.pt
   device: cpu
   frame_workers: 0
   threads: 0
@@ -133,3 +133,8 @@ train:
     checkpoint_every: 50
     patches_per_scan: 64
     pos_weight: auto
+  distil3d:
+    batch_size: 512
+    checkpoint_every: 200
+    patches_per_scan: 1024
+    hidden: 256

@@ -1,8 +1,9 @@
 """60-D descriptors of keypoints from their voxel patches through the 3D CAE (CAE-LO section 3.3).
 
-Each keypoint's occupancy patches (:mod:`caelo_graph.frontend.patches`) go through the Table 2
-encoder (``models/cae3d.py``); the three 20-D codes at ``S = {0.02, 0.16, 0.64}`` m are
-concatenated into the 60-D descriptor. The encoder's fast path (:func:`encode_patches`) gives the
+Each keypoint's occupancy patches (:mod:`caelo_graph.frontend.patches`) go through a 3D encoder:
+the Table 2 encoder (``models/cae3d.py``) or, by default, the small encoder distilled from it
+(``models/distilled.py``, the same codes within ~1 % of their variance); the three 20-D codes at ``S = {0.02, 0.16, 0.64}`` m are
+concatenated into the 60-D descriptor. The Table 2 encoder's fast path (:func:`encode_patches`) gives the
 same codes as the dense ``encoder(dense_patches)`` within float tolerance, but
 
 - evaluates layer 1 (Conv3D on a binary input) + activation + MaxPool straight from the occupied
@@ -31,11 +32,12 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from caelo_graph.config import DescriptionConfig
+from caelo_graph.config import DescriptionConfig, ModelConfig
 from caelo_graph.frontend.compiled import select
 from caelo_graph.frontend.patches import PatchLayout, SparsePatches, unique_patches, as_xyz, voxel_patches
 from caelo_graph.errors import ConfigError, GeometryError
 from caelo_graph.models.cae3d import CAE3D, Encoder3D
+from caelo_graph.models.distilled import DistilledEncoder3D
 from caelo_graph.types import Descriptors, Keypoints, Scan
 
 logger = logging.getLogger(__name__)
@@ -240,12 +242,12 @@ def layer1_pooled(
     return out.view(K, 8, 8, 8, c1).permute(0, 4, 1, 2, 3)
 
 
-def _encoder_of(model: CAE3D | Encoder3D) -> Encoder3D:
+def _encoder_of(model: CAE3D | Encoder3D | DistilledEncoder3D) -> Encoder3D | DistilledEncoder3D:
     if isinstance(model, CAE3D):
         return model.encoder
-    if isinstance(model, Encoder3D):
+    if isinstance(model, (Encoder3D, DistilledEncoder3D)):
         return model
-    raise ConfigError(f"model must be a CAE3D or an Encoder3D, got {type(model).__name__}")
+    raise ConfigError(f"model must be a CAE3D, an Encoder3D or a DistilledEncoder3D, got {type(model).__name__}")
 
 
 def _float_tail(encoder: Encoder3D, dtype: str) -> Any:
@@ -289,7 +291,7 @@ def resolve_dtype(dtype: str, device: str = "cpu") -> Literal["float32", "bfloat
 
 
 def encode_patches(
-    encoder: Encoder3D | CAE3D,
+    encoder: Encoder3D | CAE3D | DistilledEncoder3D,
     patches: SparsePatches,
     batch_size: int = 1024,
     dtype: str = "float32",
@@ -298,7 +300,8 @@ def encode_patches(
     *,
     kernels: ModuleType | None = None,
 ) -> np.ndarray:
-    """Table 2 codes of sparse binary patches: (K, 20) float32.
+    """Table 2 codes of sparse binary patches: (K, 20) float32. A :class:`DistilledEncoder3D`
+    gives its own codes (:meth:`DistilledEncoder3D.codes`; ``dtype`` and ``kernels`` do not apply).
 
     Equals ``encoder(torch.from_numpy(patches.to_dense(np.float32))[:, None])`` within float
     tolerance (float32), but evaluates layers 1-2 sparsely (:func:`layer1_pooled`), encodes
@@ -319,6 +322,8 @@ def encode_patches(
         raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
     if patches.size != 16:
         raise ConfigError(f"the Table 2 encoder takes 16^3 patches, got {patches.size}^3")
+    if isinstance(encoder, DistilledEncoder3D):  # float32 from the occupied cells: a few ms a scan
+        return encoder.codes(patches.flat, np.searchsorted(patches.patch, np.arange(patches.count + 1)), batch_size)
     dev = torch.device(device)
     pdev = next(encoder.parameters()).device
     if pdev.type != dev.type or (dev.index is not None and pdev.index != dev.index):
@@ -445,18 +450,20 @@ if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's t
     os.register_at_fork(after_in_child=_patch_pool.cache_clear)
 
 
-@functools.lru_cache(maxsize=4)
-def _shipped_encoder(device: str) -> Encoder3D:
-    from caelo_graph.models.loading import load_cae3d
+@functools.lru_cache(maxsize=8)
+def shipped_encoder(name: str, device: str) -> Encoder3D | DistilledEncoder3D:
+    """The shipped 3D encoder ``name`` (``models/weights``) on ``device``, loaded once a process."""
+    from caelo_graph.models.loading import load_encoder3d
 
-    return load_cae3d(device=device).encoder
+    return load_encoder3d(name, device)
 
 
 class Describer:
     """60-D multi-resolution 3D CAE descriptors (section 3.3) with a fixed encoder and config.
 
-    model: a :class:`CAE3D` or :class:`Encoder3D` (moved to ``device``), or ``None`` for the
-        shipped weights (``models/weights/cae3d.pt``, cached per device).
+    model: a :class:`CAE3D`, :class:`Encoder3D` or :class:`DistilledEncoder3D` (moved to
+        ``device``), or ``None`` for the default shipped encoder (``model.cae3d``'s default,
+        ``cae3d_distilled.pt``, cached per device).
     cfg: voxel sizes (scale order of the descriptor), patch size, batch size, dtype (``self.dtype``
         is what ``"auto"`` resolved to on ``device``).
     patch_layout, max_voxels: see :func:`voxel_patches` (not yet fields of DescriptionConfig).
@@ -485,7 +492,7 @@ class Describer:
         if len(cfg.voxel_sizes_m) == 0:
             raise ConfigError("voxel_sizes_m is empty")
         self.encoder = (
-            _shipped_encoder(str(device)) if model is None else _encoder_of(model).to(device)
+            shipped_encoder(ModelConfig().cae3d, str(device)) if model is None else _encoder_of(model).to(device)
         )
         self.cfg = cfg
         self.device = str(device)
@@ -581,18 +588,10 @@ class Describer:
         return out
 
 
-def describe(
-    scan: Scan,
-    keypoints: Keypoints,
-    model: CAE3D | Encoder3D | None = None,
-    cfg: DescriptionConfig = DescriptionConfig(),  # noqa: B008 - frozen
-    device: str = "cpu",
-    patch_layout: PatchLayout = "centred",
-    max_voxels: int | None = None,
-) -> Descriptors:
-    """60-D descriptors (section 3.3) of ``keypoints`` in ``scan``; see :class:`Describer`.
-
-    Returns Descriptors.values (K, 60) float32: the 20-D codes at 0.02, 0.16 and 0.64 m
-    concatenated in that order; K = 0 gives (0, 60). ``model=None`` loads the shipped weights.
-    """
+def describe(scan: Scan, keypoints: Keypoints, model: CAE3D | Encoder3D | DistilledEncoder3D | None = None,
+             cfg: DescriptionConfig = DescriptionConfig(),  # noqa: B008 - frozen
+             device: str = "cpu", patch_layout: PatchLayout = "centred", max_voxels: int | None = None) -> Descriptors:
+    """60-D descriptors (section 3.3) of ``keypoints`` in ``scan``: ``Describer(...).describe``;
+    values (K, 60) float32, the 20-D codes at 0.02, 0.16 and 0.64 m in that order; K = 0 gives
+    (0, 60). ``model=None``: the default shipped encoder (see :class:`Describer`)."""
     return Describer(model, cfg, device, patch_layout, max_voxels).describe(scan, keypoints)

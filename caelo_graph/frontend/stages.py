@@ -24,10 +24,12 @@ def build_detector(cfg: PipelineConfig) -> Detector:
 
 
 def build_describer(cfg: PipelineConfig) -> Describer:
-    """The 3D CAE describer (section 3.3) with ``cfg.model.cae3d``'s weights (None: the shipped, cached)."""
-    from caelo_graph.frontend.description import Describer
-    from caelo_graph.models.loading import load_cae3d
+    """The 3D describer (section 3.3) with ``cfg.model.cae3d``'s encoder: the Table 2 encoder or the
+    distilled one, by the file's ``arch`` (a shipped file is loaded once a process)."""
+    from caelo_graph.frontend.description import Describer, shipped_encoder
+    from caelo_graph.models.loading import SHIPPED, load_encoder3d
 
     dev = cfg.model.device
-    model = None if cfg.model.cae3d == "cae3d.pt" else load_cae3d(cfg.model.cae3d, dev)
+    name = cfg.model.cae3d
+    model = shipped_encoder(name, dev) if name in SHIPPED else load_encoder3d(name, dev)
     return Describer(model, cfg.description, dev, cfg.description.patch_layout, cfg.description.max_voxels or None)

@@ -1,6 +1,6 @@
 """Load and save the project's CAE weights (``models/weights/*.pt``), with one-line errors.
 
-A weights file is a ``torch.save`` of ``{"arch": "cae2d" | "cae3d", "activation": str,
+A weights file is a ``torch.save`` of ``{"arch": "cae2d" | "cae3d" | "distil3d", "activation": str,
 "state_dict": ..., "meta": {...}}``. ``meta`` records how the weights were trained.
 """
 
@@ -15,12 +15,15 @@ from torch import nn
 
 from caelo_graph.errors import WeightsError
 from caelo_graph.models.cae2d import CAE2D
-from caelo_graph.models.cae3d import CAE3D
+from caelo_graph.models.cae3d import CAE3D, Encoder3D
+from caelo_graph.models.distilled import DistilledEncoder3D
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
-SHIPPED = ("cae2d.pt", "cae3d.pt", "cae2d_16.pt")  # cae2d_16: rings of <= 24 beams (sensors.ring_weights)
+# cae2d_16: rings of <= 24 beams (sensors.ring_weights); cae3d_distilled: the default 3D encoder,
+# distilled from cae3d.pt (models/distilled.py).
+SHIPPED = ("cae2d.pt", "cae3d.pt", "cae2d_16.pt", "cae3d_distilled.pt")
 #: The largest weights file read (bytes): the shipped ones are 28 kB and 3.6 MB; anything near
 #: this is no CAE's weights, and is refused before it is hashed or loaded.
 MAX_WEIGHTS_BYTES = 1 << 30
@@ -133,6 +136,36 @@ def load_cae3d(name_or_path: str | Path = "cae3d.pt", device: str = "cpu") -> CA
             pass
     model, _ = _load(name_or_path, "cae3d", CAE3D(activation=activation), device)
     return model  # type: ignore[return-value]
+
+
+def _payload(path: Path) -> dict[str, Any]:
+    """The weights file's dict, or {} where it cannot be read (``_load`` reports that)."""
+    if not path.is_file():
+        return {}
+    check_weights_size(path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - _load reports it
+        return {}
+    return payload if isinstance(payload, dict) else {}
+
+
+def load_distilled(name_or_path: str | Path = "cae3d_distilled.pt", device: str = "cpu") -> DistilledEncoder3D:
+    """The distilled 3D encoder (:mod:`caelo_graph.models.distilled`); its width is read from the file."""
+    path = resolve_weights(name_or_path)
+    weight = _payload(path).get("state_dict", {}).get("cells.weight")
+    hidden = int(weight.shape[1]) if isinstance(weight, torch.Tensor) and weight.ndim == 2 else 256
+    model, _ = _load(name_or_path, "distil3d", DistilledEncoder3D(hidden), device)
+    return model  # type: ignore[return-value]
+
+
+def load_encoder3d(name_or_path: str | Path, device: str = "cpu") -> Encoder3D | DistilledEncoder3D:
+    """The 3D encoder a weights file holds, by its ``arch``: the Table 2 encoder of a ``cae3d``
+    file (``load_cae3d(...).encoder``) or a ``distil3d`` file's distilled encoder."""
+    arch = _payload(resolve_weights(name_or_path)).get("arch")
+    if arch == "distil3d":
+        return load_distilled(name_or_path, device)
+    return load_cae3d(name_or_path, device).encoder
 
 
 def weights_meta(name_or_path: str | Path) -> dict[str, Any]:

@@ -85,6 +85,24 @@ class PatchSet:
         s = self.size
         return out.reshape(len(index), 1, s, s, s)
 
+    def cells(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Patches ``index`` ((B,) int) as (their occupied flat cells (M,), (B,) where each
+        patch's cells start): the input of ``DistilledEncoder3D.encode_cells``."""
+        index = np.asarray(index, dtype=np.int64)
+        start, stop = self.offsets[index], self.offsets[index + 1]
+        n = stop - start
+        cells = np.arange(int(n.sum())) + np.repeat(start - (np.cumsum(n) - n), n)
+        return self.flat[cells], (np.cumsum(n) - n).astype(np.int64)
+
+    def sparse(self) -> Any:
+        """All patches as one ``description.SparsePatches`` (what the encoders take)."""
+        from caelo_graph.frontend.patches import SparsePatches
+
+        s = self.size
+        patch = np.repeat(np.arange(len(self), dtype=np.int64), np.diff(self.offsets))
+        slot = np.stack([self.flat // (s * s), (self.flat // s) % s, self.flat % s], axis=1).astype(np.int64)
+        return SparsePatches(patch, slot, len(self), s)
+
     @staticmethod
     def from_sparse(parts: Sequence[Any], scales: Sequence[int]) -> PatchSet:
         """From ``description.SparsePatches`` sets (one per scan and scale) and their scale indices."""

@@ -5,6 +5,9 @@
 - :func:`train_cae3d`: the 3D CAE (Table 2) reconstructs binary 16^3 occupancy patches around the
   interest points the trained 2D CAE detects, at the three voxel sizes mixed in one set
   (:func:`training_patches`), with binary cross-entropy on the logits of :meth:`CAE3D.forward`.
+- :func:`train_cae3d` with a teacher: the distilled 3D encoder (:mod:`caelo_graph.models.distilled`) learns
+  the trained Table 2 encoder's codes of the same kind of patches (all of a scan's interest
+  points), with the squared error summed over the 20 code values.
 
 Both precompute their inputs once, then run the shared loop (:func:`caelo_graph.train.loop.fit`)
 under a :class:`~caelo_graph.config.train.TrainConfig`; :func:`cae2d_task` and :func:`cae3d_task`
@@ -28,7 +31,8 @@ from caelo_graph.config import DescriptionConfig, DetectionConfig, ProjectionCon
 from caelo_graph.config.train import TrainConfig
 from caelo_graph.errors import ConfigError, DatasetError
 from caelo_graph.models.cae2d import CAE2D
-from caelo_graph.models.cae3d import CAE3D
+from caelo_graph.models.cae3d import CAE3D, Encoder3D
+from caelo_graph.models.distilled import DistilledEncoder3D
 from caelo_graph.train.data import (
     DESCRIPTION,
     DETECTION,
@@ -56,7 +60,7 @@ __all__ = [
     "CHECKPOINT_NAME", "PatchSet", "Replica", "TrainConfig", "TrainHooks", "TrainResult", "auto_pos_weight",
     "cae2d_task", "cae3d_task", "checkpoint_identity", "fit", "masked_mse", "pick_centers",
     "pos_weight_from_counts", "read_checkpoint", "ring_crops", "scan_keypoints", "scan_patches", "train_cae2d",
-    "train_cae3d", "training_patches",
+    "train_cae3d", "distil3d_task", "teacher_codes", "training_patches",
 ]
 
 logger = logging.getLogger(__name__)
@@ -147,6 +151,42 @@ def cae3d_task(patches: PatchSet, cfg: TrainConfig = DEFAULT, meta: dict[str, An
     return Task("cae3d", model, len(patches), batch_fn, loss_fn, meta)
 
 
+def teacher_codes(teacher: Encoder3D, patches: PatchSet) -> np.ndarray:
+    """(K, 20) float32 codes of ``patches`` by the Table 2 encoder ``teacher`` in float32 (the exact
+    path, compiled layers 1-2 where numba is there): the distillation's targets."""
+    from caelo_graph.frontend.compiled import select
+    from caelo_graph.frontend.description import encode_patches
+
+    return encode_patches(teacher, patches.sparse(), 1024, "float32", "cpu", kernels=select().kernels())
+
+
+def distil3d_task(patches: PatchSet, teacher: Encoder3D, cfg: TrainConfig = DEFAULT,
+                  meta: dict[str, Any] | None = None) -> Task:
+    """The distilled encoder's task for :func:`fit`: the squared error, summed over the 20 code
+    values and averaged over the batch, between a fresh :class:`DistilledEncoder3D` (width
+    ``cfg.distil3d.hidden``, initialised under ``torch.manual_seed(cfg.seed)``) and ``teacher``'s
+    codes of the patches (:func:`teacher_codes`, computed once)."""
+    if len(patches) == 0:
+        raise DatasetError("training set is empty: no voxel patches")
+    t = time.perf_counter()
+    targets = torch.from_numpy(teacher_codes(teacher.to("cpu").eval(), patches))
+    logger.info("distil3d: the teacher's codes of %d patches in %.1f s", len(patches), time.perf_counter() - t)
+    torch.manual_seed(cfg.seed)
+    model = DistilledEncoder3D(cfg.distil3d.hidden)
+
+    def batch_fn(idx: np.ndarray) -> tuple[torch.Tensor, ...]:
+        cells, offsets = patches.cells(idx)
+        return torch.from_numpy(cells), torch.from_numpy(offsets), targets[torch.from_numpy(idx)]
+
+    def loss_fn(m: nn.Module, cells: torch.Tensor, offsets: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return ((m.encode_cells(cells, offsets) - target) ** 2).sum(dim=1).mean()
+
+    var = float(targets.var(dim=0).sum()) if len(targets) > 1 else float("nan")
+    meta = {"loss": "squared error of the teacher's codes (sum over the code)", "hidden": cfg.distil3d.hidden,
+            "teacher_code_variance": var, **(meta or {})}
+    return Task("distil3d", model, len(patches), batch_fn, loss_fn, meta)
+
+
 def train_cae2d(
     scans: Sequence[Scan],
     out_dir: Path,
@@ -190,6 +230,8 @@ def train_cae3d(
     data: str = "",
     command: str = "",
     ring: dict[str, Any] | None = None,
+    teacher: Encoder3D | None = None,
+    teacher_record: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Unsupervised training of the 3D CAE (Table 2) on voxel patches around the interest points that
     the trained ``cae2d`` detects (section 3.3), all three scales in one set, BCE loss.
@@ -197,14 +239,24 @@ def train_cae3d(
     Up to ``cfg.cae3d.patches_per_scan`` keypoints per scan (a seeded random subset of the <= 1024
     detected), each giving one patch per voxel size. Writes ``cae3d.pt``, ``checkpoint.pt``,
     ``loss_cae3d.png``; ``ring`` as :func:`train_cae2d`'s.
+
+    With a ``teacher`` (a trained Table 2 encoder) it distils it instead (``train distil3d``): a
+    :class:`DistilledEncoder3D` learns the teacher's codes of the patches of up to
+    ``cfg.distil3d.patches_per_scan`` keypoints a scan (:func:`distil3d_task`), no labels;
+    writes ``distil3d.pt`` (arch ``distil3d``, which ``model.cae3d`` takes), ``checkpoint.pt`` and
+    ``loss_distil3d.png``; ``teacher_record`` (its path and SHA-256) goes into the meta.
     """
     if len(scans) == 0:
         raise DatasetError("training set is empty: no scans given")
     t = time.perf_counter()
-    per_scan = cfg.cae3d.patches_per_scan
+    kind = "cae3d" if teacher is None else "distil3d"
+    per_scan = cfg.net(kind).patches_per_scan  # type: ignore[union-attr]
     patches = training_patches(scans, cae2d, per_scan, cfg.seed, cfg.device, detection, description, projection)
-    logger.info("train_cae3d: %d patches in %.1f s", len(patches), time.perf_counter() - t)
+    logger.info("train %s: %d patches in %.1f s", kind, len(patches), time.perf_counter() - t)
     meta = {"data": data or f"{len(scans)} scans", "command": command, "patches_per_scan": per_scan,
             "voxel_sizes_m": list(description.voxel_sizes_m), **({"ring": ring} if ring else {})}
+    if teacher is not None:
+        return fit(distil3d_task(patches, teacher, cfg, {**meta, "teacher": teacher_record or {}}),
+                   out_dir, cfg, resume, hooks)
     return fit(cae3d_task(patches, cfg, meta), out_dir, cfg, resume, hooks)
 

@@ -31,7 +31,7 @@ from caelo_graph.models.loading import atomic_torch_save, save_weights
 
 logger = logging.getLogger(__name__)
 
-Kind = Literal["cae2d", "cae3d"]
+Kind = Literal["cae2d", "cae3d", "distil3d"]
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("identity", "model", "optimizer", "epoch", "step_in_epoch", "step", "step_losses",
                    "epoch_losses", "torch_rng")
