@@ -108,7 +108,7 @@ def test_distil3d_task_learns_a_teachers_codes(sample_scans, tmp_path) -> None:
     res = T.train_cae3d(sample_scans[:1], load_cae2d(), tmp_path / "run",
                         train_config("distil3d", epochs=4, batch_size=128, patches_per_scan=128, hidden=64),
                         teacher=teacher)
-    assert res.samples == 384
+    assert res.samples == 768  # 128 keypoints x 3 scales, and one turned copy of each (augment 1)
     first, last = np.mean(res.step_losses[:2]), np.mean(res.step_losses[-2:])
     assert last < 0.7 * first
     enc = load_encoder3d(res.weights)
@@ -126,9 +126,27 @@ def test_train_distil3d_command_writes_weights_odom_takes(sample_root, tmp_path,
             "--set", "train.distil3d.patches_per_scan=32", "--set", "train.distil3d.hidden=16", "--no-progress"]
     assert cli.main([*args, "--out", str(out)]) == 0
     meta = weights_meta(out / "distil3d.pt")
-    assert meta["teacher"]["path"].endswith("cae3d.pt") and meta["samples"] == 96
+    assert meta["teacher"]["path"].endswith("cae3d.pt") and meta["samples"] == 192
     d = build_describer(load_config(None, [f"model.cae3d={out / 'distil3d.pt'}"]))
     assert isinstance(d.encoder, DistilledEncoder3D) and d.encoder.hidden == 16
     capsys.readouterr()
     assert cli.main([*args, "--ray", "local", "--out", str(tmp_path / "ray")]) != 0
     assert "runs in one process" in capsys.readouterr().err and not (tmp_path / "ray").exists()
+
+
+def test_patch_transforms_move_the_cells_as_said() -> None:
+    """Known answers: one occupied cell (x, y, z) = (1, 2, 3) under each flip, the swap and a flip
+    then the swap; a patch of two cells turned end to end keeps its cells sorted."""
+    ps = T.PatchSet(np.array([1 * 256 + 2 * 16 + 3, 0, 4095], np.int64), np.array([0, 1, 3], np.int64),
+                    np.array([0, 1], np.int64))
+
+    def cell(op: int) -> tuple[int, int, int]:
+        f = int(ps.transformed(np.array([op, 0])).flat[0])
+        return f // 256, (f // 16) % 16, f % 16
+
+    assert [cell(op) for op in (0, 1, 2, 4, 8, 9)] == [(1, 2, 3), (14, 2, 3), (1, 13, 3), (1, 2, 12), (2, 1, 3),
+                                                       (2, 14, 3)]
+    both = ps.transformed(np.array([0, 7]))
+    assert both.flat[1:].tolist() == [0, 4095]  # (0,0,0) <-> (15,15,15): sorted again
+    joined = T.PatchSet.concatenate([ps, both])
+    assert len(joined) == 4 and joined.offsets.tolist() == [0, 1, 3, 4, 6]

@@ -449,7 +449,7 @@ def test_the_sample_gives_the_poses_it_gave_before_the_package_was_regrouped(tmp
     ``table2``: with ``--set model.cae3d=cae3d.pt`` (the Table 2 3D encoder), the files written
     before the distilled encoder became the default; the default's files were written by the
     command when it did (its descriptors differ from the Table 2 encoder's by ~1 % of their
-    variance: the poses move by up to 6 mm)."""
+    variance: the poses move by up to 8 mm)."""
     from caelo_graph import cli
 
     out = tmp_path / "run"

@@ -224,7 +224,7 @@ def test_street_scans_keep_the_street_thresholds(every: int) -> None:
 def test_a_small_scene_scales_every_metric_threshold() -> None:
     """The sample shrunk 4x about the sensor (a street made a room): the scene range is a quarter,
     and the minimum keypoint range, the RANSAC and ICP thresholds are scaled by it, the motion gate
-    is off; the sets are a valid config."""
+    is off, the 3D encoder is Table 2's; the sets are a valid config."""
     from caelo_graph.config import load_config
 
     street = estimate_ring_geometry(_sample_scans(1))
@@ -238,6 +238,7 @@ def test_a_small_scene_scales_every_metric_threshold() -> None:
     assert cfg.registration.initial_threshold_m == pytest.approx(1.0 * s, rel=1e-3)
     assert cfg.registration.min_threshold_m == pytest.approx(0.1 * s, rel=1e-3)
     assert cfg.matching.max_step_change_m == cfg.matching.max_step_change_deg == 0  # no car's gate in a room
+    assert cfg.model.cae3d == "cae3d.pt"  # the Table 2 encoder: the distilled one saw streets only
     assert room.as_dict()["scale_sets"] == room.scale_sets()
 
 

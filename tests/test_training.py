@@ -125,6 +125,36 @@ def test_resume_after_a_kill_mid_epoch_equals_an_uninterrupted_run(small_crops, 
     assert more.steps == 16 and more.step_losses[:12] == full.step_losses
 
 
+def test_cosine_schedule_falls_to_zero_and_resumes_exactly(small_crops, tmp_path):
+    """train.lr_schedule=cosine: Adam's rate is lr at the first step and half a cosine down to ~0 at
+    the last; a run killed mid-way and resumed equals the uninterrupted one, and a checkpoint of a
+    constant-rate run is refused."""
+    crops, masks = small_crops[0][:4], small_crops[1][:4]
+    cfg = train_config("cae2d", epochs=2, batch_size=1, checkpoint_every=2, lr_schedule="cosine")  # 8 steps
+    rates: list[float] = []
+    real_step = torch.optim.Adam.step
+
+    def spy(self, *a, **k):  # noqa: ANN001, ANN202
+        rates.append(self.param_groups[0]["lr"])
+        return real_step(self, *a, **k)
+
+    torch.optim.Adam.step = spy
+    try:
+        full = fit2d(crops, masks, tmp_path / "full", cfg)
+    finally:
+        torch.optim.Adam.step = real_step
+    assert rates[0] == pytest.approx(cfg.lr) and rates[4] == pytest.approx(cfg.lr / 2)
+    assert rates[-1] == pytest.approx(0.5 * cfg.lr * (1 + math.cos(math.pi * 7 / 8)))
+    assert full.meta["lr_schedule"] == "cosine"
+    with pytest.raises(KeyboardInterrupt):
+        fit2d(crops, masks, tmp_path / "part", cfg, hooks=Recorder(stop_at=5))
+    resumed = fit2d(crops, masks, tmp_path / "part", cfg, resume=True)
+    assert resumed.step_losses == full.step_losses
+    assert _same_weights(load_cae2d(resumed.weights), load_cae2d(full.weights))
+    with pytest.raises(ConfigError, match="different run"):
+        fit2d(crops, masks, tmp_path / "part", cfg.with_options("cae2d", lr_schedule="constant"), resume=True)
+
+
 def test_same_seed_same_weights_other_seed_differs(small_crops, tmp_path):
     crops, masks = small_crops
     runs = [fit2d(crops, masks, tmp_path / str(i),

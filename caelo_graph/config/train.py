@@ -70,12 +70,15 @@ class Distil3dTraining:
     patches_per_scan: detected interest points kept per scan (all of a default run's 1,024), one
         patch per voxel size each; the teacher's code of each patch is its target.
     hidden: the width H of the encoder's two hidden layers.
+    augment: copies of the patches added, each patch's axes flipped or swapped at random (the
+        teacher's codes of the copies are their targets); 0: the patches as detected.
     """
 
     batch_size: Count = 512
     checkpoint_every: Count = 200
     patches_per_scan: Count = 1024
     hidden: Count = 256
+    augment: NonNegativeInt = 1
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,8 @@ class TrainConfig:
 
     epochs: passes over the training set.
     lr: Adam's learning rate.
+    lr_schedule: ``constant`` (``lr`` at every step) or ``cosine`` (from ``lr`` down to 0 over the
+        run's steps, half a cosine).
     seed: the initial weights (``torch.manual_seed``), each epoch's shuffling and the 3D CAE's choice
         of interest points (``np.random.default_rng``).
     device: cpu, cuda, cuda:N or auto (with ``--ray``: cpu, cuda or auto, one GPU per worker).
@@ -93,6 +98,7 @@ class TrainConfig:
 
     epochs: Count = 10
     lr: PositiveFloat = 1e-3
+    lr_schedule: Literal["constant", "cosine"] = "constant"
     seed: NonNegativeInt = 0
     device: str = "cpu"
     max_steps: NonNegativeInt = 0

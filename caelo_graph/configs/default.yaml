@@ -121,6 +121,7 @@ loops:
 train:
   epochs: 10
   lr: 0.001
+  lr_schedule: constant
   seed: 0
   device: cpu
   max_steps: 0
@@ -138,3 +139,4 @@ train:
     checkpoint_every: 200
     patches_per_scan: 1024
     hidden: 256
+    augment: 1

@@ -84,9 +84,12 @@ class RingGeometry:
     def scale_sets(self) -> list[str]:
         """The metric defaults times :attr:`scene_scale` as ``--set`` items (none when it is 1): the
         minimum keypoint range (sigma of eq. 5), the RANSAC inlier threshold and the eq. 7 ICP
-        threshold schedule (its start and floor); and the motion gate off
+        threshold schedule (its start and floor); the motion gate off
         (``frontend/motion_gate.py``): its 0.3 m / 2 deg per 0.1 s are a car's, and a scene smaller
-        than a street is no road (a handheld sensor's steps change by 2-3 deg a frame)."""
+        than a street is no road (a handheld sensor's steps change by 2-3 deg a frame); and the
+        Table 2 3D encoder (``cae3d.pt``) for the distilled one, which was distilled on streets
+        and answers a room's patches less well (the XT32 room: 0.087 m ATE with Table 2, 0.095-0.124
+        with distilled encoders; such scenes hold few keypoints, ~340 a frame, so it costs less)."""
         from caelo_graph.config import DetectionConfig, MatchingConfig, RegistrationConfig
 
         s = self.scene_scale
@@ -99,6 +102,7 @@ class RingGeometry:
             f"registration.initial_threshold_m={reg.initial_threshold_m * s:.4g}",
             f"registration.min_threshold_m={reg.min_threshold_m * s:.4g}",
             "matching.max_step_change_m=0", "matching.max_step_change_deg=0",
+            "model.cae3d=cae3d.pt",
         ]
 
     @property

@@ -94,6 +94,27 @@ class PatchSet:
         cells = np.arange(int(n.sum())) + np.repeat(start - (np.cumsum(n) - n), n)
         return self.flat[cells], (np.cumsum(n) - n).astype(np.int64)
 
+    def transformed(self, ops: np.ndarray) -> PatchSet:
+        """Each patch k with its axes moved by ``ops[k]`` (bits: 1 flips x, 2 flips y, 4 flips z,
+        8 swaps x and y; 16 ops), its cells again in ascending order: the same shapes seen from
+        another side, upside down (a ceiling for a floor) or mirrored."""
+        s, k = self.size, np.repeat(np.asarray(ops, dtype=np.int64), np.diff(self.offsets))
+        x, y, z = self.flat // (s * s), (self.flat // s) % s, self.flat % s
+        x, y, z = np.where(k & 1, s - 1 - x, x), np.where(k & 2, s - 1 - y, y), np.where(k & 4, s - 1 - z, z)
+        x, y = np.where(k & 8, y, x), np.where(k & 8, x, y)
+        flat = (x * s + y) * s + z
+        patch = np.repeat(np.arange(len(self)), np.diff(self.offsets))
+        return PatchSet(flat[np.lexsort((flat, patch))], self.offsets.copy(), self.scale.copy(), s)
+
+    @staticmethod
+    def concatenate(sets: Sequence[PatchSet]) -> PatchSet:
+        """The patches of ``sets`` one after another (one patch size)."""
+        offsets = [np.zeros(1, np.int64)]
+        for p in sets:
+            offsets.append(p.offsets[1:] + offsets[-1][-1])
+        return PatchSet(np.concatenate([p.flat for p in sets]), np.concatenate(offsets),
+                        np.concatenate([p.scale for p in sets]), sets[0].size)
+
     def sparse(self) -> Any:
         """All patches as one ``description.SparsePatches`` (what the encoders take)."""
         from caelo_graph.frontend.patches import SparsePatches

@@ -165,10 +165,17 @@ def distil3d_task(patches: PatchSet, teacher: Encoder3D, cfg: TrainConfig = DEFA
     """The distilled encoder's task for :func:`fit`: the squared error, summed over the 20 code
     values and averaged over the batch, between a fresh :class:`DistilledEncoder3D` (width
     ``cfg.distil3d.hidden``, initialised under ``torch.manual_seed(cfg.seed)``) and ``teacher``'s
-    codes of the patches (:func:`teacher_codes`, computed once)."""
+    codes of the patches (:func:`teacher_codes`, computed once). ``cfg.distil3d.augment`` copies of
+    the patches join them, each patch turned by a random axis flip / swap
+    (:meth:`PatchSet.transformed`, seeded), with the teacher's codes of what they became: the
+    teacher is taught on shapes the training scans hold in one orientation only (a room's ceiling
+    for a street's ground)."""
     if len(patches) == 0:
         raise DatasetError("training set is empty: no voxel patches")
     t = time.perf_counter()
+    rng = np.random.default_rng([cfg.seed, 0xD157])
+    copies = [patches.transformed(rng.integers(0, 16, len(patches))) for _ in range(cfg.distil3d.augment)]
+    patches = PatchSet.concatenate([patches, *copies])
     targets = torch.from_numpy(teacher_codes(teacher.to("cpu").eval(), patches))
     logger.info("distil3d: the teacher's codes of %d patches in %.1f s", len(patches), time.perf_counter() - t)
     torch.manual_seed(cfg.seed)
@@ -183,6 +190,7 @@ def distil3d_task(patches: PatchSet, teacher: Encoder3D, cfg: TrainConfig = DEFA
 
     var = float(targets.var(dim=0).sum()) if len(targets) > 1 else float("nan")
     meta = {"loss": "squared error of the teacher's codes (sum over the code)", "hidden": cfg.distil3d.hidden,
+            "augment": cfg.distil3d.augment,
             "teacher_code_variance": var, **(meta or {})}
     return Task("distil3d", model, len(patches), batch_fn, loss_fn, meta)
 

@@ -112,12 +112,16 @@ class Task:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
-def checkpoint_identity(kind: Kind, samples: int, batch_size: int, seed: int, workers: int = 1) -> dict[str, Any]:
+def checkpoint_identity(kind: Kind, samples: int, batch_size: int, seed: int, workers: int = 1,
+                        lr_schedule: str = "constant") -> dict[str, Any]:
     """What a checkpoint must match to be resumed. A run on several workers adds ``workers``
-    (its shuffling depends on it); one worker's is a single-process run's, so either resumes the other."""
+    (its shuffling depends on it); one worker's is a single-process run's, so either resumes the other.
+    A cosine ``lr_schedule`` adds itself (its rates depend on the run's length)."""
     identity: dict[str, Any] = {"kind": kind, "samples": samples, "batch_size": batch_size, "seed": seed}
     if workers > 1:
         identity["workers"] = workers
+    if lr_schedule != "constant":
+        identity["lr_schedule"] = lr_schedule
     return identity
 
 
@@ -234,7 +238,8 @@ class _Run:
         self.optim = torch.optim.Adam(task.model.parameters(), lr=cfg.lr)
         self.samples = task.n_samples if replica is None else replica.samples
         workers = 1 if replica is None else replica.world_size
-        self.identity = checkpoint_identity(task.kind, self.samples, self.batch_size, cfg.seed, workers)
+        self.identity = checkpoint_identity(task.kind, self.samples, self.batch_size, cfg.seed, workers,
+                                            cfg.lr_schedule)
         self.epoch, self.step_in_epoch, self.step = 0, 0, 0
         self.step_losses: list[float] = []
         self.epoch_losses: list[float] = []
@@ -299,6 +304,7 @@ class _Run:
         if not math.isfinite(value):  # the same value on every worker: all stop
             raise DatasetError(f"{self.task.kind}: the loss became {value} at step {self.step + 1}; lower lr")
         loss.backward()
+        self._set_lr()
         self.optim.step()
         self.step += 1
         self.step_in_epoch += 1
@@ -306,6 +312,15 @@ class _Run:
         self.hooks.on_step(self.step, self.total, value)
         if self.step % self.checkpoint_every == 0 and self.step_in_epoch < self.steps_per_epoch:
             self.checkpoint()
+
+    def _set_lr(self) -> None:
+        """``cfg.lr`` for this step: constant, or with ``lr_schedule: cosine`` from ``lr`` at the
+        first step down to 0 at the last (a function of the step alone, so a resumed run takes the
+        same rates)."""
+        if self.cfg.lr_schedule == "cosine":
+            lr = 0.5 * self.cfg.lr * (1.0 + math.cos(math.pi * self.step / max(self.total, 1)))
+            for group in self.optim.param_groups:
+                group["lr"] = lr
 
     def run(self) -> int:
         """The remaining epochs (or steps up to ``max_steps``); returns the steps run here."""
@@ -340,6 +355,7 @@ class _Run:
             "epoch_losses": self.epoch_losses,
             "batch_size": self.batch_size,
             "lr": self.cfg.lr,
+            "lr_schedule": self.cfg.lr_schedule,
             "seed": self.cfg.seed,
             "optimizer": "Adam",
             "samples": self.samples,

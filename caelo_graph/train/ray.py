@@ -346,7 +346,7 @@ def _check_split(kind: str, samples: int, cfg: TrainConfig, workers: int, ckpt: 
     if samples % workers:
         log.info("%d of the %d samples left out: %d for each of the %d workers", samples % workers, samples,
                  samples // workers, workers)
-    identity = checkpoint_identity(kind, samples, cfg.net(kind).batch_size, cfg.seed, workers)
+    identity = checkpoint_identity(kind, samples, cfg.net(kind).batch_size, cfg.seed, workers, cfg.lr_schedule)
     if ckpt is not None and ckpt.get("identity") != identity:
         raise ConfigError(f"{out_dir / CHECKPOINT_NAME}: checkpoint of a different run "
                           f"{ckpt.get('identity')}, this is {identity}")
