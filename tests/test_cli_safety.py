@@ -119,7 +119,7 @@ def test_default_run_marks_its_folder_uses_the_umask_and_the_shipped_weights(tmp
     assert metrics["weights"]["cae2d"]["shipped"] is True
     import hashlib
 
-    assert metrics["weights"]["cae3d"]["sha256"] == hashlib.sha256((WEIGHTS_DIR / "cae3d.pt").read_bytes()).hexdigest()
+    assert metrics["weights"]["cae3d"]["sha256"] == hashlib.sha256((WEIGHTS_DIR / "cae3d_distilled.pt").read_bytes()).hexdigest()
 
 
 @pytest.mark.slow
