@@ -109,12 +109,14 @@ def to_units(xyz: np.ndarray) -> np.ndarray:
 
 
 def voxelised(eips: np.ndarray, voxel_m: float) -> np.ndarray:
-    """(M, 3) float64 EIPs voxelised at ``voxel_m`` (the stored and the ICP's form)."""
-    from caelo_graph.frontend.voxels import voxel_downsample
+    """(M, 3) float64 EIPs voxelised at ``voxel_m`` (the stored and the ICP's form): Open3D's voxel
+    centroids bit for bit, sorted by voxel (:func:`~caelo_graph.frontend.voxels.voxel_centroids`,
+    numpy: a run with loops need not import Open3D, ~0.8 s at the first keyframe)."""
+    from caelo_graph.frontend.voxels import voxel_centroids
 
     if len(eips) == 0:
         return np.zeros((0, 3))
-    return voxel_downsample(np.asarray(eips, dtype=np.float64), voxel_m)
+    return voxel_centroids(np.asarray(eips, dtype=np.float64), voxel_m)
 
 
 def make_entry(
@@ -142,7 +144,7 @@ def within_budget(entry: KeyframeEntry, budget_bytes: int, voxel_m: float, min_p
     own part is kept as it is, and each satellite gets an equal share of what it leaves, its EIPs
     voxelised again at 1.25x the voxel size (from ``voxel_m``) until they fit (a satellite left
     with fewer than ``min_points``, the registration's ``min_correspondences``, is dropped)."""
-    from caelo_graph.frontend.voxels import voxel_downsample
+    from caelo_graph.frontend.voxels import voxel_centroids
 
     if not entry.satellites or entry.nbytes <= budget_bytes:
         return entry
@@ -155,7 +157,7 @@ def within_budget(entry: KeyframeEntry, budget_bytes: int, voxel_m: float, min_p
         xyz, voxel = sat.eip_xyz(), voxel_m
         while len(xyz) > cap and len(xyz) >= min_points:
             voxel *= 1.25
-            xyz = voxel_downsample(xyz, voxel)
+            xyz = voxel_centroids(xyz, voxel)
         if min_points <= len(xyz) <= cap:
             kept.append(dataclasses.replace(sat, eips=to_units(xyz)))
     return dataclasses.replace(entry, satellites=tuple(kept))
