@@ -42,7 +42,7 @@ from caelo_graph.config import PipelineConfig
 from caelo_graph.errors import GeometryError
 from caelo_graph.frontend.deskew import Deskewer
 from caelo_graph.frontend.motion_gate import MAX_REFUSED_IN_A_ROW, MotionGate  # noqa: F401 - re-exported
-from caelo_graph.frontend.parallel import FrontEnd, frame_workers, parallel_front_ends, torch_threads
+from caelo_graph.frontend.parallel import FrontEnd, frame_workers, parallel_front_ends, peek, torch_threads
 from caelo_graph.types import Edge, Scan
 
 log = logging.getLogger(__name__)
@@ -313,6 +313,9 @@ class Odometry:
 
         n_workers = frame_workers(self.cfg) if workers is None else int(workers)
         self.deskewer.adopt(scans)  # a sequence says whether its scans are deskewed already
+        if self.deskewer.enabled and self.deskewer.compensated is None:  # else the first scan says
+            first, scans = peek(scans)
+            self.deskewer.adopt_first(first)
         self.gate.adopt(scans)  # and whether its stamps are real
         if self.deskewer.enabled:  # scan j is deskewed with the motion up to j - 1: in order
             n_workers = min(n_workers, 1)

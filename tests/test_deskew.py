@@ -182,6 +182,33 @@ def test_deskewer_modes_and_compensated_input() -> None:
     assert timeless.sources == {"field": 0, "azimuth": 1, "none": 1}
 
 
+def test_first_scan_decides_where_compensation_is_not_known(monkeypatch) -> None:
+    """A plain list of scans (no ``motion_compensated``): scans without a time field turn
+    deskewing off for the run, so the front ends run in parallel workers; scans with one are
+    deskewed in order, one worker."""
+    from caelo_graph.config import load_config
+    from caelo_graph.frontend import parallel
+    from caelo_graph.pipeline import Odometry
+
+    xi = np.array([0, 0, 0.1, 1.5, 0, 0])
+    timed = [_swept_ring_scan(i, xi)[0] for i in range(3)]
+    workers: list[int] = []
+    real = parallel.parallel_front_ends
+
+    def spy(front_end, scans, n, threads, *args):
+        workers.append(n)
+        return real(front_end, scans, n, threads, *args)
+
+    monkeypatch.setattr("caelo_graph.pipeline.parallel_front_ends", spy)
+    cfg = load_config(None, ["model.frame_workers=2", "registration.enabled=false"])
+    plain = Odometry(cfg)
+    assert len(list(plain.register_frames(iter([dataclasses.replace(s, time=None) for s in timed])))) == 3
+    assert workers == [2] and not plain.deskewer.enabled and plain.deskewer.summary()["untimed_input"]
+    swept = Odometry(cfg)
+    assert len(list(swept.register_frames(list(timed)))) == 3
+    assert workers == [2, 1] and swept.deskewer.enabled and swept.deskewer.sources["field"] == 3
+
+
 def test_second_pass_swaps_the_motion_on_a_subset() -> None:
     """EIP-like subsets deskewed with a wrong motion first are redone with the right one: exactly
     with their points' times (the EIPs' path), to within the direction grid's cells without (the

@@ -255,7 +255,8 @@ class Deskewer:
     motion before the keyframe ICP (undo ``Exp(s xi)``, apply ``Exp(s xi')``). Poses then refer to each scan's :data:`REFERENCE` time.
     mode: ``on``, ``off`` or ``auto``: on unless ``compensated`` (the input is deskewed already);
     with ``compensated`` None (not known) only scans with a time field are deskewed, not those
-    whose time would come from the azimuth.
+    whose time would come from the azimuth; :meth:`adopt_first` then lets the first scan decide
+    for the run (no time field: nothing to deskew, and the front ends may run in parallel).
     """
 
     def __init__(self, mode: str = "auto", compensated: bool | None = False,
@@ -272,15 +273,25 @@ class Deskewer:
         self.refine_ms: list[float] = []
         self.redo_ms = 0.0  # summed: the keyframe ICP's frames
         self._grid: dict[int, DirectionTimes] = {}
+        self.untimed = False  # auto, compensated not known, and the first scan had no time field
 
     @property
     def enabled(self) -> bool:
-        return self.mode == "on" or (self.mode == "auto" and self.compensated is not True)
+        return self.mode == "on" or (self.mode == "auto" and self.compensated is not True and not self.untimed)
 
     def adopt(self, scans: object) -> None:
         """Take ``scans.motion_compensated`` (a sequence's) where this deskewer does not know it."""
         if self.compensated is None and hasattr(scans, "motion_compensated"):
             self.compensated = bool(getattr(scans, "motion_compensated"))
+
+    def adopt_first(self, first: Scan | None) -> None:
+        """Where deskewing is ``auto`` and the input's compensation is not known, the run's first
+        scan decides: without a time field there is no time to deskew by (azimuth time is only
+        used where the input is known to be distorted), so deskewing is off for the run, and
+        the frames' front ends need not wait for the motion of the frames before them. The
+        scans of one run come from one sensor: a later scan with a time field is not deskewed."""
+        if self.mode == "auto" and self.compensated is None and first is not None and first.time is None:
+            self.untimed = True
 
     def _dt(self, stamp: float) -> float:
         prev, self._prev_stamp = self._prev_stamp, float(stamp)
@@ -422,7 +433,8 @@ class Deskewer:
         first pass's and the edge refit's medians, the keyframe ICP's redo spread over the frames,
         and their sum, ``ms_per_frame_total``)."""
         return {"mode": self.mode, "input_motion_compensated": self.compensated, "deskewed": self.frames > 0,
-                "frames_deskewed": self.frames, "time_source": dict(self.sources), "pose_time": REFERENCE
+                "frames_deskewed": self.frames, "time_source": dict(self.sources), "untimed_input": self.untimed,
+                "pose_time": REFERENCE
                 if self.frames else "scan (no per-point time used)",
                 "ms_per_frame_median": float(np.median(self.ms)) if self.ms else 0.0,
                 "refit_ms_per_frame_median": float(np.median(self.refine_ms)) if self.refine_ms else 0.0,

@@ -8,6 +8,7 @@ workers, given the same torch thread count.
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -33,6 +34,16 @@ class FrontEnd:
     times: dict[str, float]  # ms per stage
     flags: tuple[str, ...] = ()  # what the front end noticed about the scan
     eip_index: np.ndarray | None = None  # (M,) int64, each EIP's point in Scan.points (deskewing's times)
+
+
+def peek(scans: Iterable[Scan]) -> tuple[Scan | None, Iterable[Scan]]:
+    """The first scan of ``scans`` (None if there is none) and the scans, that one included; a
+    list is returned as it is, an iterator is not consumed past its first item."""
+    if isinstance(scans, (list, tuple)):
+        return (scans[0] if scans else None), scans
+    it = iter(scans)
+    first = next(it, None)
+    return first, (it if first is None else itertools.chain((first,), it))
 
 
 def frame_workers(cfg: PipelineConfig) -> int:
