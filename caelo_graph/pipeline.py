@@ -313,7 +313,7 @@ class Odometry:
 
         n_workers = frame_workers(self.cfg) if workers is None else int(workers)
         self.deskewer.adopt(scans)  # a sequence says whether its scans are deskewed already
-        if self.deskewer.enabled and self.deskewer.compensated is None:  # else the first scan says
+        if self.deskewer.enabled:  # whether the scans carry a time to deskew by: the first says
             first, scans = peek(scans)
             self.deskewer.adopt_first(first)
         self.gate.adopt(scans)  # and whether its stamps are real

@@ -185,7 +185,7 @@ def test_deskewer_modes_and_compensated_input() -> None:
 def test_first_scan_decides_where_compensation_is_not_known(monkeypatch) -> None:
     """A plain list of scans (no ``motion_compensated``): scans without a time field turn
     deskewing off for the run, so the front ends run in parallel workers; scans with one are
-    deskewed in order, one worker."""
+    deskewed in order, one worker. Input known to be distorted: the azimuth time decides."""
     from caelo_graph.config import load_config
     from caelo_graph.frontend import parallel
     from caelo_graph.pipeline import Odometry
@@ -207,6 +207,14 @@ def test_first_scan_decides_where_compensation_is_not_known(monkeypatch) -> None
     swept = Odometry(cfg)
     assert len(list(swept.register_frames(list(timed)))) == 3
     assert workers == [2, 1] and swept.deskewer.enabled and swept.deskewer.sources["field"] == 3
+    # Input known to be distorted, no time field: the azimuth order says (shuffled: no time).
+    order = np.random.default_rng(0).permutation(len(timed[0].points))
+    shuffled = [dataclasses.replace(s, time=None, points=s.points[order]) for s in timed]
+    for scans, untimed in ((shuffled, True), ([dataclasses.replace(s, time=None) for s in timed], False)):
+        odo = Odometry(cfg, motion_compensated=False)
+        assert len(list(odo.register_frames(scans))) == 3
+        assert odo.deskewer.untimed is untimed and workers[-1] == (2 if untimed else 1)
+    assert odo.deskewer.sources["azimuth"] == 3
 
 
 def test_second_pass_swaps_the_motion_on_a_subset() -> None:

@@ -255,8 +255,8 @@ class Deskewer:
     motion before the keyframe ICP (undo ``Exp(s xi)``, apply ``Exp(s xi')``). Poses then refer to each scan's :data:`REFERENCE` time.
     mode: ``on``, ``off`` or ``auto``: on unless ``compensated`` (the input is deskewed already);
     with ``compensated`` None (not known) only scans with a time field are deskewed, not those
-    whose time would come from the azimuth; :meth:`adopt_first` then lets the first scan decide
-    for the run (no time field: nothing to deskew, and the front ends may run in parallel).
+    whose time would come from the azimuth. :meth:`adopt_first` lets the first scan decide for
+    the run: without a time to deskew by, deskewing is off and the front ends may run in parallel.
     """
 
     def __init__(self, mode: str = "auto", compensated: bool | None = False,
@@ -273,7 +273,7 @@ class Deskewer:
         self.refine_ms: list[float] = []
         self.redo_ms = 0.0  # summed: the keyframe ICP's frames
         self._grid: dict[int, DirectionTimes] = {}
-        self.untimed = False  # auto, compensated not known, and the first scan had no time field
+        self.untimed = False  # auto, and the run's first scan had no time to deskew by (adopt_first)
 
     @property
     def enabled(self) -> bool:
@@ -285,13 +285,17 @@ class Deskewer:
             self.compensated = bool(getattr(scans, "motion_compensated"))
 
     def adopt_first(self, first: Scan | None) -> None:
-        """Where deskewing is ``auto`` and the input's compensation is not known, the run's first
-        scan decides: without a time field there is no time to deskew by (azimuth time is only
-        used where the input is known to be distorted), so deskewing is off for the run, and
-        the frames' front ends need not wait for the motion of the frames before them. The
-        scans of one run come from one sensor: a later scan with a time field is not deskewed."""
-        if self.mode == "auto" and self.compensated is None and first is not None and first.time is None:
-            self.untimed = True
+        """Where deskewing is ``auto``, the run's first scan decides whether there is a time to
+        deskew by: its time field, or (input known to be distorted) the azimuth time of its points
+        in firing order. Without one, deskewing is off for the run, and the frames' front ends need
+        not wait for the motion of the frames before them. The scans of one run come from one
+        sensor: a later scan with a time the first lacked is not deskewed."""
+        if self.mode != "auto" or self.compensated is True or first is None or first.is_empty:
+            return
+        if self.compensated is None:
+            self.untimed = first.time is None  # azimuth time only for input known to be distorted
+        else:
+            self.untimed = scan_time(first.points, first.time, self.period_s)[0] is None
 
     def _dt(self, stamp: float) -> float:
         prev, self._prev_stamp = self._prev_stamp, float(stamp)
