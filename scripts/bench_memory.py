@@ -7,8 +7,9 @@
 Three tables, each from fresh processes (one per row group), so that no figure carries another's
 heap:
 
-- imports: the resident set after each import in turn (numpy, scipy, torch, numba, gtsam, the
-  package's pipeline), and the increment;
+- imports: the resident set after each import in turn (numpy, scipy, numba, gtsam, the package's
+  pipeline; then torch, which a CPU run does not import: training, the Table 2 encoder and CUDA
+  do), and the increment;
 - stages of one in-process run (glibc's thresholds as the CLI leaves them by default):
   imports, ``Odometry(cfg)`` built (the 2D and 3D CAE models), the frames (the peak sampled every
   10 ms while ``register_frames`` runs; the window of front ends, the scans and keyframes held),
@@ -33,7 +34,7 @@ from pathlib import Path
 from caelo_graph.cli import add_data_args
 from caelo_graph.runs.memory import SWITCH
 
-IMPORTS = ["numpy", "scipy", "torch", "numba", "gtsam", "caelo_graph.pipeline"]
+IMPORTS = ["numpy", "scipy", "numba", "gtsam", "caelo_graph.pipeline", "torch"]
 
 IMPORT_CODE = """
 import importlib, json, sys
@@ -52,7 +53,7 @@ memory.limit_if_asked()
 from caelo_graph.config import load_config
 from caelo_graph.io.datasets import open_sequence, parse_frames
 from caelo_graph.pipeline import Odometry
-import numba, gtsam, torch  # noqa: F401  (the run loads them; counted with the imports)
+import numba, gtsam  # noqa: F401  (the run loads them; counted with the imports; not torch)
 a = json.loads(sys.argv[1])
 cfg = load_config(a["config"], a["set"])
 seq = open_sequence(a["seq"], cfg, a["kitti_root"], parse_frames(a["frames"]))

@@ -300,6 +300,8 @@ def test_empty_scan_gives_no_keypoints(model):
 
 
 def test_module_detect_with_a_saved_weights_file(model, dev_scans, tmp_path, monkeypatch):
+    from caelo_graph.models.numpy_inference import ResponseLayer
+
     path = save_weights(model, tmp_path / "cae2d.pt", "cae2d")
     loaded = load_cae2d(path)
     scan = dev_scans[19]
@@ -309,17 +311,20 @@ def test_module_detect_with_a_saved_weights_file(model, dev_scans, tmp_path, mon
     # model=None loads the shipped weights once per device and caches them.
     calls = []
 
-    def fake_load(name_or_path="cae2d.pt", device="cpu"):
-        calls.append((name_or_path, device))
-        return load_cae2d(path, device=device)
+    def fake_load(name_or_path="cae2d.pt"):
+        calls.append(name_or_path)
+        return ResponseLayer.from_file(path)  # on the CPU: the response layer in numpy, no torch
 
-    monkeypatch.setattr("caelo_graph.models.loading.load_cae2d", fake_load)
+    monkeypatch.setattr("caelo_graph.models.numpy_inference.load_response_layer", fake_load)
     monkeypatch.setattr(detection, "_MODEL_CACHE", {})
     c, _ = detect(scan)
     ((d, _),) = detect_batch([scan])
-    assert calls == [("cae2d.pt", "cpu")]
-    np.testing.assert_array_equal(c.pixel, a.pixel)
-    np.testing.assert_array_equal(d.pixel, a.pixel)
+    assert calls == ["cae2d.pt"]
+    np.testing.assert_array_equal(d.pixel, c.pixel)
+    # numpy's responses are torch's within float32 tolerance: the same keypoints, but for
+    # near-ties in the ranking
+    same = {tuple(p) for p in c.pixel} & {tuple(p) for p in a.pixel}
+    assert len(same) >= 0.99 * len(a.pixel)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from caelo_graph.frontend.stages import build_describer
 from caelo_graph.models.cae3d import Encoder3D
 from caelo_graph.models.distilled import DistilledEncoder3D
 from caelo_graph.models.loading import load_cae3d, load_distilled, load_encoder3d, weights_meta
+from caelo_graph.models.numpy_inference import DistilledCodes
 from caelo_graph.train import local as T
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -58,8 +59,8 @@ def test_batches_and_dense_patches_give_the_same_codes(sample_pair) -> None:
     patches = d.patches(scan.points, kp.xyz)[1]
     one = encode_patches(d.encoder, patches, batch_size=65_536)
     np.testing.assert_allclose(encode_patches(d.encoder, patches, batch_size=7), one, rtol=1e-5, atol=1e-5)
-    with torch.no_grad():
-        dense = d.encoder(torch.from_numpy(patches.to_dense(np.float32))[:, None]).numpy()
+    with torch.no_grad():  # the torch module of the same file, on dense patches
+        dense = load_distilled()(torch.from_numpy(patches.to_dense(np.float32))[:, None]).numpy()
     np.testing.assert_allclose(dense, one, rtol=1e-4, atol=1e-4)
 
 
@@ -87,8 +88,8 @@ def test_shipped_weights_keep_the_teachers_descriptor_matches(sample_pair) -> No
 
 
 def test_the_pipeline_takes_the_distilled_encoder_by_default_and_table2_on_request() -> None:
-    assert isinstance(build_describer(load_config(None, [])).encoder, DistilledEncoder3D)
-    assert isinstance(Describer().encoder, DistilledEncoder3D)
+    assert isinstance(build_describer(load_config(None, [])).encoder, DistilledCodes)  # numpy on the CPU
+    assert isinstance(Describer().encoder, DistilledCodes)
     assert isinstance(build_describer(load_config(None, ["model.cae3d=cae3d.pt"])).encoder, Encoder3D)
     meta = weights_meta("cae3d_distilled.pt")
     assert meta["teacher"]["sha256"] and meta["hidden"] == load_distilled().hidden
@@ -128,7 +129,7 @@ def test_train_distil3d_command_writes_weights_odom_takes(sample_root, tmp_path,
     meta = weights_meta(out / "distil3d.pt")
     assert meta["teacher"]["path"].endswith("cae3d.pt") and meta["samples"] == 192
     d = build_describer(load_config(None, [f"model.cae3d={out / 'distil3d.pt'}"]))
-    assert isinstance(d.encoder, DistilledEncoder3D) and d.encoder.hidden == 16
+    assert isinstance(d.encoder, DistilledCodes) and d.encoder.hidden == 16
     capsys.readouterr()
     assert cli.main([*args, "--ray", "local", "--out", str(tmp_path / "ray")]) != 0
     assert "runs in one process" in capsys.readouterr().err and not (tmp_path / "ray").exists()

@@ -449,7 +449,9 @@ def test_the_sample_gives_the_poses_it_gave_before_the_package_was_regrouped(tmp
     ``table2``: with ``--set model.cae3d=cae3d.pt`` (the Table 2 3D encoder), the files written
     before the distilled encoder became the default; the default's files were written by the
     command when it did (its descriptors differ from the Table 2 encoder's by ~1 % of their
-    variance: the poses move by up to 8 mm)."""
+    variance: the poses move by up to 8 mm), and again when the CPU default ran the 2D CAE's
+    response layer and the distilled encoder in numpy instead of torch (the same maps within
+    float32 tolerance: the poses moved by 0.2 mm; the Table 2 files by 1e-9 m)."""
     from caelo_graph import cli
 
     out = tmp_path / "run"

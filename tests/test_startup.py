@@ -1,9 +1,10 @@
 """Start-up of a one-frame run: imports stay lazy.
 
-A one-frame ``caelo-graph odom`` needs torch (the CAEs) and matplotlib (trajectory.png). It must
-not load Open3D (only the keyframe ICP uses it; the ground extraction is numpy), numba (the kernels
-start with a run's second scan), gtsam (the graph back end; the default is backward) or torch's
-compiler stack. Checked in a fresh process through ``sys.modules``.
+A one-frame ``caelo-graph odom`` needs matplotlib (trajectory.png) and the CAEs, which on the CPU
+run in numpy (models/numpy_inference.py). It must not load torch (~1 s and ~190 MiB: only
+training, the Table 2 encoder and CUDA use it), Open3D (only the keyframe ICP uses it; the ground
+extraction is numpy), numba (the kernels start with a run's second scan) or gtsam (the graph back
+end; the default is backward). Checked in a fresh process through ``sys.modules``.
 """
 
 from __future__ import annotations
@@ -18,9 +19,10 @@ import pytest
 from caelo_graph.io.kitti import SAMPLE_ROOT
 
 #: Loaded only where used; a one-frame run uses none of them.
-NOT_LOADED = ("open3d", "numba", "gtsam", "torch._dynamo", "torch._inductor", "matplotlib.pyplot")
+NOT_LOADED = ("open3d", "numba", "gtsam", "torch", "matplotlib.pyplot")
 #: What a one-frame run does load (so that the check above is not vacuous).
-LOADED = ("torch", "matplotlib.figure", "caelo_graph.frontend.icp", "caelo_graph.frontend.description")
+LOADED = ("matplotlib.figure", "caelo_graph.frontend.icp", "caelo_graph.frontend.description",
+          "caelo_graph.models.numpy_inference")
 
 # The modules are listed by an atexit handler: it runs last, also if the command ends the process
 # without the interpreter's teardown.
@@ -39,7 +41,7 @@ def _modules(stdout: str) -> set[str]:
 
 
 @pytest.mark.slow
-def test_one_frame_odom_loads_no_open3d_numba_or_gtsam(tmp_path: Path) -> None:
+def test_one_frame_odom_loads_no_torch_open3d_numba_or_gtsam(tmp_path: Path) -> None:
     out = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-c", _RUN, "odom", "--kitti-root", str(SAMPLE_ROOT), "--seq", "00",

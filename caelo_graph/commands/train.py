@@ -250,7 +250,7 @@ def _train_config(args: argparse.Namespace, cfg: PipelineConfig) -> TrainConfig:
 
 
 def run(args: argparse.Namespace, bar_cls: Any) -> int:
-    from caelo_graph.models.loading import resolve_weights
+    from caelo_graph.models.weights_files import resolve_weights
     from caelo_graph.runs.batch import abandon_marked, mark_folder
 
     cfg = config_from_args(args, train_sets(args))

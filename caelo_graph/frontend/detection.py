@@ -32,13 +32,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from types import ModuleType
 
+from typing import TYPE_CHECKING, Union
+
 import numpy as np
-import torch
 
 from caelo_graph.config import DetectionConfig, ProjectionConfig
 from caelo_graph.frontend.compiled import ComputePath, select
 from caelo_graph.errors import ConfigError, GeometryError
-from caelo_graph.models.cae2d import CAE2D
+from caelo_graph.models.numpy_inference import ResponseLayer
 from caelo_graph.frontend.projection import cae_inputs, project_scan
 from caelo_graph.types import ExtendedInterestPoints, Keypoints, Scan, SphericalRing
 
@@ -47,7 +48,14 @@ logger = logging.getLogger(__name__)
 #: Score of pixels that are not candidates (empty, on the border, or with too few valid neighbours).
 SKIPPED = -np.inf
 
-_MODEL_CACHE: dict[str, CAE2D] = {}
+if TYPE_CHECKING:
+    from caelo_graph.models.cae2d import CAE2D
+
+#: What computes the response: the torch module (any device), or its response layer in numpy
+#: (:class:`~caelo_graph.models.numpy_inference.ResponseLayer`, the CPU default: no torch).
+ResponseModel = Union["CAE2D", ResponseLayer]
+
+_MODEL_CACHE: dict[str, ResponseModel] = {}
 
 #: The ring the detection defaults are tuned on (KITTI's HDL-64E): on a ring of other beams the
 #: border, window and EIP extents along the rows scale by beams / 64 (a row of a 16-beam ring
@@ -91,11 +99,13 @@ def ring_extents(cfg: DetectionConfig, beams: int = REFERENCE_BEAMS) -> RingExte
 # eq. 3: response
 # --------------------------------------------------------------------------------------------------
 def compute_response(
-    model: CAE2D, inputs: np.ndarray, device: str = "cpu", batch_size: int = 8
+    model: ResponseModel, inputs: np.ndarray, device: str = "cpu", batch_size: int = 8
 ) -> np.ndarray:
     """Response vectors of the 2D CAE (eq. 3, Table 1 layers 1-2) for a batch of ring crops.
 
-    model: a :class:`CAE2D` (only ``model.response`` runs, not the decoder).
+    model: a :class:`CAE2D` (only ``model.response`` runs, not the decoder), or its response
+        layer in numpy (:class:`~caelo_graph.models.numpy_inference.ResponseLayer`, CPU only; the
+        same responses within float32 tolerance).
     inputs: (B, 3, H, W) float32, the (x, y, z) crops of :func:`caelo_graph.frontend.projection.cae_inputs`,
         LiDAR frame metres; (64, 1792) by default.
     device: torch device to run on; the result always comes back to the CPU.
@@ -108,6 +118,12 @@ def compute_response(
     if batch_size < 1:
         raise ConfigError(f"compute_response: batch_size must be >= 1, got {batch_size}")
     x = np.ascontiguousarray(x, dtype=np.float32)
+    if isinstance(model, ResponseLayer):
+        if device != "cpu":
+            raise ConfigError(f"compute_response: the numpy response layer runs on the CPU, not {device}")
+        return model.response_channels_last(x)
+    import torch
+
     b, _, h, w = x.shape
     out = np.empty((b, h, w, 8), dtype=np.float32)
     with torch.inference_mode():
@@ -376,7 +392,8 @@ class StageTimes:
 class Detector:
     """Ring projection -> 2D CAE response -> scores -> keypoints and EIPs (eq. 1-5, section 4.3).
 
-    model: a :class:`CAE2D` (moved to ``device`` and set to eval mode in place).
+    model: a :class:`CAE2D` (moved to ``device`` and set to eval mode in place), or its response
+        layer in numpy (:class:`~caelo_graph.models.numpy_inference.ResponseLayer`, CPU).
     batch_size: scans per CNN forward pass in :meth:`detect_batch` / :meth:`detect_rings`.
     use_numba: the compute path of projection, scores and EIPs, chosen here once
         (:func:`caelo_graph.frontend.compiled.select`; the same results either way): None
@@ -385,7 +402,7 @@ class Detector:
     ``times`` holds the per-stage milliseconds of the last call.
     """
 
-    model: CAE2D
+    model: ResponseModel
     cfg: DetectionConfig = field(default_factory=DetectionConfig)
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     device: str = "cpu"
@@ -405,7 +422,10 @@ class Detector:
         if self.batch_size < 1:
             raise ConfigError(f"Detector: batch_size must be >= 1, got {self.batch_size}")
         self.path = select(self.use_numba)
-        self.model = self.model.to(self.device).eval()
+        if not isinstance(self.model, ResponseLayer):
+            self.model = self.model.to(self.device).eval()
+        elif self.device != "cpu":
+            raise ConfigError(f"Detector: the numpy response layer runs on the CPU, not {self.device}")
 
     def detect(self, scan: Scan) -> tuple[Keypoints, ExtendedInterestPoints]:
         """One scan -> (keypoints, EIPs); see :func:`select_keypoints` and the EIP function."""
@@ -491,21 +511,37 @@ class Detector:
         return results
 
 
-def default_model(device: str = "cpu") -> CAE2D:
-    """The shipped ``cae2d.pt`` weights on ``device``, loaded once per device and cached.
+def default_model(device: str = "cpu") -> ResponseModel:
+    """The shipped ``cae2d.pt`` weights for ``device``, loaded once per device and cached: on the
+    CPU its response layer in numpy (:func:`response_model`), elsewhere the torch module.
 
     Raises :class:`caelo_graph.errors.WeightsError` when the shipped file is missing or unfit.
     """
     if device not in _MODEL_CACHE:
-        from caelo_graph.models.loading import load_cae2d
-
-        _MODEL_CACHE[device] = load_cae2d("cae2d.pt", device=device)
+        _MODEL_CACHE[device] = response_model("cae2d.pt", device)
     return _MODEL_CACHE[device]
+
+
+def response_model(name_or_path: str, device: str = "cpu") -> ResponseModel:
+    """The 2D CAE of a weights file for ``device``: on the CPU its response layer in numpy
+    (torch is not imported), where the file reads without torch; else
+    :func:`~caelo_graph.models.loading.load_cae2d` (which gives the one-line errors)."""
+    if device == "cpu":
+        from caelo_graph.errors import WeightsError
+        from caelo_graph.models.numpy_inference import load_response_layer
+
+        try:
+            return load_response_layer(name_or_path)
+        except WeightsError:
+            pass  # torch's loader reads it or says why not
+    from caelo_graph.models.loading import load_cae2d
+
+    return load_cae2d(name_or_path, device=device)
 
 
 def detect(
     scan: Scan,
-    model: CAE2D | None = None,
+    model: ResponseModel | None = None,
     cfg: DetectionConfig = DetectionConfig(),
     projection: ProjectionConfig = ProjectionConfig(),
     device: str = "cpu",
@@ -513,7 +549,7 @@ def detect(
     """Interest points and EIPs of one scan (eq. 1-5, section 4.3).
 
     scan: a :class:`Scan` (points (N, 3) float64, LiDAR frame).
-    model: a :class:`CAE2D`; None loads the shipped weights (cached per device).
+    model: a :class:`CAE2D` or a response layer; None loads the shipped weights (cached per device).
     Returns (keypoints, eips); see :class:`Detector`.
     """
     return detect_batch([scan], model, cfg, projection, device)[0]
@@ -521,7 +557,7 @@ def detect(
 
 def detect_batch(
     scans: Sequence[Scan],
-    model: CAE2D | None = None,
+    model: ResponseModel | None = None,
     cfg: DetectionConfig = DetectionConfig(),
     projection: ProjectionConfig = ProjectionConfig(),
     device: str = "cpu",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -61,7 +62,10 @@ def torch_threads(cfg: PipelineConfig, workers: int) -> int:
 
 
 def _set_torch_threads(n: int) -> int:
-    """Set torch's intra-op thread count; returns the previous one."""
+    """Set torch's intra-op thread count; returns the previous one (``n`` where torch is not
+    imported: the CPU defaults run without it, and it is not imported for this)."""
+    if "torch" not in sys.modules:
+        return n
     import torch
 
     before = torch.get_num_threads()

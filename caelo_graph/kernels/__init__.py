@@ -14,6 +14,7 @@ from __future__ import annotations
 from .jit import ENV_SWITCH, enabled, kernel, load, nb
 from .description import (
     _bf16_bits,
+    embedding_sum,
     encode_layer12,
     patch_starts,
     pool_relu_bits,
@@ -33,7 +34,7 @@ from .rigid import cauchy_refit
 
 __all__ = [
     "ENV_SWITCH", "enabled", "kernel", "load", "nb",
-    "_bf16_bits", "encode_layer12", "patch_starts", "pool_relu_bits", "unique_bitmaps", "voxel_keys",
+    "_bf16_bits", "embedding_sum", "encode_layer12", "patch_starts", "pool_relu_bits", "unique_bitmaps", "voxel_keys",
     "window_cells", "eip_pixels", "score_map8", "centroids_by_key", "ground_points", "voxel_grid_keys",
     "gn_accumulate", "kd_build", "kd_track", "vertical_correction", "fold_chunk", "hash_rows",
     "merge_scan_voxels", "scan_voxels", "normals", "ring_index", "ring_index_rows", "cauchy_refit",

@@ -353,3 +353,19 @@ def pool_relu_bits(x, out):  # noqa: ANN001
         _pool_relu_rows(x, out, _POOL_CHANNELS)
     else:
         _pool_relu_rows(x, out, x.shape[4])
+
+
+@kernel
+def embedding_sum(table, flat, starts):  # noqa: ANN001
+    """(K, H) float32: row k the sum of ``table``'s rows ``flat[starts[k]:starts[k+1]]``, added in
+    that order (numpy's ``add.reduceat`` along axis 0: the same bits); the distilled 3D encoder's
+    layer 1 on binary patches (``models.numpy_inference.DistilledCodes``)."""
+    K = starts.shape[0] - 1
+    H = table.shape[1]
+    out = np.zeros((K, H), np.float32)
+    for k in range(K):
+        for m in range(starts[k], starts[k + 1]):
+            row = table[flat[m]]
+            for h in range(H):
+                out[k, h] += row[h]
+    return out

@@ -219,7 +219,7 @@ def map_steps(result: Any) -> np.ndarray | None:
 def resolved_weights(cfg: PipelineConfig) -> tuple[PipelineConfig, dict[str, Any]]:
     """The config with ``model.cae2d/cae3d`` as the absolute paths that are loaded, and a record
     of them (path, size, SHA-256) for metrics.json."""
-    from caelo_graph.models.loading import resolve_weights, weights_record
+    from caelo_graph.models.weights_files import resolve_weights, weights_record
 
     p2, p3 = resolve_weights(cfg.model.cae2d), resolve_weights(cfg.model.cae3d)
     model = dataclasses.replace(cfg.model, cae2d=str(p2), cae3d=str(p3))
